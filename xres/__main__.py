@@ -1,0 +1,3 @@
+from xres.cli import main
+
+main()

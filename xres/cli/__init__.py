@@ -1,0 +1,58 @@
+"""The ``xres`` command: one click group, one module per verb.
+
+Heavy imports (torch, cv2, matplotlib) happen inside the commands so ``--help`` is instant.
+Errors the user can fix (XresError, FileNotFoundError, ValueError raised on input) become one
+line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import click
+
+# verb -> module under xres.cli that defines a click command named ``command``
+VERBS = {
+    "match": "match",
+    "info": "info",
+    "sweep": "sweep",
+    "report": "report",
+    "synth": "synth",
+    "plot": "plot",
+    "heatmap": "heatmap",
+    "compare": "compare",
+    "train": "train",
+    "inloc-score": "inloc_score",
+}
+
+
+class LazyGroup(click.Group):
+    """Imports a verb's module only when that verb runs (or its help is asked)."""
+
+    def list_commands(self, ctx):
+        return [v for v in VERBS if importlib.util.find_spec(f"xres.cli.{VERBS[v]}")]
+
+    def get_command(self, ctx, name):
+        if name not in VERBS or not importlib.util.find_spec(f"xres.cli.{VERBS[name]}"):
+            return None
+        return importlib.import_module(f"xres.cli.{VERBS[name]}").command
+
+
+@click.group(cls=LazyGroup, invoke_without_command=True)
+@click.version_option(package_name="xres")
+@click.pass_context
+def cli(ctx):
+    """xres: up-sample test images to the optimal resolution X, and find X."""
+    if ctx.invoked_subcommand is None:
+        # the main job on the embedded default
+        ctx.invoke(cli.get_command(ctx, "sweep"))
+
+
+def main() -> None:
+    from xres.console import fail
+    from xres.errors import XresError
+
+    try:
+        cli.main(standalone_mode=True)
+    except (XresError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:
+        fail(str(exc))

@@ -1,0 +1,64 @@
+"""``xres match A B --checkpoint CKPT --resolution R``: match two images, write npz."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from xres.cli._errors import one_line_errors
+
+
+@click.command("match")
+@click.argument("image_a", type=click.Path(path_type=Path))
+@click.argument("image_b", type=click.Path(path_type=Path))
+@click.option("--checkpoint", "-c", type=click.Path(path_type=Path), default=None,
+              help="Official .pth/.pth.tar or xres checkpoint [default: the shipped demo model].")
+@click.option("--config", type=click.Path(path_type=Path), default=None,
+              help="Official-layout JSON config overriding the one the checkpoint names.")
+@click.option("--resolution", "-r", type=int, default=1600, show_default=True,
+              help="Longer side of the resized images, px (floored to a multiple of 16).")
+@click.option("--top", type=click.IntRange(min=1), default=2000, show_default=True,
+              help="Keep the N best mutual matches.")
+@click.option("--selection", type=click.Choice(["partial", "full"]), default="partial",
+              show_default=True, help="Queries: top-50% coarse cells (partial) or all cells.")
+@click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto.")
+@click.option("--out", "-o", type=click.Path(path_type=Path), default=Path("matches.npz"),
+              show_default=True, help="npz with keypoints_A, keypoints_B, scores (native px).")
+@click.option("--plot", type=click.Path(path_type=Path), default=None,
+              help="Also draw the matches into this image file (PNG/PDF).")
+@one_line_errors
+def command(image_a, image_b, checkpoint, config, resolution, top, selection, device, out, plot):
+    """Match IMAGE_A with IMAGE_B and write the matches in native pixels."""
+    import time
+
+    from xres.console import note, out as stdout
+    from xres.data.images import read_image
+    from xres.devices import parse_device
+    from xres.methods.xrcnet import XRCNetMethod
+    from xres.model.resize import resized_shape
+
+    dev = parse_device(device)
+    img_a, img_b = read_image(image_a), read_image(image_b)
+    for img in (img_a, img_b):  # a too-small resolution fails here, before the model loads
+        resized_shape(img.shape[0], img.shape[1], resolution)
+    checkpoint = checkpoint or _default_checkpoint()
+    method = XRCNetMethod(checkpoint, dev, config, selection)
+    start = time.perf_counter()
+    matches = method.match(img_a, img_b, resolution, top)
+    seconds = time.perf_counter() - start
+    out.parent.mkdir(parents=True, exist_ok=True)
+    matches.save_npz(out)
+    stdout.print(f"{len(matches)} matches at {resolution} px in {seconds:.1f} s -> {out}")
+    if plot is not None:
+        from xres.plot.matches import draw_matches
+
+        draw_matches(img_a, img_b, matches.keypoints_A, matches.keypoints_B, plot,
+                     title=f"{image_a.name} - {image_b.name}: {len(matches)} matches at {resolution} px")
+        note(f"plot -> {plot}")
+
+
+def _default_checkpoint() -> Path:
+    from xres.assets import demo_checkpoint
+
+    return demo_checkpoint()

@@ -1,0 +1,1 @@
+"""Datasets and image IO. Each dataset is one module behind the interface in ``base``."""

@@ -1,0 +1,428 @@
+"""The public InLoc release, read (and written) in its own layout and MATLAB formats.
+
+Layout under ``root``::
+
+    query/iphone7/IMG_*.JPG                                    queries (4032 x 3024)
+    database/cutouts/<floor>/<scan>/<name>.jpg                 database cutouts
+    database/cutouts/<floor>/<scan>/<name>.jpg.mat             XYZcut (H, W, 3), NaN = no depth
+    database/alignments/<floor>/transformations/<building>_trans_<scan>.txt
+
+Conventions (stated once):
+- A cutout is named by its path under ``database/cutouts``, e.g.
+  ``DUC1/024/DUC_cutout_024_330_0.jpg``: floor ``DUC1``, scan ``024``, building ``DUC`` (the
+  file name up to its first ``_``).
+- ``XYZcut[y, x]`` is the point, in the scan's own frame, seen at the pixel centre (x, y);
+  pixel centres sit at integer coordinates, (0, 0) being the top-left pixel.
+- ``P_after`` (4 x 4) takes scan coordinates to the floor's world frame. In the release's
+  alignment files it is on the lines with zero-based numbers 7..10 (the 8th to 11th lines);
+  lines 1..4 hold the pre-ICP matrix, which is not used.
+- Poses ``P`` are 3 x 4 ``[R | t]``, world (of the floor) to camera, no intrinsics; a pose
+  that was not found is all NaN.
+- ``ImgList`` (result and shortlist files) is a 1 x N struct array with ``queryname``,
+  ``topNname`` (1 x k cell of cutout names, best first), ``topNscore`` (1 x k) and ``P``
+  (1 x k cell of poses; ``P{1}`` is the one that counts). A shortlist may lack the last two.
+- The ground truth holds one ``<floor>_RefList`` struct array per floor (``DUC1_RefList``,
+  ``DUC2_RefList``) with ``queryname``, ``reldbname``, ``P``, ``label``, ``med_reproj_err``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from xres.errors import XresError
+
+QUERY_DIR = Path("query", "iphone7")
+CUTOUT_DIR = Path("database", "cutouts")
+ALIGNMENT_DIR = Path("database", "alignments")
+P_AFTER_LINES = (7, 8, 9, 10)  # zero-based line numbers of P_after in an alignment file
+NAN_POSE = np.full((3, 4), np.nan)
+_QUERY_GLOB = ("IMG_*.JPG", "IMG_*.jpg")
+_REFLIST = re.compile(r"^(?P<floor>.+)_RefList$")
+
+
+# -- names and paths ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class CutoutName:
+    """The parts of a cutout name ``<floor>/<scan>/<building>_cutout_....jpg``."""
+
+    name: str
+    floor: str
+    scan: str
+    building: str
+
+
+def parse_cutout_name(name: str) -> CutoutName:
+    """Split a cutout name into floor, scan and building.
+
+    Raises:
+        XresError: the name is not ``<floor>/<scan>/<file>.jpg``.
+    """
+    parts = str(name).replace("\\", "/").strip("/").split("/")
+    if len(parts) < 3 or not all(parts[-3:]) or "_" not in parts[-1]:
+        raise XresError(f"cutout name {name!r} is not <floor>/<scan>/<building>_cutout_...jpg "
+                        f"(e.g. DUC1/024/DUC_cutout_024_330_0.jpg)")
+    floor, scan, file = parts[-3:]
+    return CutoutName(name="/".join(parts[-3:]), floor=floor, scan=scan,
+                      building=file.split("_", 1)[0])
+
+
+def cutout_floor(name: str) -> str:
+    """The floor of a cutout name: its first path component (``DUC1``)."""
+    return str(name).replace("\\", "/").strip("/").split("/", 1)[0]
+
+
+def query_path(root: str | Path, queryname: str) -> Path:
+    return Path(root) / QUERY_DIR / queryname
+
+
+def cutout_path(root: str | Path, name: str) -> Path:
+    return Path(root) / CUTOUT_DIR / parse_cutout_name(name).name
+
+
+def xyz_path(root: str | Path, name: str) -> Path:
+    """``<cutout>.jpg.mat``, the file holding ``XYZcut``."""
+    path = cutout_path(root, name)
+    return path.with_name(path.name + ".mat")
+
+
+def alignment_path(root: str | Path, name: str) -> Path:
+    """The alignment file of the scan a cutout comes from."""
+    c = parse_cutout_name(name)
+    return (Path(root) / ALIGNMENT_DIR / c.floor / "transformations"
+            / f"{c.building}_trans_{c.scan}.txt")
+
+
+def find_queries(root: str | Path) -> list[str]:
+    """Names of the query images (``IMG_0731.JPG``, ...), sorted.
+
+    Raises:
+        XresError: ``root`` is not a folder, or it holds no queries.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise XresError(f"InLoc root {root} is not a folder; pass the folder holding query/ "
+                        f"and database/ with --root DIR")
+    folder = root / QUERY_DIR
+    names = sorted({p.name for g in _QUERY_GLOB for p in folder.glob(g) if p.is_file()})
+    if not names:
+        raise XresError(f"no queries found: expected {folder}/IMG_*.JPG (the InLoc release "
+                        f"layout); check --root")
+    return names
+
+
+# -- cutout geometry ---------------------------------------------------------------------
+def _loadmat(path: Path, what: str) -> dict:
+    import scipy.io
+
+    if not path.exists():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    try:
+        return scipy.io.loadmat(str(path))
+    except NotImplementedError:
+        raise XresError(f"{path} is a MATLAB v7.3 (HDF5) file; save it with -v7 "
+                        f"(scipy reads v5/v7 only)") from None
+    except Exception as exc:  # scipy raises a zoo of types on corrupt files
+        raise XresError(f"{path} is not a readable .mat file ({type(exc).__name__}: "
+                        f"{exc})") from None
+
+
+def read_xyzcut(path: str | Path) -> np.ndarray:
+    """``XYZcut`` of a cutout's ``.jpg.mat`` as float64 (H, W, 3), NaN where no depth.
+
+    Raises:
+        FileNotFoundError: no such file.
+        XresError: unreadable, no ``XYZcut``, or not (H, W, 3).
+    """
+    path = Path(path)
+    mat = _loadmat(path, "XYZcut file")
+    if "XYZcut" not in mat:
+        keys = sorted(k for k in mat if not k.startswith("__"))
+        raise XresError(f"{path} has no XYZcut (variables: {keys})")
+    xyz = np.asarray(mat["XYZcut"])
+    if xyz.ndim != 3 or xyz.shape[2] != 3 or not np.issubdtype(xyz.dtype, np.number):
+        raise XresError(f"XYZcut in {path} has shape {xyz.shape} ({xyz.dtype}); expected "
+                        f"numeric (H, W, 3)")
+    return xyz.astype(np.float64, copy=False)
+
+
+def read_alignment(path: str | Path) -> np.ndarray:
+    """``P_after`` (4, 4), scan to floor world, from an alignment file.
+
+    Raises:
+        FileNotFoundError: no such file.
+        XresError: lines 7..10 (zero-based) are not four rows of four numbers ending in
+            ``0 0 0 1``.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"alignment file not found: {path}")
+    lines = path.read_text(errors="replace").splitlines()
+    rows = []
+    for i in P_AFTER_LINES:
+        text = lines[i] if i < len(lines) else ""
+        try:
+            row = [float(v) for v in text.replace(",", " ").split()]
+        except ValueError:
+            row = []
+        if len(row) != 4:
+            raise XresError(f"alignment file {path} line {i + 1} is {text.strip()!r}; "
+                            f"expected 4 numbers (P_after on lines {P_AFTER_LINES[0] + 1}.."
+                            f"{P_AFTER_LINES[-1] + 1}, a 4 x 4 matrix)")
+        rows.append(row)
+    P = np.array(rows)
+    if not np.all(np.isfinite(P)) or not np.allclose(P[3], [0, 0, 0, 1], atol=1e-6):
+        raise XresError(f"P_after in {path} has last row {P[3].tolist()}; expected a rigid "
+                        f"4 x 4 transform ending in 0 0 0 1")
+    return P
+
+
+def write_alignment(path: str | Path, P_after: np.ndarray,
+                    P_before: np.ndarray | None = None) -> None:
+    """Write an alignment file in the release layout (P_after on zero-based lines 7..10)."""
+    P_before = np.eye(4) if P_before is None else np.asarray(P_before)
+
+    def rows(P):
+        return [" ".join(f"{v:.12g}" for v in r) for r in np.asarray(P, dtype=float)]
+
+    text = ["Before general icp:", *rows(P_before), "", "After general icp:", *rows(P_after)]
+    Path(path).write_text("\n".join(text) + "\n")
+
+
+# -- ImgList files -----------------------------------------------------------------------
+@dataclass
+class ImgListEntry:
+    """One query of an ``ImgList``: its cutouts best first and a pose per cutout.
+
+    Attributes:
+        queryname: ``IMG_0731.JPG``.
+        topNname: cutout names, best first (``topNname[0]`` is the top-1).
+        topNscore: (k,) float64.
+        P: k poses (3, 4), NaN where none was found; ``P[0]`` is the one that counts.
+    """
+
+    queryname: str
+    topNname: list[str]
+    topNscore: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    P: list[np.ndarray] = field(default_factory=list)
+
+    @property
+    def top1(self) -> str | None:
+        return self.topNname[0] if self.topNname else None
+
+    @property
+    def floor(self) -> str | None:
+        """The floor of the top-1 cutout."""
+        return cutout_floor(self.topNname[0]) if self.topNname else None
+
+    @property
+    def P1(self) -> np.ndarray:
+        """The pose that counts (all NaN when there is none)."""
+        return np.asarray(self.P[0], dtype=float) if self.P else NAN_POSE.copy()
+
+
+def _mat_text(value) -> str:
+    """A MATLAB char array / cell as loaded by scipy -> str."""
+    a = np.asarray(value)
+    if a.dtype == object:
+        a = a.ravel()
+        return _mat_text(a[0]) if a.size else ""
+    if a.dtype.kind in "US":
+        return "".join(str(s) for s in a.ravel()).strip()
+    raise ValueError(f"expected text, got {a.dtype}")
+
+
+def _mat_cell(value) -> list:
+    a = np.asarray(value)
+    return list(a.ravel()) if a.dtype == object else [a]
+
+
+def _mat_pose(value) -> np.ndarray:
+    a = np.asarray(value, dtype=float)
+    if a.size == 0:
+        return NAN_POSE.copy()
+    if a.shape != (3, 4):
+        raise ValueError(f"a pose has shape {a.shape}, expected (3, 4)")
+    return a
+
+
+def read_imglist(path: str | Path, variable: str = "ImgList") -> list[ImgListEntry]:
+    """Read an ``ImgList`` result or shortlist file.
+
+    Raises:
+        FileNotFoundError: no such file.
+        XresError: unreadable, no ``ImgList``, or an entry that is not queryname/topNname.
+    """
+    path = Path(path)
+    mat = _loadmat(path, "ImgList file")
+    if variable not in mat:
+        keys = sorted(k for k in mat if not k.startswith("__"))
+        raise XresError(f"{path} has no {variable} (variables: {keys}); expected an InLoc "
+                        f"result or shortlist file")
+    data = mat[variable]
+    names = data.dtype.names or ()
+    if not {"queryname", "topNname"} <= set(names):
+        raise XresError(f"{variable} in {path} has fields {list(names)}; expected at least "
+                        f"queryname and topNname")
+    entries = []
+    for i, rec in enumerate(data.ravel()):
+        try:
+            top = [_mat_text(n) for n in _mat_cell(rec["topNname"])]
+            top = [n for n in top if n]
+            scores = (np.asarray(rec["topNscore"], dtype=float).ravel()
+                      if "topNscore" in names else np.zeros(len(top)))
+            poses = ([_mat_pose(p) for p in _mat_cell(rec["P"])] if "P" in names else [])
+            entries.append(ImgListEntry(_mat_text(rec["queryname"]), top, scores, poses))
+        except (ValueError, TypeError, IndexError) as exc:
+            raise XresError(f"{variable}({i + 1}) in {path} is malformed: {exc}") from None
+    return entries
+
+
+def write_imglist(path: str | Path, entries: list[ImgListEntry]) -> Path:
+    """Write ``entries`` as an official ``ImgList`` .mat (MATLAB v5, readable by InLoc)."""
+    import scipy.io
+
+    dtype = [("queryname", "O"), ("topNname", "O"), ("topNscore", "O"), ("P", "O")]
+    data = np.zeros((1, len(entries)), dtype=dtype)
+    for i, e in enumerate(entries):
+        k = len(e.topNname)
+        names = np.empty((1, k), dtype=object)
+        poses = np.empty((1, k), dtype=object)
+        for j in range(k):
+            names[0, j] = str(e.topNname[j])
+            poses[0, j] = (np.asarray(e.P[j], dtype=float) if j < len(e.P)
+                           else NAN_POSE.copy())
+        scores = np.zeros(k) if len(e.topNscore) != k else np.asarray(e.topNscore, float)
+        data[0, i] = (str(e.queryname), names, scores.reshape(1, k), poses)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    scipy.io.savemat(str(path), {"ImgList": data})
+    return path
+
+
+def write_benchmark_txt(path: str | Path, entries: list[ImgListEntry]) -> Path:
+    """Write the online benchmark's text format: ``name qw qx qy qz tx ty tz`` per line.
+
+    The quaternion (scalar first, ``qw >= 0``) and ``t`` are those of ``P{1}`` (world to
+    camera). Queries without a pose are left out, as the benchmark expects.
+    """
+    from scipy.spatial.transform import Rotation
+
+    lines = []
+    for e in entries:
+        P = e.P1
+        if not np.all(np.isfinite(P)):
+            continue
+        q = Rotation.from_matrix(P[:, :3]).as_quat(scalar_first=True)
+        q = -q if q[0] < 0 else q
+        lines.append(" ".join([e.queryname, *(f"{v:.10g}" for v in (*q, *P[:, 3]))]))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(line + "\n" for line in lines))
+    return path
+
+
+def read_benchmark_txt(path: str | Path) -> dict[str, np.ndarray]:
+    """Read ``name qw qx qy qz tx ty tz`` lines back as {name: P (3, 4)}."""
+    from scipy.spatial.transform import Rotation
+
+    poses = {}
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        parts = line.split()
+        if len(parts) != 8:
+            raise XresError(f"{path} line {n} has {len(parts)} fields; expected 8 "
+                            f"(name qw qx qy qz tx ty tz)")
+        v = np.array([float(x) for x in parts[1:]])
+        R = Rotation.from_quat(v[:4], scalar_first=True).as_matrix()
+        poses[parts[0]] = np.hstack([R, v[4:, None]])
+    return poses
+
+
+# -- ground truth ------------------------------------------------------------------------
+@dataclass
+class GroundTruthPose:
+    """One ground-truth query: its floor and pose (3, 4) world to camera."""
+
+    queryname: str
+    floor: str
+    P: np.ndarray
+    reldbname: str = ""
+
+
+def read_ground_truth(path: str | Path) -> dict[str, GroundTruthPose]:
+    """Read a ground-truth file (``DUC1_RefList``, ``DUC2_RefList``, ...) as {queryname: gt}.
+
+    Raises:
+        XresError: missing, unreadable, no ``<floor>_RefList``, or malformed entries
+            (the ground truth is structural: nothing can be scored without it).
+    """
+    path = Path(path)
+    try:
+        mat = _loadmat(path, "ground-truth file")
+    except FileNotFoundError as exc:
+        raise XresError(f"{exc}; pass the InLoc ground truth with --gt FILE") from None
+    floors = {m["floor"]: k for k in mat if (m := _REFLIST.match(k))}
+    if not floors:
+        keys = sorted(k for k in mat if not k.startswith("__"))
+        raise XresError(f"ground truth {path} has no <floor>_RefList variable (found "
+                        f"{keys}); expected DUC1_RefList and DUC2_RefList")
+    gt: dict[str, GroundTruthPose] = {}
+    for floor, key in sorted(floors.items()):
+        data = mat[key]
+        names = data.dtype.names or ()
+        if not {"queryname", "P"} <= set(names):
+            raise XresError(f"{key} in {path} has fields {list(names)}; expected queryname "
+                            f"and P")
+        for i, rec in enumerate(data.ravel()):
+            try:
+                q = _mat_text(rec["queryname"])
+                P = np.asarray(rec["P"], dtype=float)
+                db = _mat_text(rec["reldbname"]) if "reldbname" in names else ""
+            except (ValueError, TypeError, IndexError) as exc:
+                raise XresError(f"{key}({i + 1}) in {path} is malformed: {exc}") from None
+            if P.shape != (3, 4) or not np.all(np.isfinite(P)):
+                raise XresError(f"{key}({i + 1}) ({q}) in {path} has pose of shape "
+                                f"{P.shape}; expected a finite 3 x 4 [R | t]")
+            if q in gt:
+                raise XresError(f"ground truth {path} lists {q} twice ({gt[q].floor} and "
+                                f"{floor})")
+            gt[q] = GroundTruthPose(q, floor, P, db)
+    return gt
+
+
+def write_ground_truth(path: str | Path, poses: list[GroundTruthPose]) -> Path:
+    """Write ground truth in the official format: one ``<floor>_RefList`` per floor."""
+    import scipy.io
+
+    dtype = [("queryname", "O"), ("reldbname", "O"), ("P", "O"), ("label", "O"),
+             ("med_reproj_err", "O")]
+    out = {}
+    for floor in sorted({p.floor for p in poses}):
+        items = [p for p in poses if p.floor == floor]
+        data = np.zeros((1, len(items)), dtype=dtype)
+        for i, p in enumerate(items):
+            data[0, i] = (p.queryname, p.reldbname or f"{floor}/unknown.ptx",
+                          np.asarray(p.P, dtype=float), np.array([[1.0]]), np.array([[0.0]]))
+        out[f"{floor}_RefList"] = data
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    scipy.io.savemat(str(path), out)
+    return path
+
+
+def read_shortlist(path: str | Path, top: int = 10) -> dict[str, list[str]]:
+    """{queryname: its first ``top`` cutout names}, in the file's query order.
+
+    Raises:
+        XresError: unreadable, or it lists no query.
+    """
+    entries = read_imglist(path)
+    if not entries:
+        raise XresError(f"shortlist {path} lists no query; expected an ImgList with one "
+                        f"entry per query")
+    return {e.queryname: list(e.topNname[:top]) for e in entries}

@@ -1,0 +1,129 @@
+"""HPatches mean matching accuracy (MMA), as in the official XRCNet / D2-Net evaluation.
+
+- Per pair: image-1 keypoints are projected through the ground-truth homography ``H_1_k``
+  and compared with the matched image-k keypoints, in native pixels; a match is correct at
+  threshold t when its error is <= t (t = 1..10 px). Per-pair MMA = correct / n (0 when the
+  pair has no matches, which still counts in the mean).
+- MMA curve = mean of the per-pair MMA over the pairs of a split (``i`` illumination, ``v``
+  viewpoint) or over all pairs (``overall``).
+- Area = trapezoidal integral of the MMA curve over thresholds 1..6 with unit spacing
+  (maximum 5), per split.
+
+All functions are pure (arrays in, arrays/dicts out).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+THRESHOLDS = np.arange(1, 11)
+AREA_THRESHOLDS = 6  # thresholds 1..6
+SPLITS = ("i", "v", "overall")
+
+
+def project(points: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """Apply homography ``H`` (3, 3) to ``points`` (N, 2) x y; returns (N, 2)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    ones = np.ones((points.shape[0], 1))
+    p = np.hstack([points, ones]) @ np.asarray(H, dtype=np.float64).T
+    return p[:, :2] / p[:, 2:3]
+
+
+def reprojection_errors(keypoints_A: np.ndarray, keypoints_B: np.ndarray,
+                        H: np.ndarray) -> np.ndarray:
+    """Distances (N,) between ``H``-projected ``keypoints_A`` and ``keypoints_B`` (pixels)."""
+    kB = np.asarray(keypoints_B, dtype=np.float64).reshape(-1, 2)
+    return np.linalg.norm(project(keypoints_A, H) - kB, axis=1)
+
+
+def correct_counts(keypoints_A: np.ndarray, keypoints_B: np.ndarray, H: np.ndarray,
+                   thresholds: Sequence[int] = THRESHOLDS) -> list[int]:
+    """Number of matches with error <= t for each threshold t (default 1..10 px).
+
+    A match whose projection is not finite (point on the homography's horizon) is wrong.
+    """
+    err = reprojection_errors(keypoints_A, keypoints_B, H)
+    err = np.where(np.isfinite(err), err, np.inf)
+    return [int(np.count_nonzero(err <= t)) for t in thresholds]
+
+
+def pair_mma(correct: Sequence[int], n_matches: int) -> np.ndarray:
+    """Per-pair MMA at each threshold: correct / n, zeros when n == 0."""
+    correct = np.asarray(correct, dtype=np.float64)
+    return correct / n_matches if n_matches > 0 else np.zeros_like(correct)
+
+
+def mma_curves(pairs: Iterable[tuple[str, Sequence[int], int]]) -> dict[str, np.ndarray]:
+    """MMA curves from ``(split, correct, n_matches)`` per pair.
+
+    Returns ``{"i", "v", "overall"}`` -> (10,) arrays; a split without pairs gives NaNs.
+    """
+    per = {"i": [], "v": []}
+    for split, correct, n in pairs:
+        per[split].append(pair_mma(correct, n))
+    everything = per["i"] + per["v"]
+    out = {}
+    for key, values in (("i", per["i"]), ("v", per["v"]), ("overall", everything)):
+        out[key] = (np.mean(values, axis=0) if values
+                    else np.full(len(THRESHOLDS), np.nan))
+    return out
+
+
+def area(curve: Sequence[float], upto: int = AREA_THRESHOLDS) -> float:
+    """Trapezoidal area of an MMA curve over thresholds 1..``upto`` (unit spacing)."""
+    curve = np.asarray(curve, dtype=np.float64)
+    return float(np.trapezoid(curve[:upto], dx=1.0))
+
+
+def areas(curves: dict[str, np.ndarray]) -> dict[str, float]:
+    return {k: area(v) for k, v in curves.items()}
+
+
+def summarise(rows) -> list[dict]:
+    """Per-resolution summary of store rows (:class:`xres.store.PairRow`).
+
+    Pairs that failed or ran out of memory are left out of the MMA (they are counted in
+    ``n_failed`` / ``n_oom``); with no ok pair the curves are NaN.
+
+    Returns a list sorted by resolution of dicts with keys ``resolution``, ``mma``
+    (split -> list of 10), ``area`` (split -> float), ``n_pairs``, ``n_ok``, ``n_failed``,
+    ``n_oom``, ``seconds_per_pair`` (mean over ok pairs), ``peak_mem_bytes`` (max, or None),
+    ``mean_matches``.
+    """
+    by_res: dict[int, list] = {}
+    for row in rows:
+        by_res.setdefault(int(row.resolution), []).append(row)
+    summary = []
+    for res in sorted(by_res):
+        group = by_res[res]
+        ok = [r for r in group if r.status == "ok"]
+        curves = mma_curves((r.split, r.correct, r.n_matches) for r in ok)
+        mems = [r.peak_mem_bytes for r in ok if r.peak_mem_bytes is not None]
+        summary.append({
+            "resolution": res,
+            "mma": {k: [float(x) for x in v] for k, v in curves.items()},
+            "area": {k: area(v) for k, v in curves.items()},
+            "n_pairs": len(group),
+            "n_ok": len(ok),
+            "n_failed": sum(r.status == "failed" for r in group),
+            "n_oom": sum(r.status == "oom" for r in group),
+            "seconds_per_pair": float(np.mean([r.seconds for r in ok])) if ok else None,
+            "peak_mem_bytes": int(max(mems)) if mems else None,
+            "mean_matches": float(np.mean([r.n_matches for r in ok])) if ok else None,
+        })
+    return summary
+
+
+def optimal_resolution(summary: list[dict]) -> dict[str, int | None]:
+    """Resolution with the largest area: ``overall`` (the optimal X), and per split.
+
+    Ties go to the smaller resolution; resolutions whose area is NaN are ignored.
+    """
+    best: dict[str, int | None] = {}
+    for split in SPLITS:
+        cands = [(s["area"][split], s["resolution"]) for s in summary
+                 if s["area"][split] == s["area"][split]]  # not NaN
+        best[split] = max(cands, key=lambda c: (c[0], -c[1]))[1] if cands else None
+    return best

@@ -1,0 +1,1 @@
+"""Matchers behind one small interface (see ``base``): xrcnet, sift, ..."""

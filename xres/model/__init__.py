@@ -1,0 +1,6 @@
+"""The XRCNet model, in forward order.
+
+resize -> backbone (ResNet + FPN: fine 1/4 and coarse 1/16 features) -> correlation (4D, coarse)
+-> mutual matching, neighbourhood consensus, mutual matching -> reweight (DualRC: coarse map
+re-weights the fine correlation of each query) -> extract (queries, mutual check, top-N).
+"""

@@ -1,0 +1,185 @@
+"""Loading checkpoints: the official files as they are, and xres's own format.
+
+Official (``torch.save`` of a dict with ``state_dict`` and ``args``):
+- ``args`` is an ``argparse.Namespace``. Newer files (XRCNet) name a config by base name in
+  ``args.config`` (``configs/xrcnet.json``), resolved to xres's built-in copy; older files
+  (DualRC-Net) carry ``args.backbone``, ``args.ncons_channels``, ``args.ncons_kernel_sizes``
+  and always have learned consensus.
+- ``state_dict`` keys with or without the ``module.`` prefix of ``DataParallel``.
+
+xres (``save_xres_checkpoint``): ``{"xres_format": 1, "config": {...}, "state_dict": {...},
+"meta": {...}}``; tensors may be stored in fp16 and are loaded as fp32.
+
+Loading never executes pickled code: ``torch.load(weights_only=True)`` with exactly
+``argparse.Namespace`` allow-listed. The key check is strict: missing or unexpected weights are
+an error that names them (BatchNorm's ``num_batches_tracked`` counters are optional).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import pickle
+import re
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from xres.config import ModelConfig, from_official_json, known_config, read_config_file
+from xres.errors import XresError
+from xres.model.backbone import BACKBONES
+from xres.model.xrcnet import XRCNet
+
+XRES_FORMAT = 1
+
+
+@dataclass
+class LoadedCheckpoint:
+    model: XRCNet
+    config: ModelConfig
+    source_format: str  # "official (args.config)", "official (args.backbone)", "xres", ...
+    sha256: str
+    path: Path
+    meta: dict
+
+    @property
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.model.parameters())
+
+
+def file_sha256(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_checkpoint_file(path: str | Path) -> dict:
+    """``torch.load`` a checkpoint safely (weights only, ``argparse.Namespace`` allowed)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    if path.is_dir():
+        raise XresError(f"expected a checkpoint file, got a folder: {path}")
+    if not _looks_like_torch_file(path):
+        raise XresError(f"{path} is not a PyTorch checkpoint (neither a torch zip archive nor a "
+                        f"pickle); expected an official .pth/.pth.tar or an xres checkpoint")
+    try:
+        with torch.serialization.safe_globals([argparse.Namespace]):
+            obj = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        found = re.search(r"GLOBAL ([\w.]+)", str(exc))
+        what = f" ({found.group(1)})" if found else ""
+        raise XresError(f"{path} is not a loadable checkpoint: it needs code beyond weights "
+                        f"and argparse.Namespace{what}, which xres never executes") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError, TypeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise XresError(f"{path} is not a PyTorch checkpoint ({first})") from None
+    if not isinstance(obj, dict):
+        raise XresError(f"{path} is not a checkpoint: it holds a {type(obj).__name__}, "
+                        f"expected a dict with 'state_dict'")
+    return obj
+
+
+def _looks_like_torch_file(path: Path) -> bool:
+    """torch.save writes a zip archive (new) or a pickle starting with byte 0x80 (legacy)."""
+    if zipfile.is_zipfile(path):
+        return True
+    with open(path, "rb") as f:
+        return f.read(1) == b"\x80"
+
+
+def load_checkpoint(path: str | Path, config_file: str | Path | None = None) -> LoadedCheckpoint:
+    """Build the model a checkpoint describes and load its weights (eval mode, fp32, CPU).
+
+    Args:
+        path: official ``.pth``/``.pth.tar`` or an xres checkpoint.
+        config_file: an official-layout JSON config that overrides what the file names.
+    """
+    path = Path(path)
+    obj = read_checkpoint_file(path)
+    meta: dict = {}
+    if obj.get("xres_format") is not None:
+        config = ModelConfig.from_dict(obj["config"])
+        source = "xres"
+        meta = dict(obj.get("meta") or {})
+    elif "state_dict" in obj:
+        config, source = _official_config(obj.get("args"), path)
+    elif obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
+        config, source = ModelConfig(), "bare state_dict (config assumed xrcnet.json)"
+        obj = {"state_dict": obj}
+    else:
+        raise XresError(f"{path} is not a checkpoint: no 'state_dict' among its keys "
+                        f"({', '.join(map(str, list(obj)[:6]))})")
+    if config_file is not None:
+        config = from_official_json(read_config_file(config_file))
+        source += f", config overridden by {Path(config_file).name}"
+    if config.backbone not in BACKBONES:
+        raise XresError(f"{path}: unknown backbone {config.backbone!r}, not in "
+                        f"{{{', '.join(BACKBONES)}}}")
+    model = XRCNet(config)
+    load_state_dict_strict(model, obj["state_dict"], path)
+    model.eval()
+    return LoadedCheckpoint(model, config, source, file_sha256(path), path, meta)
+
+
+def _official_config(args, path: Path) -> tuple[ModelConfig, str]:
+    if args is None:
+        return ModelConfig(), "state_dict without args (config assumed xrcnet.json)"
+    if getattr(args, "config", None):
+        return from_official_json(known_config(args.config)), \
+            f"official (args.config={Path(args.config).name})"
+    if getattr(args, "backbone", None):
+        config = ModelConfig(
+            backbone=args.backbone, nc_learned=True,
+            nc_kernel_sizes=tuple(getattr(args, "ncons_kernel_sizes", (3, 3))),
+            nc_channels=tuple(getattr(args, "ncons_channels", (16, 1))),
+            fine_coarse_ratio=int(getattr(args, "fine_coarse_ratio", 4)))
+        return config, "official (args.backbone, DualRC-Net layout)"
+    raise XresError(f"{path}: args has neither 'config' nor 'backbone'; pass --config FILE")
+
+
+def load_state_dict_strict(model: torch.nn.Module, state_dict: dict, path: Path) -> None:
+    """Copy weights by name; any missing or unexpected weight is an error naming it."""
+    state = {(k[len("module."):] if k.startswith("module.") else k): v
+             for k, v in state_dict.items()}
+    expected = model.state_dict()
+    optional = {k for k in expected if k.endswith("num_batches_tracked")}
+    missing = [k for k in expected if k not in state and k not in optional]
+    unexpected = [k for k in state if k not in expected]
+    if missing or unexpected:
+        parts = []
+        if missing:
+            parts.append(f"missing {len(missing)} weights ({_names(missing)})")
+        if unexpected:
+            parts.append(f"unexpected {len(unexpected)} weights ({_names(unexpected)})")
+        raise XresError(f"{path} does not fit the {model.config.backbone} model "
+                        f"(consensus {'learned' if model.config.nc_learned else 'identity'}): "
+                        + "; ".join(parts))
+    for name, target in expected.items():
+        if name not in state:
+            continue
+        value = state[name]
+        if not isinstance(value, torch.Tensor) or value.shape != target.shape:
+            shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+            raise XresError(f"{path}: weight {name} has shape {shape}, expected "
+                            f"{tuple(target.shape)}")
+        with torch.no_grad():
+            target.copy_(value.to(target.dtype))
+
+
+def _names(keys: list[str], limit: int = 4) -> str:
+    shown = ", ".join(keys[:limit])
+    return shown + (f", ... {len(keys) - limit} more" if len(keys) > limit else "")
+
+
+def save_xres_checkpoint(path: str | Path, model: XRCNet, meta: dict | None = None,
+                         half: bool = False) -> None:
+    """Write xres's own format: the weights and the config that built them."""
+    state = {k: (v.half() if half and v.is_floating_point() else v).clone()
+             for k, v in model.state_dict().items()}
+    torch.save({"xres_format": XRES_FORMAT, "config": model.config.to_dict(),
+                "state_dict": state, "meta": meta or {}}, path)

@@ -1,0 +1,1 @@
+"""Figures. Plotting functions take arrays loaded from the store, never a model."""
