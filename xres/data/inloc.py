@@ -125,7 +125,7 @@ def _loadmat(path: Path, what: str) -> dict:
     except NotImplementedError:
         raise XresError(f"{path} is a MATLAB v7.3 (HDF5) file; save it with -v7 "
                         f"(scipy reads v5/v7 only)") from None
-    except Exception as exc:  # scipy raises a zoo of types on corrupt files
+    except Exception as exc:  # noqa: BLE001 - scipy raises a zoo of types on corrupt files
         raise XresError(f"{path} is not a readable .mat file ({type(exc).__name__}: "
                         f"{exc})") from None
 
@@ -309,15 +309,12 @@ def write_benchmark_txt(path: str | Path, entries: list[ImgListEntry]) -> Path:
     The quaternion (scalar first, ``qw >= 0``) and ``t`` are those of ``P{1}`` (world to
     camera). Queries without a pose are left out, as the benchmark expects.
     """
-    from scipy.spatial.transform import Rotation
-
     lines = []
     for e in entries:
         P = e.P1
         if not np.all(np.isfinite(P)):
             continue
-        q = Rotation.from_matrix(P[:, :3]).as_quat(scalar_first=True)
-        q = -q if q[0] < 0 else q
+        q = rotation_to_quaternion(P[:, :3])
         lines.append(" ".join([e.queryname, *(f"{v:.10g}" for v in (*q, *P[:, 3]))]))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -325,10 +322,36 @@ def write_benchmark_txt(path: str | Path, entries: list[ImgListEntry]) -> Path:
     return path
 
 
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """(qw, qx, qy, qz), ``qw >= 0``, of the rotation nearest to ``R`` (3, 3)."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    # the eigenvector of the symmetric 4 x 4 matrix K3 (Bar-Itzhack), robust for any R
+    m = R
+    K = np.array([
+        [m[0, 0] - m[1, 1] - m[2, 2], m[1, 0] + m[0, 1], m[2, 0] + m[0, 2], m[2, 1] - m[1, 2]],
+        [m[1, 0] + m[0, 1], m[1, 1] - m[0, 0] - m[2, 2], m[2, 1] + m[1, 2], m[0, 2] - m[2, 0]],
+        [m[2, 0] + m[0, 2], m[2, 1] + m[1, 2], m[2, 2] - m[0, 0] - m[1, 1], m[1, 0] - m[0, 1]],
+        [m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], m[0, 0] + m[1, 1] + m[2, 2]],
+    ]) / 3.0
+    w, V = np.linalg.eigh(K)
+    x, y, z, qw = V[:, np.argmax(w)]
+    q = np.array([qw, x, y, z])
+    return -q if q[0] < 0 else q
+
+
+def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
+    """R (3, 3) of a quaternion (qw, qx, qy, qz) (normalised first)."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
 def read_benchmark_txt(path: str | Path) -> dict[str, np.ndarray]:
     """Read ``name qw qx qy qz tx ty tz`` lines back as {name: P (3, 4)}."""
-    from scipy.spatial.transform import Rotation
-
     poses = {}
     for n, line in enumerate(Path(path).read_text().splitlines(), 1):
         if not line.strip():
@@ -338,7 +361,7 @@ def read_benchmark_txt(path: str | Path) -> dict[str, np.ndarray]:
             raise XresError(f"{path} line {n} has {len(parts)} fields; expected 8 "
                             f"(name qw qx qy qz tx ty tz)")
         v = np.array([float(x) for x in parts[1:]])
-        R = Rotation.from_quat(v[:4], scalar_first=True).as_matrix()
+        R = quaternion_to_rotation(v[:4])
         poses[parts[0]] = np.hstack([R, v[4:, None]])
     return poses
 

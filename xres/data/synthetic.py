@@ -42,7 +42,7 @@ N_IMAGES = 6
 
 def load_photo(name: str) -> np.ndarray:
     """A photograph shipped with scikit-image as uint8 RGB (H, W, 3)."""
-    import skimage.data as data
+    from skimage import data
 
     if name not in EVAL_IMAGES + TRAIN_IMAGES:
         raise XresError(f"unknown photograph {name!r}; expected one of "

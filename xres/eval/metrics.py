@@ -28,7 +28,8 @@ def project(points: np.ndarray, H: np.ndarray) -> np.ndarray:
     points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     ones = np.ones((points.shape[0], 1))
     p = np.hstack([points, ones]) @ np.asarray(H, dtype=np.float64).T
-    return p[:, :2] / p[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):  # horizon points -> inf / nan
+        return p[:, :2] / p[:, 2:3]
 
 
 def reprojection_errors(keypoints_A: np.ndarray, keypoints_B: np.ndarray,

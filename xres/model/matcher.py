@@ -12,7 +12,8 @@ import numpy as np
 import torch
 
 from xres.methods.base import Matches
-from xres.model import extract, reweight
+from xres.model import extract, fast, reweight
+from xres.model.correlation import correlation_4d
 from xres.model.resize import to_network_input
 from xres.model.xrcnet import XRCNet
 
@@ -36,31 +37,102 @@ class PairMatches:
         return Matches(m[:, :2] * sa, m[:, 2:] * sb, self.scores.astype(np.float64))
 
 
+PATHS = ("fast", "dense")
+
+
 @torch.no_grad()
 def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resolution: int,
                top: int = 2000, selection: str = "partial",
-               device: torch.device | str = "cpu", half: bool | None = None) -> PairMatches:
-    """Match two uint8 RGB images at ``resolution`` (longer side) with the dense reference.
+               device: torch.device | str = "cpu", half: bool | None = None,
+               path: str = "fast", memory_budget: int | None = None,
+               timings: dict | None = None) -> PairMatches:
+    """Match two uint8 RGB images at ``resolution`` (longer side).
 
-    ``half`` (default: on CUDA) computes the coarse correlation in fp16, as the official
-    evaluation does; CPU stays fp32.
+    Args:
+        path: ``fast`` (tiled coarse statistics + exact pruning, ``xres.model.fast``) or
+            ``dense`` (the straightforward reference). Both return the same matches.
+        half: fp16 coarse correlation (default: on CUDA, as the official evaluation).
+        memory_budget: bytes of 4D correlation the fast path may hold (default: a share of
+            the device's free memory).
+        timings: filled with seconds per stage (backbone, coarse, fine) when given.
     """
+    import time
+
     device = torch.device(device)
     if half is None:
         half = device.type == "cuda"
+    if path not in PATHS:
+        raise ValueError(f"unknown path {path!r}: not in {PATHS}")
     cfg = model.config
+    clock = _Clock(device, timings)
     x_A = to_network_input(image_A, resolution, device)
     x_B = to_network_input(image_B, resolution, device)
-    corr, fine_A, fine_B = model(x_A, x_B, half=half)
+    fine_A, coarse_A = model.features(x_A)
+    fine_B, coarse_B = model.features(x_B)
+    if half:
+        coarse_A, coarse_B = coarse_A.half(), coarse_B.half()
+    clock.lap("backbone")
+    fine_shape = tuple(fine_A.shape[-2:])
+    if path == "dense":
+        corr = model.filter_correlation(correlation_4d(coarse_A, coarse_B))
+        clock.lap("coarse")
 
-    def best(queries: torch.Tensor, source_is_A: bool):
-        s, t = (fine_A, fine_B) if source_is_A else (fine_B, fine_A)
-        return reweight.dense_best_matches(corr, s, t, queries.to(device), cfg.fine_coarse_ratio,
-                                           source_is_A)
+        def best(queries, source_is_A):
+            s, t = (fine_A, fine_B) if source_is_A else (fine_B, fine_A)
+            return reweight.dense_best_matches(corr, s, t, queries.to(device),
+                                               cfg.fine_coarse_ratio, source_is_A)
 
-    queries = extract.select_queries(corr, tuple(fine_A.shape[-2:]), cfg.fine_coarse_ratio,
-                                     selection).to(device)
-    matches, scores = extract.mutual_matches(best, queries, top, cfg.fine_stride)
-    return PairMatches(matches.cpu().numpy().astype(np.float32), scores.float().cpu().numpy(),
-                       tuple(x_A.shape[-2:]), tuple(x_B.shape[-2:]),
-                       tuple(image_A.shape[:2]), tuple(image_B.shape[:2]))
+        queries = extract.select_queries(corr, fine_shape, cfg.fine_coarse_ratio, selection)
+    else:
+        budget = memory_budget if memory_budget is not None else default_budget(device)
+        filtered = None
+        if model.NeighConsensus is not None:  # learned 4D convolutions need the whole tensor
+            filtered = model.filter_correlation(correlation_4d(coarse_A, coarse_B))
+        stats = fast.coarse_stats(coarse_A, coarse_B, budget, filtered=filtered)
+        clock.lap("coarse")
+
+        def best(queries, source_is_A):
+            s, t = (fine_A, fine_B) if source_is_A else (fine_B, fine_A)
+            return fast.fast_best_matches(stats, s, t, queries.to(device),
+                                          cfg.fine_coarse_ratio, source_is_A)
+
+        queries = extract.select_queries(None, fine_shape, cfg.fine_coarse_ratio, selection,
+                                         coarse_max=stats.max2_row)
+    matches, scores = extract.mutual_matches(best, queries.to(device), top, cfg.fine_stride)
+    result = PairMatches(matches.cpu().numpy().astype(np.float32), scores.float().cpu().numpy(),
+                         tuple(x_A.shape[-2:]), tuple(x_B.shape[-2:]),
+                         tuple(image_A.shape[:2]), tuple(image_B.shape[:2]))
+    clock.lap("fine")
+    return result
+
+
+def default_budget(device: torch.device) -> int:
+    """Bytes of 4D correlation to hold at once: 40% of free memory (CPU RAM or GPU)."""
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        return int(free * 0.4)
+    try:
+        with open("/proc/meminfo") as f:
+            info = {line.split(":")[0]: int(line.split()[1]) * 1024 for line in f}
+        return int(info.get("MemAvailable", 8 << 30) * 0.4)
+    except OSError:
+        return 4 << 30
+
+
+class _Clock:
+    """Seconds per stage, synchronising CUDA so a stage's time is its own."""
+
+    def __init__(self, device, timings):
+        import time
+
+        self.device, self.timings, self.time = device, timings, time
+        self.last = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        if self.timings is None:
+            return
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        now = self.time.perf_counter()
+        self.timings[stage] = self.timings.get(stage, 0.0) + now - self.last
+        self.last = now

@@ -1,0 +1,114 @@
+"""The fast path returns the dense reference's matches and scores."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from xres.data.images import read_image
+from xres.model import extract, fast, reweight
+from xres.model.checkpoint import load_checkpoint
+from xres.model.correlation import correlation_4d, l2_normalise
+from xres.model.matcher import match_pair
+from xres.model.mutual import mutual_matching
+
+
+def _random_case(seed, ha=5, wa=6, hb=4, wb=7, c=8, dtype=torch.float32, device="cpu"):
+    g = torch.Generator().manual_seed(seed)
+    coarse_A = l2_normalise(torch.randn(1, c, ha, wa, generator=g, dtype=dtype)).to(device)
+    coarse_B = l2_normalise(torch.randn(1, c, hb, wb, generator=g, dtype=dtype)).to(device)
+    fine_A = l2_normalise(torch.randn(1, c, 4 * ha, 4 * wa, generator=g, dtype=dtype)).to(device)
+    fine_B = l2_normalise(torch.randn(1, c, 4 * hb, 4 * wb, generator=g, dtype=dtype)).to(device)
+    return coarse_A, coarse_B, fine_A, fine_B
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
+def test_fast_equals_dense_on_random_inputs(seed, budget, device, dtype):
+    coarse_A, coarse_B, fine_A, fine_B = _random_case(seed, dtype=dtype, device=device)
+    corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
+    stats = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=4 * 7 * 4 * 8 * 3)
+    assert stats.info["mode"].startswith("tiled" if budget == 0 else "whole")
+    assert torch.allclose(stats.max2_row, corr.flatten(1, 3)[0].flatten(1).max(1).values.float(),
+                          rtol=1e-5)
+    for source_is_A, (s, t) in ((True, (fine_A, fine_B)), (False, (fine_B, fine_A))):
+        h, w = s.shape[-2:]
+        q = torch.stack([torch.arange(w).repeat_interleave(h), torch.arange(h).repeat(w)], 1)
+        q = q.to(device)
+        m_dense, s_dense = reweight.dense_best_matches(corr, s, t, q, 4, source_is_A)
+        counters = {}
+        m_fast, s_fast = fast.fast_best_matches(stats, s, t, q, 4, source_is_A, counters)
+        assert torch.equal(m_fast, m_dense)
+        # scores agree to float32 rounding of the map's sum, which grows when the map's
+        # values nearly cancel (cond = sum |map| / |sum map|)
+        weights, cells = reweight.bilinear_corners(q, 4, s.shape[-2] // 4, s.shape[-1] // 4)
+        table = corr.reshape(corr.shape[2] * corr.shape[3], -1)
+        table = table if source_is_A else table.t()
+        raw = (table[cells].float() * weights.unsqueeze(2)).sum(1)
+        cond = raw.abs().sum(1) / raw.sum(1).abs().clamp(min=1e-30)
+        tol = 1e-5 * s_dense.abs().float() * cond.clamp(min=1) + 1e-9
+        assert torch.all((s_fast - s_dense.to(s_fast.dtype)).abs().float() <= tol)
+        # the masked query (0, 0) has an all-zero map: the dense answer is flat index 0
+        assert m_fast[0].tolist() == [0, 0] and float(s_fast[0]) == 0.0
+
+
+def test_pruning_settles_peaked_maps_early():
+    # one-hot features: each map has a single non-zero cell -> the group step settles
+    feats = torch.eye(64).view(1, 64, 8, 8)
+    coarse = torch.eye(4).view(1, 4, 2, 2)
+    stats = fast.coarse_stats(coarse, coarse, 1 << 20)
+    q = torch.tensor([[1, 1], [5, 6], [7, 7]])
+    counters = {}
+    m, s = fast.fast_best_matches(stats, feats, feats, q, 4, True, counters)
+    assert m.tolist() == q.tolist()
+    assert counters["group"] == 3
+
+
+def test_ties_go_to_the_lowest_flat_index():
+    # target fine features all equal: every position of the best cell ties
+    coarse_A = l2_normalise(torch.ones(1, 2, 1, 2))
+    coarse_B = l2_normalise(torch.ones(1, 2, 2, 2))
+    fine_A = l2_normalise(torch.ones(1, 2, 4, 8))
+    fine_B = l2_normalise(torch.ones(1, 2, 8, 8))
+    corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
+    stats = fast.coarse_stats(coarse_A, coarse_B, 1 << 20)
+    q = torch.tensor([[3, 2], [6, 1]])
+    m_dense, _ = reweight.dense_best_matches(corr, fine_A, fine_B, q, 4, True)
+    m_fast, _ = fast.fast_best_matches(stats, fine_A, fine_B, q, 4, True)
+    assert torch.equal(m_fast, m_dense)
+
+
+@pytest.mark.parametrize("name,ckpt", [("golden_coffee_640.npz", "xrcnet_random.pth.tar"),
+                                       ("golden_nc_coffee_400.npz", "xrcnet_nc_random.pth.tar")])
+@pytest.mark.parametrize("budget", [None, 64 << 10], ids=["default", "tiled"])
+def test_fast_path_identical_to_dense_on_fixtures(official_dir, name, ckpt, budget):
+    golden = np.load(official_dir / name)
+    model = load_checkpoint(official_dir / ckpt).model
+    a = read_image(official_dir / "coffee_1.png")
+    b = read_image(official_dir / "coffee_2.png")
+    r = int(golden["resolution"])
+    dense = match_pair(model, a, b, r, path="dense")
+    quick = match_pair(model, a, b, r, path="fast", memory_budget=budget)
+    assert_same_matches(quick, dense)
+    assert len(quick.scores) == len(golden["scores"])
+
+
+def assert_same_matches(a, b, rtol=1e-5):
+    """The same set of matches, each with the same score (order may differ only among
+    matches whose scores are equal to rounding)."""
+    sa = {tuple(m): s for m, s in zip(a.matches_resized.tolist(), a.scores.tolist())}
+    sb = {tuple(m): s for m, s in zip(b.matches_resized.tolist(), b.scores.tolist())}
+    assert len(sa) == len(a.scores) and sa.keys() == sb.keys()
+    for key, score in sa.items():
+        assert abs(score - sb[key]) <= rtol * abs(sb[key]) + 1e-12
+    assert np.all(np.diff(a.scores) <= 1e-6 * np.abs(a.scores[:-1]) + 1e-12)
+
+
+def test_partial_selection_from_stats_matches_dense():
+    coarse_A, coarse_B, _, _ = _random_case(7)
+    corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
+    stats = fast.coarse_stats(coarse_A, coarse_B, 0, tile_bytes=1024)
+    q_dense = extract.select_queries(corr, (20, 24), 4, "partial")
+    q_fast = extract.select_queries(None, (20, 24), 4, "partial", coarse_max=stats.max2_row)
+    assert torch.equal(q_dense, q_fast)

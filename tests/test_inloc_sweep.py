@@ -1,0 +1,288 @@
+"""The InLoc pipeline end to end on synthetic scenes (xres.data.inloc_synth) whose poses are
+known exactly: exact matches, OpenCV SIFT through the Method interface, resume, bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from xres.cli import cli
+from xres.data import inloc
+from xres.data.inloc_synth import SceneMatcher, make_inloc_scene
+from xres.errors import XresError
+from xres.eval import inloc_sweep as sweep
+from xres.eval.inloc_score import pose_error
+from xres.methods.base import Matches
+from xres.store import RunStore
+
+RES = 320
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """2 floors x 2 scans x 6 cutouts (320 x 240), 2 queries per floor, top-10 shortlists
+    whose first cutout is on the other floor."""
+    return make_inloc_scene(tmp_path_factory.mktemp("inloc") / "scene", seed=0,
+                            size=(320, 240), queries_per_floor=2)
+
+
+@pytest.fixture(scope="module")
+def tiny_scene(tmp_path_factory):
+    return make_inloc_scene(tmp_path_factory.mktemp("inloc") / "tiny", seed=1,
+                            size=(160, 120), yaw_step=90, queries_per_floor=2,
+                            shortlist_size=6, distractors=1)
+
+
+@pytest.fixture
+def tiny(tiny_scene, tmp_path):
+    """A copy of a smaller scene, to damage: 160 x 120, 4 cutouts per scan, 6 per query."""
+    root = tmp_path / "tiny"
+    shutil.copytree(tiny_scene.root, root)
+    return dataclasses.replace(tiny_scene, root=root, shortlist=root / tiny_scene.shortlist.name,
+                               gt=root / tiny_scene.gt.name)
+
+
+def new_store(path):
+    return RunStore.create(path, {"method": "test", "dataset": "inloc"})
+
+
+class Counting:
+    """Wraps a method and counts match calls."""
+
+    def __init__(self, method):
+        self.method, self.calls = method, 0
+        self.name = method.name
+
+    def describe(self):
+        return self.method.describe()
+
+    def match(self, a, b, resolution, top):
+        self.calls += 1
+        return self.method.match(a, b, resolution, top)
+
+
+class Empty:
+    name = "empty"
+
+    def describe(self):
+        return {}
+
+    def match(self, a, b, resolution, top):
+        return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+
+
+class Sift:
+    """OpenCV SIFT + ratio test behind the Method interface (native-pixel keypoints)."""
+
+    name = "sift-test"
+
+    def describe(self):
+        return {}
+
+    def _features(self, image, resolution):
+        import cv2
+
+        h, w = image.shape[:2]
+        s = resolution / max(h, w)
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        if s != 1:
+            gray = cv2.resize(gray, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+        kp, desc = cv2.SIFT_create(nfeatures=2000).detectAndCompute(gray, None)
+        pts = np.array([k.pt for k in kp], dtype=float).reshape(-1, 2)
+        return (pts + 0.5) / s - 0.5, desc
+
+    def match(self, a, b, resolution, top):
+        import cv2
+
+        pa, da = self._features(a, resolution)
+        pb, db = self._features(b, resolution)
+        if da is None or db is None or len(da) < 2 or len(db) < 2:
+            return Empty().match(a, b, resolution, top)
+        pairs = [(m.queryIdx, m.trainIdx, 1 - m.distance / n.distance)
+                 for m, n in cv2.BFMatcher().knnMatch(da, db, k=2)
+                 if m.distance < 0.8 * n.distance]
+        pairs = sorted(pairs, key=lambda p: -p[2])[:top]
+        ia = np.array([p[0] for p in pairs], dtype=int)
+        ib = np.array([p[1] for p in pairs], dtype=int)
+        return Matches(pa[ia].reshape(-1, 2), pb[ib].reshape(-1, 2),
+                       np.array([p[2] for p in pairs]))
+
+
+def check_localised(result, scene, resolution, max_m, max_deg, n_cutouts=10):
+    rows = {r.query: r for r in result.rows[resolution]}
+    assert sorted(rows) == sorted(scene.queries)
+    for q, row in rows.items():
+        assert row.status == "ok", row.reason
+        assert inloc.cutout_floor(row.top1) == scene.floors[q]
+        pos, ori = pose_error(row.P, scene.poses[q])
+        assert pos < max_m and ori < max_deg, (q, pos, ori)
+        entry = row.to_imglist_entry()
+        assert entry.top1 == row.top1 and np.array_equal(entry.P1, row.P)
+        assert entry.topNscore[0] == max(entry.topNscore) == row.n_inliers
+        assert sorted(entry.topNname) == sorted(scene.shortlists[q][:n_cutouts])
+        assert scene.shortlists[q][0] != row.top1  # the other-floor first cutout was beaten
+
+
+def test_scene_layout(scene):
+    assert inloc.find_queries(scene.root) == scene.queries
+    short = inloc.read_shortlist(scene.shortlist)
+    assert list(short) == scene.queries and all(len(v) == 10 for v in short.values())
+    name = scene.cutouts[0]
+    xyz = inloc.read_xyzcut(inloc.xyz_path(scene.root, name))
+    assert xyz.shape == (240, 320, 3) and np.isnan(xyz).any() and np.isfinite(xyz).mean() > 0.5
+    P = inloc.read_alignment(inloc.alignment_path(scene.root, name))
+    assert np.allclose(P[:3, :3] @ P[:3, :3].T, np.eye(3))
+    gt = inloc.read_ground_truth(scene.gt)
+    assert {q: g.floor for q, g in gt.items()} == scene.floors
+
+
+def test_exact_matches_localise_exactly(scene, tmp_path):
+    store = new_store(tmp_path / "run")
+    result = sweep.run_inloc_sweep(store, SceneMatcher(scene.root), [RES], scene.root,
+                                   scene.shortlist, gt=scene.gt, top=2000)
+    check_localised(result, scene, RES, max_m=1e-4, max_deg=0.01)
+    assert result.computed == 4 and result.note is None
+    s = result.scores[RES]
+    assert s.counts == {"DUC1": 2, "DUC2": 2, "both": 4}
+    assert all(np.all(p == 100) for p in s.percent.values())
+
+
+def test_resume_and_exports(scene, tmp_path):
+    store = new_store(tmp_path / "run")
+    method = Counting(SceneMatcher(scene.root))
+    first = sweep.run_inloc_sweep(store, method, [RES], scene.root, scene.shortlist)
+    assert first.scores is None and "scoring skipped" in first.note
+    assert method.calls == 40
+    store.close()
+    store = RunStore.open(tmp_path / "run")
+    again = sweep.run_inloc_sweep(store, method, [RES, 200], scene.root, scene.shortlist,
+                                  gt=scene.gt)
+    assert method.calls == 80 and again.computed == 4 and again.skipped == 4
+    assert sorted(again.scores) == [200, RES]
+    assert sweep.stored_resolutions(store) == [200, RES]
+    paths = sweep.export_results(store, tmp_path / "out")
+    assert sorted(p.name for p in paths) == ["inloc_200.mat", "inloc_200.txt",
+                                             "inloc_320.mat", "inloc_320.txt"]
+    assert len((tmp_path / "out/inloc_320.txt").read_text().splitlines()) == 4
+    txt = inloc.read_benchmark_txt(tmp_path / "out/inloc_320.txt")
+    for q, P in txt.items():
+        assert pose_error(P, scene.poses[q])[0] < 1e-4
+    run = CliRunner().invoke(cli, ["inloc-score", str(tmp_path / "out/inloc_320.mat"),
+                                   "--gt", str(scene.gt), "--json"])
+    assert run.exit_code == 0, run.output
+    assert json.loads(run.output)[str(tmp_path / "out/inloc_320.mat")]["percent"] == {
+        f: [100, 100, 100] for f in ("DUC1", "DUC2", "both")}
+    assert all(s.percent["both"].tolist() == [100, 100, 100]
+               for s in sweep.score_store(store, scene.gt).values())
+
+
+def test_sift_localises(scene, tmp_path):
+    store = new_store(tmp_path / "run")
+    result = sweep.run_inloc_sweep(store, Sift(), [RES], scene.root, scene.shortlist,
+                                   gt=scene.gt, n_cutouts=4)
+    check_localised(result, scene, RES, max_m=0.02, max_deg=0.5, n_cutouts=4)
+    assert result.scores[RES].percent["both"].tolist() == [100, 100, 100]
+
+
+def test_bad_input_recorded_per_query(tiny, tmp_path):
+    """Broken cutouts put first in the shortlists: each is recorded with its reason and
+    the query is still localised from its intact cutouts; a missing query fails alone."""
+    root = tiny.root
+    good = tiny.shortlists[tiny.queries[0]]
+    src = next(n for n in good if inloc.cutout_floor(n) == tiny.floors[tiny.queries[0]])
+    floor = inloc.cutout_floor(src)
+
+    def add(scan, yaw, jpg=True, mat=True, data=None):
+        name = f"{floor}/{scan}/DUC_cutout_{scan}_{yaw}_0.jpg"
+        path = inloc.cutout_path(root, name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if jpg:
+            path.write_bytes(data or inloc.cutout_path(root, src).read_bytes())
+        if mat:
+            shutil.copy(inloc.xyz_path(root, src), inloc.xyz_path(root, name))
+        return name
+
+    scan = inloc.parse_cutout_name(src).scan
+    broken = {
+        add(scan, 15, jpg=False): "image not found",
+        add(scan, 25, mat=False): "XYZcut file not found",
+        add(scan, 35, data=b"not a jpeg"): "not a readable image",
+        add("777", 0): "line 11",                        # alignment with 3 rows
+        add("888", 0): "alignment file not found",
+        f"{floor}/999/DUC_cutout_999_0_0.jpg": "image not found",   # nothing at all
+    }
+    (tmp_path / "x.mat").write_text("junk")
+    shutil.copy(tmp_path / "x.mat", inloc.xyz_path(root, add(scan, 45, mat=False)))
+    broken[f"{floor}/{scan}/DUC_cutout_{scan}_45_0.jpg"] = "not a readable .mat"
+    bad_align = inloc.alignment_path(root, f"{floor}/777/DUC_cutout_777_0_0.jpg")
+    bad_align.parent.mkdir(parents=True, exist_ok=True)
+    bad_align.write_text("\n" * 7 + "1 0 0 0\n0 1 0 0\n0 0 1 0\n")
+    entries = inloc.read_imglist(tiny.shortlist)
+    for e in entries:
+        e.topNname[:0] = list(broken)
+    entries.append(inloc.ImgListEntry("IMG_9999.JPG", list(good)))
+    shortlist = inloc.write_imglist(tmp_path / "short.mat", entries)
+
+    store = new_store(tmp_path / "run")
+    result = sweep.run_inloc_sweep(store, SceneMatcher(root), [160], root, shortlist,
+                                   gt=tiny.gt, n_cutouts=len(broken) + 6)
+    rows = {r.query: r for r in result.rows[160]}
+    for q in tiny.queries:  # every real query is still localised from its other cutouts
+        reasons = {c.name: c.reason for c in rows[q].cutouts}
+        for name, why in broken.items():
+            assert why in reasons[name], (name, reasons[name])
+        assert rows[q].status == "ok", rows[q].reason
+        assert pose_error(rows[q].P, tiny.poses[q])[0] < 1e-4
+    assert rows["IMG_9999.JPG"].status == "failed"
+    assert "query: image not found" in rows["IMG_9999.JPG"].reason
+    assert result.scores[160].percent["both"].tolist() == [100, 100, 100]
+
+
+def test_no_usable_matches(tiny, tmp_path):
+    store = new_store(tmp_path / "run")
+    result = sweep.run_inloc_sweep(store, Empty(), [160], tiny.root, tiny.shortlist,
+                                   gt=tiny.gt)
+    for row in result.rows[160]:
+        assert row.status == "failed" and row.P is None
+        assert row.reason.startswith("no usable matches") and "no matches" in row.reason
+        entry = row.to_imglist_entry()
+        assert np.isnan(entry.P1).all() and entry.topNname == tiny.shortlists[row.query]
+    assert result.scores[160].percent["both"].tolist() == [0, 0, 0]
+
+
+def test_out_of_memory_recorded(tiny, tmp_path):
+    class OOM(Empty):
+        def match(self, a, b, resolution, top):
+            raise RuntimeError("CUDA out of memory. Tried to allocate 20 GiB")
+
+    store = new_store(tmp_path / "run")
+    result = sweep.run_inloc_sweep(store, OOM(), [160], tiny.root, tiny.shortlist)
+    assert {r.status for r in result.rows[160]} == {"oom"}
+
+
+def test_structural_errors(tiny, tmp_path):
+    class Never(Empty):
+        def match(self, *args):
+            raise AssertionError("no matching may start")
+
+    store = new_store(tmp_path / "run")
+    empty_root = tmp_path / "empty"
+    empty_root.mkdir()
+    with pytest.raises(XresError, match="no queries found"):
+        sweep.run_inloc_sweep(store, Never(), [160], empty_root, tiny.shortlist)
+    (tmp_path / "gt.mat").write_text("garbage")
+    with pytest.raises(XresError, match="not a readable"):
+        sweep.run_inloc_sweep(store, Never(), [160], tiny.root, tiny.shortlist,
+                              gt=tmp_path / "gt.mat")
+    inloc.write_imglist(tmp_path / "none.mat", [])
+    with pytest.raises(XresError, match="lists no query"):
+        sweep.run_inloc_sweep(store, Never(), [160], tiny.root, tmp_path / "none.mat")
+    assert sweep.read_rows(store) == []
+    shutil.rmtree(tiny.root / "query")
+    with pytest.raises(XresError, match="no queries found"):
+        sweep.run_inloc_sweep(store, Never(), [160], tiny.root, tiny.shortlist)

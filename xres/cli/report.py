@@ -1,0 +1,58 @@
+"""``xres report RUN``: reprint a sweep's table (and optimal X) from its store."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from xres.cli._errors import one_line_errors
+
+
+@click.command("report")
+@click.argument("run", type=click.Path(path_type=Path))
+@click.option("--json", "json_path", type=click.Path(path_type=Path), default=None,
+              help="Write the summary as JSON to this file ('-' for stdout, no table).")
+@one_line_errors
+def command(run, json_path):
+    """Print the results of RUN (a run folder or its results.sqlite)."""
+    from xres.report import print_table, run_summary, write_json
+    from xres.store import RunStore
+
+    with RunStore.open(run) as store:
+        if store.manifest.get("dataset") == "inloc":
+            _report_inloc(store, json_path)
+            return
+        summary = run_summary(store)
+    if str(json_path) != "-":
+        print_table(summary)
+    if json_path is not None:
+        write_json(summary, json_path)
+
+
+def _report_inloc(store, json_path) -> None:
+    """InLoc runs: rows per resolution (and scores when the run has a ground truth)."""
+    from types import SimpleNamespace
+
+    from xres.console import out
+    from xres.eval.sweep import _inloc_module, print_inloc_result
+    from xres.report import write_json
+
+    module = _inloc_module()
+    if hasattr(module, "report_inloc"):
+        module.report_inloc(store, json_path)
+        return
+    rows = {r: module.read_rows(store, r) for r in module.stored_resolutions(store)}
+    gt = store.manifest.get("options", {}).get("gt")
+    scores = module.score_store(store, gt) if gt and Path(gt).is_file() else None
+    result = SimpleNamespace(rows=rows, scores=scores,
+                             note=None if scores else "no ground truth stored: not scored")
+    if str(json_path) != "-":
+        print_inloc_result(result, out)
+    if json_path is not None:
+        write_json({"run": str(store.folder), "manifest": store.manifest, "resolutions": [
+            {"resolution": r, "queries": len(v), "ok": sum(x.status == "ok" for x in v),
+             "percent": ({k: [float(p) for p in pv] for k, pv in scores[r].percent.items()}
+                         if scores and r in scores else None),
+             "thresholds_m": list(scores[r].thresholds) if scores and r in scores else None}
+            for r, v in sorted(rows.items())]}, json_path)

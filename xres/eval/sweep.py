@@ -1,0 +1,414 @@
+"""The resolution sweep: every (resolution, pair) is matched, scored and stored at once.
+
+:func:`run_sweep` loops resolutions (outer) x pairs (inner). For each key not yet in the
+store it loads the pair, runs ``method.match`` (timed: ``seconds`` is the match alone, without
+image loading), counts correct matches at 1..10 px (:mod:`xres.eval.metrics`), optionally
+writes the matches as npz, and commits the row before the next pair. Hence a sweep killed at
+any moment resumes with the same call and ends with exactly one row per key.
+
+- A pair whose image or homography is missing/corrupt, or that the method rejects
+  (XresError / ValueError), is stored as ``failed`` with the reason; the sweep goes on.
+- Out of memory (MemoryError, torch.cuda.OutOfMemoryError, a RuntimeError saying "out of
+  memory" / "can't allocate memory") stores that pair and the remaining pairs of that
+  resolution as ``oom`` (without trying them) and goes on with the next resolution.
+- Peak memory per pair (``peak_mem_bytes``): on CUDA, ``torch.cuda.max_memory_allocated``
+  during the pair (absolute: it includes the model's weights); on CPU, the growth of the
+  process resident set (RSS sampled every 2 ms from ``/proc/self/statm``) over its value
+  just before the pair; None where neither can be measured.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from xres.data.base import Pair
+from xres.errors import XresError
+from xres.eval.metrics import correct_counts
+from xres.store import PairRow, RunStore
+
+STRIDE = 16
+CPU_RESOLUTIONS = (320, 480, 640)
+GPU_RANGE = (720, 3840, 200)
+PEAK_MEMORY_DOC = {
+    "cuda": "torch.cuda.max_memory_allocated during the pair (includes the model)",
+    "cpu": "growth of the process RSS during the pair over its value before it "
+           "(sampled every 2 ms from /proc/self/statm)",
+}
+
+
+# -- resolutions -------------------------------------------------------------------------
+def parse_resolutions(minimum: int | None = None, maximum: int | None = None,
+                      step: int | None = None, resolutions: str | Sequence[int] | None = None,
+                      device: str = "cpu") -> tuple[list[int], list[str]]:
+    """The sorted, de-duplicated resolutions (multiples of 16) to sweep, and notes.
+
+    ``resolutions`` (``"1600,3000"`` or a list) or a ``minimum..maximum`` range by ``step``.
+    With none given: 320, 480, 640 on CPU, and 720..3840 by 200 on CUDA.
+    """
+    ranged = any(v is not None for v in (minimum, maximum, step))
+    if resolutions is not None and ranged:
+        raise XresError("give either --resolutions or --min/--max/--step, not both")
+    if resolutions is not None:
+        if isinstance(resolutions, str):
+            try:
+                wanted = [int(r) for r in resolutions.replace(" ", "").split(",") if r]
+            except ValueError:
+                raise XresError(f"--resolutions must be integers separated by commas, like "
+                                f"1600,3000; got {resolutions!r}") from None
+        else:
+            wanted = [int(r) for r in resolutions]
+        if not wanted:
+            raise XresError("--resolutions is empty; give e.g. --resolutions 1600,3000")
+    elif ranged or not device.startswith("cpu"):
+        lo = GPU_RANGE[0] if minimum is None else int(minimum)
+        hi = GPU_RANGE[1] if maximum is None else int(maximum)
+        st = GPU_RANGE[2] if step is None else int(step)
+        if st <= 0:
+            raise XresError(f"--step must be positive, got {st}")
+        if lo > hi:
+            raise XresError(f"--min ({lo}) is larger than --max ({hi}); swap them")
+        wanted = list(range(lo, hi + 1, st))
+    else:
+        wanted = list(CPU_RESOLUTIONS)
+    too_small = [r for r in wanted if r < STRIDE]
+    if too_small:
+        raise XresError(f"resolutions must be at least {STRIDE} px, got {too_small[0]}")
+    notes = []
+    rounded = [r // STRIDE * STRIDE for r in wanted]
+    changed = [f"{a}->{b}" for a, b in zip(wanted, rounded) if a != b]
+    if changed:
+        notes.append(f"resolutions are multiples of {STRIDE} (the resize floors each side): "
+                     f"{', '.join(changed)}")
+    out = sorted(set(rounded))
+    if len(out) < len(rounded):
+        notes.append(f"duplicate resolutions after rounding were dropped: sweeping "
+                     f"{', '.join(map(str, out))}")
+    return out, notes
+
+
+# -- memory ------------------------------------------------------------------------------
+class _RssSampler:
+    """Peak RSS growth of this process while the context is open (Linux /proc)."""
+
+    def __init__(self, interval: float = 0.002):
+        self.interval = interval
+        self.page = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+        self.available = os.path.exists("/proc/self/statm")
+        self.peak_growth: int | None = None
+
+    def _rss(self) -> int:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * self.page
+
+    def __enter__(self):
+        if not self.available:
+            return self
+        self._stop = threading.Event()
+        self._base = self._rss()
+        self._peak = self._base
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self):
+        while not self._stop.wait(self.interval):
+            self._peak = max(self._peak, self._rss())
+
+    def __exit__(self, *exc):
+        if self.available:
+            self._stop.set()
+            self._thread.join()
+            self._peak = max(self._peak, self._rss())
+            self.peak_growth = self._peak - self._base
+        return False
+
+
+@contextmanager
+def measure_peak(device: str):
+    """Yields a one-item list that holds the peak memory in bytes (or None) afterwards."""
+    result: list[int | None] = [None]
+    if device.startswith("cuda"):
+        import torch
+
+        torch.cuda.reset_peak_memory_stats(device)
+        try:
+            yield result
+        finally:
+            result[0] = int(torch.cuda.max_memory_allocated(device))
+    else:
+        with _RssSampler() as sampler:
+            yield result
+        result[0] = sampler.peak_growth
+
+
+def is_oom(exc: BaseException) -> bool:
+    """Whether ``exc`` is an out-of-memory error (CPU or CUDA)."""
+    if isinstance(exc, MemoryError):
+        return True
+    try:
+        import torch
+
+        if isinstance(exc, torch.cuda.OutOfMemoryError):
+            return True
+    except (ImportError, AttributeError):
+        pass
+    text = str(exc).lower()
+    return isinstance(exc, RuntimeError) and ("out of memory" in text
+                                              or "can't allocate memory" in text)
+
+
+def _free_memory(device: str) -> None:
+    import gc
+
+    gc.collect()
+    if device.startswith("cuda"):
+        import torch
+
+        torch.cuda.empty_cache()
+
+
+# -- the sweep ---------------------------------------------------------------------------
+def matches_relpath(resolution: int, pair_name: str) -> str:
+    """Where ``--save-matches`` writes a pair's npz, relative to the run folder."""
+    return f"matches/{resolution}/{pair_name}.npz"
+
+
+def evaluate_pair(method, pair: Pair, resolution: int, top: int, device: str,
+                  run_folder: Path | None = None) -> PairRow:
+    """Match and score one pair at one resolution; load/method errors become ``failed``.
+
+    Out-of-memory errors propagate (the caller decides for the whole resolution).
+    """
+    base = {"resolution": resolution, "pair": pair.name, "split": pair.split}
+    try:
+        image_A, image_B, H = pair.load()
+    except (XresError, ValueError, OSError) as exc:
+        return PairRow(**base, status="failed", reason=_reason(exc))
+    try:
+        with measure_peak(device) as peak:
+            start = time.perf_counter()
+            matches = method.match(image_A, image_B, resolution, top)
+            seconds = time.perf_counter() - start
+    except (XresError, ValueError) as exc:
+        return PairRow(**base, status="failed", reason=_reason(exc))
+    kA = np.asarray(matches.keypoints_A, dtype=np.float64).reshape(-1, 2)[:top]
+    kB = np.asarray(matches.keypoints_B, dtype=np.float64).reshape(-1, 2)[:top]
+    rel = None
+    if run_folder is not None:
+        rel = matches_relpath(resolution, pair.name)
+        path = run_folder / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        np.savez(tmp, keypoints_A=kA, keypoints_B=kB,
+                 scores=np.asarray(matches.scores, dtype=np.float64)[:top])
+        os.replace(tmp, path)
+    return PairRow(**base, status="ok", n_matches=len(kA), correct=correct_counts(kA, kB, H),
+                   seconds=seconds, peak_mem_bytes=peak[0], matches_path=rel)
+
+
+def _reason(exc: BaseException) -> str:
+    return " ".join(f"{type(exc).__name__}: {exc}".split())[:500]
+
+
+def run_sweep(store: RunStore, method, pairs: Sequence[Pair], resolutions: Sequence[int],
+              top: int, device: str = "cpu", save_matches: bool = False,
+              advance: Callable[..., None] | None = None,
+              note: Callable[[str], None] | None = None) -> dict:
+    """Run the missing (resolution, pair) keys into ``store``.
+
+    Args:
+        advance: progress callback ``advance(n=1, label=None)`` (``xres.console.progress``).
+        note: called with a message for the user (e.g. an out-of-memory resolution).
+
+    Returns:
+        counts: ``{"skipped": already stored, "ok", "failed", "oom"}`` for this call.
+    """
+    advance = advance or (lambda n=1, label=None: None)
+    note = note or (lambda message: None)
+    done = store.done_keys()
+    counts = {"skipped": 0, "ok": 0, "failed": 0, "oom": 0}
+    skipped = sum((r, p.name) in done for r in resolutions for p in pairs)
+    if skipped:
+        counts["skipped"] = skipped
+        advance(skipped, f"resuming: {skipped} stored")
+    folder = store.folder if save_matches else None
+    for resolution in resolutions:
+        todo = [p for p in pairs if (resolution, p.name) not in done]
+        for index, pair in enumerate(todo):
+            label = f"{resolution} px {pair.name}"
+            try:
+                row = evaluate_pair(method, pair, resolution, top, device, folder)
+            except Exception as exc:  # only out-of-memory is handled here; others re-raised
+                if not is_oom(exc):
+                    raise
+                _free_memory(device)
+                reason = _reason(exc)
+                note(f"{resolution} px: out of memory at {pair.name}; the remaining "
+                     f"{len(todo) - index - 1} pair(s) of this resolution are recorded as "
+                     f"'oom' and the sweep goes on")
+                store.add_row(PairRow(resolution=resolution, pair=pair.name, split=pair.split,
+                                      status="oom", reason=reason))
+                for rest in todo[index + 1:]:
+                    store.add_row(PairRow(resolution=resolution, pair=rest.name,
+                                          split=rest.split, status="oom",
+                                          reason=f"not tried: out of memory at {pair.name}"))
+                counts["oom"] += len(todo) - index
+                advance(len(todo) - index, label)
+                break
+            store.add_row(row)
+            counts[row.status] += 1
+            advance(1, label)
+    return counts
+
+
+# -- setting a sweep up (used by ``xres sweep``) ----------------------------------------------
+def resolve_device(spec: str | None, method: str = "xrcnet") -> str:
+    """``cpu`` stays ``cpu`` (torch is not imported); others via :func:`xres.devices.parse_device`.
+
+    SIFT always runs on the CPU.
+    """
+    spec = (spec or "cpu").strip().lower()
+    if spec == "cpu" or method == "sift":
+        return "cpu"
+    from xres.devices import parse_device
+
+    return str(parse_device(spec))
+
+
+def open_sweep_dataset(params: dict):
+    """The dataset of the sweep options (``dataset``, ``root``, ``sequences``, ...)."""
+    from xres.data.base import open_dataset
+
+    name = params["dataset"]
+    if name == "hpatches":
+        if params.get("root") is None:
+            raise XresError("--dataset hpatches needs --root (the hpatches-sequences-release "
+                            "folder or its parent)")
+        return open_dataset("hpatches", root=params["root"],
+                            sequences=params.get("sequences") or None,
+                            image_list=params.get("image_list"))
+    if name == "synthetic":
+        return open_dataset("synthetic", root=params.get("root"),
+                            sequences=params.get("synth_sequences", 6),
+                            seed=params.get("seed", 0), size=params.get("synth_size", 640))
+    return open_dataset(name, root=params.get("root"))
+
+
+def build_manifest(method, dataset: str, fingerprint: str, dataset_info: dict,
+                   resolutions: Sequence[int], top: int, device: str, options: dict,
+                   save_matches: bool = False) -> dict:
+    """The run manifest (see :mod:`xres.store`). The checkpoint's path is left out of
+    ``method_config`` when its sha256 is there (the same file elsewhere is the same run)."""
+    import datetime
+    from importlib import metadata
+
+    import xres
+
+    config = dict(method.describe())
+    if "checkpoint_sha256" in config:
+        config.pop("checkpoint", None)
+    try:
+        torch_version = metadata.version("torch")
+    except metadata.PackageNotFoundError:
+        torch_version = None
+    return {
+        "method": method.name, "method_config": config, "dataset": dataset,
+        "dataset_fingerprint": fingerprint, "dataset_info": dataset_info,
+        "resolutions": [int(r) for r in resolutions], "top": int(top), "device": device,
+        "xres_version": xres.__version__, "torch_version": torch_version,
+        "created": datetime.datetime.now().isoformat(timespec="seconds"),
+        "peak_memory": PEAK_MEMORY_DOC["cuda" if device.startswith("cuda") else "cpu"],
+        "save_matches": bool(save_matches), "options": options,
+    }
+
+
+def default_run_name(manifest: dict) -> str:
+    """``<dataset>-<method>-<6 hex of the identity keys>``: same settings, same run."""
+    import hashlib
+    import json
+
+    from xres.store import IDENTITY_KEYS
+
+    key = json.dumps({k: manifest.get(k) for k in IDENTITY_KEYS}, sort_keys=True)
+    return f"{manifest['dataset']}-{manifest['method']}-{hashlib.sha256(key.encode()).hexdigest()[:6]}"
+
+
+def _inloc_module():
+    try:
+        from xres.eval import inloc_sweep
+    except ImportError as exc:
+        if getattr(exc, "name", "") not in ("xres.eval.inloc_sweep",):
+            raise
+        raise XresError("--dataset inloc is not available in this installation "
+                        "(xres.eval.inloc_sweep is missing); use --dataset hpatches or "
+                        "synthetic") from None
+    return inloc_sweep
+
+
+def inloc_fingerprint(root, shortlist=None) -> tuple[str, dict, str]:
+    """(fingerprint, info, name) of an InLoc root and shortlist: a hash of the file names and
+    sizes (``xres.eval.inloc_sweep.dataset_fingerprint(root)`` is used when it exists)."""
+    from xres.data.base import fingerprint_files
+
+    module = _inloc_module()
+    if root is None:
+        raise XresError("--dataset inloc needs --root (the InLoc folder with query/ and "
+                        "database/)")
+    if shortlist is None:
+        raise XresError("--dataset inloc needs --shortlist FILE (the ImgList .mat of each "
+                        "query's cutouts)")
+    root, shortlist = Path(root).expanduser(), Path(shortlist).expanduser()
+    if not root.is_dir():
+        raise FileNotFoundError(f"dataset folder not found: {root}")
+    if not shortlist.is_file():
+        raise FileNotFoundError(f"shortlist not found: {shortlist}")
+    extra = f"inloc\t{shortlist.name}\t{shortlist.stat().st_size}"
+    if hasattr(module, "dataset_fingerprint"):
+        fingerprint = module.dataset_fingerprint(root) + "-" + fingerprint_files(
+            shortlist.parent, [shortlist], extra=extra)
+    else:
+        fingerprint = fingerprint_files(root, [p for p in root.rglob("*") if p.is_file()],
+                                        extra=extra)
+    return fingerprint, {"name": "inloc", "root": str(root), "shortlist": str(shortlist)}, "inloc"
+
+
+def run_inloc(**kwargs):
+    """Hand an InLoc sweep to ``xres.eval.inloc_sweep.run_inloc_sweep(**kwargs)`` (store,
+    method, resolutions, root, shortlist, gt, top, progress)."""
+    return _inloc_module().run_inloc_sweep(**kwargs)
+
+
+def print_inloc_result(result, console) -> None:
+    """A short table of an InLoc sweep's result (rows per resolution, scores if any)."""
+    from rich import box
+    from rich.table import Table
+
+    table = Table(title="InLoc", box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 0))
+    table.add_column("X px", justify="right")
+    table.add_column("queries", justify="right")
+    table.add_column("ok/failed", justify="right")
+    scores = getattr(result, "scores", None) or {}
+    thresholds = None
+    for score in scores.values():
+        thresholds = score.thresholds
+        break
+    for t in thresholds or ():
+        table.add_column(f"<={t:g} m %", justify="right")
+    for res, rows in sorted(result.rows.items()):
+        ok = sum(r.status == "ok" for r in rows)
+        cells = [str(res), str(len(rows)), f"{ok}/{len(rows) - ok}"]
+        if res in scores:
+            percent = scores[res].percent
+            both = percent.get("both", next(iter(percent.values()), []))
+            cells += [f"{p:.1f}" for p in both]
+        table.add_row(*cells)
+    console.print(table)
+    if getattr(result, "note", None):
+        console.print(result.note)

@@ -1,0 +1,128 @@
+"""Tables and JSON from a run store (used by ``xres sweep`` at the end and ``xres report``).
+
+:func:`run_summary` reads a store into a JSON-able dict::
+
+    {"run": folder, "manifest": {...}, "resolutions": [per-resolution summary, see
+     xres.eval.metrics.summarise], "optimal": {"overall": X, "i": Xi, "v": Xv},
+     "failures": [{"resolution", "pair", "status", "reason"}, ...]}
+
+:func:`print_table` prints it as a rich table (stdout): per resolution three lines (i, v,
+all) with MMA@1/3/5/10 px, the area over 1..6 px (max 5), seconds per pair, peak memory and
+the pairs that failed; the optimal X (largest overall area) and the best per split are marked
+with ``*``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from xres.eval.metrics import optimal_resolution, summarise
+from xres.store import RunStore
+
+SPLIT_NAMES = {"i": "illum", "v": "view", "overall": "all"}
+MMA_AT = (1, 3, 5, 10)
+
+
+def run_summary(store: RunStore) -> dict:
+    rows = store.rows()
+    summary = summarise(rows)
+    return _clean({
+        "run": str(store.folder),
+        "manifest": store.manifest,
+        "resolutions": summary,
+        "optimal": optimal_resolution(summary),
+        "failures": [{"resolution": r.resolution, "pair": r.pair, "status": r.status,
+                      "reason": r.reason} for r in rows if r.status != "ok"],
+    })
+
+
+def _clean(obj):
+    """NaN -> None so the JSON is standard."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def write_json(summary: dict, path: str | Path) -> None:
+    """Write the summary; ``-`` writes it to stdout."""
+    text = json.dumps(summary, indent=1)
+    if str(path) == "-":
+        print(text)
+        return
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n")
+    except OSError as exc:
+        raise PermissionError(f"cannot write {path}: {exc}") from None
+
+
+def format_bytes(n: int | None) -> str:
+    if n is None:
+        return "-"
+    for unit, size in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if n >= size:
+            return f"{n / size:.1f} {unit}"
+    return f"{n} B"
+
+
+def _fmt(x, digits: int = 3) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def print_table(summary: dict, console=None) -> None:
+    """Print the per-resolution table and the optimal X (stdout by default)."""
+    from rich import box
+    from rich.table import Table
+
+    if console is None:
+        from xres.console import out as console
+    manifest = summary.get("manifest", {})
+    optimal = summary["optimal"]
+    title = (f"{manifest.get('method', '?')} on {manifest.get('dataset', '?')}, top "
+             f"{manifest.get('top', '?')}, {manifest.get('device', '?')}")
+    table = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 0))
+    for name, justify in (("X px", "right"), ("split", "left"),
+                          *((f"@{t}", "right") for t in MMA_AT), ("area", "left"),
+                          ("s/pair", "right"), ("peak mem", "right"), ("ok/fail/oom", "right")):
+        table.add_column(name, justify=justify, no_wrap=True)
+    for s in summary["resolutions"]:
+        res = s["resolution"]
+        for j, split in enumerate(("i", "v", "overall")):
+            mma = s["mma"][split]
+            mark = "*" if optimal.get(split) == res else " "
+            first = j == 0
+            table.add_row(
+                (f"{res}" + (" X" if optimal.get("overall") == res else "")) if first else "",
+                SPLIT_NAMES[split],
+                *[_fmt(mma[t - 1]) for t in MMA_AT],
+                _fmt(s["area"][split]) + mark,
+                _fmt(s["seconds_per_pair"], 2) if first else "",
+                format_bytes(s["peak_mem_bytes"]) if first else "",
+                f"{s['n_ok']}/{s['n_failed']}/{s['n_oom']}" if first else "",
+                end_section=split == "overall",
+            )
+    console.print(table)
+    if optimal.get("overall") is None:
+        console.print("optimal X: none (no resolution has a successful pair)")
+        return
+    by_res = {s["resolution"]: s for s in summary["resolutions"]}
+
+    def describe(split: str) -> str:
+        x = optimal.get(split)
+        return "-" if x is None else f"{x} px (area {by_res[x]['area'][split]:.3f})"
+
+    console.print(f"optimal X = {describe('overall')}; best illumination: {describe('i')}; "
+                  f"best viewpoint: {describe('v')}")
+    console.print("(MMA at 1/3/5/10 px; area under the MMA curve over 1..6 px, max 5; "
+                  "* best per split, X = optimal: largest overall area)")
+    n_bad = len(summary.get("failures", []))
+    if n_bad:
+        console.print(f"{n_bad} (resolution, pair) row(s) failed or ran out of memory and are "
+                      f"left out of the MMA; see 'failures' in --json")

@@ -1,0 +1,1 @@
+"""Training XRCNet with strong supervision: pair sampling (data), the loss, the loop."""

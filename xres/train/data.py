@@ -1,0 +1,324 @@
+"""Training pairs with exact correspondences: synthetic (homographies) or MegaDepth-format files.
+
+Conventions (as the rest of xres): points are (x, y) pixels of the *network input* image
+(square ``size`` x ``size``, as the official training resizes to ``image_size`` squared); a
+fine cell ``k`` covers pixels ``[4k, 4k + 4)`` and its centre is ``4k + 2``.
+
+Each :class:`TrainPair` holds two correspondence sets, one per loss direction:
+``queries_A`` -> ``targets_B`` (A to B) and ``queries_B`` -> ``targets_A`` (B to A).
+
+- synthetic: queries are fine-cell centres of the source image, mapped exactly through the
+  pair's homography; a query whose image falls outside the target (or the photograph the
+  target shows) is dropped. Photographs: ``TRAIN_IMAGES`` of :mod:`xres.data.synthetic`
+  (disjoint from its ``EVAL_IMAGES``), split into training and validation photographs.
+- MegaDepth (official ``training_pairs.txt`` layout): ``image1 image2 x1 y1 x2 y2 ...`` in
+  native pixels, scaled to the resized images; the same list serves both directions.
+
+Sampling is a pure function of a ``numpy.random.Generator``; the loop seeds one per batch from
+``(seed, epoch, iteration)``, so a resumed run draws the same pairs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from xres.errors import XresError
+from xres.model.resize import IMAGENET_MEAN, IMAGENET_STD
+
+FINE_STRIDE = 4
+# TRAIN_IMAGES of xres.data.synthetic split into training and validation photographs
+VAL_PHOTOS = ("coins", "motorcycle_right")
+MIN_POINTS = 16
+
+
+@dataclass
+class TrainPair:
+    image_A: np.ndarray  # (S, S, 3) uint8 RGB
+    image_B: np.ndarray
+    queries_A: np.ndarray  # (N, 2) float x y pixels in A
+    targets_B: np.ndarray  # (N, 2) their correspondences in B
+    queries_B: np.ndarray  # (M, 2) pixels in B
+    targets_A: np.ndarray  # (M, 2) in A
+
+
+def photo_split() -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(training photographs, validation photographs), both disjoint from the eval images."""
+    from xres.data.synthetic import EVAL_IMAGES, TRAIN_IMAGES
+
+    train = tuple(n for n in TRAIN_IMAGES if n not in VAL_PHOTOS and n not in EVAL_IMAGES)
+    val = tuple(n for n in VAL_PHOTOS if n in TRAIN_IMAGES and n not in EVAL_IMAGES)
+    return train, val
+
+
+def to_batch(images: list[np.ndarray], device: torch.device | str = "cpu") -> torch.Tensor:
+    """uint8 RGB (S, S, 3) list -> ImageNet-normalised float32 (B, 3, S, S)."""
+    x = torch.from_numpy(np.stack(images)).to(device).permute(0, 3, 1, 2).float() / 255.0
+    mean = torch.tensor(IMAGENET_MEAN, device=x.device).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=x.device).view(1, 3, 1, 1)
+    return (x - mean) / std
+
+
+def check_size(size: int) -> int:
+    if size < 32 or size % 16:
+        raise XresError(f"image size must be a multiple of 16 and at least 32, got {size}")
+    return int(size)
+
+
+# -- synthetic ---------------------------------------------------------------------------
+class SyntheticPairs:
+    """Random homography + photometric pairs from package-shipped photographs."""
+
+    def __init__(self, photos: tuple[str, ...], size: int, num_key: int = 128):
+        from xres.data.synthetic import load_photo
+
+        if not photos:
+            raise XresError("no photographs to sample synthetic training pairs from")
+        self.names = tuple(photos)
+        self.photos = [load_photo(n) for n in photos]
+        self.size = check_size(size)
+        self.num_key = int(num_key)
+
+    def sample(self, rng: np.random.Generator) -> TrainPair:
+        for _ in range(100):
+            photo = self.photos[int(rng.integers(len(self.photos)))]
+            pair = synthetic_pair(photo, rng, self.size, self.num_key)
+            if pair is not None:
+                return pair
+        raise RuntimeError("could not sample a synthetic pair with enough correspondences")
+
+
+def _frame(size: int) -> np.ndarray:
+    s = size - 1
+    return np.array([[0, 0], [s, 0], [s, s], [0, s]], dtype=np.float64)
+
+
+def _inside(quad: np.ndarray, ws: int, hs: int) -> bool:
+    return bool(quad[:, 0].min() >= 0 and quad[:, 1].min() >= 0
+                and quad[:, 0].max() <= ws - 1 and quad[:, 1].max() <= hs - 1)
+
+
+def _convex(quad: np.ndarray) -> bool:
+    d = np.roll(quad, -1, axis=0) - quad
+    e = np.roll(d, -1, axis=0)
+    return bool(np.all(d[:, 0] * e[:, 1] - d[:, 1] * e[:, 0] > 0))
+
+
+def _quads(rng: np.random.Generator, ws: int, hs: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where A and B sample the photograph: A an axis-aligned square, B a view of it with
+    scale (up to 1.6x either way), rotation (up to 35 deg), tilt and corner jitter, or (one
+    pair in four) the same square, for illumination-only pairs."""
+    m = min(ws, hs)
+    for attempt in range(200):
+        shrink = 0.99 ** attempt
+        half = rng.uniform(0.25, 0.45) * m * shrink
+        cx = rng.uniform(half, ws - 1 - half)
+        cy = rng.uniform(half, hs - 1 - half)
+        square = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
+        quad_A = square + [cx, cy]
+        if rng.random() < 0.25:
+            return quad_A, quad_A.copy()
+        scale = np.exp(rng.uniform(-1, 1) * np.log(1.6))
+        theta = np.deg2rad(rng.uniform(-35, 35))
+        q = square * scale
+        side = int(rng.integers(4))
+        tilt = rng.uniform(0, 0.4)
+        axis, idx = [(0, [0, 1]), (0, [2, 3]), (1, [0, 3]), (1, [1, 2])][side]
+        q[idx, axis] *= 1 - tilt
+        q += rng.uniform(-0.12, 0.12, size=(4, 2)) * half * scale
+        c, s = np.cos(theta), np.sin(theta)
+        q = q @ np.array([[c, s], [-s, c]])
+        q += [cx, cy] + rng.uniform(-0.15, 0.15, size=2) * half
+        if _inside(q, ws, hs) and _convex(q):
+            return quad_A, q
+    raise RuntimeError("could not place a view inside the photograph")
+
+
+def _warp(photo: np.ndarray, frame_to_photo: np.ndarray, size: int) -> np.ndarray:
+    import cv2
+
+    return cv2.warpPerspective(photo, frame_to_photo, (size, size),
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_REFLECT)
+
+
+def photometric(image: np.ndarray, rng: np.random.Generator, strength: float) -> np.ndarray:
+    """Gamma, contrast, brightness, colour cast, optional blur and darkening, noise."""
+    import cv2
+
+    x = image.astype(np.float32) / 255.0
+    if rng.random() < 0.3:
+        x = cv2.GaussianBlur(x, (0, 0), sigmaX=rng.uniform(0.3, 1.5))
+    x = np.power(x, np.exp(rng.uniform(-1, 1) * np.log(2.0) * strength))
+    mean = x.mean()
+    x = (x - mean) * np.exp(rng.uniform(-1, 1) * np.log(1.5) * strength) + mean
+    x = x + rng.uniform(-0.15, 0.15) * strength
+    x = x * rng.uniform(1 - 0.25 * strength, 1 + 0.25 * strength, size=3).astype(np.float32)
+    if rng.random() < 0.15 * strength:
+        x = x * rng.uniform(0.15, 0.4)
+    x = x + rng.normal(0, rng.uniform(0, 0.03), size=x.shape).astype(np.float32)
+    return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def project(points: np.ndarray, H: np.ndarray) -> np.ndarray:
+    p = np.hstack([points, np.ones((len(points), 1))]) @ H.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return p[:, :2] / p[:, 2:3]
+
+
+def cell_centres(size: int) -> np.ndarray:
+    """(n*n, 2) pixel centres of the fine cells of a size x size image."""
+    c = np.arange(size // FINE_STRIDE) * FINE_STRIDE + FINE_STRIDE / 2
+    xs, ys = np.meshgrid(c, c)
+    return np.stack([xs.ravel(), ys.ravel()], axis=1)
+
+
+def exact_correspondences(H_ST: np.ndarray, size: int, num_key: int,
+                          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Up to ``num_key`` source fine-cell centres and their images under ``H_ST`` that fall
+    inside the target image."""
+    src = cell_centres(size)
+    dst = project(src, H_ST)
+    ok = np.isfinite(dst).all(axis=1) & (dst >= 0).all(axis=1) & (dst < size).all(axis=1)
+    idx = np.flatnonzero(ok)
+    idx = rng.permutation(idx)[:num_key]
+    return src[idx], dst[idx]
+
+
+def synthetic_pair(photo: np.ndarray, rng: np.random.Generator, size: int,
+                   num_key: int) -> TrainPair | None:
+    """One pair from a photograph, or None when too few correspondences survive."""
+    import cv2
+
+    hs, ws = photo.shape[:2]
+    quad_A, quad_B = _quads(rng, ws, hs)
+    frame = _frame(size).astype(np.float32)
+    to_photo_A = cv2.getPerspectiveTransform(frame, quad_A.astype(np.float32)).astype(np.float64)
+    to_photo_B = cv2.getPerspectiveTransform(frame, quad_B.astype(np.float32)).astype(np.float64)
+    H_AB = np.linalg.inv(to_photo_B) @ to_photo_A
+    image_A = photometric(_warp(photo, to_photo_A, size), rng, 0.3)
+    image_B = photometric(_warp(photo, to_photo_B, size), rng, rng.uniform(0.3, 1.0))
+    if rng.random() < 0.5:  # either image may be the "harder" one
+        image_A, image_B, H_AB = image_B, image_A, np.linalg.inv(H_AB)
+    qA, tB = exact_correspondences(H_AB, size, num_key, rng)
+    qB, tA = exact_correspondences(np.linalg.inv(H_AB), size, num_key, rng)
+    need = min(MIN_POINTS, num_key)
+    if len(qA) < need or len(qB) < need:
+        return None
+    return TrainPair(image_A, image_B, qA, tB, qB, tA)
+
+
+# -- MegaDepth format --------------------------------------------------------------------
+@dataclass
+class PairLine:
+    line: int  # 1-based line number in the file
+    image_1: str
+    image_2: str
+    points: np.ndarray  # (K, 4) x1 y1 x2 y2, native pixels
+
+
+def read_pairs_file(path: str | Path) -> list[PairLine]:
+    """Parse an official MegaDepth training-pairs file; errors name the line."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"pairs file not found: {path}")
+    if path.is_dir():
+        raise XresError(f"--pairs expects a text file, got a folder: {path}")
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise XresError(f"pairs file {path} is not text (expected lines "
+                        f"'image1 image2 x1 y1 x2 y2 ...')") from None
+    pairs = []
+    for number, raw in enumerate(text.splitlines(), start=1):
+        fields = raw.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        where = f"{path}:{number}"
+        if len(fields) < 6:
+            raise XresError(f"{where}: expected 'image1 image2' then x1 y1 x2 y2 quadruples, "
+                            f"got {len(fields)} field(s)")
+        values = fields[2:]
+        if len(values) % 4:
+            raise XresError(f"{where}: {len(values)} numbers after the image names, expected "
+                            f"a multiple of 4 (x1 y1 x2 y2 per correspondence)")
+        try:
+            points = np.array(values, dtype=np.float64).reshape(-1, 4)
+        except ValueError:
+            bad = next(v for v in values if not _is_number(v))
+            raise XresError(f"{where}: {bad!r} is not a number (expected x1 y1 x2 y2 "
+                            f"quadruples in pixels)") from None
+        if not np.isfinite(points).all():
+            raise XresError(f"{where}: coordinates must be finite numbers")
+        pairs.append(PairLine(number, fields[0], fields[1], points))
+    if not pairs:
+        raise XresError(f"pairs file {path} has no pairs (expected lines "
+                        f"'image1 image2 x1 y1 x2 y2 ...')")
+    return pairs
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+        return True
+    except ValueError:
+        return False
+
+
+class MegaDepthPairs:
+    """Pairs from a MegaDepth-format file, images under ``images`` resized to ``size``^2."""
+
+    def __init__(self, pairs_file: str | Path, images: str | Path, size: int,
+                 num_key: int = 128, lines: list[PairLine] | None = None):
+        images = Path(images)
+        if not images.exists():
+            raise FileNotFoundError(f"images folder not found: {images} (pass --images DIR, "
+                                    f"the folder the pairs file's image paths are relative to)")
+        if not images.is_dir():
+            raise NotADirectoryError(f"--images expects a folder, got a file: {images}")
+        self.lines = lines if lines is not None else read_pairs_file(pairs_file)
+        self.pairs_file = Path(pairs_file)
+        self.images = images
+        self.size = check_size(size)
+        self.num_key = int(num_key)
+        missing = [(p.line, name) for p in self.lines for name in (p.image_1, p.image_2)
+                   if not (images / name).is_file()]
+        if missing:
+            line, name = missing[0]
+            more = f" ({len(missing) - 1} more missing)" if len(missing) > 1 else ""
+            raise FileNotFoundError(f"{self.pairs_file}:{line}: image {name} not found under "
+                                    f"{images}{more}")
+
+    def __len__(self) -> int:
+        return len(self.lines)
+
+    def _load(self, name: str) -> tuple[np.ndarray, tuple[int, int]]:
+        import cv2
+
+        from xres.data.images import read_image
+
+        image = read_image(self.images / name)
+        h, w = image.shape[:2]
+        resized = cv2.resize(image, (self.size, self.size), interpolation=cv2.INTER_AREA
+                             if max(h, w) > self.size else cv2.INTER_LINEAR)
+        return resized, (h, w)
+
+    def get(self, index: int, rng: np.random.Generator) -> TrainPair:
+        p = self.lines[index]
+        image_A, (ha, wa) = self._load(p.image_1)
+        image_B, (hb, wb) = self._load(p.image_2)
+        s = self.size
+        pts = p.points * np.array([s / wa, s / ha, s / wb, s / hb])
+        ok = ((pts >= 0) & (pts < s)).all(axis=1)
+        pts = pts[ok]
+        if len(pts) == 0:
+            raise XresError(f"{self.pairs_file}:{p.line}: no correspondence inside both images "
+                            f"({p.image_1} is {wa}x{ha}, {p.image_2} is {wb}x{hb})")
+        pts = pts[rng.permutation(len(pts))[:self.num_key]]
+        return TrainPair(image_A, image_B, pts[:, :2], pts[:, 2:], pts[:, 2:], pts[:, :2])
+
+    def sample(self, rng: np.random.Generator) -> TrainPair:
+        return self.get(int(rng.integers(len(self.lines))), rng)

@@ -1,0 +1,445 @@
+"""The training loop: settings, optimiser and schedule, per-epoch checkpoints, resume.
+
+Run folder ``OUT``:
+
+- ``train.json``: the settings and the command line (read back by ``--resume``);
+- ``epoch_NNN.pt``: xres checkpoints (fp32) after each epoch, ``meta`` holds the losses;
+- ``best.pt``: the epoch with the lowest validation loss so far;
+- ``state.pt``: model, optimiser and schedule after the last finished epoch (for resume);
+- ``log.txt``: one plain-text line per epoch (train and validation loss, lr, seconds).
+
+Determinism: ``torch.manual_seed(seed)`` before the model is built, deterministic algorithms,
+and every batch drawn from ``numpy.random.default_rng([seed, epoch, iteration])`` (validation
+pairs from ``[seed, 10**6, i]``, the same every epoch), so a run, and a resumed run, is
+reproducible on the same machine and thread count.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from xres.config import ModelConfig
+from xres.errors import XresError
+from xres.model.backbone import BACKBONES
+from xres.model.checkpoint import save_xres_checkpoint
+from xres.model.xrcnet import XRCNet
+from xres.train import data as tdata
+from xres.train.loss import strong_loss
+
+OPTIMISERS = ("sgd", "adam")
+VAL_SEED = 10 ** 6
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training settings (defaults: the official XRCNet config, except the CPU-sized ones)."""
+
+    backbone: str = "resnet18fpn_3_256_4"
+    image_size: int = 400
+    num_key: int = 128
+    batch_size: int = 4
+    optimizer: str = "sgd"
+    lr: float = 0.01
+    momentum: float = 0.9
+    milestones: tuple[int, ...] = (5, 10, 15)
+    gamma: float = 0.5
+    epochs: int = 40
+    iterations: int = 100  # batches per epoch (synthetic; a pairs file: all its pairs)
+    val_pairs: int = 32
+    train_backbone: bool = False
+    seed: int = 1
+    dataset: str = "synthetic"
+    pairs: str | None = None
+    images: str | None = None
+    val_pairs_file: str | None = None
+    backbone_weights: str | None = None
+    extra: dict = field(default_factory=dict, compare=False)
+
+    def validate(self) -> TrainConfig:
+        if self.backbone not in BACKBONES:
+            raise XresError(f"unknown backbone {self.backbone!r}: not in "
+                            f"{{{', '.join(BACKBONES)}}}")
+        tdata.check_size(self.image_size)
+        if self.optimizer not in OPTIMISERS:
+            raise XresError(f"unknown optimiser {self.optimizer!r}: not in {{sgd, adam}}")
+        for name in ("num_key", "batch_size", "epochs", "iterations", "val_pairs"):
+            if getattr(self, name) < 1:
+                raise XresError(f"{name.replace('_', '-')} must be at least 1, got "
+                                f"{getattr(self, name)}")
+        if not self.lr > 0:
+            raise XresError(f"lr must be positive, got {self.lr}")
+        if self.dataset not in ("synthetic", "megadepth"):
+            raise XresError(f"unknown dataset {self.dataset!r}: not in {{synthetic, megadepth}}")
+        if self.dataset == "megadepth" and not (self.pairs and self.images):
+            raise XresError("a pairs file needs both --pairs FILE and --images DIR")
+        return self
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("extra")
+        d["milestones"] = list(self.milestones)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        known = {f.name for f in fields(cls)} - {"extra"}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise XresError(f"unknown training setting(s) {', '.join(unknown)}; known: "
+                            f"{', '.join(sorted(known))}")
+        d = dict(d)
+        if "milestones" in d:
+            d["milestones"] = tuple(int(m) for m in d["milestones"])
+        return cls(**d)
+
+
+def config_from_file(path: str | Path) -> dict:
+    """Settings from a JSON file: xres's flat keys, or the official layout
+    (``image_size``, ``numKey``, ``backbone``, ``training.*``, ``optimizer.*``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file not found: {path}")
+    try:
+        raw = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise XresError(f"config {path} is not valid JSON: {exc}") from None
+    if not isinstance(raw, dict):
+        raise XresError(f"config {path} must hold a JSON object")
+    if not any(k in raw for k in ("training", "optimizer", "numKey", "NCNet")):
+        TrainConfig.from_dict(raw)  # names unknown keys
+        return raw
+    out: dict = {}
+    for src, dst in (("backbone", "backbone"), ("image_size", "image_size"),
+                     ("numKey", "num_key")):
+        if src in raw:
+            out[dst] = raw[src]
+    training = raw.get("training", {})
+    for src, dst in (("num_epochs", "epochs"), ("batch_size", "batch_size"),
+                     ("iterations", "iterations")):
+        if src in training:
+            out[dst] = training[src]
+    opt = raw.get("optimizer", {})
+    if "type" in opt:
+        out["optimizer"] = str(opt["type"]).lower()
+    for src, dst in (("lr", "lr"), ("momentum", "momentum"), ("gamma", "gamma")):
+        if src in opt:
+            out[dst] = opt[src]
+    if opt.get("use_scheduler", True) is False:
+        out["milestones"] = []
+    elif "scheduler_milestone" in opt:
+        out["milestones"] = opt["scheduler_milestone"]
+    if raw.get("NCNet", {}).get("learned", False):
+        raise XresError(f"{path}: learned neighbourhood consensus (NCNet.learned) is not "
+                        f"trained by xres; set it to false (the XRCNet setting)")
+    if int(raw.get("gauss_size", 3)) != 3:
+        raise XresError(f"{path}: gauss_size {raw['gauss_size']} not supported (only 3)")
+    return out
+
+
+# -- backbone weights --------------------------------------------------------------------
+def map_torchvision_resnet(state: dict) -> dict:
+    """torchvision ResNet keys -> ``FeatureExtraction.extractor_list`` keys (layer4 and fc
+    dropped). ``conv1``/``bn1`` -> ``0.0``/``0.1``, ``layer1`` -> ``0.4``, ``layer2`` ->
+    ``1.0``, ``layer3`` -> ``2.0``."""
+    prefixes = {"conv1.": "0.0.", "bn1.": "0.1.", "layer1.": "0.4.", "layer2.": "1.0.",
+                "layer3.": "2.0."}
+    out = {}
+    for key, value in state.items():
+        key = key.removeprefix("module.")
+        for src, dst in prefixes.items():
+            if key.startswith(src):
+                out["FeatureExtraction.extractor_list." + dst + key[len(src):]] = value
+                break
+    return out
+
+
+def load_backbone_weights(model: XRCNet, path: str | Path) -> int:
+    """Load an ImageNet ResNet state dict (torchvision layout) into the backbone.
+
+    Returns the number of tensors loaded. Every backbone weight must be present with the
+    right shape (``num_batches_tracked`` optional).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"backbone weights not found: {path}")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is a user error here
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise XresError(f"{path} is not a readable PyTorch state dict ({first})") from None
+    if isinstance(obj, dict) and isinstance(obj.get("state_dict"), dict):
+        obj = obj["state_dict"]
+    if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        raise XresError(f"{path} does not hold a state dict of tensors (torchvision ResNet "
+                        f"layout: conv1.weight, bn1.*, layer1.0.conv1.weight, ...)")
+    mapped = map_torchvision_resnet(obj)
+    expected = {k: v for k, v in model.state_dict().items()
+                if k.startswith("FeatureExtraction.extractor_list.")}
+    missing = [k for k in expected if k not in mapped and not k.endswith("num_batches_tracked")]
+    if missing:
+        raise XresError(f"{path} does not fit the {model.config.backbone} backbone: missing "
+                        f"{len(missing)} weights (e.g. {_torchvision_name(missing[0])})")
+    for key, value in mapped.items():
+        if key not in expected:
+            raise XresError(f"{path}: {_torchvision_name(key)} has no place in the "
+                            f"{model.config.backbone} backbone")
+        if tuple(value.shape) != tuple(expected[key].shape):
+            raise XresError(f"{path}: {_torchvision_name(key)} has shape {tuple(value.shape)}, "
+                            f"the {model.config.backbone} backbone expects "
+                            f"{tuple(expected[key].shape)}")
+    with torch.no_grad():
+        state = model.state_dict()
+        for key, value in mapped.items():
+            state[key].copy_(value.to(state[key].dtype))
+    return len(mapped)
+
+
+def _torchvision_name(key: str) -> str:
+    rest = key[len("FeatureExtraction.extractor_list."):]
+    for src, dst in {"0.0.": "conv1.", "0.1.": "bn1.", "0.4.": "layer1.", "1.0.": "layer2.",
+                     "2.0.": "layer3."}.items():
+        if rest.startswith(src):
+            return dst + rest[len(src):]
+    return key
+
+
+# -- the loop ----------------------------------------------------------------------------
+def set_determinism(seed: int) -> None:
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+
+
+def backbone_parameters(model: XRCNet) -> list[torch.nn.Parameter]:
+    return list(model.FeatureExtraction.extractor_list.parameters())
+
+
+def build_model(cfg: TrainConfig) -> XRCNet:
+    model = XRCNet(ModelConfig(backbone=cfg.backbone, nc_learned=False))
+    if cfg.backbone_weights:
+        load_backbone_weights(model, cfg.backbone_weights)
+    for p in backbone_parameters(model):
+        p.requires_grad_(cfg.train_backbone)
+    return model
+
+
+def set_train_mode(model: XRCNet, cfg: TrainConfig) -> None:
+    """Trainable parts in train mode; a frozen backbone keeps its BatchNorm statistics (the
+    official ``FeatureExtraction.eval()``)."""
+    model.train()
+    if not cfg.train_backbone:
+        model.FeatureExtraction.extractor_list.eval()
+
+
+def build_optimiser(model: XRCNet, cfg: TrainConfig):
+    params = [p for p in model.parameters() if p.requires_grad]
+    if cfg.optimizer == "adam":
+        opt = torch.optim.Adam(params, lr=cfg.lr)
+    else:
+        opt = torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum)
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones),
+                                                 gamma=cfg.gamma)
+    return opt, sched
+
+
+class Sources:
+    """Where training and validation pairs come from."""
+
+    def __init__(self, cfg: TrainConfig):
+        if cfg.dataset == "synthetic":
+            train_photos, val_photos = tdata.photo_split()
+            self.train = tdata.SyntheticPairs(train_photos, cfg.image_size, cfg.num_key)
+            self.val = tdata.SyntheticPairs(val_photos, cfg.image_size, cfg.num_key)
+            self.iterations = cfg.iterations
+            self.val_count = cfg.val_pairs
+            self.describe = (f"synthetic pairs from {', '.join(train_photos)} (validation: "
+                             f"{', '.join(val_photos)})")
+            return
+        lines = tdata.read_pairs_file(cfg.pairs)
+        if cfg.val_pairs_file:
+            val_lines = tdata.read_pairs_file(cfg.val_pairs_file)
+        else:  # hold out the last tenth (at least one pair) when no validation file is given
+            n_val = max(1, len(lines) // 10) if len(lines) > 1 else 0
+            val_lines = lines[len(lines) - n_val:] if n_val else lines
+            lines = lines[:len(lines) - n_val] if n_val else lines
+        self.train = tdata.MegaDepthPairs(cfg.pairs, cfg.images, cfg.image_size, cfg.num_key,
+                                          lines)
+        self.val = tdata.MegaDepthPairs(cfg.val_pairs_file or cfg.pairs, cfg.images,
+                                        cfg.image_size, cfg.num_key, val_lines)
+        self.iterations = max(1, math.ceil(len(self.train) / cfg.batch_size))
+        self.val_count = len(self.val)
+        self.describe = f"{len(self.train)} training / {len(self.val)} validation pairs"
+
+    def train_batch(self, cfg: TrainConfig, epoch: int, iteration: int) -> list[tdata.TrainPair]:
+        rng = np.random.default_rng([cfg.seed, epoch, iteration])
+        if isinstance(self.train, tdata.MegaDepthPairs):  # each pair once per epoch
+            order = np.random.default_rng([cfg.seed, epoch]).permutation(len(self.train))
+            idx = order[iteration * cfg.batch_size:(iteration + 1) * cfg.batch_size]
+            return [self.train.get(int(i), rng) for i in idx]
+        return [self.train.sample(rng) for _ in range(cfg.batch_size)]
+
+    def val_pair(self, cfg: TrainConfig, i: int) -> tdata.TrainPair:
+        rng = np.random.default_rng([cfg.seed, VAL_SEED, i])
+        if isinstance(self.val, tdata.MegaDepthPairs):
+            return self.val.get(i, rng)
+        return self.val.sample(rng)
+
+
+def batch_loss(model: XRCNet, pairs: list[tdata.TrainPair], device: torch.device
+               ) -> torch.Tensor:
+    image_A = tdata.to_batch([p.image_A for p in pairs], device)
+    image_B = tdata.to_batch([p.image_B for p in pairs], device)
+    corr, fine_A, fine_B = model(image_A, image_B)
+
+    def t(a):
+        return torch.as_tensor(a, dtype=torch.float32, device=device)
+
+    corrs = [(t(p.queries_A), t(p.targets_B), t(p.queries_B), t(p.targets_A)) for p in pairs]
+    cfg = model.config
+    return strong_loss(corr, fine_A, fine_B, corrs, cfg.fine_coarse_ratio, cfg.fine_stride)
+
+
+@torch.no_grad()
+def validation_loss(model: XRCNet, sources: Sources, cfg: TrainConfig,
+                    device: torch.device) -> float:
+    model.eval()
+    total, n = 0.0, 0
+    for start in range(0, sources.val_count, cfg.batch_size):
+        pairs = [sources.val_pair(cfg, i)
+                 for i in range(start, min(start + cfg.batch_size, sources.val_count))]
+        total += float(batch_loss(model, pairs, device)) * len(pairs)
+        n += len(pairs)
+    return total / max(n, 1)
+
+
+@dataclass
+class RunState:
+    epoch: int = 0  # epochs finished
+    best: float = math.inf
+    history: list = field(default_factory=list)
+
+
+def write_run_config(out: Path, cfg: TrainConfig, command: str) -> None:
+    (out / "train.json").write_text(json.dumps({"config": cfg.to_dict(), "command": command},
+                                               indent=1))
+
+
+def read_run_config(out: Path) -> tuple[TrainConfig, str]:
+    path = out / "train.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{out} is not an xres training run (no train.json); "
+                                f"--resume takes the --out folder of an earlier 'xres train'")
+    try:
+        raw = json.loads(path.read_text())
+        return TrainConfig.from_dict(raw["config"]), raw.get("command", "")
+    except (KeyError, TypeError, json.JSONDecodeError) as exc:
+        raise XresError(f"{path} is damaged ({exc}); start a new run with --out") from None
+
+
+def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, command: str = "",
+          device: torch.device | str = "cpu", progress=None, log=None,
+          epochs: int | None = None) -> RunState:
+    """Train (or continue training) into ``out``; returns the run's state.
+
+    Args:
+        progress: optional ``progress(total, description)`` context manager factory
+            (:func:`xres.console.progress`).
+        log: optional callable for one line per epoch (besides ``log.txt``).
+        epochs: stop after this epoch number (default ``cfg.epochs``).
+    """
+    cfg = cfg.validate()
+    device = torch.device(device)
+    out = Path(out)
+    set_determinism(cfg.seed)
+    sources = Sources(cfg)
+    model = build_model(cfg).to(device)
+    opt, sched = build_optimiser(model, cfg)
+    state = RunState()
+    if resume:
+        saved = torch.load(out / "state.pt", map_location=device, weights_only=True)
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["optimizer"])
+        sched.load_state_dict(saved["scheduler"])
+        state = RunState(int(saved["epoch"]), float(saved["best"]), list(saved["history"]))
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        write_run_config(out, cfg, command)
+        trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+        _append(out / "log.txt", f"# xres train: {command}\n# data: {sources.describe}\n"
+                f"# trainable parameters: {trainable}\n")
+    last = cfg.epochs if epochs is None else min(epochs, cfg.epochs)
+    for epoch in range(state.epoch + 1, last + 1):
+        start = time.perf_counter()
+        set_train_mode(model, cfg)
+        running = 0.0
+        lr = opt.param_groups[0]["lr"]
+        with _bar(progress, sources.iterations, f"epoch {epoch}/{cfg.epochs}") as advance:
+            for it in range(sources.iterations):
+                pairs = sources.train_batch(cfg, epoch, it)
+                opt.zero_grad(set_to_none=True)
+                loss = batch_loss(model, pairs, device)
+                loss.backward()
+                opt.step()
+                running += loss.item()
+                advance(1, f"epoch {epoch}/{cfg.epochs} loss {running / (it + 1):.4f}")
+        train_loss = running / sources.iterations
+        val_loss = validation_loss(model, sources, cfg, device)
+        sched.step()
+        seconds = time.perf_counter() - start
+        is_best = val_loss < state.best
+        state.best = min(state.best, val_loss)
+        state.epoch = epoch
+        record = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr,
+                  "seconds": round(seconds, 1)}
+        state.history.append(record)
+        meta = {"trained_by": "xres train", **record, "train_config": cfg.to_dict()}
+        save_xres_checkpoint(out / f"epoch_{epoch:03d}.pt", model, meta)
+        if is_best:
+            save_xres_checkpoint(out / "best.pt", model, meta)
+        torch.save({"epoch": epoch, "best": state.best, "history": state.history,
+                    "model": model.state_dict(), "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict()}, out / "state.pt.tmp")
+        (out / "state.pt.tmp").replace(out / "state.pt")
+        line = (f"epoch {epoch} train_loss {train_loss:.6f} val_loss {val_loss:.6f} lr {lr:.3g} "
+                f"seconds {seconds:.1f}{' best' if is_best else ''}")
+        _append(out / "log.txt", line + "\n")
+        if log:
+            log(line)
+    return state
+
+
+def _append(path: Path, text: str) -> None:
+    with open(path, "a") as f:
+        f.write(text)
+
+
+class _NoBar:
+    def __enter__(self):
+        return lambda n=1, label=None: None
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _bar(progress, total: int, description: str):
+    return progress(total, description) if progress else _NoBar()
+
+
+def resume_config(out: str | Path, epochs: int | None = None) -> tuple[TrainConfig, str]:
+    """The settings of the run in ``out``, with ``epochs`` raised when given."""
+    out = Path(out)
+    if not out.is_dir():
+        raise FileNotFoundError(f"run folder not found: {out}")
+    cfg, command = read_run_config(out)
+    if not (out / "state.pt").is_file():
+        raise XresError(f"{out} has no finished epoch to resume from (no state.pt); start "
+                        f"it again with --out")
+    if epochs is not None:
+        cfg = replace(cfg, epochs=epochs)
+    return cfg, command
