@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import torch
 
 from xres.errors import XresError
@@ -32,3 +34,106 @@ def parse_device(spec: str | torch.device | None) -> torch.device:
 def parse_devices(spec: str) -> list[torch.device]:
     """A comma-separated device list (``cuda:0,cuda:1``)."""
     return [parse_device(part) for part in spec.split(",") if part.strip()]
+
+
+# --- placing the model's stages on devices (the paper's multi-GPU inference) ---------------
+
+STAGES = ("backbone", "coarse", "fine")
+
+
+@dataclass(frozen=True)
+class Slot:
+    """One entry of ``--devices``: a name (``cuda:1``, ``cpu#0``) and its torch device."""
+
+    name: str
+    device: torch.device
+
+
+@dataclass
+class Placement:
+    """Which slot runs each stage; ``moves`` records what crossed between slots."""
+
+    stages: dict  # stage -> Slot
+    moves: list = field(default_factory=list)  # (tensor name, bytes, from slot, to slot)
+
+    def device(self, stage: str) -> torch.device:
+        return self.stages[stage].device
+
+    def move(self, name: str, tensor, src: str, dst: str):
+        """Bring ``tensor`` (or a CoarseStats) from stage ``src``'s slot to stage ``dst``'s."""
+        a, b = self.stages[src], self.stages[dst]
+        if a.name == b.name:
+            return tensor
+        nbytes = tensor.nbytes() if hasattr(tensor, "nbytes") and callable(tensor.nbytes) \
+            else tensor.numel() * tensor.element_size()
+        self.moves.append((name, int(nbytes), a.name, b.name))
+        return tensor.to(b.device)
+
+    def describe(self) -> dict:
+        return {stage: slot.name for stage, slot in self.stages.items()}
+
+
+def parse_slots(spec: str | None) -> list[Slot]:
+    """``--devices cuda:0,cuda:1`` -> slots; repeated entries get ``#k`` names (``cpu,cpu``
+    gives two CPU slots, which runs everything on the CPU but exercises the placement)."""
+    parts = [p.strip() for p in (spec or "cpu").split(",") if p.strip()]
+    if not parts:
+        raise XresError("--devices is empty: give e.g. cpu, cuda:0 or cuda:0,cuda:1")
+    slots, seen = [], {}
+    for part in parts:
+        device = parse_device(part)
+        key = str(device)
+        seen[key] = seen.get(key, -1) + 1
+        slots.append(Slot(key if parts.count(part) == 1 else f"{key}#{seen[key]}", device))
+    return slots
+
+
+def free_memory(device: torch.device) -> int:
+    """Free bytes on a device (CUDA: driver figure; CPU: MemAvailable)."""
+    if device.type == "cuda":
+        return int(torch.cuda.mem_get_info(device)[0])
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 8 << 30
+
+
+def stage_memory(height: int, width: int, channels: int = 256) -> dict:
+    """Rough bytes each stage needs for a pair resized to (height, width)."""
+    fine = (height // 4) * (width // 4)
+    coarse = (height // 16) * (width // 16)
+    return {"backbone": 2 * fine * channels * 4 * 8,  # activations of both images
+            "coarse": coarse * coarse * 4,  # the whole 4D correlation
+            "fine": 2 * fine * channels * 4 + (512 << 20)}  # fine features + working tiles
+
+
+def plan_placement(slots: list[Slot], need: dict | None = None,
+                   free: dict | None = None) -> Placement:
+    """Assign stages to slots: the stage needing most memory goes to the slot with most free
+    memory left, and so on (greedy); one slot takes everything.
+
+    Args:
+        need: bytes per stage (``stage_memory``); default: equal needs, stages in order.
+        free: bytes per slot name; default: measured with ``free_memory``.
+    """
+    if len(slots) == 1:
+        return Placement({stage: slots[0] for stage in STAGES})
+    need = need or {stage: 1 for stage in STAGES}
+    left = dict(free) if free else {s.name: free_memory(s.device) for s in slots}
+    if len({s.device for s in slots}) == 1 and not free:
+        share = left[slots[0].name] // len(slots)  # slots of one device share its memory
+        left = {s.name: share for s in slots}
+    by_name = {s.name: s for s in slots}
+    stages, used = {}, set()
+    for stage in sorted(STAGES, key=lambda st: -need[st]):
+        # prefer a slot no stage uses yet, so several devices all work
+        candidates = [s for s in slots if s.name not in used] or slots
+        best = max(candidates, key=lambda s: left[s.name])
+        stages[stage] = by_name[best.name]
+        left[best.name] -= need[stage]
+        used.add(best.name)
+    return Placement({stage: stages[stage] for stage in STAGES})

@@ -23,12 +23,19 @@ from xres.cli._errors import one_line_errors
 @click.option("--selection", type=click.Choice(["partial", "full"]), default="partial",
               show_default=True, help="Queries: top-50% coarse cells (partial) or all cells.")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto.")
+@click.option("--devices", default=None,
+              help="Split the stages over devices, e.g. cuda:0,cuda:1 (automatic plan).")
+@click.option("--memory-budget", type=click.FloatRange(min=0), default=None,
+              help="GB of 4D correlation the coarse stage may hold [default: 40% of free].")
+@click.option("--reference", is_flag=True,
+              help="Use the straightforward dense path (slow; the same matches).")
 @click.option("--out", "-o", type=click.Path(path_type=Path), default=Path("matches.npz"),
               show_default=True, help="npz with keypoints_A, keypoints_B, scores (native px).")
 @click.option("--plot", type=click.Path(path_type=Path), default=None,
               help="Also draw the matches into this image file (PNG/PDF).")
 @one_line_errors
-def command(image_a, image_b, checkpoint, config, resolution, top, selection, device, out, plot):
+def command(image_a, image_b, checkpoint, config, resolution, top, selection, device, devices,
+            memory_budget, reference, out, plot):
     """Match IMAGE_A with IMAGE_B and write the matches in native pixels."""
     import time
 
@@ -43,13 +50,17 @@ def command(image_a, image_b, checkpoint, config, resolution, top, selection, de
     for img in (img_a, img_b):  # a too-small resolution fails here, before the model loads
         resized_shape(img.shape[0], img.shape[1], resolution)
     checkpoint = checkpoint or _default_checkpoint()
-    method = XRCNetMethod(checkpoint, dev, config, selection)
+    budget = int(memory_budget * (1 << 30)) if memory_budget is not None else None
+    method = XRCNetMethod(checkpoint, dev, config, selection, devices=devices,
+                          memory_budget=budget, path="dense" if reference else "fast")
     start = time.perf_counter()
     matches = method.match(img_a, img_b, resolution, top)
     seconds = time.perf_counter() - start
     out.parent.mkdir(parents=True, exist_ok=True)
     matches.save_npz(out)
     stdout.print(f"{len(matches)} matches at {resolution} px in {seconds:.1f} s -> {out}")
+    if method.last_placement is not None:
+        note(f"stages: {method.last_placement.describe()}")
     if plot is not None:
         from xres.plot.matches import draw_matches
 

@@ -3,6 +3,9 @@
 Rerunning the same command resumes the run (default name: dataset, method and a hash of the
 settings); ``--resume RUN`` continues a run with its stored settings. A run reused with a
 different checkpoint, dataset or settings is refused (start a new one with ``--run NEWNAME``).
+
+Under ``torchrun`` (``WORLD_SIZE`` > 1) the same command runs as one rank of a group that shares
+the jobs and the run (:mod:`xres.distributed`); ``--launcher torchrun`` prints that command.
 """
 
 from __future__ import annotations
@@ -17,6 +20,9 @@ DATASETS = ("synthetic", "hpatches", "inloc")
 # options restored from the manifest by --resume when not given on the command line
 RESUMABLE = ("dataset", "root", "sequences", "image_list", "synth_sequences", "seed",
              "synth_size", "shortlist", "gt", "method", "checkpoint", "config", "top", "device")
+# options of --launcher torchrun, left out of the command it prints
+LAUNCH_OPTIONS = ("launcher", "nproc_per_node", "nnodes", "rdzv_endpoint", "max_restarts")
+NPROC_WORDS = ("gpu", "cpu", "auto")
 
 
 @click.command("sweep")
@@ -45,10 +51,11 @@ RESUMABLE = ("dataset", "root", "sequences", "image_list", "synth_sequences", "s
               help="xrcnet checkpoint [default: the shipped demo model].")
 @click.option("--config", type=click.Path(path_type=Path), default=None,
               help="Official-layout JSON config overriding the one the checkpoint names.")
-@click.option("--min", "minimum", type=int, default=None,
+@click.option("--min", "--min-resolution", "minimum", type=int, default=None,
               help="Smallest resolution, px [default: 720 with --max/--step].")
-@click.option("--max", "maximum", type=int, default=None,
-              help="Largest resolution, px [default: 3840 with --min/--step].")
+@click.option("--max", "--max-resolution", "maximum", type=int, default=None,
+              help="Largest resolution, px [default: 3840 with --min/--step]. Under torchrun "
+                   "write --max-resolution (torchrun takes --max for --max-restarts).")
 @click.option("--step", type=int, default=None, help="Resolution step, px [default: 200].")
 @click.option("--resolutions", default=None,
               help="Comma-separated resolutions, e.g. 1600,3000 [default: 320,480,640 on CPU, "
@@ -56,8 +63,9 @@ RESUMABLE = ("dataset", "root", "sequences", "image_list", "synth_sequences", "s
 @click.option("--top", type=click.IntRange(min=1), default=2000, show_default=True,
               help="Matches kept per pair (top-N by score).")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto.")
-@click.option("--run", "run_name", default=None,
-              help="Run name under --runs-dir [default: <dataset>-<method>-<settings hash>].")
+@click.option("--run", "--run-name", "run_name", default=None,
+              help="Run name under --runs-dir [default: <dataset>-<method>-<settings hash>]. "
+                   "Under torchrun write --run-name (torchrun takes --run for --run-path).")
 @click.option("--runs-dir", type=click.Path(path_type=Path), default=Path("xres-runs"),
               show_default=True, help="Folder that holds the runs.")
 @click.option("--resume", "resume", default=None,
@@ -66,16 +74,46 @@ RESUMABLE = ("dataset", "root", "sequences", "image_list", "synth_sequences", "s
 @click.option("--save-matches", is_flag=True, help="Write each pair's matches as npz.")
 @click.option("--json", "json_path", type=click.Path(path_type=Path), default=None,
               help="Also write the summary as JSON to this file ('-' for stdout).")
+@click.option("--devices", default=None,
+              help="Devices of one process for a model split, e.g. cuda:0,cuda:1; under "
+                   "torchrun one group per process, split by ';' (cuda:0,cuda:1;cuda:2,"
+                   "cuda:3). Passed to the method [default: --device].")
+@click.option("--launcher", type=click.Choice(["none", "torchrun"]), default="none",
+              show_default=True,
+              help="torchrun: print the torchrun command that runs this sweep over several "
+                   "processes (GPUs, nodes) and exit.")
+@click.option("--nproc-per-node", default=None,
+              help="--launcher torchrun: processes per node: N, gpu, cpu or auto "
+                   "[default: gpu with --device cuda/auto].")
+@click.option("--nnodes", default="1", show_default=True,
+              help="--launcher torchrun: nodes (N or MIN:MAX).")
+@click.option("--rdzv-endpoint", default=None,
+              help="--launcher torchrun with several nodes: HOST:PORT of the rendezvous "
+                   "[default: \"$MASTER_ADDR:29500\"].")
+@click.option("--max-restarts", type=click.IntRange(min=0), default=None,
+              help="--launcher torchrun: restarts of the worker group after a failure (each "
+                   "resumes the run) [default: torchrun's, 0].")
 @click.pass_context
 @one_line_errors
 def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, synth_size,
             shortlist, gt, method, checkpoint, config, minimum, maximum, step, resolutions, top,
-            device, run_name, runs_dir, resume, save_matches, json_path):
+            device, run_name, runs_dir, resume, save_matches, json_path, devices, launcher,
+            nproc_per_node, nnodes, rdzv_endpoint, max_restarts):
     """Evaluate a matcher at several test resolutions; print MMA, areas and the optimal X."""
-    from xres import console
+    from xres import console, distributed
     from xres.errors import XresError
     from xres.eval import sweep as engine
     from xres.store import RunStore
+
+    if launcher == "torchrun":
+        console.out.print(_torchrun_line(ctx, device, nproc_per_node, nnodes, rdzv_endpoint,
+                                         max_restarts), markup=False, soft_wrap=True)
+        return
+    stray = [f"--{k.replace('_', '-')}" for k in LAUNCH_OPTIONS[1:] if _given(ctx, k)]
+    if stray:
+        raise XresError(f"{', '.join(stray)} only go with --launcher torchrun (which prints "
+                        f"the command); add --launcher torchrun or leave them out")
+    info = distributed.env_info()
 
     params = {"dataset": dataset, "root": root, "sequences": sequences,
               "image_list": image_list, "synth_sequences": synth_sequences, "seed": seed,
@@ -105,12 +143,18 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
                            str(item).split(",") if s.strip()]
 
     # 1. cheap checks first: device, resolutions, checkpoint
-    dev = engine.resolve_device(params["device"], params["method"])
+    if info is None:
+        dev = manifest_dev = engine.resolve_device(params["device"], params["method"])
+    else:
+        dev, manifest_dev = distributed.rank_device(params["device"], params["method"], info)
+    rank_devs = distributed.rank_devices(devices, info)
+    if rank_devs and params["method"] != "sift":
+        dev = rank_devs[0]
+        manifest_dev = dev if info is None else dev.split(":")[0]
     res_list, notes = engine.parse_resolutions(minimum, maximum, step, resolutions, device=dev)
     for message in notes:
         console.note(f"note: {message}")
-    from xres.methods.registry import (FACTORIES, NEEDS_CHECKPOINT, build_method,
-                                       default_checkpoint)
+    from xres.methods.registry import FACTORIES, NEEDS_CHECKPOINT, default_checkpoint
 
     if params["method"] not in FACTORIES:
         raise XresError(f"unknown method {params['method']!r}; expected one of "
@@ -121,44 +165,21 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
             params["checkpoint"] = default_checkpoint()
         elif not Path(ckpt).is_file():
             raise FileNotFoundError(f"checkpoint not found: {ckpt}")
+    params["devices"] = devices
+    setup = {"params": params, "dev": dev, "manifest_dev": manifest_dev,
+             "rank_devs": rank_devs, "res_list": res_list, "save_matches": save_matches,
+             "resumed": resumed, "run_name": run_name, "runs_dir": runs_dir,
+             "json_path": json_path}
+    if info is not None:
+        with distributed.session(info, dev) as group:
+            _run_distributed(group, setup)
+        return
 
     # 2. dataset and method
-    ds = None
-    if params["dataset"] != "inloc":
-        ds = engine.open_sweep_dataset(params)
-        for message in ds.notes:
-            console.note(message)
-        pairs = ds.pairs()
-        fingerprint, ds_info, ds_name = ds.fingerprint(), ds.info(), ds.name
-    else:
-        fingerprint, ds_info, ds_name = engine.inloc_fingerprint(params["root"],
-                                                                 params["shortlist"])
-        pairs = []
-    matcher = build_method(params["method"], checkpoint=params["checkpoint"], device=dev,
-                           config=params["config"])
-    options = {k: (str(v) if isinstance(v, Path) else v) for k, v in params.items()}
-    manifest = engine.build_manifest(matcher, ds_name, fingerprint, ds_info, res_list,
-                                     params["top"], dev, options, save_matches)
+    pairs, matcher, manifest = _dataset_and_method(setup)
 
     # 3. the store: new, resumed, or refused
-    if resumed is not None:
-        store = resumed
-    else:
-        name = run_name or engine.default_run_name(manifest)
-        folder = runs_dir / name
-        store = RunStore.open(folder) if RunStore.exists(folder) else None
-        if store is None:
-            store = RunStore.create(folder, manifest)
-            console.note(f"run: {folder} (new)")
-    store.check_compatible(manifest)
-    if store.manifest.get("options") != options:
-        store.set_manifest("options", options)
-    n_stored = len(store.done_keys())
-    if n_stored and resumed is None:
-        console.note(f"run: {store.folder} (resuming: {n_stored} row(s) stored)")
-    elif resumed is not None:
-        console.note(f"run: {store.folder} (resuming with its stored settings: "
-                     f"{n_stored} row(s) stored)")
+    store = _open_store(setup, manifest)
 
     # 4. the sweep
     try:
@@ -183,13 +204,220 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
     if counts["failed"] or counts["oom"]:
         console.note(f"note: {counts['failed']} pair(s) failed and {counts['oom']} ran out of "
                      f"memory in this call (reasons in 'xres report {store.folder} --json -')")
+    _print_summary(store, json_path)
+    store.close()
+
+
+def _dataset_and_method(setup: dict, first=None):
+    """(pairs, method, manifest) of the sweep options; ``first``: a context manager the
+    dataset is opened in (rank 0 first, under torchrun)."""
+    from contextlib import nullcontext
+
+    from xres import console
+    from xres.errors import XresError
+    from xres.eval import sweep as engine
+    from xres.methods.registry import build_method
+
+    params = setup["params"]
+    with first or nullcontext():
+        if params["dataset"] != "inloc":
+            ds = engine.open_sweep_dataset(params)
+            for message in ds.notes:
+                console.note(message)
+            pairs = ds.pairs()
+            fingerprint, ds_info, ds_name = ds.fingerprint(), ds.info(), ds.name
+        else:
+            fingerprint, ds_info, ds_name = engine.inloc_fingerprint(params["root"],
+                                                                     params["shortlist"])
+            pairs = []
+    extra = {"devices": setup["rank_devs"]} if setup["rank_devs"] else {}
+    try:
+        matcher = build_method(params["method"], checkpoint=params["checkpoint"],
+                               device=setup["dev"], config=params["config"], **extra)
+    except TypeError as exc:
+        if not extra or "devices" not in str(exc):
+            raise
+        raise XresError(f"method {params['method']!r} does not take several devices "
+                        f"(--devices); use --device") from None
+    options = {k: (str(v) if isinstance(v, Path) else v) for k, v in params.items()
+               if k != "devices" or v is not None}
+    manifest = engine.build_manifest(matcher, ds_name, fingerprint, ds_info,
+                                     setup["res_list"], params["top"], setup["manifest_dev"],
+                                     options, setup["save_matches"])
+    return pairs, matcher, manifest
+
+
+def _open_store(setup: dict, manifest: dict):
+    """The run's store (new, resumed, or refused), with the rows of shards left by a killed
+    torchrun sweep merged into it."""
+    from xres import console, distributed
+    from xres.eval import sweep as engine
+    from xres.store import RunStore
+
+    resumed, options = setup["resumed"], manifest["options"]
+    if resumed is not None:
+        store = resumed
+    else:
+        name = setup["run_name"] or engine.default_run_name(manifest)
+        folder = setup["runs_dir"] / name
+        store = RunStore.open(folder) if RunStore.exists(folder) else None
+        if store is None:
+            store = RunStore.create(folder, manifest)
+            console.note(f"run: {folder} (new)")
+    store.check_compatible(manifest)
+    if store.manifest.get("options") != options:
+        store.set_manifest("options", options)
+    merged = distributed.merge_shards(store)
+    if merged:
+        console.note(f"run: merged {merged} row(s) from the shards of an interrupted "
+                     f"torchrun sweep")
+    n_stored = len(store.done_keys())
+    if setup["params"]["dataset"] == "inloc":
+        n_stored = len(engine._inloc_module().done_keys(store))
+    if n_stored and resumed is None:
+        console.note(f"run: {store.folder} (resuming: {n_stored} row(s) stored)")
+    elif resumed is not None:
+        console.note(f"run: {store.folder} (resuming with its stored settings: "
+                     f"{n_stored} row(s) stored)")
+    return store
+
+
+def _print_summary(store, json_path) -> None:
     from xres.report import print_table, run_summary, write_json
 
     summary = run_summary(store)
     print_table(summary)
     if json_path is not None:
         write_json(summary, json_path)
+
+
+def _run_distributed(group, setup: dict) -> None:
+    """This rank's part of a torchrun sweep (see :mod:`xres.distributed`)."""
+    import uuid
+
+    from xres import console, distributed
+    from xres.errors import XresError
+    from xres.eval import sweep as engine
+
+    params, res_list = setup["params"], setup["res_list"]
+    inloc = params["dataset"] == "inloc"
+    pairs, matcher, manifest = _dataset_and_method(setup, first=group.main_first())
+    matcher = distributed.with_test_hook(matcher, group.rank)
+    if not group.is_main and setup["resumed"] is not None:
+        setup["resumed"].close()  # rank 0 alone opens the run's store
+
+    # 3. rank 0: the store, leftover shards merged, and the plan; broadcast to every rank
+    store, payload = None, None
+    if group.is_main:
+        try:
+            store = _open_store(setup, manifest)
+            if inloc:
+                from xres.data.inloc import read_shortlist
+
+                module = engine._inloc_module()
+                names = list(read_shortlist(params["shortlist"], top=module.SHORTLIST_TOP))
+                done, table = module.done_keys(store), module.TABLE
+            else:
+                names, done, table = [p.name for p in pairs], store.done_keys(), "pair_rows"
+            keys = [(r, n) for r in res_list for n in names]
+            jobs = [k for k in keys if k not in done]
+            costs = distributed.expected_costs(
+                res_list, distributed.measured_seconds(store.conn, table))
+            payload = {"folder": str(store.folder), "total": len(keys),
+                       "done": len(keys) - len(jobs), "names": names,
+                       "plan": distributed.assign_jobs(jobs, group.world_size, costs),
+                       "token": uuid.uuid4().hex[:12]}
+        except BaseException as exc:
+            group.broadcast({"error": " ".join(str(exc).split()) or type(exc).__name__})
+            raise
+    payload = group.broadcast(payload)
+    if "error" in payload:
+        raise XresError(f"rank 0 stopped: {payload['error']}")
+    group.token = payload["token"]
+    folder = Path(payload["folder"])
+    log_path = group.open_log(folder)
+    share = [tuple(k) for k in payload["plan"][group.rank]]
+
+    def run(shard, only, advance):
+        if inloc:
+            return engine.run_inloc(store=shard, method=matcher, resolutions=res_list,
+                                    root=params["root"], shortlist=params["shortlist"],
+                                    gt=None, top=params["top"], only=only,
+                                    progress=distributed.progress_factory(advance))
+        return engine.run_sweep(shard, matcher, pairs, res_list, params["top"],
+                                setup["dev"], setup["save_matches"], advance=advance,
+                                note=lambda m: console.note(f"note: rank {group.rank}: {m}"),
+                                only=only, matches_folder=folder)
+
+    # 4. every rank its share; rank 0 shows the group's progress, then merges the shards
+    try:
+        if not group.is_main:
+            distributed.run_share(group, folder, manifest, share, run)
+            return
+        label = f"{'InLoc' if inloc else 'sweep'} ({group.world_size} ranks)"
+        console.note(f"run: {group.world_size} ranks share {payload['total'] - payload['done']}"
+                     f" job(s); rank logs in {log_path.parent}")
+        with console.progress(payload["total"], label) as bar:
+            if payload["done"]:
+                bar(payload["done"], f"resuming: {payload['done']} stored")
+            poll = distributed.global_bar(group, bar, payload["done"], label)
+            distributed.run_share(group, folder, manifest, share, run, on_progress=poll)
+            group.wait_finished(poll)
+    except KeyboardInterrupt:
+        if store is not None:
+            store.close()
+        if group.is_main:
+            console.fail(f"interrupted; the rows stored so far are kept in {folder} (and its "
+                         f"shards); rerun the same command to continue", code=130)
+        raise SystemExit(130) from None
+    merged = distributed.merge_shards(store)
+    written = group.add("rows", 0)
+    if merged < written:
+        console.note(f"note: the ranks stored {written} row(s) but {merged} reached "
+                     f"{folder}; with several nodes --runs-dir must be on a filesystem all "
+                     f"nodes share; rerun to compute the rest")
+    if inloc:
+        from xres.data.inloc import read_ground_truth
+
+        module = engine._inloc_module()
+        lists = dict.fromkeys(payload["names"])
+        gt_map = read_ground_truth(params["gt"]) if params["gt"] is not None else None
+        result = module.collect_result(store, res_list, lists, gt_map, computed=merged,
+                                       skipped=payload["done"])
+        engine.print_inloc_result(result, console.out)
+    else:
+        _print_summary(store, setup["json_path"])
     store.close()
+
+
+def _torchrun_line(ctx: click.Context, device, nproc_per_node, nnodes, rdzv_endpoint,
+                   max_restarts) -> str:
+    """The torchrun command for this invocation's options (less the launcher's own)."""
+    from xres import distributed
+    from xres.errors import XresError
+
+    if nproc_per_node is None:
+        if str(device).strip().lower() not in ("cuda", "auto"):
+            raise XresError("--launcher torchrun needs --nproc-per-node N (processes per node; "
+                            "'gpu' with --device cuda)")
+        nproc_per_node = "gpu"
+    nproc = str(nproc_per_node).strip().lower()
+    if nproc not in NPROC_WORDS and not (nproc.isdigit() and int(nproc) >= 1):
+        raise click.BadParameter(f"expected a number >= 1 or one of {', '.join(NPROC_WORDS)}, "
+                                 f"got {nproc_per_node!r}", param_hint="--nproc-per-node")
+    args: list[str] = []
+    for param in ctx.command.params:
+        if (not isinstance(param, click.Option) or param.name in LAUNCH_OPTIONS
+                or not _given(ctx, param.name)):
+            continue
+        flag = max((o for o in param.opts if o.startswith("--")), key=len)
+        value = ctx.params[param.name]
+        if param.is_flag:
+            args += [flag] if value else []
+            continue
+        for item in (value if param.multiple else [value]):
+            args += [flag, str(item)]
+    return distributed.torchrun_command(args, nproc, str(nnodes), rdzv_endpoint, max_restarts)
 
 
 def _given(ctx: click.Context, name: str) -> bool:

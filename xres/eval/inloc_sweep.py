@@ -24,7 +24,7 @@ import json
 import sqlite3
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -299,7 +299,8 @@ def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
                     shortlist: str | Path, gt: str | Path | None = None,
                     top: int = DEFAULT_TOP, progress: Callable | None = None,
                     pnp: PnPOptions | None = None,
-                    n_cutouts: int = SHORTLIST_TOP) -> InLocSweepResult:
+                    n_cutouts: int = SHORTLIST_TOP,
+                    only: Collection[tuple[int, str]] | None = None) -> InLocSweepResult:
     """Localise every shortlisted query at every resolution, storing each result as made.
 
     Args:
@@ -314,6 +315,9 @@ def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
         n_cutouts: cutouts per query taken from the shortlist.
         progress: ``progress(total, description)`` context manager yielding
             ``advance(n=1, label=None)`` (``xres.console.progress``); None for silence.
+        only: just these ``(resolution, query)`` keys (a rank's share, see
+            :mod:`xres.distributed`); None: every key. The result still has every stored
+            row of the requested resolutions.
 
     Returns:
         Every stored row per requested resolution, and scores when ``gt`` is given.
@@ -330,8 +334,9 @@ def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
         raise XresError("no resolutions to sweep; pass at least one, e.g. --resolutions 1600")
     ensure_table(store)
     done = done_keys(store)
-    todo = [(r, q) for r in resolutions for q in lists if (r, q) not in done]
-    skipped = len(resolutions) * len(lists) - len(todo)
+    keys = [(r, q) for r in resolutions for q in lists if only is None or (r, q) in only]
+    todo = [key for key in keys if key not in done]
+    skipped = len(keys) - len(todo)
     cache = _CutoutCache(root)
     progress = progress or _no_progress
     with progress(len(todo), "InLoc") as advance:
@@ -339,9 +344,18 @@ def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
             row = localise_query(method, root, q, lists[q], r, top, pnp, cache)
             add_row(store, row)
             advance(1, f"InLoc {r}px {q}")
+    return collect_result(store, resolutions, lists, gt_map, computed=len(todo),
+                          skipped=skipped)
+
+
+def collect_result(store, resolutions: Sequence[int], lists: dict[str, list[str]],
+                   gt_map: dict | None, computed: int = 0,
+                   skipped: int = 0) -> InLocSweepResult:
+    """The stored rows of the shortlisted queries per resolution, scored when ``gt_map``
+    (:func:`xres.data.inloc.read_ground_truth`) is given."""
     by_res = {r: [row for row in read_rows(store, r) if row.query in lists]
               for r in resolutions}
-    result = InLocSweepResult(by_res, computed=len(todo), skipped=skipped)
+    result = InLocSweepResult(by_res, computed=computed, skipped=skipped)
     if gt_map is None:
         result.note = "no ground truth given (--gt): poses stored, scoring skipped"
     else:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import os
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -220,12 +220,18 @@ def _reason(exc: BaseException) -> str:
 def run_sweep(store: RunStore, method, pairs: Sequence[Pair], resolutions: Sequence[int],
               top: int, device: str = "cpu", save_matches: bool = False,
               advance: Callable[..., None] | None = None,
-              note: Callable[[str], None] | None = None) -> dict:
+              note: Callable[[str], None] | None = None,
+              only: Collection[tuple[int, str]] | None = None,
+              matches_folder: Path | None = None) -> dict:
     """Run the missing (resolution, pair) keys into ``store``.
 
     Args:
         advance: progress callback ``advance(n=1, label=None)`` (``xres.console.progress``).
         note: called with a message for the user (e.g. an out-of-memory resolution).
+        only: just these ``(resolution, pair name)`` keys (a rank's share, see
+            :mod:`xres.distributed`); None: every key.
+        matches_folder: the run folder ``--save-matches`` writes into (default: the
+            store's; a rank's shard store gives the run's).
 
     Returns:
         counts: ``{"skipped": already stored, "ok", "failed", "oom"}`` for this call.
@@ -234,13 +240,15 @@ def run_sweep(store: RunStore, method, pairs: Sequence[Pair], resolutions: Seque
     note = note or (lambda message: None)
     done = store.done_keys()
     counts = {"skipped": 0, "ok": 0, "failed": 0, "oom": 0}
-    skipped = sum((r, p.name) in done for r in resolutions for p in pairs)
+    wanted = {r: [p for p in pairs if only is None or (r, p.name) in only]
+              for r in resolutions}
+    skipped = sum((r, p.name) in done for r in resolutions for p in wanted[r])
     if skipped:
         counts["skipped"] = skipped
         advance(skipped, f"resuming: {skipped} stored")
-    folder = store.folder if save_matches else None
+    folder = (Path(matches_folder or store.folder)) if save_matches else None
     for resolution in resolutions:
-        todo = [p for p in pairs if (resolution, p.name) not in done]
+        todo = [p for p in wanted[resolution] if (resolution, p.name) not in done]
         for index, pair in enumerate(todo):
             label = f"{resolution} px {pair.name}"
             try:

@@ -32,8 +32,8 @@ from xres.model.mutual import MUTUAL_EPS
 from xres.model.reweight import ROW_EPS, bilinear_corners
 
 TOP_K = 16  # top cells kept per row / column of C2
-GROUP_TOP = 8  # per corner row, cells shared by the queries of a source cell in step 1
-QUERY_BATCH = 8192
+GROUP_TOP = 4  # per corner row, cells shared by the queries of a source cell in step 1
+QUERY_BATCH = 2048
 BOUND_MARGIN = 1e-5  # relative; far above float32 rounding of the bounds
 ORDERED_CELLS = 256  # cells visited in order before a query falls back to the dense product
 DEFAULT_TILE_BYTES = 256 << 20  # temporaries per tile
@@ -162,9 +162,12 @@ def c2_block(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor,
     nq, m = cells.shape
     a, b = (corners, cells) if source_is_A else (cells, corners)
     if stats.full is not None:
+        lb = stats.full.shape[1]
         if source_is_A:
-            return stats.full[corners.unsqueeze(2), cells.unsqueeze(1)]
-        return stats.full[cells.unsqueeze(1), corners.unsqueeze(2)]
+            flat = corners.unsqueeze(2) * lb + cells.unsqueeze(1)
+        else:
+            flat = cells.unsqueeze(1) * lb + corners.unsqueeze(2)
+        return stats.full.view(-1).take(flat)
     src_feat = (stats.coarse_A if source_is_A else stats.coarse_B)[corners]  # (nq, 4, C)
     tgt_feat = (stats.coarse_B if source_is_A else stats.coarse_A)[cells]  # (nq, m, C)
     c = torch.bmm(src_feat, tgt_feat.transpose(1, 2))
@@ -430,8 +433,9 @@ def _best(cos, weight, mag, flat):
     prod = prod.view(nq, m * r2)
     v, arg = prod.max(dim=1)
     i = flat.gather(1, arg.unsqueeze(1)).squeeze(1)
-    ties = (prod == v.unsqueeze(1)).sum(dim=1) > 1
-    if ties.any():
+    runner_up = prod.scatter(1, arg.unsqueeze(1), float("-inf")).max(dim=1).values
+    ties = runner_up == v
+    if ties.any():  # lowest flat index among equal maxima, like the dense argmax
         t = ties.nonzero().squeeze(1)
         big = torch.full_like(flat[t], 1 << 62)
         i[t] = torch.where(prod[t] == v[t].unsqueeze(1), flat[t], big).min(dim=1).values
@@ -472,7 +476,8 @@ def _score_cells(qfeat, cells, weight, mag, ft_rows, wt, ratio, wf):
     prod = prod.view(nq, m * r2)
     v, arg = prod.max(dim=1)
     i = flat.gather(1, arg.unsqueeze(1)).squeeze(1)
-    ties = (prod == v.unsqueeze(1)).sum(dim=1) > 1
+    runner_up = prod.scatter(1, arg.unsqueeze(1), float("-inf")).max(dim=1).values
+    ties = runner_up == v
     if ties.any():  # lowest flat index among equal maxima, like the dense argmax
         t = ties.nonzero().squeeze(1)
         big = torch.full_like(flat[t], 1 << 62)

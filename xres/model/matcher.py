@@ -45,7 +45,7 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
                top: int = 2000, selection: str = "partial",
                device: torch.device | str = "cpu", half: bool | None = None,
                path: str = "fast", memory_budget: int | None = None,
-               timings: dict | None = None) -> PairMatches:
+               timings: dict | None = None, placement=None) -> PairMatches:
     """Match two uint8 RGB images at ``resolution`` (longer side).
 
     Args:
@@ -55,23 +55,40 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
         memory_budget: bytes of 4D correlation the fast path may hold (default: a share of
             the device's free memory).
         timings: filled with seconds per stage (backbone, coarse, fine) when given.
+        placement: a ``xres.devices.Placement`` putting the stages on several devices (fast
+            path); its ``moves`` list records what crossed between them. Default: all on
+            ``device``.
     """
     import time
 
-    device = torch.device(device)
-    if half is None:
-        half = device.type == "cuda"
+    from xres.devices import Placement, Slot
+
+    if placement is None:
+        device = torch.device(device)
+        slot = Slot(str(device), device)
+        placement = Placement({"backbone": slot, "coarse": slot, "fine": slot})
     if path not in PATHS:
         raise ValueError(f"unknown path {path!r}: not in {PATHS}")
+    if path == "dense" and len({s.name for s in placement.stages.values()}) > 1:
+        raise ValueError("the dense reference path runs on one device")
+    dev_backbone, dev_coarse = placement.device("backbone"), placement.device("coarse")
+    device = placement.device("fine")
+    if half is None:
+        half = dev_coarse.type == "cuda"
     cfg = model.config
-    clock = _Clock(device, timings)
-    x_A = to_network_input(image_A, resolution, device)
-    x_B = to_network_input(image_B, resolution, device)
+    clock = _Clock({s.device for s in placement.stages.values()}, timings)
+    model.FeatureExtraction.to(dev_backbone)
+    x_A = to_network_input(image_A, resolution, dev_backbone)
+    x_B = to_network_input(image_B, resolution, dev_backbone)
     fine_A, coarse_A = model.features(x_A)
     fine_B, coarse_B = model.features(x_B)
+    clock.lap("backbone")
+    coarse_A = placement.move("coarse features A", coarse_A, "backbone", "coarse")
+    coarse_B = placement.move("coarse features B", coarse_B, "backbone", "coarse")
+    fine_A = placement.move("fine features A", fine_A, "backbone", "fine")
+    fine_B = placement.move("fine features B", fine_B, "backbone", "fine")
     if half:
         coarse_A, coarse_B = coarse_A.half(), coarse_B.half()
-    clock.lap("backbone")
     fine_shape = tuple(fine_A.shape[-2:])
     if path == "dense":
         corr = model.filter_correlation(correlation_4d(coarse_A, coarse_B))
@@ -84,12 +101,14 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
 
         queries = extract.select_queries(corr, fine_shape, cfg.fine_coarse_ratio, selection)
     else:
-        budget = memory_budget if memory_budget is not None else default_budget(device)
+        budget = memory_budget if memory_budget is not None else default_budget(dev_coarse)
         filtered = None
         if model.NeighConsensus is not None:  # learned 4D convolutions need the whole tensor
+            model.NeighConsensus.to(dev_coarse)
             filtered = model.filter_correlation(correlation_4d(coarse_A, coarse_B))
         stats = fast.coarse_stats(coarse_A, coarse_B, budget, filtered=filtered)
         clock.lap("coarse")
+        stats = placement.move("coarse statistics", stats, "coarse", "fine")
 
         def best(queries, source_is_A):
             s, t = (fine_A, fine_B) if source_is_A else (fine_B, fine_A)
@@ -122,17 +141,18 @@ def default_budget(device: torch.device) -> int:
 class _Clock:
     """Seconds per stage, synchronising CUDA so a stage's time is its own."""
 
-    def __init__(self, device, timings):
+    def __init__(self, devices, timings):
         import time
 
-        self.device, self.timings, self.time = device, timings, time
+        self.devices, self.timings, self.time = devices, timings, time
         self.last = time.perf_counter()
 
     def lap(self, stage: str) -> None:
         if self.timings is None:
             return
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
+        for device in self.devices:
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
         now = self.time.perf_counter()
         self.timings[stage] = self.timings.get(stage, 0.0) + now - self.last
         self.last = now

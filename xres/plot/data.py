@@ -275,6 +275,18 @@ def pick_resolutions(run: RunData, wanted: Sequence[int] | None) -> list[int]:
     return sorted(chosen)
 
 
+def parse_ints(spec: str, option: str = "--resolutions") -> list[int]:
+    """``"1600,3000"`` -> [1600, 3000] (XresError otherwise)."""
+    try:
+        values = [int(v) for v in str(spec).replace(" ", "").split(",") if v]
+    except ValueError:
+        raise XresError(f"{option} must be integers separated by commas, like 1600,3000; "
+                        f"got {spec!r}") from None
+    if not values:
+        raise XresError(f"{option} is empty; give e.g. {option} 1600,3000")
+    return values
+
+
 def parse_pairs(spec: str | Iterable[str]) -> list[str]:
     items = [spec] if isinstance(spec, str) else list(spec)
     return [p.strip() for item in items for p in str(item).split(",") if p.strip()]

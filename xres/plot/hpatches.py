@@ -32,6 +32,11 @@ def _run_label(run: RunData, runs: Sequence[RunData], text: str) -> str:
     return f"{run.name}: {text}" if len(runs) > 1 else text
 
 
+def _with_areas(name: str, curves: dict, upto: int) -> str:
+    values = " / ".join(f"{area(np.asarray(curves[k], dtype=float), upto):.3f}" for k in SPLITS)
+    return f"{name}  {values}"
+
+
 def mma_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plotted:
     """Three panels (illumination, viewpoint, overall): MMA vs threshold 1..10 px, one curve
     per resolution (and run)."""
@@ -101,14 +106,14 @@ def area_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plot
                     ax.plot([x], [value + 0.08], marker="*", ms=13, color="crimson",
                             markeredgecolor="black", ls="none", gid=f"best:{run.name}:{split}")
                     text = f"X = {res}" if split == "overall" else f"best {res}"
-                    ax.annotate(text, (x, value + 0.2), ha="center", fontsize=8,
+                    ax.annotate(text, (x, value + 0.25), ha="center", fontsize=8,
                                 color="crimson")
     for ax, split in zip(axes, SPLITS):
         ax.set_title(SPLIT_TITLES[split])
         ax.set_xticks(range(len(resolutions)), [str(r) for r in resolutions],
                       rotation=45 if len(resolutions) > 8 else 0)
         ax.set_xlabel("test resolution (px)")
-        ax.set_ylim(0, max(5.0, top + 0.5) if top > 4 else top + 0.6)
+        ax.set_ylim(0, top + 0.6)
         ax.grid(axis="y", alpha=0.3)
     axes[0].set_ylabel(f"area under MMA, 1..{AREA_THRESHOLDS} px (max {AREA_THRESHOLDS - 1})")
     if len(runs) > 1:
@@ -130,14 +135,14 @@ def baseline_figure(runs: Sequence[RunData], chosen: dict[str, Sequence[int]],
     plt = pyplot()
     palette = palette or Palette([r for run in runs for r in run.resolutions],
                                  [b.label for b in baselines])
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4.5), sharey=True)
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8), sharey=True)
     t = THRESHOLDS[:upto]
     table = Table(["curve", "source", "split", "threshold_px", "mma"])
     for b in baselines:
         for ax, split in zip(axes, SPLITS):
             y = np.asarray(b.data[split], dtype=float)[:upto]
             ax.plot(t, y, "-", color=palette.method(b.label), lw=1.5, marker=".",
-                    label=f"{b.label} ({area(y, upto):.3f})", gid=f"baseline:{b.label}:{split}")
+                    label=_with_areas(b.label, b.data, upto), gid=f"baseline:{b.label}:{split}")
             for ti, v in zip(t, y):
                 table.add(b.label, str(b.path), split, int(ti), float(v))
     for k, run in enumerate(runs):
@@ -147,7 +152,7 @@ def baseline_figure(runs: Sequence[RunData], chosen: dict[str, Sequence[int]],
                 y = np.asarray(s["mma"][split], dtype=float)[:upto]
                 name = f"{run.name} {res} px" if len(runs) > 1 else f"{run.checkpoint} {res} px"
                 ax.plot(t, y, run_style(k), color=palette.resolution(res), lw=2.4, marker="o",
-                        ms=4, label=f"{name} ({area(y, upto):.3f})",
+                        ms=4, label=_with_areas(name, s["mma"], upto),
                         gid=f"run:{run.name}:{res}:{split}")
                 for ti, v in zip(t, y):
                     table.add(name, str(run.folder), split, int(ti), float(v))
@@ -158,11 +163,12 @@ def baseline_figure(runs: Sequence[RunData], chosen: dict[str, Sequence[int]],
         ax.set_xticks(t)
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right", title=f"area 1..{upto} px", title_fontsize=7)
     axes[0].set_ylabel("MMA")
+    fig.legend(*axes[-1].get_legend_handles_labels(), loc="center right", fontsize=7,
+               title=f"area 1..{upto} px: illum / view / all", title_fontsize=7)
     fig.suptitle(_title(runs, "Against published methods (top matches per pair as stored)"),
                  fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 0.72, 1))
     return Plotted(fig, table, "baselines")
 
 

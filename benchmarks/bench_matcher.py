@@ -1,0 +1,171 @@
+"""Speed and memory of the fast matcher against the dense reference, measured side by side.
+
+    python benchmarks/bench_matcher.py                       # CPU: 400 720 1200 1600 px
+    python benchmarks/bench_matcher.py --device cuda         # GPU: 720 .. 3840 px
+    python benchmarks/bench_matcher.py --resolutions 3840 --reference-max 0
+
+Each (resolution, path) runs in a fresh process so that its peak memory is its own. Printed
+per resolution: seconds per stage (backbone, coarse = correlation + mutual matching, fine =
+re-weighting + extraction), total, peak memory (CPU: resident-set growth during the match, and
+the process's peak RSS; CUDA: max allocated), the speed and memory ratios of the fast path
+against the reference, whether the matches were identical (same set, same scores to 1e-5),
+and the fine stage's share of the fast path's time.
+
+The pair is HPatches-sized (1024 x 768, 4:3): a photograph shipped with scikit-image and its
+warp by a homography. The checkpoint defaults to the official-format random checkpoint of
+``$XRES_SHARED/fixtures/official`` when present, else a randomly initialised XRCNet.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def make_pair(folder: Path) -> tuple[Path, Path]:
+    import cv2
+    from skimage import data
+
+    image = cv2.resize(data.astronaut(), (1024, 768), interpolation=cv2.INTER_AREA)
+    h = np.array([[0.9, 0.05, 40.0], [-0.04, 0.92, 30.0], [2e-5, 1e-5, 1.0]])
+    warped = cv2.warpPerspective(image, h, (1024, 768), borderMode=cv2.BORDER_REFLECT)
+    a, b = folder / "a.png", folder / "b.png"
+    cv2.imwrite(str(a), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(b), cv2.cvtColor(warped, cv2.COLOR_RGB2BGR))
+    return a, b
+
+
+def default_checkpoint(folder: Path) -> Path:
+    shared = Path(os.environ.get("XRES_SHARED", REPO.parent / "shared"))
+    official = shared / "fixtures" / "official" / "xrcnet_random.pth.tar"
+    if official.exists():
+        return official
+    import torch
+
+    from xres.model.checkpoint import save_xres_checkpoint
+    from xres.model.xrcnet import XRCNet
+
+    torch.manual_seed(0)
+    path = folder / "random.pt"
+    save_xres_checkpoint(path, XRCNet().eval())
+    return path
+
+
+def child(args) -> None:
+    """One match in this process; prints a JSON line."""
+    import torch
+
+    from xres.data.images import read_image
+    from xres.eval.sweep import measure_peak
+    from xres.model.checkpoint import load_checkpoint
+    from xres.model.matcher import match_pair
+
+    torch.set_num_threads(args.threads or torch.get_num_threads())
+    model = load_checkpoint(args.checkpoint).model.to(args.device)
+    a, b = read_image(args.image_a), read_image(args.image_b)
+    timings: dict = {}
+    with measure_peak(args.device) as peak:
+        start = time.perf_counter()
+        result = match_pair(model, a, b, args.resolution, path=args.path, device=args.device,
+                            timings=timings)
+        total = time.perf_counter() - start
+    np.savez(args.out, matches=result.matches_resized, scores=result.scores)
+    print(json.dumps({"timings": timings, "total": total, "peak": peak[0],
+                      "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+                      "n": int(len(result.scores))}))
+
+
+def run_child(args, path: str, resolution: int, out: Path) -> dict | None:
+    cmd = [sys.executable, __file__, "--child", "--path", path, "--resolution", str(resolution),
+           "--checkpoint", str(args.checkpoint), "--image-a", str(args.image_a),
+           "--image-b", str(args.image_b), "--device", args.device, "--out", str(out)]
+    if args.threads:
+        cmd += ["--threads", str(args.threads)]
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if p.returncode != 0:
+        tail = (p.stderr.strip().splitlines() or ["?"])[-1]
+        print(f"  {path} at {resolution} px failed: {tail}", file=sys.stderr)
+        return None
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def same_matches(f: Path, d: Path) -> bool:
+    a, b = np.load(f), np.load(d)
+    ka = {tuple(m): s for m, s in zip(a["matches"].tolist(), a["scores"].tolist())}
+    kb = {tuple(m): s for m, s in zip(b["matches"].tolist(), b["scores"].tolist())}
+    return ka.keys() == kb.keys() and all(abs(ka[k] - kb[k]) <= 1e-5 * abs(kb[k]) + 1e-12
+                                          for k in ka)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--resolutions", default=None, help="comma-separated px")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--checkpoint", type=Path, default=None)
+    parser.add_argument("--reference-max", type=int, default=1600,
+                        help="run the dense reference up to this resolution (0: never)")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    # child mode
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--path", default="fast", help=argparse.SUPPRESS)
+    parser.add_argument("--resolution", type=int, default=0, help=argparse.SUPPRESS)
+    parser.add_argument("--image-a", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--image-b", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        return child(args)
+
+    gpu = args.device.startswith("cuda")
+    default = "720,1200,1600,2400,3200,3840" if gpu else "400,720,1200,1600"
+    resolutions = [int(r) for r in (args.resolutions or default).split(",")]
+    tmp = Path(tempfile.mkdtemp(prefix="xres-bench-"))
+    args.image_a, args.image_b = make_pair(tmp)
+    args.checkpoint = args.checkpoint or default_checkpoint(tmp)
+    print(f"pair 1024x768, checkpoint {args.checkpoint.name}, device {args.device}")
+    header = ("res", "path", "backbone", "coarse", "fine", "total s", "peak MB", "RSS MB",
+              "speed x", "memory x", "identical", "fine %")
+    print(("{:>6} {:>6} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7}").format(*header))
+    rows = []
+    for res in resolutions:
+        fast = run_child(args, "fast", res, tmp / f"fast_{res}.npz")
+        dense = run_child(args, "dense", res, tmp / f"dense_{res}.npz") \
+            if res <= args.reference_max else None
+        for path, r in (("fast", fast), ("dense", dense)):
+            if r is None:
+                continue
+            t = r["timings"]
+            row = {"resolution": res, "path": path, **{k: round(v, 3) for k, v in t.items()},
+                   "total": round(r["total"], 3), "peak_mb": (r["peak"] or 0) / 2**20,
+                   "rss_mb": r["maxrss"] / 2**20, "matches": r["n"]}
+            if path == "fast" and dense is not None:
+                row["speed_ratio"] = dense["total"] / r["total"]
+                row["memory_ratio"] = (dense["peak"] or 0) / max(r["peak"] or 1, 1)
+                row["identical"] = same_matches(tmp / f"fast_{res}.npz", tmp / f"dense_{res}.npz")
+            row["fine_share"] = t.get("fine", 0) / max(r["total"], 1e-9)
+            rows.append(row)
+            print(("{:>6} {:>6} {:>9.2f} {:>8.2f} {:>8.2f} {:>8.2f} {:>8.0f} {:>8.0f} {:>8} {:>9} {:>9} {:>6.0f}%").format(
+                res, path, t.get("backbone", 0), t.get("coarse", 0), t.get("fine", 0), r["total"],
+                row["peak_mb"], row["rss_mb"],
+                f"{row['speed_ratio']:.1f}" if "speed_ratio" in row else "-",
+                f"{1 / row['memory_ratio']:.2f}" if row.get("memory_ratio") else "-",
+                str(row.get("identical", "-")), 100 * row["fine_share"]), flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
