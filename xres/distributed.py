@@ -2,7 +2,9 @@
 
 ``torchrun`` (``torch.distributed.run``) starts the processes and sets ``WORLD_SIZE``,
 ``RANK``, ``LOCAL_RANK``; ``xres sweep`` sees them (:func:`env_info`) and runs as one rank of
-a group (gloo on CPU, nccl when the rank's device is CUDA). Nothing else schedules work.
+a group: gloo on CPU, nccl when each rank has its own GPU (``--device cuda``/``auto`` gives
+rank ``cuda:LOCAL_RANK``), gloo where ranks may share one (:func:`choose_backend`). The group
+only carries the plan and a few counters. Nothing else schedules work.
 
 Design: one store, each row exactly once, through per-rank *shards*.
 
@@ -34,6 +36,14 @@ Progress: ranks count their stored rows in the process group's key-value store (
 ``<run>/logs/rank-NNNNN.log``; the messages of ranks other than 0 go there instead of
 stderr. Multi-node runs need ``--runs-dir`` on a filesystem all nodes share (rank 0 checks
 that it sees every row the other ranks wrote).
+
+Out of memory: a rank records the rest of *its* share of that resolution as ``oom``, as a
+single process does for the rest of the resolution. The manifest records the device type
+(``cuda``, as a single process with ``--device cuda`` does), so a rerun may use another GPU count.
+
+Environment: ``XRES_DIST_BACKEND`` (gloo/nccl) overrides the backend, ``XRES_DIST_TIMEOUT_S``
+bounds the collectives of the set-up (default 2 h; the final wait polls and has none), and
+``XRES_TEST_CRASH=RANK:N`` (tests) makes that rank ``os._exit(3)`` at its N-th match.
 """
 
 from __future__ import annotations
@@ -58,6 +68,7 @@ COST_EXPONENT = 4.0
 # collectives wait this long (s) for the slowest rank's set-up (dataset, model) at most
 TIMEOUT_ENV = "XRES_DIST_TIMEOUT_S"
 DEFAULT_TIMEOUT_S = 2 * 3600
+BACKEND_ENV = "XRES_DIST_BACKEND"
 # test hook: "RANK:N" makes that rank leave with os._exit(3) when it starts its N-th match
 CRASH_ENV = "XRES_TEST_CRASH"
 
@@ -155,6 +166,27 @@ def rank_devices(spec: str | None, info: DistInfo | None) -> list[str] | None:
 
 
 # -- the process group ----------------------------------------------------------------------
+def choose_backend(device: str, info: DistInfo, environ: dict | None = None) -> str:
+    """``XRES_DIST_BACKEND`` if set; else gloo for CPU ranks, and nccl for CUDA ranks that
+    surely have a GPU each (``cuda:LOCAL_RANK`` of several, or one rank per node). Ranks
+    that may share a GPU (each sees one, or ``--device cuda:N``) use gloo, since NCCL
+    refuses two ranks on one device; the group carries only the plan and the counters."""
+    env = os.environ if environ is None else environ
+    forced = env.get(BACKEND_ENV, "").strip().lower()
+    if forced:
+        if forced not in ("gloo", "nccl"):
+            raise XresError(f"{BACKEND_ENV} must be gloo or nccl, got {forced!r}")
+        return forced
+    if not device.startswith("cuda"):
+        return "gloo"
+    import torch
+
+    index = torch.device(device).index or 0
+    own = info.local_world_size == 1 or (torch.cuda.device_count() > 1
+                                         and index == info.local_rank)
+    return "nccl" if own else "gloo"
+
+
 class Group:
     """The initialised process group of this rank: broadcast, counters, and the wait."""
 
@@ -164,7 +196,7 @@ class Group:
         self.info, self.device = info, device
         self.rank, self.world_size = info.rank, info.world_size
         self.is_main = info.is_main
-        self.backend = "nccl" if device.startswith("cuda") else "gloo"
+        self.backend = choose_backend(device, info)
         kwargs = {}
         if self.backend == "nccl":
             import torch
@@ -237,9 +269,17 @@ class Group:
             return 0
         return int(self._kv.add(f"xres/{self.token}/{name}", int(n)))
 
+    def finished(self) -> None:
+        """Tell rank 0 that this rank's share is stored (rank 0 waits in
+        :meth:`wait_finished`; the other ranks may exit right after)."""
+        if self._kv is not None:
+            self.add("finished", 1)
+        elif not self.is_main:
+            self.barrier()
+
     def wait_finished(self, on_poll: Callable[[], None] = lambda: None,
                       interval: float = 0.2) -> None:
-        """Rank 0: wait until every rank called ``add('finished')``, polling ``on_poll``."""
+        """Rank 0: wait until every rank called :meth:`finished`, polling ``on_poll``."""
         if self._kv is None:
             self.barrier()
             return
@@ -249,21 +289,35 @@ class Group:
         on_poll()
 
 
-@contextmanager
-def session(info: DistInfo, device: str):
-    """The process group for the block. Until :meth:`Group.open_log`, the stderr messages
-    of ranks other than 0 are kept for their log file."""
+_HELD: list = []
+
+
+def hold_messages() -> None:
+    """Keep this process's console messages (stderr) in memory until :meth:`Group.open_log`
+    writes them to its log file: what ranks other than 0 do, so only rank 0 talks."""
     from xres import console
 
-    saved = console.err.file
-    if not info.is_main:
-        console.err.file = io.StringIO()
+    _HELD.append(console.err.file)
+    console.err.file = io.StringIO()
+
+
+def release_messages() -> None:
+    """Give the console its stderr back (after :func:`hold_messages`)."""
+    from xres import console
+
+    while _HELD:
+        console.err.file = _HELD.pop()
+
+
+@contextmanager
+def session(info: DistInfo, device: str):
+    """The process group for the block; the console's stderr is given back at the end."""
     group = Group(info, device)
     try:
         yield group
     finally:
-        console.err.file = saved
         group.close()
+        release_messages()
 
 
 # -- planning -------------------------------------------------------------------------------
@@ -384,6 +438,10 @@ def merge_shards(store, remove: bool = True) -> int:
             stored = {k: json.loads(v) for k, v in probe.execute(
                 "SELECT key, value FROM manifest")} if "manifest" in tables else {}
         probe.close()
+        if not stored:  # killed while it was being created: no manifest, hence no rows
+            if remove:
+                shutil.rmtree(path.parent, ignore_errors=True)
+            continue
         differ = [k for k in IDENTITY_KEYS if _canon(stored.get(k)) != _canon(main.get(k))]
         if differ:
             raise XresError(f"shard {path} was made with other settings than the run "
@@ -471,7 +529,7 @@ def run_share(group: Group, run_folder: Path, manifest: dict, share: Sequence[Ke
     finally:
         shard.close()
     group.add("rows", stored[0])
-    group.add("finished", 1)
+    group.finished()
     group.log(f"finished: {stored[0]} row(s) in {shard_folder(run_folder, group.rank)}")
     return stored[0]
 

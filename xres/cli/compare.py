@@ -34,7 +34,8 @@ def command(run_a, run_b, resolution, resolution_b, out_dir, formats, write_csv,
     from rich import box
     from rich.table import Table
 
-    from xres.console import note, out
+    from xres.cli.plot import _note as note
+    from xres.console import out
     from xres.eval.compare import compare_ratios, correct_ratios
     from xres.plot.compare import comparison_figure
     from xres.plot.data import load_run

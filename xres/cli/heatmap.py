@@ -38,7 +38,8 @@ from xres.cli._errors import one_line_errors
 def command(image_a, image_b, point, resolutions, checkpoint, config, homography, device,
             out_dir, formats, write_csv):
     """Heatmap of the re-weighted correlation of POINT of IMAGE_A over IMAGE_B."""
-    from xres.console import note, out
+    from xres.cli.plot import _note as note
+    from xres.console import out
     from xres.data.base import read_homography
     from xres.data.images import read_image
     from xres.devices import parse_device
@@ -109,7 +110,13 @@ def compute_maps(model, image_A, image_B, point, resolutions, device, note=print
     from xres.model.matcher import default_budget
     from xres.model.resize import to_network_input
     from xres.model.reweight import bilinear_corners
-    from xres.plot.heatmap import QueryMap, cell_centre_native, peak, query_cell, query_map
+    from xres.plot.heatmap import (
+        QueryMap,
+        cell_centre_native,
+        peak,
+        query_cell,
+        query_map,
+    )
 
     cfg = model.config
     maps = []

@@ -88,7 +88,7 @@ def command(runs, out_dir, formats, write_csv, figures, resolutions, baselines,
     # 2. published results, chosen resolutions and pairs: checked before drawing anything
     base_list, skipped = D.load_baselines(baselines, baseline_dirs)
     for p in skipped:
-        console.note(f"note: {p} left out (baselines are .txt or .npy files)")
+        _note(f"note: {p} left out (baselines are .txt or .npy files)")
     if want("baselines", bool(base_list)) and not base_list:
         raise XresError("the baselines figure needs --baseline FILE or --baseline-dir DIR")
     if want("matches", bool(pair_names)) and not pair_names:
@@ -100,13 +100,13 @@ def command(runs, out_dir, formats, write_csv, figures, resolutions, baselines,
         raise XresError("--baseline-mat needs an InLoc run (one whose store has inloc_rows); "
                         f"the runs given are HPatches runs ({', '.join(names)})")
     picks = {run.name: D.pick_resolutions(run, chosen_res) for run in hp_runs}
-    jobs = []  # (run, resolution, pair, row)
+    jobs = []  # (run, resolution, pair, (keypoints_A, keypoints_B))
     if pair_names and want("matches", True):
         for run in hp_runs:
             x = run.optimal.get("overall")
             for res in (chosen_res or [x]):
                 for pair in pair_names:
-                    jobs.append((run, res, pair, run.row(res, pair)))
+                    jobs.append((run, res, pair, D.load_matches(run, run.row(res, pair))))
     mat_list = []
     if inloc_runs and want("inloc", True) and baseline_mats:
         mat_list = D.load_inloc_baselines(baseline_mats, inloc_runs[0].gt)
@@ -131,8 +131,7 @@ def command(runs, out_dir, formats, write_csv, figures, resolutions, baselines,
     if jobs:
         from xres.plot.matches import pair_figure
 
-        for run, res, pair, row in jobs:
-            kA, kB = D.load_matches(run, row)
+        for run, res, pair, (kA, kB) in jobs:
             image_A, image_B, H = D.pair_images(run, pair)
             prefix = f"{run.name}_" if len(hp_runs) > 1 else ""
             stem = f"matches_{prefix}{res}_{pair.replace('/', '_')}"
@@ -149,4 +148,11 @@ def command(runs, out_dir, formats, write_csv, figures, resolutions, baselines,
     for path in written:
         console.out.print(str(path), markup=False, highlight=False, soft_wrap=True)
     if not written:
-        console.note("note: no figure asked for applies to these runs")
+        _note("note: no figure asked for applies to these runs")
+
+
+def _note(message: str) -> None:
+    """A message on stderr, not wrapped (paths stay whole)."""
+    from xres.console import err
+
+    err.print(message, markup=False, highlight=False, soft_wrap=True)

@@ -114,6 +114,8 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
         raise XresError(f"{', '.join(stray)} only go with --launcher torchrun (which prints "
                         f"the command); add --launcher torchrun or leave them out")
     info = distributed.env_info()
+    if info is not None and not info.is_main:
+        distributed.hold_messages()  # rank > 0: messages go to its log file
 
     params = {"dataset": dataset, "root": root, "sequences": sequences,
               "image_list": image_list, "synth_sequences": synth_sequences, "seed": seed,

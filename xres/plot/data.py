@@ -265,7 +265,9 @@ def pick_resolutions(run: RunData, wanted: Sequence[int] | None) -> list[int]:
     """``wanted`` (each must be in the run) or the default: the optimal X and the lowest."""
     if wanted:
         for r in wanted:
-            run.at(r)
+            if not run.at(r)["n_ok"]:
+                raise XresError(f"resolution {r} of run {run.name} has no finished pair; "
+                                f"finished: {_listing(run.finished())}")
         return [int(r) for r in wanted]
     finished = run.finished()
     chosen = [finished[0]]

@@ -17,8 +17,15 @@ import numpy as np
 
 from xres.eval.metrics import AREA_THRESHOLDS, SPLITS, THRESHOLDS, area
 from xres.plot.data import Baseline, RunData
-from xres.plot.style import (SPLIT_TITLES, Palette, Plotted, Table, pyplot, run_style,
-                             title_line)
+from xres.plot.style import (
+    SPLIT_TITLES,
+    Palette,
+    Plotted,
+    Table,
+    pyplot,
+    run_style,
+    title_line,
+)
 
 MIB = 2**20
 

@@ -87,7 +87,7 @@ def inloc_curve_figure(runs: Sequence[InLocRunData], baselines: Sequence[Baselin
 
 def inloc_bands_figure(runs: Sequence[InLocRunData], palette: Palette | None = None
                        ) -> Plotted:
-    """The three accuracy bands (percent within 0.25 / 0.5 / 1 m) against resolution; the
+    """The three accuracy bands (percent below 0.25 / 0.5 / 1 m) against resolution; the
     best resolution of each band starred."""
     plt = pyplot()
     floors = _floors(runs)
@@ -102,7 +102,7 @@ def inloc_bands_figure(runs: Sequence[InLocRunData], palette: Palette | None = N
                 prefix = f"{run.name}: " if len(runs) > 1 else ""
                 ax.plot(res, values, run_style(k), marker="o",
                         color=BAND_COLOURS[j % len(BAND_COLOURS)], lw=1.8,
-                        label=f"{prefix}<= {t:g} m", gid=f"band:{run.name}:{t:g}:{floor}")
+                        label=f"{prefix}< {t:g} m", gid=f"band:{run.name}:{t:g}:{floor}")
                 best = int(np.argmax(values))
                 ax.plot([res[best]], [values[best]], marker="*", ms=12, ls="none",
                         color=BAND_COLOURS[j % len(BAND_COLOURS)], markeredgecolor="black",

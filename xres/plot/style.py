@@ -6,9 +6,10 @@ Colours:
   keyed by the resolution's value on a log scale between the smallest and the largest
   resolution of the :class:`Palette`; one Palette is made per command from every resolution
   it shows, so a resolution has the same colour in all the figures of that command;
-- a *method* (a run's name, a baseline's label) gets a distinct qualitative colour; known
-  method families (XRCNet, DualRC-Net, SuperPoint+SuperGlue, D2-Net, ...) get their own
-  colour first, so a published method looks the same in every command.
+- a *method* (a run's name, a baseline's label) gets a distinct qualitative colour; labels
+  of a known family (XRCNet, DualRC-Net, SuperPoint+SuperGlue, D2-Net, ...) get the family's
+  colour first (the first such label in name order; others of the family take a spare
+  colour), so a published method looks the same in every command.
 
 Runs on one figure differ by line style (:data:`RUN_STYLES`, in the order given).
 """
@@ -36,9 +37,11 @@ FAMILY_COLOURS = (
     ("superpoint", "tab:olive"), ("delf", "tab:cyan"), ("hesaffnet", "tab:gray"),
     ("hesaff", "black"), ("sift", "darkgoldenrod"),
 )
-SPARE_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown",
-                 "tab:pink", "tab:olive", "tab:cyan", "tab:gray", "black", "darkgoldenrod",
-                 "navy", "maroon", "teal", "indigo", "peru", "crimson", "slategray", "lime")
+# for other labels: colours no family uses first, then the families' own
+SPARE_COLOURS = ("navy", "teal", "maroon", "indigo", "peru", "slategray", "deepskyblue",
+                 "yellowgreen", "tab:blue", "tab:green", "tab:orange", "tab:purple",
+                 "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray", "black",
+                 "darkgoldenrod", "tab:red")
 SPLIT_TITLES = {"i": "Illumination", "v": "Viewpoint", "overall": "Overall"}
 
 
@@ -59,7 +62,8 @@ class Palette:
         res = sorted({int(r) for r in resolutions})
         self.low, self.high = (res[0], res[-1]) if res else (1, 1)
         self._labels: dict[str, str] = {}
-        for label in sorted(set(labels)):
+        labels = sorted(set(labels))
+        for label in sorted(labels, key=lambda lb: _family(lb) is None):  # families first
             self._assign(label)
 
     def resolution(self, resolution: int) -> tuple[float, float, float, float]:
@@ -81,13 +85,17 @@ class Palette:
 
     def _assign(self, label: str) -> str:
         taken = set(self._labels.values())
-        low = label.lower()
-        preferred = next((c for key, c in FAMILY_COLOURS if key in low), None)
+        preferred = _family(label)
         if preferred is None or preferred in taken:
             free = [c for c in SPARE_COLOURS if c not in taken]
             preferred = free[0] if free else SPARE_COLOURS[len(taken) % len(SPARE_COLOURS)]
         self._labels[label] = preferred
         return preferred
+
+
+def _family(label: str) -> str | None:
+    low = label.lower()
+    return next((c for key, c in FAMILY_COLOURS if key in low), None)
 
 
 def run_style(index: int) -> str:

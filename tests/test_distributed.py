@@ -1,0 +1,267 @@
+"""``xres sweep`` under torchrun (xres.distributed): the plan, the shards, the launcher line,
+and real gloo groups of 2 and 3 CPU processes (``python -m torch.distributed.run``) whose
+rows equal a single-process sweep's, also after a rank is killed and the run is rerun."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+from click.testing import CliRunner
+
+from xres import distributed
+from xres.cli import cli
+from xres.errors import XresError
+from xres.store import PairRow, RunStore
+
+RES = "64,96,128"
+N_ROWS = 30  # 3 resolutions x 2 sequences x 5 pairs
+
+
+def key_rows(folder):
+    with RunStore.open(folder) as store:
+        return [(r.resolution, r.pair, r.split, r.status, r.n_matches, tuple(r.correct))
+                for r in store.rows()]
+
+
+def sweep_args(data, runs, name, name_flag="--run"):
+    return ["sweep", "--dataset", "synthetic", "--root", str(data), "--method", "sift",
+            "--resolutions", RES, "--runs-dir", str(runs), name_flag, name]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """A 2-sequence, 96 px synthetic set and its single-process SIFT sweep (the reference)."""
+    from xres.data.synthetic import make_synthetic
+
+    base = tmp_path_factory.mktemp("dist")
+    make_synthetic(base / "syn", sequences=2, seed=0, size=96)
+    result = CliRunner().invoke(cli, sweep_args(base / "syn", base / "runs", "single"))
+    assert result.exit_code == 0, result.output
+    reference = key_rows(base / "runs" / "single")
+    assert len(reference) == N_ROWS
+    return base, reference
+
+
+def torchrun(nproc, args, cwd, **env):
+    """``torchrun --standalone --nproc-per-node N -m xres ARGS`` on CPU; its CompletedProcess."""
+    clean = {k: v for k, v in os.environ.items()
+             if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")}
+    clean.update(OMP_NUM_THREADS="1", **env)
+    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                           "--nproc-per-node", str(nproc), "-m", "xres", *args],
+                          cwd=cwd, env=clean, capture_output=True, text=True, timeout=180,
+                          check=False)
+
+
+# -- the plan -------------------------------------------------------------------------------
+def test_assign_jobs_covers_once_and_balances():
+    jobs = [(r, f"s/{i}") for r in (320, 640, 960) for i in range(12)]
+    shares = distributed.assign_jobs(jobs, 3)
+    flat = [k for share in shares for k in share]
+    assert sorted(flat) == sorted(jobs) and len(flat) == len(set(flat))
+    assert all(share == sorted(share) for share in shares)
+    assert distributed.assign_jobs(list(reversed(jobs)), 3) == shares     # deterministic
+    loads = [sum(r ** 4 for r, _ in share) for share in shares]
+    assert max(loads) - min(loads) <= 960 ** 4                            # within one job
+    # a contiguous split would give one rank all the 960 px jobs: 3x the balanced load
+    assert max(loads) < 0.5 * sum(960 ** 4 for _ in range(12))
+    assert distributed.assign_jobs(jobs, 1) == [sorted(jobs)]
+    assert distributed.assign_jobs([], 2) == [[], []]
+
+
+def test_expected_costs_from_measurements():
+    assert distributed.expected_costs([100, 200]) == {100: 1e8, 200: 16e8}
+    fitted = distributed.expected_costs([100, 200, 400], {100: 1.0, 200: 4.0})
+    assert fitted[100] == 1.0 and fitted[200] == 4.0
+    assert fitted[400] == pytest.approx(16.0)                            # fitted r^2
+    one = distributed.expected_costs([100, 200], {100: 2.0})
+    assert one[200] == pytest.approx(32.0)                               # r^4 through it
+
+
+def test_env_info():
+    assert distributed.env_info({}) is None
+    assert distributed.env_info({"WORLD_SIZE": "1", "RANK": "0"}) is None
+    info = distributed.env_info({"WORLD_SIZE": "4", "RANK": "3", "LOCAL_RANK": "1",
+                                 "LOCAL_WORLD_SIZE": "2"})
+    assert (info.rank, info.world_size, info.local_rank, info.local_world_size) == (3, 4, 1, 2)
+    assert not info.is_main
+    with pytest.raises(XresError, match="RANK must be in 0..WORLD_SIZE-1"):
+        distributed.env_info({"WORLD_SIZE": "2", "RANK": "2"})
+    with pytest.raises(XresError, match="must be integers"):
+        distributed.env_info({"WORLD_SIZE": "two", "RANK": "0"})
+    assert distributed.rank_device("cuda", "sift", info) == ("cpu", "cpu")
+    assert distributed.rank_device("cpu", "xrcnet", info) == ("cpu", "cpu")
+    assert distributed.choose_backend("cpu", info, {}) == "gloo"
+    assert distributed.choose_backend("cpu", info, {"XRES_DIST_BACKEND": "nccl"}) == "nccl"
+    with pytest.raises(XresError, match="must be gloo or nccl"):
+        distributed.choose_backend("cpu", info, {"XRES_DIST_BACKEND": "mpi"})
+    import torch
+
+    if not torch.cuda.is_available():
+        assert distributed.rank_device("auto", "xrcnet", info) == ("cpu", "cpu")
+        with pytest.raises(XresError, match="CUDA is not available"):
+            distributed.rank_device("cuda", "xrcnet", info)
+
+
+# -- shards ---------------------------------------------------------------------------------
+def row(resolution, pair, n):
+    return PairRow(resolution=resolution, pair=pair, split="i", n_matches=n)
+
+
+def test_merge_shards_keeps_each_row_once(tmp_path):
+    manifest = {"method": "m", "top": 5}
+    store = RunStore.create(tmp_path / "run", manifest)
+    store.add_row(row(64, "a/1-2", 1))
+    shard0 = distributed.open_shard(store.folder, 0, manifest)
+    shard0.add_row(row(64, "a/1-3", 2))
+    shard1 = distributed.open_shard(store.folder, 1, manifest)
+    shard1.add_row(row(64, "a/1-2", 99))                     # already in the store: store wins
+    shard1.add_row(row(96, "a/1-2", 3))
+    shard0.close(), shard1.close()
+    assert distributed.merge_shards(store) == 2
+    assert [(r.resolution, r.pair, r.n_matches) for r in store.rows()] == [
+        (64, "a/1-2", 1), (64, "a/1-3", 2), (96, "a/1-2", 3)]
+    assert not (store.folder / distributed.SHARDS_DIR).exists()
+    assert distributed.merge_shards(store) == 0
+    empty = distributed.shard_folder(store.folder, 3)           # killed while being created
+    empty.mkdir(parents=True)
+    (empty / "results.sqlite").write_bytes(b"")
+    assert distributed.merge_shards(store) == 0 and not empty.exists()
+    other = distributed.open_shard(store.folder, 2, {"method": "m", "top": 6})
+    other.close()
+    with pytest.raises(XresError, match="other settings than the run \\(top\\)"):
+        distributed.merge_shards(store)
+    store.close()
+
+
+def test_single_process_sweep_merges_leftover_shards(tmp_path, data):
+    """A killed torchrun sweep, rerun as one process: the shard's rows are merged, not redone."""
+    import sqlite3
+
+    base, reference = data
+    runs = tmp_path / "runs"
+    (runs / "r").mkdir(parents=True)
+    with sqlite3.connect(base / "runs" / "single" / "results.sqlite") as src, \
+            sqlite3.connect(runs / "r" / "results.sqlite") as dst:
+        src.backup(dst)
+    with RunStore.open(runs / "r") as store:                # 64 px: in a shard; 96 px: lost
+        shard = distributed.open_shard(store.folder, 1, store.manifest)
+        for r in store.rows(64):
+            shard.add_row(r)
+        shard.close()
+        with store.conn:
+            store.conn.execute("DELETE FROM pair_rows WHERE resolution IN (64, 96)")
+    result = CliRunner().invoke(cli, sweep_args(base / "syn", runs, "r"))
+    assert result.exit_code == 0, result.output
+    assert "merged 10 row(s) from the shards" in result.stderr
+    assert "resuming: 20 row(s) stored" in result.stderr
+    assert key_rows(runs / "r") == reference
+    assert not (runs / "r" / distributed.SHARDS_DIR).exists()
+
+
+# -- the launcher line ----------------------------------------------------------------------
+def test_launcher_prints_the_torchrun_command(tmp_path):
+    invoke = CliRunner().invoke
+    one = invoke(cli, ["sweep", "--launcher", "torchrun", "--nproc-per-node", "4",
+                       "--method", "sift", "--run", "big", "--max", "640", "--sequences",
+                       "i_*", "--sequences", "v_*", "--save-matches", "--max-restarts", "3"])
+    assert one.exit_code == 0, one.output
+    assert one.stdout.strip() == (
+        "torchrun --standalone --nproc-per-node 4 --max-restarts 3 -m xres sweep "
+        "--sequences 'i_*' --sequences 'v_*' --method sift --max-resolution 640 "
+        "--run-name big --save-matches")
+    many = invoke(cli, ["sweep", "--launcher", "torchrun", "--nnodes", "2", "--device", "cuda"])
+    assert many.exit_code == 0, many.output
+    assert many.stdout.strip() == (
+        'torchrun --nnodes 2 --nproc-per-node gpu --rdzv-backend c10d --rdzv-endpoint '
+        '"$MASTER_ADDR:29500" --rdzv-id xres-sweep -m xres sweep --device cuda')
+    for args, fragment in [(["--launcher", "torchrun"], "needs --nproc-per-node"),
+                           (["--launcher", "torchrun", "--nproc-per-node", "0"],
+                            "expected a number >= 1"),
+                           (["--nproc-per-node", "2"], "only go with --launcher torchrun"),
+                           (["--method", "sift", "--devices", "cpu", "--resolutions", "64",
+                             "--dataset", "synthetic", "--root", str(tmp_path / "s"),
+                             "--synth-size", "64", "--synth-sequences", "1",
+                             "--runs-dir", str(tmp_path / "runs")],
+                            "does not take several devices")]:
+        result = invoke(cli, ["sweep", *args])
+        assert result.exit_code == 2, result.output
+        assert fragment in result.stderr, result.stderr
+
+
+# -- real groups of CPU processes -------------------------------------------------------------
+def check_group_run(proc, folder, reference, nproc):
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count("optimal X =") == 1            # the summary, from rank 0 alone
+    assert f"sweep ({nproc} ranks): {N_ROWS}/{N_ROWS}" in proc.stderr
+    rows = key_rows(folder)
+    assert len({(r[0], r[1]) for r in rows}) == len(rows) == N_ROWS
+    assert rows == reference
+    assert not (folder / distributed.SHARDS_DIR).exists()
+    logs = sorted(p.name for p in (folder / distributed.LOGS_DIR).iterdir())
+    assert logs == [f"rank-{r:05d}.log" for r in range(nproc)]
+
+
+@pytest.mark.parametrize("nproc", [2, pytest.param(3, marks=pytest.mark.slow)])
+def test_group_sweep_equals_single_process(tmp_path, data, nproc):
+    base, reference = data
+    proc = torchrun(nproc, sweep_args(base / "syn", tmp_path / "runs", "g", "--run-name"),
+                    cwd=tmp_path)
+    check_group_run(proc, tmp_path / "runs" / "g", reference, nproc)
+
+
+@pytest.mark.slow
+def test_killed_rank_then_rerun_completes(tmp_path, data):
+    base, reference = data
+    args = sweep_args(base / "syn", tmp_path / "runs", "k", "--run-name")
+    folder = tmp_path / "runs" / "k"
+    crashed = torchrun(2, args, cwd=tmp_path, XRES_TEST_CRASH="1:2")   # rank 1, 2nd job
+    assert crashed.returncode != 0
+    assert "exitcode  : 3" in crashed.stderr
+    with RunStore.open(folder) as store:
+        assert store.rows() == []                         # nothing merged yet: all in shards
+    shards = distributed.shard_paths(folder)
+    assert [p.parent.name for p in shards] == ["rank-00000", "rank-00001"]
+    kept = []
+    for path in shards:
+        with RunStore.open(path) as shard:
+            kept += [(r.resolution, r.pair) for r in shard.rows()]
+    assert len(kept) == len(set(kept)) < N_ROWS
+    with RunStore.open(shards[1]) as shard:
+        assert len(shard.rows()) == 1                     # rank 1 stored its 1st job only
+    again = torchrun(2, args, cwd=tmp_path)
+    assert f"merged {len(kept)} row(s) from the shards" in again.stderr
+    assert f"resuming: {len(kept)} row(s) stored" in again.stderr
+    check_group_run(again, folder, reference, 2)
+
+
+@pytest.mark.slow
+def test_group_inloc_sweep_equals_single_process(tmp_path):
+    """InLoc: (resolution, query) jobs shared by 2 ranks, scored by rank 0 after the merge."""
+    from xres.data.inloc_synth import make_inloc_scene
+    from xres.eval import inloc_sweep
+
+    scene = make_inloc_scene(tmp_path / "scene", seed=1, size=(160, 120), yaw_step=90,
+                             queries_per_floor=2, shortlist_size=4, distractors=1)
+    args = ["sweep", "--dataset", "inloc", "--root", str(scene.root), "--shortlist",
+            str(scene.shortlist), "--gt", str(scene.gt), "--method", "sift", "--top", "500",
+            "--resolutions", "128,160", "--runs-dir", str(tmp_path / "runs")]
+    single = CliRunner().invoke(cli, [*args, "--run", "one"])
+    assert single.exit_code == 0, single.output
+    group = torchrun(2, [*args, "--run-name", "two"], cwd=tmp_path)
+    assert group.returncode == 0, group.stderr[-3000:]
+    assert "InLoc (2 ranks): 8/8" in group.stderr
+
+    def rows(name):
+        with RunStore.open(tmp_path / "runs" / name) as store:
+            return [(r.resolution, r.query, r.status, r.top1,
+                     [(c.name, c.n_matches, c.n_lifted) for c in r.cutouts])
+                    for r in inloc_sweep.read_rows(store)]
+
+    assert rows("two") == rows("one") and len(rows("two")) == 8
+    table = [line for line in group.stdout.splitlines() if line.strip().startswith("1")]
+    assert table == [line for line in single.stdout.splitlines()
+                     if line.strip().startswith("1")]              # same scores per X
