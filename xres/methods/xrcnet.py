@@ -30,10 +30,12 @@ class XRCNetMethod:
 
     def __init__(self, checkpoint: str | Path, device: str | torch.device = "cpu",
                  config: str | Path | None = None, selection: str = "partial",
-                 devices: str | None = None, memory_budget: int | None = None,
+                 devices: str | list | None = None, memory_budget: int | None = None,
                  path: str = "fast"):
         from xres.devices import parse_device, parse_slots
 
+        if isinstance(devices, (list, tuple)):
+            devices = ",".join(map(str, devices))
         self.slots = parse_slots(devices) if devices else None
         self.device = self.slots[0].device if self.slots else parse_device(device)
         self.loaded: LoadedCheckpoint = load_checkpoint(checkpoint, config)

@@ -120,16 +120,24 @@ class FeatureExtraction(nn.Module):
             x = extractor(x)
             levels.append(x)
         levels.reverse()  # top-down: layer3 first
+        del x
         if self.layout == "fine_coarse":
-            merged = [self.inner_block_list[0](levels[0])]
+            top = self.inner_block_list[0](levels[0])
+            merged = top
             for lateral, level in zip(self.inner_block_list[1:], levels[1:]):
-                merged.append(lateral(level) + _upsample(merged[-1], level))
-            return self.fine_layer_block(merged[-1]), self.coarse_layer_block(merged[0])
-        merged = [levels[0]]
+                merged = _merge(lateral(level), merged)
+            coarse = self.coarse_layer_block(top)
+            return self.fine_layer_block(merged), coarse
+        merged = levels[0]
         for lateral, level in zip(self.inner_block_list, levels[1:]):
-            merged.append(lateral(level) + _upsample(merged[-1], level))
-        return self.last_layer_block(merged[-1]), merged[0]
+            merged = _merge(lateral(level), merged)
+        return self.last_layer_block(merged), levels[0]
 
 
-def _upsample(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=True)
+def _merge(lateral: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+    """lateral + bilinear up-sampling of the level above (in place when no grad is needed,
+    which saves one full-size map at the fine level)."""
+    up = F.interpolate(upper, size=lateral.shape[-2:], mode="bilinear", align_corners=True)
+    if torch.is_grad_enabled():
+        return lateral + up
+    return lateral.add_(up)

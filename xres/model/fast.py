@@ -36,7 +36,7 @@ GROUP_TOP = 4  # per corner row, cells shared by the queries of a source cell in
 QUERY_BATCH = 2048
 BOUND_MARGIN = 1e-5  # relative; far above float32 rounding of the bounds
 ORDERED_CELLS = 256  # cells visited in order before a query falls back to the dense product
-DEFAULT_TILE_BYTES = 256 << 20  # temporaries per tile
+DEFAULT_TILE_BYTES = 64 << 20  # temporaries per tile
 
 
 @dataclass
