@@ -78,3 +78,23 @@ def test_console_script_one_line_error_no_traceback(tmp_path):
                        capture_output=True, text=True)
     assert p.returncode == 2
     assert p.stderr.strip().startswith("error:") and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_checkpoint_that_does_not_fit_is_one_line(tmp_path, official_dir):
+    import argparse
+
+    import torch
+
+    from xres.model.xrcnet import XRCNet
+
+    a, b = official_dir / "coffee_1.png", official_dir / "coffee_2.png"
+    sd = dict(XRCNet().state_dict())
+    sd.pop("FeatureExtraction.fine_layer_block.weight")
+    missing = tmp_path / "missing.pth"
+    torch.save({"state_dict": sd, "args": argparse.Namespace(config="configs/xrcnet.json")}, missing)
+    one_line_error(run("match", a, b, "-c", missing), "missing 1 weights",
+                   "FeatureExtraction.fine_layer_block.weight")
+    unknown = tmp_path / "unknown.pth"
+    torch.save({"state_dict": {}, "args": argparse.Namespace(
+        backbone="vgg16", ncons_channels=[16, 1], ncons_kernel_sizes=[3, 3])}, unknown)
+    one_line_error(run("info", unknown), "unknown backbone 'vgg16'")

@@ -190,7 +190,7 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
                                       root=params["root"], shortlist=params["shortlist"],
                                       gt=params["gt"], top=params["top"],
                                       progress=console.progress)
-            engine.print_inloc_result(result, console.out)
+            engine.print_inloc_result(result, console.out, store)
             store.close()
             return
         total = len(res_list) * len(pairs)
@@ -386,7 +386,7 @@ def _run_distributed(group, setup: dict) -> None:
         gt_map = read_ground_truth(params["gt"]) if params["gt"] is not None else None
         result = module.collect_result(store, res_list, lists, gt_map, computed=merged,
                                        skipped=payload["done"])
-        engine.print_inloc_result(result, console.out)
+        engine.print_inloc_result(result, console.out, store)
     else:
         _print_summary(store, setup["json_path"])
     store.close()

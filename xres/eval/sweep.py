@@ -393,30 +393,48 @@ def run_inloc(**kwargs):
     return _inloc_module().run_inloc_sweep(**kwargs)
 
 
-def print_inloc_result(result, console) -> None:
-    """A short table of an InLoc sweep's result (rows per resolution, scores if any)."""
+def print_inloc_result(result, console, store=None) -> None:
+    """The InLoc table: per resolution, queries ok/failed and, with a ground truth, the
+    percentage localised within each threshold (10 deg) for every floor and both, the best
+    resolution of each column marked ``*``. With ``store``, also writes the official ImgList
+    ``.mat`` and the online-benchmark ``.txt`` of every resolution into ``<run>/inloc/``."""
     from rich import box
     from rich.table import Table
 
-    table = Table(title="InLoc", box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 0))
-    table.add_column("X px", justify="right")
-    table.add_column("queries", justify="right")
-    table.add_column("ok/failed", justify="right")
     scores = getattr(result, "scores", None) or {}
-    thresholds = None
-    for score in scores.values():
-        thresholds = score.thresholds
-        break
-    for t in thresholds or ():
-        table.add_column(f"<={t:g} m %", justify="right")
+    first = next(iter(scores.values()), None)
+    floors = list(first.percent) if first is not None else []
+    floors = [f for f in floors if f != "both"] + (["both"] if "both" in floors else [])
+    best = {}
+    if scores:
+        from xres.eval.inloc_score import best_resolutions
+
+        best = best_resolutions(scores)
+    table = Table(title="InLoc", box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1))
+    table.add_column("px", justify="right")
+    table.add_column("ok/failed", justify="right")
+    if first is not None:
+        table.add_column("floor")
+        for t in first.thresholds:
+            table.add_column(f"<= {t:g} m %", justify="right")
     for res, rows in sorted(result.rows.items()):
         ok = sum(r.status == "ok" for r in rows)
-        cells = [str(res), str(len(rows)), f"{ok}/{len(rows) - ok}"]
-        if res in scores:
-            percent = scores[res].percent
-            both = percent.get("both", next(iter(percent.values()), []))
-            cells += [f"{p:.1f}" for p in both]
-        table.add_row(*cells)
+        head = [str(res), f"{ok}/{len(rows) - ok}"]
+        if res not in scores:
+            table.add_row(*head, *([""] * (1 + len(first.thresholds) if first else 0)))
+            continue
+        for k, floor in enumerate(floors):
+            cells = [f"{p:.1f}{'*' if best.get((floor, t)) == res else ''}"
+                     for t, p in zip(first.thresholds, scores[res].percent[floor])]
+            table.add_row(*(head if k == 0 else ["", ""]), floor, *cells,
+                          end_section=k == len(floors) - 1)
     console.print(table)
+    if scores:
+        console.print("(% of queries within the distance and 10 deg; * best resolution per "
+                      "floor and distance)")
     if getattr(result, "note", None):
         console.print(result.note)
+    if store is not None and result.rows:
+        paths = _inloc_module().export_results(store, Path(store.folder) / "inloc")
+        console.print(f"results in the official ImgList .mat and benchmark .txt formats: "
+                      f"{Path(store.folder) / 'inloc'} ({len(paths)} files)")
