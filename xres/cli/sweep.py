@@ -207,7 +207,15 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
         console.note(f"note: {counts['failed']} pair(s) failed and {counts['oom']} ran out of "
                      f"memory in this call (reasons in 'xres report {store.folder} --json -')")
     _print_summary(store, json_path)
+    if params["dataset"] == "synthetic":
+        console.note(HPATCHES_HINT)
     store.close()
+
+
+HPATCHES_HINT = (
+    "This was the synthetic set. On HPatches (hpatches-sequences-release) with the official "
+    "weights: xres sweep --dataset hpatches --root DIR --checkpoint xrcnet.pth --min 720 "
+    "--max 3840 --step 200 --device cuda   (then: xres plot RUN --baseline-dir cache-top)")
 
 
 def _dataset_and_method(setup: dict, first=None):
