@@ -465,24 +465,10 @@ def _score_cells(qfeat, cells, weight, mag, ft_rows, wt, ratio, wf):
     Cells with ``mag < 0`` (repeats) are ignored.
     """
     nq, m = cells.shape
-    r2 = ratio * ratio
-    offsets = (torch.arange(ratio, device=cells.device).repeat_interleave(ratio) * wf
-               + torch.arange(ratio, device=cells.device).repeat(ratio))  # (r*r,)
-    base = (cells // wt) * (ratio * wf) + (cells % wt) * ratio
-    flat = (base.unsqueeze(2) + offsets).reshape(nq, m * r2)
-    feats = torch.index_select(ft_rows, 0, flat.reshape(-1)).view(nq, m * r2, -1)
-    cos = torch.bmm(feats, qfeat.unsqueeze(2)).view(nq, m, r2)
-    prod = (cos * weight.unsqueeze(2)).masked_fill((mag < 0).unsqueeze(2), float("-inf"))
-    prod = prod.view(nq, m * r2)
-    v, arg = prod.max(dim=1)
-    i = flat.gather(1, arg.unsqueeze(1)).squeeze(1)
-    runner_up = prod.scatter(1, arg.unsqueeze(1), float("-inf")).max(dim=1).values
-    ties = runner_up == v
-    if ties.any():  # lowest flat index among equal maxima, like the dense argmax
-        t = ties.nonzero().squeeze(1)
-        big = torch.full_like(flat[t], 1 << 62)
-        i[t] = torch.where(prod[t] == v[t].unsqueeze(1), flat[t], big).min(dim=1).values
-    return v, i
+    flat = _fine_cells(cells, wt, ratio, wf, 1 << 62, 0)  # every cell is a real one here
+    feats = torch.index_select(ft_rows, 0, flat.reshape(-1)).view(nq, m * ratio * ratio, -1)
+    cos = torch.bmm(feats, qfeat.unsqueeze(2)).view(nq, m, ratio * ratio)
+    return _best(cos, weight, mag, flat)
 
 
 def _dense_rows(maps, qfeat, ft_rows, ratio, ht, wt):
