@@ -66,8 +66,13 @@ def main() -> None:
         for r in summary["resolutions"]:
             m, a = r["mma"], r["area"]
             mark = " (X)" if r["resolution"] == best else ""
-            print(f"| {label} | {r['resolution']}{mark} | {m['i'][2]:.3f} | {m['v'][2]:.3f} | "
-                  f"{m['overall'][2]:.3f} | {a['i']:.2f} | {a['v']:.2f} | {a['overall']:.2f} |")
+            mma3 = [_fmt(m[k][2] if m.get(k) else None, 3) for k in ("i", "v", "overall")]
+            area = [_fmt(a.get(k), 2) for k in ("i", "v", "overall")]
+            print(f"| {label} | {r['resolution']}{mark} | " + " | ".join(mma3 + area) + " |")
+
+
+def _fmt(value, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
 
 
 if __name__ == "__main__":
