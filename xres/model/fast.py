@@ -292,9 +292,8 @@ def fast_best_matches(stats: CoarseStats, features_S: torch.Tensor, features_T: 
         tick = time.perf_counter()
         if todo.numel():
             count["ordered"] = count.get("ordered", 0) + int(todo.numel())
-            val[todo], idx[todo] = _ordered(stats, qfeat[todo], q[todo], total[todo], val[todo], idx[todo],
-                                            side.ft_rows, ratio, source_is_A, hs, ws, ht, wt,
-                                            side.wf)
+            val[todo], idx[todo] = _ordered(stats, qfeat[todo], q[todo], total[todo],
+                                            val[todo], idx[todo], side)
         count["t_ordered"] = count.get("t_ordered", 0.0) + time.perf_counter() - tick
         best_val[start:start + q.shape[0]] = val
         best_idx[start:start + q.shape[0]] = idx
@@ -325,6 +324,14 @@ class _Side:
         self.ft_rows = torch.cat([features_T[0].reshape(c, -1).t(),
                                   features_T.new_zeros(1, c)]).contiguous()
         self.no_cell = ht * wt
+        self.features_T = features_T
+        self._cell_bounds = None
+
+    def cell_bounds(self):
+        """(mean, radius) of the target's fine features per coarse cell, computed once."""
+        if self._cell_bounds is None:
+            self._cell_bounds = cell_bounds(self.features_T, self.ratio)
+        return self._cell_bounds
 
     def query_features(self, q):
         flat = q[:, 1].clamp(max=self.hfs - 1) * self.wfs + q[:, 0].clamp(max=self.wfs - 1)
@@ -479,39 +486,57 @@ def _dense_rows(maps, qfeat, ft_rows, ratio, ht, wt):
     return prod.max(dim=1)
 
 
-def _ordered(stats, qfeat, q, total, val, idx, ft_rows, ratio, source_is_A, hs, ws, ht, wt, wf,
-             step_cells: int = 64):
-    """Exact search over the whole coarse map, cells in decreasing |weight|, ``step_cells``
-    at a time, until the best product beats the next cell's |weight| (or all are visited)."""
+def cell_bounds(features: torch.Tensor, ratio: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean fine feature of each coarse cell (Lt, C) and the largest distance of the cell's
+    fine features from it (Lt,): for a unit query q, ``|q . f| <= |q . mean| + radius``."""
+    _, c, hf, wf = features.shape
+    blocks = features[0].reshape(c, hf // ratio, ratio, wf // ratio, ratio)
+    blocks = blocks.permute(1, 3, 2, 4, 0).reshape(-1, ratio * ratio, c)  # (Lt, r*r, C)
+    mean = blocks.mean(dim=1)
+    radius = (blocks - mean.unsqueeze(1)).norm(dim=2).max(dim=1).values
+    return mean, radius
+
+
+def _ordered(stats, qfeat, q, total, val, idx, side, step_cells: int = 32):
+    """Exact search over the whole coarse map for the queries the candidates left open.
+
+    Each target cell's products are bounded by ``|weight| * min(1, |q . mean| + radius)``
+    (``cell_bounds``); cells are visited by decreasing bound, ``step_cells`` at a time, until
+    the best product beats the next bound. A query still open after ``ORDERED_CELLS`` cells
+    (a flat map) gets the dense product, cheaper from there.
+    """
+    ratio, ht, wt = side.ratio, side.ht, side.wt
     lt = ht * wt
-    per_query = lt * 4 * 12 + ht * wt * ratio * ratio * 8  # corner rows, maps, dense product
+    visit = min(lt, ORDERED_CELLS)
+    mean, radius = side.cell_bounds()
+    per_query = lt * 4 * 16 + ht * wt * ratio * ratio * 8  # corner rows, maps, dense product
     step = max(1, DEFAULT_TILE_BYTES // per_query)
     out_v, out_i = val.clone(), idx.clone()
     for s0 in range(0, q.shape[0], step):
         sl = slice(s0, s0 + step)
-        weights, corners = bilinear_corners(q[sl], ratio, hs, ws)
-        maps = _full_maps(stats, corners, weights, source_is_A, total[sl])
-        mag_sorted, order = maps.abs().topk(min(lt, ORDERED_CELLS + 1), dim=1)
+        weights, corners = bilinear_corners(q[sl], side.ratio, side.hs, side.ws)
+        maps = _full_maps(stats, corners, weights, side.source_is_A, total[sl])
+        qf = qfeat[sl]
+        cos_bound = ((qf @ mean.t()).abs() + radius).clamp(max=1.0)
+        bound = maps.abs() * cos_bound
+        bound_sorted, order = bound.topk(min(lt, visit + 1), dim=1)
         v, i = out_v[sl].clone(), out_i[sl].clone()
         live = torch.arange(weights.shape[0], device=q.device)
-        for lo in range(0, order.shape[1], step_cells):
-            hi = min(order.shape[1], lo + step_cells)
+        for lo in range(0, visit, step_cells):
+            hi = min(visit, lo + step_cells)
             cells = order[live, lo:hi]
-            cv, ci = _score_cells(qfeat[sl][live], cells, torch.gather(maps[live], 1, cells),
-                                  mag_sorted[live, lo:hi], ft_rows, wt, ratio, wf)
+            cv, ci = _score_cells(qf[live], cells, torch.gather(maps[live], 1, cells),
+                                  bound_sorted[live, lo:hi], side.ft_rows, wt, ratio, side.wf)
             better = (cv > v[live]) | ((cv == v[live]) & (ci < i[live]))
             v[live] = torch.where(better, cv, v[live])
             i[live] = torch.where(better, ci, i[live])
-            if hi == lt:
+            if hi == lt:  # every cell visited
+                live = live[:0]
                 break
-            if hi == order.shape[1]:  # visited ORDERED_CELLS; the dense product settles the rest
-                hi = ORDERED_CELLS
-            live = live[~(v[live] > mag_sorted[live, min(hi, order.shape[1] - 1)])]
+            live = live[~_beats(v[live], bound_sorted[live, hi])]
             if live.numel() == 0:
                 break
-            if hi >= ORDERED_CELLS:  # a flat map: the dense product is cheaper from here
-                dv, di = _dense_rows(maps[live], qfeat[sl][live], ft_rows, ratio, ht, wt)
-                v[live], i[live] = dv, di
-                break
+        if live.numel():
+            v[live], i[live] = _dense_rows(maps[live], qf[live], side.ft_rows, ratio, ht, wt)
         out_v[sl], out_i[sl] = v, i
     return out_v, out_i
