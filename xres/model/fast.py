@@ -378,7 +378,7 @@ def _group_step(side: _Side, q, weights, corners, total, qfeat):
     return val, idx, bound
 
 
-def _candidate_step(side: _Side, weights, corners, total, qfeat, val, idx, chunk: int = 8,
+def _candidate_step(side: _Side, weights, corners, total, qfeat, val, idx, chunk: int = 4,
                     most: int = 16):
     """Each query against the union of its corners' top ``TOP_K`` cells, visited by decreasing
     |weight| ``chunk`` cells at a time, at most ``most`` cells (flatter maps go on to the
