@@ -62,7 +62,8 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
                    "720..3840 by 200 on CUDA].")
 @click.option("--top", type=click.IntRange(min=1), default=2000, show_default=True,
               help="Matches kept per pair (top-N by score).")
-@click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto.")
+@click.option("--device", default="auto", show_default=True,
+              help="cpu, cuda, cuda:N or auto (the first GPU if there is one, else the CPU).")
 @click.option("--run", "--run-name", "run_name", default=None,
               help="Run name under --runs-dir [default: <dataset>-<method>-<settings hash>]. "
                    "Under torchrun write --run-name (torchrun takes --run for --run-path).")
@@ -407,7 +408,12 @@ def _torchrun_line(ctx: click.Context, device, nproc_per_node, nnodes, rdzv_endp
     from xres.errors import XresError
 
     if nproc_per_node is None:
-        if str(device).strip().lower() not in ("cuda", "auto"):
+        spec = str(device).strip().lower()
+        if spec == "auto":
+            import torch
+
+            spec = "cuda" if torch.cuda.is_available() else "cpu"
+        if spec != "cuda":
             raise XresError("--launcher torchrun needs --nproc-per-node N (processes per node; "
                             "'gpu' with --device cuda)")
         nproc_per_node = "gpu"
