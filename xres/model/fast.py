@@ -36,7 +36,7 @@ GROUP_TOP = 4  # per corner row, cells shared by the queries of a source cell in
 QUERY_BATCH = 2048
 BOUND_MARGIN = 1e-5  # relative; far above float32 rounding of the bounds
 ORDERED_CELLS = 256  # cells visited in order before a query falls back to the dense product
-DEFAULT_TILE_BYTES = 64 << 20  # temporaries per tile
+DEFAULT_TILE_BYTES = 32 << 20  # temporaries per tile
 
 
 @dataclass
@@ -226,14 +226,14 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
         r1 = min(la, r0 + rows_per_tile)
         block = rows_block(stats, r0, r1).float()
         stats.max2_row[r0:r1] = block.max(dim=1).values
-        stats.row_sum[r0:r1] = block.double().sum(dim=1)
+        stats.row_sum[r0:r1] = block.sum(dim=1, dtype=torch.float64)
         mag = block.abs()
         vals, idx = mag.topk(min(k + 1, lb), dim=1)
         stats.row_top[r0:r1] = idx[:, :k]
         stats.row_top_mag[r0:r1] = vals[:, :k]
         if lb > k:
             stats.row_bound[r0:r1] = vals[:, k]
-        col_sum += block.double().sum(dim=0)
+        col_sum += block.sum(dim=0, dtype=torch.float64)
         tv, ti = mag.topk(min(k + 1, r1 - r0), dim=0)
         ti = ti + r0
         if col_vals is not None:
