@@ -8,22 +8,10 @@ import sys
 import cv2
 import numpy as np
 import pytest
-from click.testing import CliRunner
-
-from xres.cli import cli
+from cli_helpers import one_line_error, run
 
 
-def run(*args):
-    return CliRunner().invoke(cli, list(map(str, args)))
 
-
-def one_line_error(result, *needles):
-    assert result.exit_code == 2, result.output
-    lines = [line for line in result.output.strip().splitlines() if line]
-    assert len(lines) == 1 and lines[0].startswith("error:"), result.output
-    assert "Traceback" not in result.output
-    for needle in needles:
-        assert needle in lines[0]
 
 
 @pytest.fixture

@@ -7,10 +7,9 @@ import json
 import cv2
 import numpy as np
 import pytest
+from cli_helpers import one_line_error, run
 import torch
-from click.testing import CliRunner
 
-from xres.cli import cli
 from xres.model.checkpoint import load_checkpoint
 from xres.train import data as tdata
 from xres.train.loop import (
@@ -29,16 +28,6 @@ TINY = {"image_size": 64, "batch_size": 2, "iterations": 2, "epochs": 1, "val_pa
         "num_key": 16, "optimizer": "adam", "lr": 1e-3, "train_backbone": True, "seed": 3}
 
 
-def run(*args):
-    return CliRunner().invoke(cli, list(map(str, args)))
-
-
-def one_line_error(result, *needles):
-    assert result.exit_code == 2, result.output
-    lines = [line for line in result.output.strip().splitlines() if line]
-    assert len(lines) == 1 and lines[0].startswith("error:"), result.output
-    for needle in needles:
-        assert needle in lines[0], lines[0]
 
 
 # -- target ------------------------------------------------------------------------------
