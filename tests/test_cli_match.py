@@ -11,9 +11,6 @@ import pytest
 from cli_helpers import one_line_error, run
 
 
-
-
-
 @pytest.fixture
 def ckpt(official_dir):
     return official_dir / "xrcnet_random.pth.tar"

@@ -7,8 +7,8 @@ import json
 import cv2
 import numpy as np
 import pytest
-from cli_helpers import one_line_error, run
 import torch
+from cli_helpers import one_line_error, run
 
 from xres.model.checkpoint import load_checkpoint
 from xres.train import data as tdata
