@@ -112,3 +112,57 @@ def test_partial_selection_from_stats_matches_dense():
     q_dense = extract.select_queries(corr, (20, 24), 4, "partial")
     q_fast = extract.select_queries(None, (20, 24), 4, "partial", coarse_max=stats.max2_row)
     assert torch.equal(q_dense, q_fast)
+
+
+@pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
+@pytest.mark.parametrize("tighten", [1.0, 0.0], ids=["weight-bound", "cosine-bound"])
+@pytest.mark.parametrize("rounds", [0, 1])
+def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, dtype):
+    # one top cell per row and (almost) no group rounds: most queries go to the full search,
+    # with no best yet (0 rounds) or one to prune with; small blocks of queries, both bounds
+    monkeypatch.setattr(fast, "TOP_K", 1)
+    monkeypatch.setattr(fast, "GROUP_ROUNDS", rounds)
+    monkeypatch.setattr(fast, "TIGHTEN_SHARE", tighten)
+    monkeypatch.setattr(fast, "NEEDED_BLOCK", 5)
+    monkeypatch.setattr(fast, "DEFAULT_TILE_BYTES", 4096)
+    for seed in range(3):
+        coarse_A, coarse_B, fine_A, fine_B = _random_case(seed, dtype=dtype)
+        corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
+        stats = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=4 * 7 * 4 * 8 * 3)
+        h, w = fine_A.shape[-2:]
+        q = torch.stack([torch.arange(w).repeat_interleave(h), torch.arange(h).repeat(w)], 1)
+        counters = {}
+        m_fast, s_fast = fast.fast_best_matches(stats, fine_A, fine_B, q, 4, True, counters)
+        m_dense, s_dense = reweight.dense_best_matches(corr, fine_A, fine_B, q, 4, True)
+        assert counters["full"] > q.shape[0] // 4
+        assert torch.equal(m_fast, m_dense)
+        assert torch.allclose(s_fast.double(), s_dense.double(), rtol=1e-4, atol=1e-9)
+
+
+def test_fine_grid_layout_and_bounds():
+    g = torch.Generator().manual_seed(3)
+    features = l2_normalise(torch.randn(1, 6, 8, 12, generator=g))
+    grid = fast.FineGrid(features, 4)
+    assert grid.cells.shape == (2 * 3 + 1, 16, 6) and not grid.cells[-1].any()
+    # cell (row 1, column 2), position (dy 3, dx 1) is fine pixel (y 7, x 9)
+    assert torch.equal(grid.cells[1 * 3 + 2, 3 * 4 + 1], features[0, :, 7, 9])
+    q = torch.tensor([[9, 7], [0, 0], [11, 5]])
+    assert torch.equal(grid.query_features(q), features[0, :, q[:, 1], q[:, 0]].t())
+    flat = grid.flat_indices(torch.tensor([[5]]))[0]  # cell (1, 2): rows 4..7, columns 8..11
+    assert flat.tolist() == [y * 12 + x for y in range(4, 8) for x in range(8, 12)]
+    # |q . f| <= |q . mean| + radius for every fine feature f of a cell and unit q
+    mean, radius = grid.bounds()
+    unit = l2_normalise(torch.randn(50, 6, 1, 1, generator=g)).view(50, 6)
+    cos = torch.einsum("qc,lpc->qlp", unit, grid.cells[:-1]).abs().amax(dim=2)
+    assert torch.all(cos <= (unit @ mean.t()).abs() + radius)
+    assert torch.all(radius < 2)  # and the bound is not vacuous: |f - mean| < 2
+
+
+def test_queries_grouped_by_cell_and_restored():
+    g = torch.Generator().manual_seed(0)
+    q = torch.randint(0, 16, (200, 2), generator=g)
+    uniq, inverse = fast._unique_by_cell(q, 4, 4)
+    assert torch.equal(uniq[inverse], q)
+    assert uniq.unique(dim=0).shape[0] == uniq.shape[0]
+    key = (uniq[:, 1] // 4) * 4 + uniq[:, 0] // 4
+    assert torch.all(key[1:] >= key[:-1])  # each cell's queries together, cells in order

@@ -9,7 +9,7 @@ import torch
 from xres.config import ModelConfig
 from xres.errors import XresError
 from xres.model import extract, reweight
-from xres.model.backbone import FeatureExtraction
+from xres.model.backbone import FeatureExtraction, _merge, conv_in_bands
 from xres.model.correlation import correlation_4d, l2_normalise
 from xres.model.mutual import Conv4d, NeighConsensus, mutual_matching, swap_ab
 from xres.model.resize import min_resolution, resized_shape, round_resolution, to_network_input
@@ -81,6 +81,30 @@ def test_backbone_strides(backbone, channels):
         fine, coarse = fe(torch.randn(1, 3, 64, 96))
     assert fine.shape == (1, channels, 16, 24)
     assert coarse.shape[-2:] == (4, 6)
+
+
+@pytest.mark.parametrize("kernel,shape", [(3, (1, 8, 37, 23)), (1, (1, 8, 16, 20))])
+def test_convolution_in_bands_gives_the_same_numbers(kernel, shape, dtype):
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(8, 16, kernel, padding=kernel // 2).to(dtype)
+    x = torch.randn(shape, dtype=dtype)
+    with torch.no_grad():
+        whole = conv(x)
+        for band_bytes in (1, 16 * 23 * 8 * 5, 1 << 30):  # 1 row, a few rows, one band
+            assert torch.equal(conv_in_bands(conv, x, band_bytes), whole)
+
+
+def test_merge_in_place_by_channels_gives_the_same_numbers(monkeypatch):
+    import xres.model.backbone as backbone
+
+    torch.manual_seed(0)
+    for size, small in (((30, 22), (15, 11)), ((75, 90), (38, 45))):
+        lateral, upper = torch.randn(1, 200, *size), torch.randn(1, 200, *small)
+        expected = lateral + torch.nn.functional.interpolate(upper, size=size, mode="bilinear",
+                                                             align_corners=True)
+        monkeypatch.setattr(backbone, "BAND_BYTES", size[0] * size[1] * 4 * 70)  # 64 at a time
+        with torch.no_grad():
+            assert torch.equal(_merge(lateral.clone(), upper), expected)
 
 
 def test_unknown_backbone_is_an_error_listing_the_known():

@@ -125,19 +125,51 @@ class FeatureExtraction(nn.Module):
             top = self.inner_block_list[0](levels[0])
             merged = top
             for lateral, level in zip(self.inner_block_list[1:], levels[1:]):
-                merged = _merge(lateral(level), merged)
+                merged = _merge(conv_in_bands(lateral, level), merged)
             coarse = self.coarse_layer_block(top)
-            return self.fine_layer_block(merged), coarse
+            del levels, top
+            return conv_in_bands(self.fine_layer_block, merged), coarse
         merged = levels[0]
         for lateral, level in zip(self.inner_block_list, levels[1:]):
-            merged = _merge(lateral(level), merged)
-        return self.last_layer_block(merged), levels[0]
+            merged = _merge(conv_in_bands(lateral, level), merged)
+        return conv_in_bands(self.last_layer_block, merged), levels[0]
+
+
+BAND_BYTES = 8 << 20  # output per band of ``conv_in_bands``
+
+
+def conv_in_bands(conv: nn.Conv2d, x: torch.Tensor, band_bytes: int = BAND_BYTES) -> torch.Tensor:
+    """``conv(x)`` for a stride-1 convolution, computed a band of rows at a time (inference
+    only): the full-size map is the output alone, not also the convolution's working copies
+    of input and output, which at the fine level are the largest tensors of the backbone.
+    Each output row sees the same input rows and zero padding, so the numbers are the same."""
+    _, _, h, w = x.shape
+    rows = max(1, band_bytes // max(1, conv.out_channels * w * x.element_size()))
+    if torch.is_grad_enabled() or rows >= h or conv.stride != (1, 1):
+        return conv(x)
+    pad_h, pad_w = conv.padding
+    out = x.new_empty(x.shape[0], conv.out_channels, h, w)
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        lo, hi = r0 - pad_h, r1 + pad_h
+        band = x[:, :, max(lo, 0):min(hi, h)]
+        if lo < 0 or hi > h:
+            band = F.pad(band, (0, 0, max(0, -lo), max(0, hi - h)))
+        out[:, :, r0:r1] = F.conv2d(band, conv.weight, conv.bias, padding=(0, pad_w))
+    return out
 
 
 def _merge(lateral: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
     """lateral + bilinear up-sampling of the level above (in place when no grad is needed,
-    which saves one full-size map at the fine level)."""
-    up = F.interpolate(upper, size=lateral.shape[-2:], mode="bilinear", align_corners=True)
+    which saves the full-size up-sampled map at the fine level)."""
+    size = lateral.shape[-2:]
     if torch.is_grad_enabled():
-        return lateral + up
-    return lateral.add_(up)
+        return lateral + F.interpolate(upper, size=size, mode="bilinear", align_corners=True)
+    # a few channels at a time: each channel is up-sampled alone, so the numbers are the same
+    # (in whole multiples of 64 channels: on small maps the kernel vectorises over channels)
+    step = BAND_BYTES // max(1, size[0] * size[1] * lateral.element_size())
+    step = max(64, step // 64 * 64)
+    for c0 in range(0, lateral.shape[1], step):
+        lateral[:, c0:c0 + step].add_(F.interpolate(upper[:, c0:c0 + step], size=size,
+                                                    mode="bilinear", align_corners=True))
+    return lateral

@@ -5,10 +5,13 @@ from __future__ import annotations
 import torch
 
 
-def l2_normalise(features: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
-    """Unit-norm feature vectors per position: (B, C, H, W) / sqrt(sum_c f^2 + eps)."""
+def l2_normalise(features: torch.Tensor, eps: float = 1e-6, inplace: bool = False
+                 ) -> torch.Tensor:
+    """Unit-norm feature vectors per position: (B, C, H, W) / sqrt(sum_c f^2 + eps).
+
+    ``inplace`` divides ``features`` itself (the same numbers, one full-size map less)."""
     norm = torch.sqrt(torch.sum(features * features, dim=1, keepdim=True) + eps)
-    return features / norm
+    return features.div_(norm) if inplace else features / norm
 
 
 def correlation_4d(features_A: torch.Tensor, features_B: torch.Tensor) -> torch.Tensor:

@@ -13,12 +13,22 @@ Alongside, each A cell keeps its row sum of C2, the K target cells of largest |C
 
 Fine stage (``fast_best_matches``): a query's coarse map is the bilinear mix of (up to) four
 C2 rows divided by its sum; its value at a target cell bounds the score of the cell's fine
-positions, because fine correlations are cosines (|cos| <= 1). Candidates are the union of the
-corners' top-K cells; every other cell is bounded by ``sum_k w_k * bound_k / |sum|``. The
-search evaluates the candidates with the largest |weight| first and stops as soon as the best
-product beats every bound; queries it cannot settle (e.g. a query whose map is all zero) fall
-back to the dense search. The argmax is therefore that of the dense search; ties go to the
-lowest flat index, as ``torch.max`` does.
+positions, because fine correlations are cosines (|cos| <= 1). Each image's fine features are
+laid out cell by cell (``FineGrid``), so a cell's r x r features are one block to gather.
+
+1. group search: the queries of one source coarse cell share their four corner rows, hence
+   one candidate list (the union of the rows' top-K cells); every other cell is bounded by
+   ``sum_k w_k * bound_k / |sum|``. Round by round, each group scores the few candidates of
+   largest |weight| that one of its queries still needs, in one matrix product, until every
+   query's best product beats all its remaining bounds.
+2. full search, for the queries left open (flat maps): cells are pruned per group from the
+   corner rows alone, then every cell whose bound (|weight|, or |weight| times a cosine
+   bound from the cell's mean fine feature and radius) the query's best does not beat is
+   scored, a block of queries in one matrix product over the union of their cells.
+
+The argmax is therefore that of the dense search; ties go to the lowest flat index, as
+``torch.max`` does (a cell that only ties a bound, within a margin above float32 rounding,
+is scored).
 """
 
 from __future__ import annotations
@@ -31,11 +41,13 @@ import torch
 from xres.model.mutual import MUTUAL_EPS
 from xres.model.reweight import ROW_EPS, bilinear_corners
 
-TOP_K = 16  # top cells kept per row / column of C2
-GROUP_TOP = 4  # per corner row, cells shared by the queries of a source cell in step 1
-QUERY_BATCH = 2048
+TOP_K = 32  # top cells kept per row / column of C2
+GROUP_CELLS = 3  # candidate cells a group scores per round in step 1
+GROUP_ROUNDS = 8  # rounds of step 1 before the open queries go to step 2 (full search)
+TIGHTEN_SHARE = 1 / 8  # step 2: the cosine bound too when |weight| leaves more cells
+NEEDED_BLOCK = 64  # step 2: queries scored together over the union of their needed cells
+QUERY_BATCH = 4096
 BOUND_MARGIN = 1e-5  # relative; far above float32 rounding of the bounds
-ORDERED_CELLS = 256  # cells visited in order before a query falls back to the dense product
 DEFAULT_TILE_BYTES = 32 << 20  # temporaries per tile
 
 
@@ -90,7 +102,7 @@ def _flat(features: torch.Tensor) -> torch.Tensor:
 
 def coarse_stats(coarse_A: torch.Tensor, coarse_B: torch.Tensor, budget_bytes: int,
                  tile_bytes: int = DEFAULT_TILE_BYTES, filtered: torch.Tensor | None = None,
-                 top_k: int = TOP_K) -> CoarseStats:
+                 top_k: int | None = None) -> CoarseStats:
     """Statistics of ``C2 = MM(MM(coarse_A . coarse_B))`` within a memory budget.
 
     Args:
@@ -106,7 +118,7 @@ def coarse_stats(coarse_A: torch.Tensor, coarse_B: torch.Tensor, budget_bytes: i
     stats = CoarseStats(fa, fb, (ha, wa, hb, wb))
     elem = fa.element_size()
     rows_per_tile = max(1, min(la, tile_bytes // max(1, 4 * lb * elem)))
-    k = min(top_k, lb, la)
+    k = min(top_k or TOP_K, lb, la)
     if filtered is not None:
         stats.full = filtered.reshape(la, lb)
         stats.info["mode"] = "whole (given)"
@@ -199,17 +211,6 @@ def c2_rows(stats: CoarseStats, cells: torch.Tensor, source_is_A: bool = True) -
     return c
 
 
-def _full_maps(stats, corners, weights, source_is_A, total):
-    """Coarse maps over every target cell, (nq, Lt), from whole C2 rows, divided by ``total``
-    (the same per-query sum the other steps use, so values compare across steps)."""
-    uniq, inv = torch.unique(corners, return_inverse=True)
-    rows = c2_rows(stats, uniq, source_is_A).float()
-    maps = rows[inv[:, 0]] * weights[:, :1]
-    for k in range(1, 4):  # the same sum of four terms as the dense reference, term by term
-        maps += rows[inv[:, k]] * weights[:, k:k + 1]
-    return maps / total[:, None]
-
-
 def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
     """Row/column sums, top-k cells and (k+1)-th |value| bounds, and the max per A cell."""
     la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
@@ -246,59 +247,143 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
     stats.col_bound = col_vals[k] if la > k else torch.zeros(lb, device=dev)
 
 
-def fast_best_matches(stats: CoarseStats, features_S: torch.Tensor, features_T: torch.Tensor,
-                      queries_fine: torch.Tensor, ratio: int, source_is_A: bool = True,
-                      counters: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+class FineGrid:
+    """A fine feature map stored cell by cell: ``cells`` (L + 1, r*r, C), the r x r fine
+    features of each coarse cell one contiguous block (row-major inside the cell), and an
+    extra all-zero block standing for "no cell". Built once per image, used both ways."""
+
+    def __init__(self, features: torch.Tensor, ratio: int):
+        _, c, hf, wf = features.shape
+        self.ratio, self.hf, self.wf, self.channels = ratio, hf, wf, c
+        self.h, self.w = hf // ratio, wf // ratio
+        self.no_cell = self.h * self.w
+        self.cells = features.new_zeros(self.no_cell + 1, ratio * ratio, c)
+        self.cells[:-1].view(self.h, self.w, ratio, ratio, c).copy_(
+            features[0].view(c, self.h, ratio, self.w, ratio).permute(1, 3, 2, 4, 0))
+        self._bounds = None
+
+    def to(self, device: torch.device) -> "FineGrid":
+        moved = object.__new__(FineGrid)
+        moved.__dict__.update(self.__dict__, cells=self.cells.to(device), _bounds=None)
+        return moved
+
+    def nbytes(self) -> int:
+        return self.cells.numel() * self.cells.element_size()
+
+    @classmethod
+    def of(cls, features, ratio: int) -> "FineGrid":
+        return features if isinstance(features, cls) else cls(features, ratio)
+
+    @property
+    def device(self) -> torch.device:
+        return self.cells.device
+
+    def query_features(self, q: torch.Tensor) -> torch.Tensor:
+        """Features (n, C) of fine positions q (n, 2) x y."""
+        r = self.ratio
+        x, y = q[:, 0].clamp(max=self.wf - 1), q[:, 1].clamp(max=self.hf - 1)
+        return self.cells[(y // r) * self.w + x // r, (y % r) * r + x % r]
+
+    def gather(self, cells: torch.Tensor) -> torch.Tensor:
+        """The fine features of coarse cells (n, m) -> (n, m * r * r, C)."""
+        n, m = cells.shape
+        flat = self.cells.view(self.cells.shape[0], -1)
+        return torch.index_select(flat, 0, cells.reshape(-1)).view(n, m * self.ratio ** 2, -1)
+
+    def flat_indices(self, cells: torch.Tensor) -> torch.Tensor:
+        """Row-major flat fine indices of the r x r positions of cells (n, m) -> (n, m*r*r)."""
+        r = self.ratio
+        offsets = (torch.arange(r, device=cells.device).repeat_interleave(r) * self.wf
+                   + torch.arange(r, device=cells.device).repeat(r))
+        base = (cells // self.w) * (r * self.wf) + (cells % self.w) * r
+        return (base.unsqueeze(-1) + offsets).flatten(-2)
+
+    def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean fine feature of each cell (L, C) and the largest distance of the cell's fine
+        features from it (L,): for a unit query q, ``|q . f| <= |q . mean| + radius``."""
+        if self._bounds is None:
+            blocks = self.cells[:-1]
+            mean = blocks.mean(dim=1)
+            # |f - m|^2 = |f|^2 - 2 f.m + |m|^2, without a temporary of the cells' size; the
+            # expansion loses ~1e-6 absolute to rounding, so a margin keeps the bound safe
+            f2 = torch.linalg.vector_norm(blocks, dim=2) ** 2
+            m2 = torch.linalg.vector_norm(mean, dim=1, keepdim=True) ** 2
+            fm = torch.bmm(blocks, mean.unsqueeze(2)).squeeze(2)
+            d2 = (f2 - 2 * fm + m2).amax(dim=1)
+            scale = f2.amax(dim=1) + m2.squeeze(1)
+            radius = (d2.clamp(min=0) + 1e-5 * scale).sqrt()
+            self._bounds = mean, radius
+        return self._bounds
+
+
+def fast_best_matches(stats: CoarseStats, features_S, features_T, queries_fine: torch.Tensor,
+                      ratio: int, source_is_A: bool = True, counters: dict | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """Exact argmax and score of the DualRC map for each query, with pruning.
 
     Same contract as ``reweight.dense_best_matches``: matches (N, 2) long x y in the target
-    fine grid, scores (N,). ``counters`` (optional) receives how many queries each step settled.
+    fine grid, scores (N,). The features are (1, C, H, W) tensors or ``FineGrid`` s (pass
+    grids to build each image's layout once for both directions). ``counters`` (optional)
+    receives how many queries each step settled and its seconds.
 
-    Steps, each only for the queries the previous ones left open:
-    1. group: queries of one source coarse cell share the union of their corner rows' top
-       ``GROUP_TOP`` cells, scored in one matrix product per group;
-    2. candidates: each query's corner rows' top ``TOP_K`` cells;
-    3. ordered: the whole map, cells by decreasing |weight| (dense product for flat maps).
+    Steps (module docstring): 1. ``_group_search``, 2. ``_full_search`` for the queries
+    step 1 left open. Queries are batched fullest source cell first, so that the groups of
+    a batch have similar numbers of queries.
     """
+    source, target = FineGrid.of(features_S, ratio), FineGrid.of(features_T, ratio)
     n = queries_fine.shape[0]
-    dev = features_T.device
+    dev = target.device
     if n == 0:
-        return queries_fine.new_zeros((0, 2)), features_T.new_zeros((0,))
-    uniq, inverse = torch.unique(queries_fine.to(dev), dim=0, return_inverse=True)
-    ha, wa, hb, wb = stats.shape
-    hs, ws, ht, wt = (ha, wa, hb, wb) if source_is_A else (hb, wb, ha, wa)
-    side = _Side(stats, source_is_A, ratio, hs, ws, ht, wt, features_S, features_T)
+        return queries_fine.new_zeros((0, 2)), target.cells.new_zeros((0,))
+    side = _Side(stats, source_is_A, ratio, source, target)
+    uniq, inverse = _unique_by_cell(queries_fine.to(dev), ratio, source.w)
+    _, cell_of, per_cell = torch.unique((uniq[:, 1] // ratio) * source.w + uniq[:, 0] // ratio,
+                                        return_inverse=True, return_counts=True)
+    by_fill = torch.argsort(-per_cell[cell_of], stable=True)
+    uniq, inverse = uniq[by_fill], torch.argsort(by_fill)[inverse]
     count = counters if counters is not None else {}
     best_idx = torch.empty(uniq.shape[0], dtype=torch.long, device=dev)
-    best_val = torch.empty(uniq.shape[0], device=dev)
+    best_val = torch.empty(uniq.shape[0], dtype=_score_dtype(target), device=dev)
     for start in range(0, uniq.shape[0], QUERY_BATCH):
         q = uniq[start:start + QUERY_BATCH]
-        weights, corners = bilinear_corners(q, ratio, hs, ws)  # (nq, 4)
+        weights, corners = bilinear_corners(q, ratio, source.h, source.w)  # (nq, 4)
         total = ((weights.double() * side.sums[corners]).sum(dim=1) + ROW_EPS).float()
-        qfeat = side.query_features(q)
         tick = time.perf_counter()
-        val, idx, bound = _group_step(side, q, weights, corners, total, qfeat)
+        val, idx, settled = _group_search(side, q, weights, corners, total)
+        todo = (~settled).nonzero().squeeze(1)
+        count["group"] = count.get("group", 0) + q.shape[0] - todo.numel()
         count["t_group"] = count.get("t_group", 0.0) + time.perf_counter() - tick
         tick = time.perf_counter()
-        todo = (~_beats(val, bound)).nonzero().squeeze(1)
-        count["group"] = count.get("group", 0) + q.shape[0] - todo.numel()
         if todo.numel():
-            v, i, settled = _candidate_step(side, weights[todo], corners[todo], total[todo],
-                                            qfeat[todo], val[todo], idx[todo])
-            val[todo], idx[todo] = v, i
-            count["candidates"] = count.get("candidates", 0) + int(settled.sum())
-            todo = todo[~settled]
-        count["t_candidates"] = count.get("t_candidates", 0.0) + time.perf_counter() - tick
-        tick = time.perf_counter()
-        if todo.numel():
-            count["ordered"] = count.get("ordered", 0) + int(todo.numel())
-            val[todo], idx[todo] = _ordered(stats, qfeat[todo], q[todo], total[todo],
-                                            val[todo], idx[todo], side)
-        count["t_ordered"] = count.get("t_ordered", 0.0) + time.perf_counter() - tick
+            count["full"] = count.get("full", 0) + int(todo.numel())
+            val[todo], idx[todo] = _full_search(side, q[todo], weights[todo], total[todo],
+                                                val[todo], idx[todo])
+        count["t_full"] = count.get("t_full", 0.0) + time.perf_counter() - tick
         best_val[start:start + q.shape[0]] = val
         best_idx[start:start + q.shape[0]] = idx
-    matches = torch.stack([best_idx % side.wf, best_idx // side.wf], dim=1)
+    matches = torch.stack([best_idx % target.wf, best_idx // target.wf], dim=1)
     return matches[inverse], best_val[inverse]
+
+
+def _score_dtype(grid: FineGrid) -> torch.dtype:
+    """Products of float32 map values and fine cosines, as in the dense reference."""
+    return torch.promote_types(torch.float32, grid.cells.dtype)
+
+
+def _unique_by_cell(queries: torch.Tensor, ratio: int, width: int
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distinct queries ordered by source coarse cell, then position in it, and the inverse.
+
+    The order keeps each cell's queries together, so a batch holds whole groups; a key on one
+    integer is also far cheaper than ``torch.unique(dim=0)``."""
+    x, y = queries[:, 0], queries[:, 1]
+    width = max(width, int(x.max()) // ratio + 1)
+    key = ((y // ratio) * width + x // ratio) * (ratio * ratio) + (y % ratio) * ratio + x % ratio
+    keys, inverse = torch.unique(key, return_inverse=True)
+    cell, slot = keys // (ratio * ratio), keys % (ratio * ratio)
+    uniq = torch.stack([(cell % width) * ratio + slot % ratio,
+                        (cell // width) * ratio + slot // ratio], dim=1)
+    return uniq, inverse
 
 
 def _beats(value: torch.Tensor, bound: torch.Tensor) -> torch.Tensor:
@@ -308,103 +393,172 @@ def _beats(value: torch.Tensor, bound: torch.Tensor) -> torch.Tensor:
 
 
 class _Side:
-    """One search direction: which statistics, grids and features play source and target."""
+    """One search direction: which statistics and grids play source and target."""
 
-    def __init__(self, stats, source_is_A, ratio, hs, ws, ht, wt, features_S, features_T):
+    def __init__(self, stats: CoarseStats, source_is_A: bool, ratio: int, source: FineGrid,
+                 target: FineGrid):
         self.stats, self.source_is_A, self.ratio = stats, source_is_A, ratio
-        self.hs, self.ws, self.ht, self.wt = hs, ws, ht, wt
+        self.source, self.target = source, target
         self.top = stats.row_top if source_is_A else stats.col_top
-        self.top_mag = stats.row_top_mag if source_is_A else stats.col_top_mag
         self.bound = stats.row_bound if source_is_A else stats.col_bound
         self.sums = stats.row_sum if source_is_A else stats.col_sum
-        _, c, self.hf, self.wf = features_T.shape
-        self.hfs, self.wfs = features_S.shape[2:]
-        self.fs = features_S[0].reshape(c, -1)
-        # (Lf + 1, C): rows gather fast; the extra zero row stands for "no cell"
-        self.ft_rows = torch.cat([features_T[0].reshape(c, -1).t(),
-                                  features_T.new_zeros(1, c)]).contiguous()
-        self.no_cell = ht * wt
-        self.features_T = features_T
-        self._cell_bounds = None
-
-    def cell_bounds(self):
-        """(mean, radius) of the target's fine features per coarse cell, computed once."""
-        if self._cell_bounds is None:
-            self._cell_bounds = cell_bounds(self.features_T, self.ratio)
-        return self._cell_bounds
-
-    def query_features(self, q):
-        flat = q[:, 1].clamp(max=self.hfs - 1) * self.wfs + q[:, 0].clamp(max=self.wfs - 1)
-        return self.fs[:, flat].t()
-
-    def weights_at(self, corners, weights, total, cells):
-        """Normalised map values at cells (nq, m); ``no_cell`` entries give 0 and mag -1."""
-        missing = cells >= self.no_cell
-        w = _map_values(self.stats, corners, weights, cells.clamp(max=self.no_cell - 1),
-                        self.source_is_A) / total[:, None]
-        w = w.masked_fill(missing, 0.0)
-        return w, w.abs().masked_fill(missing, -1.0)
+        self.no_cell = target.no_cell
 
 
-def _group_step(side: _Side, q, weights, corners, total, qfeat):
-    """Score every query of a source coarse cell against the union of the top ``GROUP_TOP``
-    cells of that cell's four corner rows. Returns value, index and the bound on the rest."""
-    r, ws = side.ratio, side.ws
-    gid = (q[:, 1] // r) * ws + q[:, 0] // r
-    slot = (q[:, 1] % r) * r + q[:, 0] % r
-    groups, ginv = torch.unique(gid, return_inverse=True)
-    gx, gy = groups % ws, groups // ws
-    gx1, gy1 = (gx + 1).clamp(max=ws - 1), (gy + 1).clamp(max=side.hs - 1)
-    gcorners = torch.stack([gy * ws + gx, gy * ws + gx1, gy1 * ws + gx, gy1 * ws + gx1], 1)
-    t = min(GROUP_TOP, side.top.shape[1])
-    cells = _compact_unique(side.top[gcorners][:, :, :t].reshape(groups.shape[0], -1),
-                            side.no_cell)  # (ng, U)
-    nq, ng, u = q.shape[0], groups.shape[0], cells.shape[1]
-    qcells = cells[ginv]  # (nq, U)
-    w, mag = side.weights_at(corners, weights, total, qcells)
-    # one product per group: its (up to r*r) queries against the fine cells of its cells
-    flat_g = _fine_cells(cells, side.wt, r, side.wf, side.no_cell, side.ft_rows.shape[0] - 1)  # (ng, U*r*r)
-    feats = torch.index_select(side.ft_rows, 0, flat_g.reshape(-1)).view(ng, u * r * r, -1)
-    qg = qfeat.new_zeros(ng, r * r, qfeat.shape[1])
-    qg[ginv, slot] = qfeat
-    cos = torch.bmm(qg, feats.transpose(1, 2))[ginv, slot]  # (nq, U*r*r)
-    val, idx = _best(cos.view(nq, u, r * r), w, mag, flat_g[ginv])
-    # any other cell is outside each corner's top t: |C2| <= the corner's t-th... (t+1)-th value
-    if t < side.top.shape[1]:
-        rest = side.top_mag[corners][:, :, t]
-    else:
-        rest = side.bound[corners]
-    bound = (weights * rest).sum(dim=1) / total.abs()
-    return val, idx, bound
+class _Groups:
+    """The queries of a batch grouped by source coarse cell (up to r*r per group). Per-query
+    values are kept in (group, slot, ...) layout, with as many slots as the fullest group
+    has queries (sparse groups, as in the B -> A direction, waste no work on empty slots)."""
+
+    def __init__(self, side: _Side, q, weights, total):
+        r, src = side.ratio, side.source
+        gid = (q[:, 1] // r) * src.w + q[:, 0] // r
+        self.ids, self.inverse, counts = torch.unique(gid, return_inverse=True,
+                                                      return_counts=True)
+        self.count, self.slots = self.ids.shape[0], int(counts.max())
+        order = torch.argsort(self.inverse, stable=True)
+        first = torch.cumsum(counts, 0) - counts
+        self.slot = torch.empty_like(self.inverse)
+        self.slot[order] = torch.arange(q.shape[0], device=q.device) - first[self.inverse[order]]
+        gx, gy = self.ids % src.w, self.ids // src.w
+        gx1, gy1 = (gx + 1).clamp(max=src.w - 1), (gy + 1).clamp(max=src.h - 1)
+        # a query's own corners are these, or repeat one of them where its weight is 0
+        self.corners = torch.stack([gy * src.w + gx, gy * src.w + gx1,
+                                    gy1 * src.w + gx, gy1 * src.w + gx1], 1)
+        self.present = self.padded(torch.ones_like(self.slot, dtype=torch.bool), False)
+        self.weights = self.padded(weights, 0.0)  # (ng, slots, 4)
+        self.total = self.padded(total, 1.0)  # (ng, slots)
+        cell_slot = (q[:, 1] % r) * r + q[:, 0] % r
+        self.features = self.padded(src.cells[gid, cell_slot], 0.0)  # (ng, slots, C)
+
+    def padded(self, values: torch.Tensor, fill) -> torch.Tensor:
+        """Per query (nq, ...) -> (ng, slots, ...), ``fill`` where a slot has no query."""
+        out = values.new_full((self.count, self.slots) + tuple(values.shape[1:]), fill)
+        out[self.inverse, self.slot] = values
+        return out
+
+    def subset(self, groups: slice) -> "_Groups":
+        part = object.__new__(_Groups)
+        part.slots = self.slots
+        for name in ("ids", "corners", "present", "weights", "total", "features"):
+            setattr(part, name, getattr(self, name)[groups])
+        part.count = part.ids.shape[0]
+        return part
+
+    def per_query(self, values: torch.Tensor) -> torch.Tensor:
+        return values[self.inverse, self.slot]
+
+    def maps(self, rows: torch.Tensor) -> torch.Tensor:
+        """Normalised map values (ng, slots, m) of every query from its group's corner rows of
+        C2 (ng, 4, m): the four terms summed in order, as the dense reference, / total."""
+        rows = rows.float()
+        maps = rows[:, None, 0] * self.weights[:, :, 0, None]
+        term = torch.empty_like(maps)  # one buffer for the other terms: no page faults
+        for k in range(1, 4):
+            maps += torch.mul(rows[:, None, k], self.weights[:, :, k, None], out=term)
+        return maps.div_(self.total.unsqueeze(2))
 
 
-def _candidate_step(side: _Side, weights, corners, total, qfeat, val, idx, chunk: int = 4,
-                    most: int = 16):
-    """Each query against the union of its corners' top ``TOP_K`` cells, visited by decreasing
-    |weight| ``chunk`` cells at a time, at most ``most`` cells (flatter maps go on to the
-    ordered step). Returns value, index and whether it is settled."""
-    cells = _compact_unique(side.top[corners].reshape(corners.shape[0], -1), side.no_cell)
-    w, mag = side.weights_at(corners, weights, total, cells)
-    mag, order = mag.sort(dim=1, descending=True)
-    cells, w = torch.gather(cells, 1, order), torch.gather(w, 1, order)
-    outside = (weights * side.bound[corners]).sum(dim=1) / total.abs()
-    live = torch.arange(cells.shape[0], device=cells.device)
-    settled = torch.zeros(cells.shape[0], dtype=torch.bool, device=cells.device)
-    for lo in range(0, min(most, cells.shape[1]), chunk):
-        hi = min(cells.shape[1], lo + chunk)
-        v, i = _score_cells_chunked(qfeat[live], cells[live, lo:hi].clamp(max=side.no_cell - 1),
-                                    w[live, lo:hi], mag[live, lo:hi], side.ft_rows, side.wt,
-                                    side.ratio, side.wf)
-        better = (v > val[live]) | ((v == val[live]) & (i < idx[live]))
-        val[live] = torch.where(better, v, val[live])
-        idx[live] = torch.where(better, i, idx[live])
-        nxt = mag[live, hi] if hi < cells.shape[1] else torch.full_like(v, -1.0)
-        ok = _beats(val[live], torch.maximum(nxt, outside[live]))
-        settled[live[ok]] = True
-        live = live[~ok]
-        if live.numel() == 0:
+def _group_search(side: _Side, q, weights, corners, total):
+    """Step 1. The queries of a group share their four corner rows, hence one candidate list:
+    the union of those rows' top ``TOP_K`` cells. Any other cell's |map value| is at most
+    ``outside = sum_k w_k bound_k / |total|``. Returns value, flat index and settled, per
+    query (in the order of ``q``)."""
+    groups = _Groups(side, q, weights, total)
+    cand = _compact_unique(side.top[groups.corners].reshape(groups.count, -1), side.no_cell)
+    rows = c2_block(side.stats, groups.corners, cand.clamp(max=side.no_cell - 1),
+                    side.source_is_A)
+    w = groups.maps(rows)  # (ng, slots, U)
+    keep = (cand < side.no_cell).unsqueeze(1) & groups.present.unsqueeze(2)
+    mag = w.abs().masked_fill(~keep, -1.0)
+    outside = groups.padded((weights * side.bound[corners]).sum(dim=1) / total.abs(), 0.0)
+    val = w.new_full((groups.count, groups.slots), float("-inf"), dtype=_score_dtype(side.source))
+    idx = torch.full_like(val, 1 << 62, dtype=torch.long)
+    settled = _rounds(side, groups, cand, w, mag, outside, val, idx, GROUP_ROUNDS, GROUP_CELLS)
+    return groups.per_query(val), groups.per_query(idx), groups.per_query(settled)
+
+
+def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rounds: int,
+            per_round: int) -> torch.Tensor:
+    """The scoring loop shared by both steps, updating ``val`` and ``idx`` (ng, slots) in place.
+
+    cand (ng, U) candidate cells of each group; w, bound (ng, slots, U) each query's map value
+    there and a bound on its products there (< 0: not a candidate); outside (ng, slots) a bound
+    on every other cell. Each round, a group scores the ``per_round`` unscored candidates of
+    largest bound that one of its queries still needs (bound not beaten by its best), in one
+    matrix product of the group's fine features against those cells'. Returns settled
+    (ng, slots): nothing needed any more and the best beats ``outside``.
+    """
+    slots, r2, u = groups.slots, side.ratio ** 2, cand.shape[1]
+    scored = torch.zeros(groups.count, u, dtype=torch.bool, device=cand.device)
+    live = torch.arange(groups.count, device=cand.device)
+    for _ in range(rounds + 1):
+        b = bound[live]
+        need = (b >= 0) & ~_beats(val[live].unsqueeze(2), b) & ~scored[live].unsqueeze(1)
+        top, pick = torch.where(need, b, -1.0).amax(dim=1).topk(min(per_round, u), dim=1)
+        on = top >= 0
+        going = on.any(dim=1)
+        live, pick, on = live[going], pick[going], on[going]
+        if live.numel() == 0 or _ == rounds:  # the last pass only finds who is still open
             break
-    return val, idx, settled
+        scored[live.unsqueeze(1).expand_as(pick)[on], pick[on]] = True
+        cells = torch.gather(cand[live], 1, pick).masked_fill(~on, side.no_cell)
+        m = cells.shape[1]
+        cos = torch.bmm(groups.features[live], side.target.gather(cells).transpose(1, 2))
+        pick3 = pick.unsqueeze(1).expand(-1, slots, -1)
+        w_pick = torch.gather(w[live], 2, pick3)
+        b_pick = torch.gather(bound[live], 2, pick3).masked_fill(~on.unsqueeze(1), -1.0)
+        flat = side.target.flat_indices(cells).repeat_interleave(slots, dim=0)
+        v, i = _best(cos.view(-1, m, r2), w_pick.view(-1, m), b_pick.view(-1, m), flat)
+        v, i = v.view(-1, slots), i.view(-1, slots)
+        old_v, old_i = val[live], idx[live]
+        better = (v > old_v) | ((v == old_v) & (i < old_i))
+        val[live] = torch.where(better, v, old_v)
+        idx[live] = torch.where(better, i, old_i)
+    open_ = torch.zeros_like(groups.present)
+    open_[live] = True  # groups whose queries may still need a candidate
+    return ~open_ & _beats(val, outside)
+
+
+def _full_search(side: _Side, q, weights, total, val, idx):
+    """Step 2, for the queries step 1 left open (flat maps), a chunk of groups at a time:
+    every cell whose bound is not beaten by the query's best so far is scored
+    (``_needed_cells``), from the exact values of the query's coarse map there.
+
+    Cells are first pruned per group, from its four corner rows alone: every query j of the
+    group has ``|map_j(t)| <= beta * max_k |C2_k(t)|``, ``beta = max_j sum_k w_jk / |total_j|``,
+    so a cell where that is beaten by the group's lowest best is dropped for all of them.
+    The bound of the cells left is |weight| (cos <= 1), or where that leaves many cells, the
+    tighter ``|weight| * min(1, |q . mean| + radius)`` (``FineGrid.bounds``)."""
+    grid, lt = side.target, side.target.no_cell
+    groups = _Groups(side, q, weights, total)
+    val, idx = groups.padded(val, float("-inf")), groups.padded(idx, 1 << 62)
+    step = max(1, DEFAULT_TILE_BYTES // (lt * 4 * 8))  # corner rows and bounds of a group
+    for g0 in range(0, groups.count, step):
+        part = groups.subset(slice(g0, g0 + step))
+        rows = c2_rows(side.stats, part.corners.reshape(-1), side.source_is_A).float()
+        rows = rows.view(part.count, 4, lt)
+        beta = (part.weights.sum(dim=2) / part.total.abs()).amax(dim=1)  # (ng,)
+        lowest = val[g0:g0 + step].masked_fill(~part.present, float("inf")).amin(dim=1)
+        group_bound = rows.abs().amax(dim=1).mul_(beta.unsqueeze(1) * (1 + BOUND_MARGIN))
+        kept = ~_beats(lowest.unsqueeze(1), group_bound)  # (ng, Lt)
+        cells = kept.any(dim=0).nonzero().squeeze(1)  # the chunk's cells left
+        if cells.numel() == 0:
+            continue
+        w = part.maps(rows[:, :, cells])  # (ng, slots, m) exact map values
+        g, s = part.present.nonzero().unbind(1)
+        w, v, i = w[g, s], val[g0 + g, s], idx[g0 + g, s]  # present queries only
+        bound = w.abs().masked_fill_(~kept[g][:, cells], -1.0)
+        if (~_beats(v.unsqueeze(1), bound)).any(dim=0).sum() > lt * TIGHTEN_SHARE:
+            mean, radius = grid.bounds()
+            cos_bound = (part.features[g, s] @ mean[cells].t()).abs_().add_(radius[cells])
+            bound = torch.where(bound >= 0, cos_bound.clamp_(max=1.0).mul_(w).abs_(), -1.0)
+        feats = part.features[g, s]
+        for b0 in range(0, g.numel(), NEEDED_BLOCK):  # neighbours share most needed cells
+            b = slice(b0, b0 + NEEDED_BLOCK)
+            v[b], i[b] = _needed_cells(w[b], bound[b], cells, feats[b], v[b], i[b], grid)
+        val[g0 + g, s], idx[g0 + g, s] = v, i
+    return groups.per_query(val), groups.per_query(idx)
 
 
 def _compact_unique(cells: torch.Tensor, fill: int) -> torch.Tensor:
@@ -419,18 +573,6 @@ def _compact_unique(cells: torch.Tensor, fill: int) -> torch.Tensor:
     return out[:, :width]
 
 
-def _fine_cells(cells, wt, ratio, wf, lt, missing):
-    """Flat fine indices of the ratio x ratio fine cells of coarse cells (n, m) -> (n, m*r*r);
-    a cell index >= ``lt`` (no cell) maps to ``missing``."""
-    n, m = cells.shape
-    offsets = (torch.arange(ratio, device=cells.device).repeat_interleave(ratio) * wf
-               + torch.arange(ratio, device=cells.device).repeat(ratio))
-    base = (cells // wt) * (ratio * wf) + (cells % wt) * ratio
-    flat = base.unsqueeze(2) + offsets
-    flat = torch.where((cells >= lt).unsqueeze(2), missing, flat)
-    return flat.reshape(n, m * ratio * ratio)
-
-
 def _best(cos, weight, mag, flat):
     """Max over cells x fine positions of weight * cos; lowest flat index among ties.
 
@@ -441,7 +583,7 @@ def _best(cos, weight, mag, flat):
     v, arg = prod.max(dim=1)
     i = flat.gather(1, arg.unsqueeze(1)).squeeze(1)
     runner_up = prod.scatter(1, arg.unsqueeze(1), float("-inf")).max(dim=1).values
-    ties = runner_up == v
+    ties = (runner_up == v) & (v > float("-inf"))
     if ties.any():  # lowest flat index among equal maxima, like the dense argmax
         t = ties.nonzero().squeeze(1)
         big = torch.full_like(flat[t], 1 << 62)
@@ -449,94 +591,19 @@ def _best(cos, weight, mag, flat):
     return v, i
 
 
-def _map_values(stats, corners, weights, cells, source_is_A):
-    """Unnormalised coarse map (sum_k w_k C2 row_k) at target cells (nq, m)."""
-    vals = c2_block(stats, corners, cells, source_is_A)
-    return (vals.float() * weights.unsqueeze(2)).sum(dim=1)
-
-
-def _score_cells_chunked(qfeat, cells, weight, mag, ft_rows, wt, ratio, wf,
-                         chunk_bytes=DEFAULT_TILE_BYTES // 2):
-    """``_score_cells`` over query chunks that keep the gathered features within a budget."""
-    per_query = cells.shape[1] * ratio * ratio * ft_rows.shape[1] * ft_rows.element_size()
-    step = max(1, chunk_bytes // max(1, per_query))
-    parts = [_score_cells(qfeat[i:i + step], cells[i:i + step], weight[i:i + step],
-                          mag[i:i + step], ft_rows, wt, ratio, wf)
-             for i in range(0, cells.shape[0], step)]
-    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
-
-
-def _score_cells(qfeat, cells, weight, mag, ft_rows, wt, ratio, wf):
-    """Best product over the fine positions of the given coarse cells: (value, flat index).
-
-    Cells with ``mag < 0`` (repeats) are ignored.
-    """
-    nq, m = cells.shape
-    flat = _fine_cells(cells, wt, ratio, wf, 1 << 62, 0)  # every cell is a real one here
-    feats = torch.index_select(ft_rows, 0, flat.reshape(-1)).view(nq, m * ratio * ratio, -1)
-    cos = torch.bmm(feats, qfeat.unsqueeze(2)).view(nq, m, ratio * ratio)
-    return _best(cos, weight, mag, flat)
-
-
-def _dense_rows(maps, qfeat, ft_rows, ratio, ht, wt):
-    """Dense argmax of normalised maps (nq, Lt) times the full fine correlation."""
-    up = maps.view(-1, ht, wt).repeat_interleave(ratio, 1).repeat_interleave(ratio, 2)
-    lf = ht * ratio * wt * ratio  # ft_rows may carry an extra zero row
-    prod = up.reshape(maps.shape[0], -1) * (qfeat @ ft_rows[:lf].t())
-    return prod.max(dim=1)
-
-
-def cell_bounds(features: torch.Tensor, ratio: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean fine feature of each coarse cell (Lt, C) and the largest distance of the cell's
-    fine features from it (Lt,): for a unit query q, ``|q . f| <= |q . mean| + radius``."""
-    _, c, hf, wf = features.shape
-    blocks = features[0].reshape(c, hf // ratio, ratio, wf // ratio, ratio)
-    blocks = blocks.permute(1, 3, 2, 4, 0).reshape(-1, ratio * ratio, c)  # (Lt, r*r, C)
-    mean = blocks.mean(dim=1)
-    radius = (blocks - mean.unsqueeze(1)).norm(dim=2).max(dim=1).values
-    return mean, radius
-
-
-def _ordered(stats, qfeat, q, total, val, idx, side, step_cells: int = 32):
-    """Exact search over the whole coarse map for the queries the candidates left open.
-
-    Each target cell's products are bounded by ``|weight| * min(1, |q . mean| + radius)``
-    (``cell_bounds``); cells are visited by decreasing bound, ``step_cells`` at a time, until
-    the best product beats the next bound. A query still open after ``ORDERED_CELLS`` cells
-    (a flat map) gets the dense product, cheaper from there.
-    """
-    ratio, ht, wt = side.ratio, side.ht, side.wt
-    lt = ht * wt
-    visit = min(lt, ORDERED_CELLS)
-    mean, radius = side.cell_bounds()
-    per_query = lt * 4 * 16 + ht * wt * ratio * ratio * 8  # corner rows, maps, dense product
-    step = max(1, DEFAULT_TILE_BYTES // per_query)
-    out_v, out_i = val.clone(), idx.clone()
-    for s0 in range(0, q.shape[0], step):
-        sl = slice(s0, s0 + step)
-        weights, corners = bilinear_corners(q[sl], side.ratio, side.hs, side.ws)
-        maps = _full_maps(stats, corners, weights, side.source_is_A, total[sl])
-        qf = qfeat[sl]
-        cos_bound = ((qf @ mean.t()).abs() + radius).clamp(max=1.0)
-        bound = maps.abs() * cos_bound
-        bound_sorted, order = bound.topk(min(lt, visit + 1), dim=1)
-        v, i = out_v[sl].clone(), out_i[sl].clone()
-        live = torch.arange(weights.shape[0], device=q.device)
-        for lo in range(0, visit, step_cells):
-            hi = min(visit, lo + step_cells)
-            cells = order[live, lo:hi]
-            cv, ci = _score_cells(qf[live], cells, torch.gather(maps[live], 1, cells),
-                                  bound_sorted[live, lo:hi], side.ft_rows, wt, ratio, side.wf)
-            better = (cv > v[live]) | ((cv == v[live]) & (ci < i[live]))
-            v[live] = torch.where(better, cv, v[live])
-            i[live] = torch.where(better, ci, i[live])
-            if hi == lt:  # every cell visited
-                live = live[:0]
-                break
-            live = live[~_beats(v[live], bound_sorted[live, hi])]
-            if live.numel() == 0:
-                break
-        if live.numel():
-            v[live], i[live] = _dense_rows(maps[live], qf[live], side.ft_rows, ratio, ht, wt)
-        out_v[sl], out_i[sl] = v, i
-    return out_v, out_i
+def _needed_cells(maps, bound, cells, qfeat, val, idx, grid: FineGrid):
+    """Score, for queries (n,), every one of ``cells`` (m,) whose bound (n, m) their best so
+    far does not beat (``maps`` (n, m) are their map values there; bound < 0: not needed),
+    in one matrix product over the union of those cells (a plain dense product where that
+    union is the whole map, as for a flat map over a textureless region)."""
+    need = ~_beats(val.unsqueeze(1), bound) & (bound >= 0)
+    used = need.any(dim=0).nonzero().squeeze(1)
+    if used.numel() == 0:
+        return val, idx
+    r2, ids = grid.ratio ** 2, cells[used]
+    cos = qfeat @ grid.cells[ids].reshape(-1, qfeat.shape[1]).t()  # (n, m' * r2)
+    mag = torch.where(need[:, used], bound[:, used], -1.0)
+    flat = grid.flat_indices(ids.unsqueeze(0)).expand(qfeat.shape[0], -1)
+    v, i = _best(cos.view(-1, used.numel(), r2), maps[:, used], mag, flat)
+    better = (v > val) | ((v == val) & (i < idx))
+    return torch.where(better, v, val), torch.where(better, i, idx)

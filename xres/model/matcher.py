@@ -79,8 +79,15 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
     model.FeatureExtraction.to(dev_backbone)
     x_A = to_network_input(image_A, resolution, dev_backbone)
     x_B = to_network_input(image_B, resolution, dev_backbone)
-    fine_A, coarse_A = model.features(x_A)
-    fine_B, coarse_B = model.features(x_B)
+
+    def features(x):
+        fine, coarse = model.features(x)
+        if path == "fast":  # laid out cell by cell now, so the raw map is freed at once
+            fine = fast.FineGrid(fine, cfg.fine_coarse_ratio)
+        return fine, coarse
+
+    fine_A, coarse_A = features(x_A)
+    fine_B, coarse_B = features(x_B)
     clock.lap("backbone")
     coarse_A = placement.move("coarse features A", coarse_A, "backbone", "coarse")
     coarse_B = placement.move("coarse features B", coarse_B, "backbone", "coarse")
@@ -88,7 +95,7 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
     fine_B = placement.move("fine features B", fine_B, "backbone", "fine")
     if half:
         coarse_A, coarse_B = coarse_A.half(), coarse_B.half()
-    fine_shape = tuple(fine_A.shape[-2:])
+    fine_shape = (fine_A.hf, fine_A.wf) if path == "fast" else tuple(fine_A.shape[-2:])
     if path == "dense":
         corr = model.filter_correlation(correlation_4d(coarse_A, coarse_B))
         clock.lap("coarse")

@@ -28,7 +28,8 @@ class XRCNet(nn.Module):
     def features(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(1, 3, H, W) -> L2-normalised (fine 1/4, coarse 1/16) features."""
         fine, coarse = self.FeatureExtraction(image)
-        return l2_normalise(fine), l2_normalise(coarse)
+        inplace = not torch.is_grad_enabled()  # the raw maps are not needed after
+        return l2_normalise(fine, inplace=inplace), l2_normalise(coarse, inplace=inplace)
 
     def filter_correlation(self, corr: torch.Tensor) -> torch.Tensor:
         """Mutual matching, consensus, mutual matching."""
