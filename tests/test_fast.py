@@ -124,7 +124,7 @@ def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, dtype):
     monkeypatch.setattr(fast, "GROUP_ROUNDS", rounds)
     monkeypatch.setattr(fast, "TIGHTEN_SHARE", tighten)
     monkeypatch.setattr(fast, "NEEDED_BLOCK", 5)
-    monkeypatch.setattr(fast, "DEFAULT_TILE_BYTES", 4096)
+    monkeypatch.setattr(fast, "FULL_CHUNK_BYTES", 4096)
     for seed in range(3):
         coarse_A, coarse_B, fine_A, fine_B = _random_case(seed, dtype=dtype)
         corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
@@ -146,8 +146,6 @@ def test_fine_grid_layout_and_bounds():
     assert grid.cells.shape == (2 * 3 + 1, 16, 6) and not grid.cells[-1].any()
     # cell (row 1, column 2), position (dy 3, dx 1) is fine pixel (y 7, x 9)
     assert torch.equal(grid.cells[1 * 3 + 2, 3 * 4 + 1], features[0, :, 7, 9])
-    q = torch.tensor([[9, 7], [0, 0], [11, 5]])
-    assert torch.equal(grid.query_features(q), features[0, :, q[:, 1], q[:, 0]].t())
     flat = grid.flat_indices(torch.tensor([[5]]))[0]  # cell (1, 2): rows 4..7, columns 8..11
     assert flat.tolist() == [y * 12 + x for y in range(4, 8) for x in range(8, 12)]
     # |q . f| <= |q . mean| + radius for every fine feature f of a cell and unit q
@@ -166,3 +164,17 @@ def test_queries_grouped_by_cell_and_restored():
     assert uniq.unique(dim=0).shape[0] == uniq.shape[0]
     key = (uniq[:, 1] // 4) * 4 + uniq[:, 0] // 4
     assert torch.all(key[1:] >= key[:-1])  # each cell's queries together, cells in order
+
+
+def test_products_of_gemm_rows_rows_have_the_bits_of_large_products():
+    # the fast path pads its fine products to GEMM_ROWS rows so that each cosine has the same
+    # bits as in the reference's large product; fewer rows may take another kernel
+    g = torch.Generator().manual_seed(0)
+    queries = l2_normalise(torch.randn(1, 256, 40, 30, generator=g))[0].flatten(1).t()
+    targets = l2_normalise(torch.randn(1, 256, 20, 20, generator=g))[0].flatten(1).t()
+    large = queries @ targets.t()
+    for start in (0, 7, 500):
+        rows = queries[start:start + fast.GEMM_ROWS]
+        assert torch.equal(rows @ targets.t(), large[start:start + fast.GEMM_ROWS])
+        batched = torch.bmm(rows.unsqueeze(0), targets[:48].t().unsqueeze(0))[0]
+        assert torch.equal(batched, large[start:start + fast.GEMM_ROWS, :48])

@@ -37,6 +37,7 @@ import time
 from dataclasses import dataclass, field
 
 import torch
+import torch.nn.functional as F
 
 from xres.model.mutual import MUTUAL_EPS
 from xres.model.reweight import ROW_EPS, bilinear_corners
@@ -45,10 +46,14 @@ TOP_K = 32  # top cells kept per row / column of C2
 GROUP_CELLS = 3  # candidate cells a group scores per round in step 1
 GROUP_ROUNDS = 8  # rounds of step 1 before the open queries go to step 2 (full search)
 TIGHTEN_SHARE = 1 / 8  # step 2: the cosine bound too when |weight| leaves more cells
+FULL_CHUNK_BYTES = 4 << 20  # step 2: groups at a time (few: their cells' union stays small)
 NEEDED_BLOCK = 64  # step 2: queries scored together over the union of their needed cells
 QUERY_BATCH = 4096
 BOUND_MARGIN = 1e-5  # relative; far above float32 rounding of the bounds
 DEFAULT_TILE_BYTES = 32 << 20  # temporaries per tile
+# fine cosines come from matrix products of at least this many rows: products of fewer rows
+# take another kernel, whose last bits differ from the reference's (which breaks near-ties)
+GEMM_ROWS = 16
 
 
 @dataclass
@@ -278,12 +283,6 @@ class FineGrid:
     def device(self) -> torch.device:
         return self.cells.device
 
-    def query_features(self, q: torch.Tensor) -> torch.Tensor:
-        """Features (n, C) of fine positions q (n, 2) x y."""
-        r = self.ratio
-        x, y = q[:, 0].clamp(max=self.wf - 1), q[:, 1].clamp(max=self.hf - 1)
-        return self.cells[(y // r) * self.w + x // r, (y % r) * r + x % r]
-
     def gather(self, cells: torch.Tensor) -> torch.Tensor:
         """The fine features of coarse cells (n, m) -> (n, m * r * r, C)."""
         n, m = cells.shape
@@ -429,7 +428,12 @@ class _Groups:
         self.weights = self.padded(weights, 0.0)  # (ng, slots, 4)
         self.total = self.padded(total, 1.0)  # (ng, slots)
         cell_slot = (q[:, 1] % r) * r + q[:, 0] % r
-        self.features = self.padded(src.cells[gid, cell_slot], 0.0)  # (ng, slots, C)
+        # (ng, rows, C), rows = max(slots, GEMM_ROWS): zero rows keep every matrix product
+        # on the kernel of the reference's large products, hence the same bits
+        features = self.padded(src.cells[gid, cell_slot], 0.0)
+        if self.slots < GEMM_ROWS:
+            features = F.pad(features, (0, 0, 0, GEMM_ROWS - self.slots))
+        self.features = features
 
     def padded(self, values: torch.Tensor, fill) -> torch.Tensor:
         """Per query (nq, ...) -> (ng, slots, ...), ``fill`` where a slot has no query."""
@@ -505,6 +509,7 @@ def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rou
         cells = torch.gather(cand[live], 1, pick).masked_fill(~on, side.no_cell)
         m = cells.shape[1]
         cos = torch.bmm(groups.features[live], side.target.gather(cells).transpose(1, 2))
+        cos = cos[:, :slots].contiguous() if cos.shape[1] > slots else cos
         pick3 = pick.unsqueeze(1).expand(-1, slots, -1)
         w_pick = torch.gather(w[live], 2, pick3)
         b_pick = torch.gather(bound[live], 2, pick3).masked_fill(~on.unsqueeze(1), -1.0)
@@ -533,7 +538,7 @@ def _full_search(side: _Side, q, weights, total, val, idx):
     grid, lt = side.target, side.target.no_cell
     groups = _Groups(side, q, weights, total)
     val, idx = groups.padded(val, float("-inf")), groups.padded(idx, 1 << 62)
-    step = max(1, DEFAULT_TILE_BYTES // (lt * 4 * 8))  # corner rows and bounds of a group
+    step = max(1, FULL_CHUNK_BYTES // (lt * 4 * 8))  # corner rows and bounds of a group
     for g0 in range(0, groups.count, step):
         part = groups.subset(slice(g0, g0 + step))
         rows = c2_rows(side.stats, part.corners.reshape(-1), side.source_is_A).float()
@@ -578,12 +583,11 @@ def _best(cos, weight, mag, flat):
 
     cos (nq, m, r*r), weight and mag (nq, m) (mag < 0 = ignore), flat (nq, m*r*r)."""
     nq, m, r2 = cos.shape
-    prod = (cos * weight.unsqueeze(2)).masked_fill((mag < 0).unsqueeze(2), float("-inf"))
+    prod = (cos * weight.unsqueeze(2)).masked_fill_((mag < 0).unsqueeze(2), float("-inf"))
     prod = prod.view(nq, m * r2)
     v, arg = prod.max(dim=1)
     i = flat.gather(1, arg.unsqueeze(1)).squeeze(1)
-    runner_up = prod.scatter(1, arg.unsqueeze(1), float("-inf")).max(dim=1).values
-    ties = (runner_up == v) & (v > float("-inf"))
+    ties = ((prod == v.unsqueeze(1)).sum(dim=1) > 1) & (v > float("-inf"))
     if ties.any():  # lowest flat index among equal maxima, like the dense argmax
         t = ties.nonzero().squeeze(1)
         big = torch.full_like(flat[t], 1 << 62)
@@ -600,8 +604,9 @@ def _needed_cells(maps, bound, cells, qfeat, val, idx, grid: FineGrid):
     used = need.any(dim=0).nonzero().squeeze(1)
     if used.numel() == 0:
         return val, idx
-    r2, ids = grid.ratio ** 2, cells[used]
-    cos = qfeat @ grid.cells[ids].reshape(-1, qfeat.shape[1]).t()  # (n, m' * r2)
+    r2, ids, n = grid.ratio ** 2, cells[used], qfeat.shape[0]
+    rows = qfeat if n >= GEMM_ROWS else F.pad(qfeat, (0, 0, 0, GEMM_ROWS - n))
+    cos = (rows @ grid.cells[ids].reshape(-1, qfeat.shape[1]).t())[:n]  # (n, m' * r2)
     mag = torch.where(need[:, used], bound[:, used], -1.0)
     flat = grid.flat_indices(ids.unsqueeze(0)).expand(qfeat.shape[0], -1)
     v, i = _best(cos.view(-1, used.numel(), r2), maps[:, used], mag, flat)
