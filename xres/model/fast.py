@@ -74,11 +74,9 @@ class CoarseStats:
     max2_row: torch.Tensor | None = None  # per A cell: max over B of C2 (partial selection)
     row_sum: torch.Tensor | None = None
     row_top: torch.Tensor | None = None  # (La, K) B cells, by decreasing |C2|
-    row_top_mag: torch.Tensor | None = None  # (La, K) their |C2|
     row_bound: torch.Tensor | None = None  # (La,)
     col_sum: torch.Tensor | None = None
     col_top: torch.Tensor | None = None  # (Lb, K) A cells
-    col_top_mag: torch.Tensor | None = None
     col_bound: torch.Tensor | None = None
     info: dict = field(default_factory=dict)
 
@@ -224,7 +222,6 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
     # sums in float64: a map whose values nearly cancel is normalised by an accurate sum
     stats.row_sum = torch.empty(la, dtype=torch.float64, device=dev)
     stats.row_top = torch.empty(la, k, dtype=torch.long, device=dev)
-    stats.row_top_mag = torch.empty(la, k, device=dev)
     stats.row_bound = torch.zeros(la, device=dev)
     col_sum = torch.zeros(lb, dtype=torch.float64, device=dev)
     col_vals = col_idx = None
@@ -236,7 +233,6 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
         mag = block.abs()
         vals, idx = mag.topk(min(k + 1, lb), dim=1)
         stats.row_top[r0:r1] = idx[:, :k]
-        stats.row_top_mag[r0:r1] = vals[:, :k]
         if lb > k:
             stats.row_bound[r0:r1] = vals[:, k]
         col_sum += block.sum(dim=0, dtype=torch.float64)
@@ -248,7 +244,6 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
         col_vals, col_idx = tv, ti
     stats.col_sum = col_sum
     stats.col_top = col_idx[:k].t().contiguous()
-    stats.col_top_mag = col_vals[:k].t().contiguous()
     stats.col_bound = col_vals[k] if la > k else torch.zeros(lb, device=dev)
 
 
@@ -259,7 +254,7 @@ class FineGrid:
 
     def __init__(self, features: torch.Tensor, ratio: int):
         _, c, hf, wf = features.shape
-        self.ratio, self.hf, self.wf, self.channels = ratio, hf, wf, c
+        self.ratio, self.hf, self.wf = ratio, hf, wf
         self.h, self.w = hf // ratio, wf // ratio
         self.no_cell = self.h * self.w
         self.cells = features.new_zeros(self.no_cell + 1, ratio * ratio, c)
@@ -336,8 +331,10 @@ def fast_best_matches(stats: CoarseStats, features_S, features_T, queries_fine: 
         return queries_fine.new_zeros((0, 2)), target.cells.new_zeros((0,))
     side = _Side(stats, source_is_A, ratio, source, target)
     uniq, inverse = _unique_by_cell(queries_fine.to(dev), ratio, source.w)
-    _, cell_of, per_cell = torch.unique((uniq[:, 1] // ratio) * source.w + uniq[:, 0] // ratio,
-                                        return_inverse=True, return_counts=True)
+    # fullest cells first, so a batch's groups have similar sizes (uniq is sorted by cell)
+    _, cell_of, per_cell = torch.unique_consecutive(
+        (uniq[:, 1] // ratio) * source.w + uniq[:, 0] // ratio, return_inverse=True,
+        return_counts=True)
     by_fill = torch.argsort(-per_cell[cell_of], stable=True)
     uniq, inverse = uniq[by_fill], torch.argsort(by_fill)[inverse]
     count = counters if counters is not None else {}
@@ -516,10 +513,7 @@ def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rou
         flat = side.target.flat_indices(cells).repeat_interleave(slots, dim=0)
         v, i = _best(cos.view(-1, m, r2), w_pick.view(-1, m), b_pick.view(-1, m), flat)
         v, i = v.view(-1, slots), i.view(-1, slots)
-        old_v, old_i = val[live], idx[live]
-        better = (v > old_v) | ((v == old_v) & (i < old_i))
-        val[live] = torch.where(better, v, old_v)
-        idx[live] = torch.where(better, i, old_i)
+        val[live], idx[live] = _better(v, i, val[live], idx[live])
     open_ = torch.zeros_like(groups.present)
     open_[live] = True  # groups whose queries may still need a candidate
     return ~open_ & _beats(val, outside)
@@ -595,6 +589,13 @@ def _best(cos, weight, mag, flat):
     return v, i
 
 
+def _better(v, i, val, idx):
+    """The better of two (value, flat index) answers per query: the larger value, and on
+    equal values the lower index, as the dense argmax."""
+    better = (v > val) | ((v == val) & (i < idx))
+    return torch.where(better, v, val), torch.where(better, i, idx)
+
+
 def _needed_cells(maps, bound, cells, qfeat, val, idx, grid: FineGrid):
     """Score, for queries (n,), every one of ``cells`` (m,) whose bound (n, m) their best so
     far does not beat (``maps`` (n, m) are their map values there; bound < 0: not needed),
@@ -610,5 +611,4 @@ def _needed_cells(maps, bound, cells, qfeat, val, idx, grid: FineGrid):
     mag = torch.where(need[:, used], bound[:, used], -1.0)
     flat = grid.flat_indices(ids.unsqueeze(0)).expand(qfeat.shape[0], -1)
     v, i = _best(cos.view(-1, used.numel(), r2), maps[:, used], mag, flat)
-    better = (v > val) | ((v == val) & (i < idx))
-    return torch.where(better, v, val), torch.where(better, i, idx)
+    return _better(v, i, val, idx)
