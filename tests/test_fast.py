@@ -65,8 +65,12 @@ def test_pruning_settles_peaked_maps_early():
     assert counters["group"] == 3
 
 
-def test_ties_go_to_the_lowest_flat_index():
+@pytest.mark.parametrize("step", ["group", "full", "full-probed"])
+def test_ties_go_to_the_lowest_flat_index(monkeypatch, step):
     # target fine features all equal: every position of the best cell ties
+    if step != "group":  # no group rounds: the full search, with or without its probe
+        monkeypatch.setattr(fast, "GROUP_ROUNDS", 0)
+        monkeypatch.setattr(fast, "PROBE_UNION", 0 if step == "full-probed" else 1 << 30)
     coarse_A = l2_normalise(torch.ones(1, 2, 1, 2))
     coarse_B = l2_normalise(torch.ones(1, 2, 2, 2))
     fine_A = l2_normalise(torch.ones(1, 2, 4, 8))
@@ -75,8 +79,10 @@ def test_ties_go_to_the_lowest_flat_index():
     stats = fast.coarse_stats(coarse_A, coarse_B, 1 << 20)
     q = torch.tensor([[3, 2], [6, 1]])
     m_dense, _ = reweight.dense_best_matches(corr, fine_A, fine_B, q, 4, True)
-    m_fast, _ = fast.fast_best_matches(stats, fine_A, fine_B, q, 4, True)
+    counters = {}
+    m_fast, _ = fast.fast_best_matches(stats, fine_A, fine_B, q, 4, True, counters)
     assert torch.equal(m_fast, m_dense)
+    assert counters["full"] == 2  # a tie is never beaten: both reach the full search
 
 
 @pytest.mark.parametrize("name,ckpt", [("golden_coffee_640.npz", "xrcnet_random.pth.tar"),
@@ -117,14 +123,17 @@ def test_partial_selection_from_stats_matches_dense():
 @pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
 @pytest.mark.parametrize("tighten", [1.0, 0.0], ids=["weight-bound", "cosine-bound"])
 @pytest.mark.parametrize("rounds", [0, 1])
-def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, dtype):
+@pytest.mark.parametrize("probe", [1 << 30, 0], ids=["unprobed", "probed"])
+def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, probe, dtype):
     # one top cell per row and (almost) no group rounds: most queries go to the full search,
-    # with no best yet (0 rounds) or one to prune with; small blocks of queries, both bounds
+    # with no best yet (0 rounds) or one to prune with; small blocks of queries, both bounds,
+    # with and without the probe of each query's most promising cells
     monkeypatch.setattr(fast, "TOP_K", 1)
     monkeypatch.setattr(fast, "GROUP_ROUNDS", rounds)
     monkeypatch.setattr(fast, "TIGHTEN_SHARE", tighten)
     monkeypatch.setattr(fast, "NEEDED_BLOCK", 5)
     monkeypatch.setattr(fast, "FULL_CHUNK_BYTES", 4096)
+    monkeypatch.setattr(fast, "PROBE_UNION", probe)  # 0: every block probes first
     for seed in range(3):
         coarse_A, coarse_B, fine_A, fine_B = _random_case(seed, dtype=dtype)
         corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))

@@ -48,6 +48,8 @@ GROUP_ROUNDS = 8  # rounds of step 1 before the open queries go to step 2 (full 
 TIGHTEN_SHARE = 1 / 8  # step 2: the cosine bound too when |weight| leaves more cells
 FULL_CHUNK_BYTES = 4 << 20  # step 2: groups at a time (few: their cells' union stays small)
 NEEDED_BLOCK = 64  # step 2: queries scored together over the union of their needed cells
+PROBE_UNION = 64  # step 2: a union of more needed cells than this is first probed
+PROBE_CELLS = 4  # step 2: cells per query in that probe
 QUERY_BATCH = 4096
 BOUND_MARGIN = 1e-5  # relative; far above float32 rounding of the bounds
 DEFAULT_TILE_BYTES = 32 << 20  # temporaries per tile
@@ -600,15 +602,46 @@ def _needed_cells(maps, bound, cells, qfeat, val, idx, grid: FineGrid):
     """Score, for queries (n,), every one of ``cells`` (m,) whose bound (n, m) their best so
     far does not beat (``maps`` (n, m) are their map values there; bound < 0: not needed),
     in one matrix product over the union of those cells (a plain dense product where that
-    union is the whole map, as for a flat map over a textureless region)."""
+    union is the whole map, as for a flat map over a textureless region).
+
+    Where that union is large, each query first scores its ``PROBE_CELLS`` needed cells of
+    largest estimate ``w * (q . cell mean)``: in a flat map the best product is set by the
+    cosines, so a best found this way prunes far more of the union than the |w| order would."""
     need = ~_beats(val.unsqueeze(1), bound) & (bound >= 0)
     used = need.any(dim=0).nonzero().squeeze(1)
     if used.numel() == 0:
         return val, idx
-    r2, ids, n = grid.ratio ** 2, cells[used], qfeat.shape[0]
+    n = qfeat.shape[0]
     rows = qfeat if n >= GEMM_ROWS else F.pad(qfeat, (0, 0, 0, GEMM_ROWS - n))
-    cos = (rows @ grid.cells[ids].reshape(-1, qfeat.shape[1]).t())[:n]  # (n, m' * r2)
-    mag = torch.where(need[:, used], bound[:, used], -1.0)
-    flat = grid.flat_indices(ids.unsqueeze(0)).expand(qfeat.shape[0], -1)
-    v, i = _best(cos.view(-1, used.numel(), r2), maps[:, used], mag, flat)
+    if used.numel() > PROBE_UNION:
+        mean, _ = grid.bounds()
+        estimate = (rows @ mean[cells[used]].t())[:n].mul_(maps[:, used])
+        estimate.masked_fill_(~need[:, used], float("-inf"))
+        top, pick = estimate.topk(min(PROBE_CELLS, used.numel()), dim=1)
+        probe = torch.unique(pick[top > float("-inf")])
+        v, i = _score_cells(rows, n, cells[used[probe]], maps[:, used[probe]], grid)
+        val, idx = _better(v, i, val, idx)
+        need &= ~_beats(val.unsqueeze(1), bound)
+        used = need.any(dim=0).nonzero().squeeze(1)
+        if used.numel() == 0:
+            return val, idx
+    v, i = _score_cells(rows, n, cells[used], maps[:, used], grid)
     return _better(v, i, val, idx)
+
+
+def _score_cells(rows, n, ids, maps, grid: FineGrid):
+    """Best product ``map * cos`` of each of n queries (fine features ``rows``, padded to at
+    least ``GEMM_ROWS``) over every fine position of the cells ``ids`` (m,), their map
+    values ``maps`` (n, m); the lowest flat index among equal products.
+
+    The positions are laid out in flat-index order, so the first maximum (``torch.max``
+    returns the first) is the lowest flat index. A cell that the query did not need may be
+    among them: its bound is beaten by the query's best, so it cannot win the merge."""
+    r2 = grid.ratio ** 2
+    flat, order = grid.flat_indices(ids.unsqueeze(0)).squeeze(0).sort()
+    source = (ids.unsqueeze(1) * r2 + torch.arange(r2, device=ids.device)).reshape(-1)[order]
+    panel = grid.cells.view(-1, grid.cells.shape[2]).index_select(0, source)
+    cos = (rows @ panel.t())[:n]
+    weights = maps.index_select(1, order // r2)
+    v, arg = cos.mul_(weights).max(dim=1)
+    return v, flat[arg]
