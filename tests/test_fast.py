@@ -111,6 +111,24 @@ def assert_same_matches(a, b, rtol=1e-5):
     assert np.all(np.diff(a.scores) <= 1e-6 * np.abs(a.scores[:-1]) + 1e-12)
 
 
+@pytest.mark.parametrize("strip", [16, 5])
+@pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
+def test_strip_maxima(monkeypatch, strip, budget):
+    # tiles of 6 rows: the strips of A cells (5 or 16) straddle tiles
+    monkeypatch.setattr(fast, "STRIP", strip)
+    coarse_A, coarse_B, _, _ = _random_case(3)
+    corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
+    table = corr.reshape(30, 28).abs()
+    stats = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=4 * 7 * 4 * 8 * 3)
+    assert stats.info["tile_rows"] == 6
+    for strips, values in ((stats.row_strip, table), (stats.col_strip, table.t())):
+        n, m = values.shape
+        assert strips.shape == (n, -(-m // strip))
+        for j in range(strips.shape[1]):
+            expected = values[:, j * strip:(j + 1) * strip].amax(dim=1)
+            assert torch.allclose(strips[:, j], expected, rtol=1e-6, atol=0)
+
+
 def test_partial_selection_from_stats_matches_dense():
     coarse_A, coarse_B, _, _ = _random_case(7)
     corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
@@ -132,8 +150,9 @@ def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, probe, d
     monkeypatch.setattr(fast, "GROUP_ROUNDS", rounds)
     monkeypatch.setattr(fast, "TIGHTEN_SHARE", tighten)
     monkeypatch.setattr(fast, "NEEDED_BLOCK", 5)
-    monkeypatch.setattr(fast, "FULL_CHUNK_BYTES", 4096)
+    monkeypatch.setattr(fast, "FULL_CHUNK_GROUPS", 2)
     monkeypatch.setattr(fast, "PROBE_UNION", probe)  # 0: every block probes first
+    monkeypatch.setattr(fast, "STRIP", 3)  # strips of 3 cells, across rows of the grid
     for seed in range(3):
         coarse_A, coarse_B, fine_A, fine_B = _random_case(seed, dtype=dtype)
         corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))

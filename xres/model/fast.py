@@ -46,10 +46,12 @@ TOP_K = 32  # top cells kept per row / column of C2
 GROUP_CELLS = 3  # candidate cells a group scores per round in step 1
 GROUP_ROUNDS = 8  # rounds of step 1 before the open queries go to step 2 (full search)
 TIGHTEN_SHARE = 1 / 8  # step 2: the cosine bound too when |weight| leaves more cells
-FULL_CHUNK_BYTES = 4 << 20  # step 2: groups at a time (few: their cells' union stays small)
+FULL_CHUNK_GROUPS = 8  # step 2: groups at a time (few: their cells' union stays small)
+STRIP = 16  # consecutive target cells (flat order) whose max |C2| is kept per row / column
 NEEDED_BLOCK = 64  # step 2: queries scored together over the union of their needed cells
 PROBE_UNION = 64  # step 2: a union of more needed cells than this is first probed
 PROBE_CELLS = 4  # step 2: cells per query in that probe
+PROBE_ROUNDS = 1  # step 2: probes before the union is scored
 QUERY_BATCH = 4096
 BOUND_MARGIN = 1e-5  # relative; far above float32 rounding of the bounds
 DEFAULT_TILE_BYTES = 32 << 20  # temporaries per tile
@@ -80,6 +82,8 @@ class CoarseStats:
     col_sum: torch.Tensor | None = None
     col_top: torch.Tensor | None = None  # (Lb, K) A cells
     col_bound: torch.Tensor | None = None
+    row_strip: torch.Tensor | None = None  # (La, ceil(Lb / STRIP)) max |C2| per strip of B
+    col_strip: torch.Tensor | None = None  # (Lb, ceil(La / STRIP)) max |C2| per strip of A
     info: dict = field(default_factory=dict)
 
     def to(self, device: torch.device) -> "CoarseStats":
@@ -217,7 +221,8 @@ def c2_rows(stats: CoarseStats, cells: torch.Tensor, source_is_A: bool = True) -
 
 
 def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
-    """Row/column sums, top-k cells and (k+1)-th |value| bounds, and the max per A cell."""
+    """Row/column sums, top-k cells and (k+1)-th |value| bounds, strip maxima of |value|,
+    and the max per A cell."""
     la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
     dev = stats.coarse_A.device
     stats.max2_row = torch.empty(la, device=dev)
@@ -225,6 +230,8 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
     stats.row_sum = torch.empty(la, dtype=torch.float64, device=dev)
     stats.row_top = torch.empty(la, k, dtype=torch.long, device=dev)
     stats.row_bound = torch.zeros(la, device=dev)
+    stats.row_strip = torch.empty(la, -(-lb // STRIP), device=dev)
+    col_strip = torch.zeros(-(-la // STRIP), lb, device=dev)  # (A strips, B cells) until the end
     col_sum = torch.zeros(lb, dtype=torch.float64, device=dev)
     col_vals = col_idx = None
     for r0 in range(0, la, rows_per_tile):
@@ -237,6 +244,13 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
         stats.row_top[r0:r1] = idx[:, :k]
         if lb > k:
             stats.row_bound[r0:r1] = vals[:, k]
+        stats.row_strip[r0:r1] = strip_max(mag, 1)
+        # the tile's rows, padded to whole strips of A (zero rows: |C2| >= 0), joined with the
+        # strip the previous tile began
+        lead = r0 % STRIP
+        s0 = r0 // STRIP
+        part = strip_max(F.pad(mag, (0, 0, lead, 0)), 0)
+        col_strip[s0:s0 + part.shape[0]] = torch.maximum(col_strip[s0:s0 + part.shape[0]], part)
         col_sum += block.sum(dim=0, dtype=torch.float64)
         tv, ti = mag.topk(min(k + 1, r1 - r0), dim=0)
         ti = ti + r0
@@ -247,6 +261,23 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
     stats.col_sum = col_sum
     stats.col_top = col_idx[:k].t().contiguous()
     stats.col_bound = col_vals[k] if la > k else torch.zeros(lb, device=dev)
+    stats.col_strip = col_strip.t().contiguous()
+
+
+def strip_max(mag: torch.Tensor, dim: int) -> torch.Tensor:
+    """Max of (n, m) non-negative values over consecutive runs of ``STRIP`` along ``dim``
+    (the last run padded with zeros)."""
+    size = mag.shape[dim]
+    pad = -size % STRIP
+    if dim == 1:
+        return F.pad(mag, (0, pad)).view(mag.shape[0], -1, STRIP).amax(dim=2)
+    return F.pad(mag, (0, 0, 0, pad)).view(-1, STRIP, mag.shape[1]).amax(dim=1)
+
+
+def strip_cells(strips: torch.Tensor, count: int) -> torch.Tensor:
+    """The cells (< count) of the given strips (m,), in order."""
+    cells = (strips.unsqueeze(1) * STRIP + torch.arange(STRIP, device=strips.device)).reshape(-1)
+    return cells[cells < count]
 
 
 class FineGrid:
@@ -400,6 +431,7 @@ class _Side:
         self.top = stats.row_top if source_is_A else stats.col_top
         self.bound = stats.row_bound if source_is_A else stats.col_bound
         self.sums = stats.row_sum if source_is_A else stats.col_sum
+        self.strips = stats.row_strip if source_is_A else stats.col_strip
         self.no_cell = target.no_cell
 
 
@@ -528,38 +560,57 @@ def _full_search(side: _Side, q, weights, total, val, idx):
 
     Cells are first pruned per group, from its four corner rows alone: every query j of the
     group has ``|map_j(t)| <= beta * max_k |C2_k(t)|``, ``beta = max_j sum_k w_jk / |total_j|``,
-    so a cell where that is beaten by the group's lowest best is dropped for all of them.
-    The bound of the cells left is |weight| (cos <= 1), or where that leaves many cells, the
-    tighter ``|weight| * min(1, |q . mean| + radius)`` (``FineGrid.bounds``)."""
+    so a cell where that is beaten by the group's lowest best is dropped for all of them;
+    first whole strips of ``STRIP`` cells from the stored strip maxima, then the cells of
+    the strips left from their exact values. The bound of the cells left is |weight|
+    (cos <= 1), or where that leaves many cells, the tighter
+    ``|weight| * min(1, |q . mean| + radius)`` (``FineGrid.bounds``)."""
     grid, lt = side.target, side.target.no_cell
     groups = _Groups(side, q, weights, total)
     val, idx = groups.padded(val, float("-inf")), groups.padded(idx, 1 << 62)
-    step = max(1, FULL_CHUNK_BYTES // (lt * 4 * 8))  # corner rows and bounds of a group
+    step = FULL_CHUNK_GROUPS
     for g0 in range(0, groups.count, step):
         part = groups.subset(slice(g0, g0 + step))
-        rows = c2_rows(side.stats, part.corners.reshape(-1), side.source_is_A).float()
-        rows = rows.view(part.count, 4, lt)
         beta = (part.weights.sum(dim=2) / part.total.abs()).amax(dim=1)  # (ng,)
+        beta = (beta * (1 + BOUND_MARGIN)).unsqueeze(1)
         lowest = val[g0:g0 + step].masked_fill(~part.present, float("inf")).amin(dim=1)
-        group_bound = rows.abs().amax(dim=1).mul_(beta.unsqueeze(1) * (1 + BOUND_MARGIN))
-        kept = ~_beats(lowest.unsqueeze(1), group_bound)  # (ng, Lt)
-        cells = kept.any(dim=0).nonzero().squeeze(1)  # the chunk's cells left
+        lowest = lowest.unsqueeze(1)
+        strips = side.strips[part.corners].amax(dim=1).mul_(beta)  # (ng, strips)
+        cells = strip_cells(_kept(lowest, strips), lt)
         if cells.numel() == 0:
             continue
-        w = part.maps(rows[:, :, cells])  # (ng, slots, m) exact map values
+        rows = c2_block(side.stats, part.corners, cells.expand(part.count, -1),
+                        side.source_is_A).float()  # (ng, 4, m)
+        kept = ~_beats(lowest, rows.abs().amax(dim=1).mul_(beta))  # (ng, m)
+        used = kept.any(dim=0)
+        if not used.all():
+            cells, rows, kept = cells[used], rows[:, :, used], kept[:, used]
+        if cells.numel() == 0:
+            continue
+        w = part.maps(rows)  # (ng, slots, m) exact map values
         g, s = part.present.nonzero().unbind(1)
         w, v, i = w[g, s], val[g0 + g, s], idx[g0 + g, s]  # present queries only
-        bound = w.abs().masked_fill_(~kept[g][:, cells], -1.0)
-        if (~_beats(v.unsqueeze(1), bound)).any(dim=0).sum() > lt * TIGHTEN_SHARE:
+        bound = w.abs()
+        kept = kept[g]
+        need = ~_beats(v.unsqueeze(1), bound) & kept
+        feats, qmean = part.features[g, s], None
+        if need.any(dim=0).sum() > lt * TIGHTEN_SHARE:
             mean, radius = grid.bounds()
-            cos_bound = (part.features[g, s] @ mean[cells].t()).abs_().add_(radius[cells])
-            bound = torch.where(bound >= 0, cos_bound.clamp_(max=1.0).mul_(w).abs_(), -1.0)
-        feats = part.features[g, s]
+            qmean = feats @ mean[cells].t()
+            bound = qmean.abs().add_(radius[cells]).clamp_(max=1.0).mul_(w).abs_()
+            need &= ~_beats(v.unsqueeze(1), bound)
         for b0 in range(0, g.numel(), NEEDED_BLOCK):  # neighbours share most needed cells
             b = slice(b0, b0 + NEEDED_BLOCK)
-            v[b], i[b] = _needed_cells(w[b], bound[b], cells, feats[b], v[b], i[b], grid)
+            v[b], i[b] = _needed_cells(w[b], bound[b], need[b], cells, feats[b], v[b], i[b],
+                                       grid, None if qmean is None else qmean[b])
         val[g0 + g, s], idx[g0 + g, s] = v, i
     return groups.per_query(val), groups.per_query(idx)
+
+
+def _kept(lowest: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
+    """Indices of the columns of bounds (ng, m) that some group's lowest best (ng, 1) does
+    not beat."""
+    return (~_beats(lowest, bounds)).any(dim=0).nonzero().squeeze(1)
 
 
 def _compact_unique(cells: torch.Tensor, fill: int) -> torch.Tensor:
@@ -598,33 +649,36 @@ def _better(v, i, val, idx):
     return torch.where(better, v, val), torch.where(better, i, idx)
 
 
-def _needed_cells(maps, bound, cells, qfeat, val, idx, grid: FineGrid):
-    """Score, for queries (n,), every one of ``cells`` (m,) whose bound (n, m) their best so
-    far does not beat (``maps`` (n, m) are their map values there; bound < 0: not needed),
-    in one matrix product over the union of those cells (a plain dense product where that
-    union is the whole map, as for a flat map over a textureless region).
+def _needed_cells(maps, bound, need, cells, qfeat, val, idx, grid: FineGrid, qmean=None):
+    """Score, for queries (n,), every one of ``cells`` (m,) that they ``need`` (n, m): whose
+    bound (n, m) their best so far does not beat (``maps`` (n, m) are their map values
+    there), in one matrix product over the union of those cells (a plain dense product where
+    that union is the whole map, as for a flat map over a textureless region).
 
     Where that union is large, each query first scores its ``PROBE_CELLS`` needed cells of
-    largest estimate ``w * (q . cell mean)``: in a flat map the best product is set by the
-    cosines, so a best found this way prunes far more of the union than the |w| order would."""
-    need = ~_beats(val.unsqueeze(1), bound) & (bound >= 0)
+    largest estimate ``w * (q . cell mean)`` (``qmean``: q . cell mean (n, m), if known): in
+    a flat map the best product is set by the cosines, so a best found this way prunes far
+    more of the union than the |w| order would."""
     used = need.any(dim=0).nonzero().squeeze(1)
-    if used.numel() == 0:
-        return val, idx
     n = qfeat.shape[0]
     rows = qfeat if n >= GEMM_ROWS else F.pad(qfeat, (0, 0, 0, GEMM_ROWS - n))
-    if used.numel() > PROBE_UNION:
-        mean, _ = grid.bounds()
-        estimate = (rows @ mean[cells[used]].t())[:n].mul_(maps[:, used])
-        estimate.masked_fill_(~need[:, used], float("-inf"))
+    for _ in range(PROBE_ROUNDS):
+        if used.numel() <= PROBE_UNION:
+            break
+        if qmean is None:
+            estimate = rows[:n] @ grid.bounds()[0][cells[used]].t()
+        else:
+            estimate = qmean[:, used]
+        estimate = estimate.mul_(maps[:, used]).masked_fill_(~need[:, used], float("-inf"))
         top, pick = estimate.topk(min(PROBE_CELLS, used.numel()), dim=1)
-        probe = torch.unique(pick[top > float("-inf")])
-        v, i = _score_cells(rows, n, cells[used[probe]], maps[:, used[probe]], grid)
+        probe = used[torch.unique(pick[top > float("-inf")])]
+        v, i = _score_cells(rows, n, cells[probe], maps[:, probe], grid)
         val, idx = _better(v, i, val, idx)
+        need[:, probe] = False
         need &= ~_beats(val.unsqueeze(1), bound)
         used = need.any(dim=0).nonzero().squeeze(1)
-        if used.numel() == 0:
-            return val, idx
+    if used.numel() == 0:
+        return val, idx
     v, i = _score_cells(rows, n, cells[used], maps[:, used], grid)
     return _better(v, i, val, idx)
 
@@ -634,14 +688,16 @@ def _score_cells(rows, n, ids, maps, grid: FineGrid):
     least ``GEMM_ROWS``) over every fine position of the cells ``ids`` (m,), their map
     values ``maps`` (n, m); the lowest flat index among equal products.
 
-    The positions are laid out in flat-index order, so the first maximum (``torch.max``
-    returns the first) is the lowest flat index. A cell that the query did not need may be
-    among them: its bound is beaten by the query's best, so it cannot win the merge."""
-    r2 = grid.ratio ** 2
-    flat, order = grid.flat_indices(ids.unsqueeze(0)).squeeze(0).sort()
-    source = (ids.unsqueeze(1) * r2 + torch.arange(r2, device=ids.device)).reshape(-1)[order]
-    panel = grid.cells.view(-1, grid.cells.shape[2]).index_select(0, source)
-    cos = (rows @ panel.t())[:n]
-    weights = maps.index_select(1, order // r2)
-    v, arg = cos.mul_(weights).max(dim=1)
-    return v, flat[arg]
+    Each cell's best position comes first (inside a cell, row-major order is flat order, and
+    ``torch.max`` returns the first maximum), then the lowest flat index among the cells that
+    reach the query's best. A cell that the query did not need may be among them: its bound
+    is beaten by the query's best, so it cannot win the merge."""
+    r2, m = grid.ratio ** 2, ids.shape[0]
+    panel = grid.cells.view(grid.cells.shape[0], -1).index_select(0, ids)
+    cos = (rows @ panel.view(m * r2, -1).t())[:n].view(n, m, r2)
+    cell_best, arg = cos.mul_(maps.unsqueeze(2)).max(dim=2)  # (n, m)
+    v = cell_best.max(dim=1).values
+    base = grid.flat_indices(ids.unsqueeze(0)).view(m, r2)
+    flat = torch.gather(base.expand(n, -1, -1), 2, arg.unsqueeze(2)).squeeze(2)
+    i = torch.where(cell_best == v.unsqueeze(1), flat, 1 << 62).amin(dim=1)
+    return v, i
