@@ -231,7 +231,7 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
     stats.row_top = torch.empty(la, k, dtype=torch.long, device=dev)
     stats.row_bound = torch.zeros(la, device=dev)
     stats.row_strip = torch.empty(la, -(-lb // STRIP), device=dev)
-    col_strip = torch.zeros(-(-la // STRIP), lb, device=dev)  # (A strips, B cells) until the end
+    stats.col_strip = col_strip = torch.zeros(lb, -(-la // STRIP), device=dev)
     col_sum = torch.zeros(lb, dtype=torch.float64, device=dev)
     col_vals = col_idx = None
     for r0 in range(0, la, rows_per_tile):
@@ -250,7 +250,8 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
         lead = r0 % STRIP
         s0 = r0 // STRIP
         part = strip_max(F.pad(mag, (0, 0, lead, 0)), 0)
-        col_strip[s0:s0 + part.shape[0]] = torch.maximum(col_strip[s0:s0 + part.shape[0]], part)
+        done = col_strip[:, s0:s0 + part.shape[0]]
+        torch.maximum(done, part.t(), out=done)
         col_sum += block.sum(dim=0, dtype=torch.float64)
         tv, ti = mag.topk(min(k + 1, r1 - r0), dim=0)
         ti = ti + r0
@@ -261,7 +262,6 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
     stats.col_sum = col_sum
     stats.col_top = col_idx[:k].t().contiguous()
     stats.col_bound = col_vals[k] if la > k else torch.zeros(lb, device=dev)
-    stats.col_strip = col_strip.t().contiguous()
 
 
 def strip_max(mag: torch.Tensor, dim: int) -> torch.Tensor:
