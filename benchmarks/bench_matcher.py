@@ -4,7 +4,9 @@
     python benchmarks/bench_matcher.py --device cuda         # GPU: 720 .. 3840 px
     python benchmarks/bench_matcher.py --resolutions 3840 --reference-max 0
 
-Each (resolution, path) runs in a fresh process so that its peak memory is its own. Printed
+Each (resolution, path) runs in a fresh process so that its peak memory is its own; the
+process first runs one untimed 256 px match with the same path (inside the peak memory
+measurement, which the larger match then sets). Printed
 per resolution: seconds per stage (backbone, coarse = correlation + mutual matching, fine =
 re-weighting + extraction), total, peak memory (CPU: resident-set growth during the match, and
 the process's peak RSS; CUDA: max allocated), the speed and memory ratios of the fast path
@@ -31,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+WARM_UP = 256  # px of the untimed match each child runs first
 sys.path.insert(0, str(REPO))
 
 
@@ -77,6 +80,11 @@ def child(args) -> None:
     a, b = read_image(args.image_a), read_image(args.image_b)
     timings: dict = {}
     with measure_peak(args.device) as peak:
+        # one small match first, untimed, so that the measured one does not pay one-off
+        # start-up costs (kernel selection, first allocations), the same for both paths; it
+        # is inside the peak measurement, so that its freed memory, which the allocator
+        # keeps, is not taken off the measured match's peak
+        match_pair(model, a, b, WARM_UP, path=args.path, device=args.device)
         start = time.perf_counter()
         result = match_pair(model, a, b, args.resolution, path=args.path, device=args.device,
                             timings=timings)

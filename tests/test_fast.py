@@ -206,3 +206,18 @@ def test_products_of_gemm_rows_rows_have_the_bits_of_large_products():
         assert torch.equal(rows @ targets.t(), large[start:start + fast.GEMM_ROWS])
         batched = torch.bmm(rows.unsqueeze(0), targets[:48].t().unsqueeze(0))[0]
         assert torch.equal(batched, large[start:start + fast.GEMM_ROWS, :48])
+
+
+def test_bound_margin_covers_the_rounding_of_cosines():
+    # the |weight| bound assumes a computed cosine is at most 1 + BOUND_MARGIN: the largest
+    # excess of a float32 self-product of unit vectors (cosine 1) over 1, in the products the
+    # fast path computes, must stay well inside the margin
+    g = torch.Generator().manual_seed(1)
+    features = l2_normalise(torch.randn(1, 256, 64, 64, generator=g))[0].flatten(1).t()
+    excess = 0.0
+    for start in range(0, features.shape[0], 512):
+        panel = features[start:start + 512]
+        for r in range(0, panel.shape[0], fast.GEMM_ROWS):
+            products = panel[r:r + fast.GEMM_ROWS] @ panel.t()
+            excess = max(excess, float(products.diagonal(offset=r).max()) - 1.0)
+    assert 0.0 < excess < fast.BOUND_MARGIN / 4

@@ -8,8 +8,9 @@ feature vectors and the stored maxima. When the whole tensor fits the memory bud
 built once and filtered in place instead (always so with learned consensus, whose 4D
 convolutions need the whole tensor).
 
-Alongside, each A cell keeps its row sum of C2, the K target cells of largest |C2| and the
-(K+1)-th largest |C2| (a bound on all the others); each B cell the same for its column.
+Alongside, each A cell keeps its row sum of C2, the K target cells of largest |C2|, the
+(K+1)-th largest |C2| (a bound on all the others) and the max |C2| over each strip of
+``STRIP`` consecutive B cells; each B cell the same for its column.
 
 Fine stage (``fast_best_matches``): a query's coarse map is the bilinear mix of (up to) four
 C2 rows divided by its sum; its value at a target cell bounds the score of the cell's fine
@@ -21,10 +22,13 @@ laid out cell by cell (``FineGrid``), so a cell's r x r features are one block t
    ``sum_k w_k * bound_k / |sum|``. Round by round, each group scores the few candidates of
    largest |weight| that one of its queries still needs, in one matrix product, until every
    query's best product beats all its remaining bounds.
-2. full search, for the queries left open (flat maps): cells are pruned per group from the
-   corner rows alone, then every cell whose bound (|weight|, or |weight| times a cosine
-   bound from the cell's mean fine feature and radius) the query's best does not beat is
-   scored, a block of queries in one matrix product over the union of their cells.
+2. full search, for the queries left open (flat maps): whole strips, then cells, are pruned
+   per group from the corner rows' strip maxima and values alone; the exact map values of
+   the cells left are computed. Each query first scores its few needed cells of largest
+   estimate ``weight * (q . cell mean)`` (in a flat map the cosines decide, so this finds a
+   high best early), then every cell whose bound (|weight|, or |weight| times a cosine
+   bound from the cell's mean fine feature and radius) its best does not beat; a block of
+   queries is scored in one matrix product over the union of their cells.
 
 The argmax is therefore that of the dense search; ties go to the lowest flat index, as
 ``torch.max`` does (a cell that only ties a bound, within a margin above float32 rounding,
@@ -118,6 +122,7 @@ def coarse_stats(coarse_A: torch.Tensor, coarse_B: torch.Tensor, budget_bytes: i
         coarse_A, coarse_B: (1, C, h, w) L2-normalised coarse features.
         budget_bytes: the most bytes of correlation to hold at once; the whole C2 is kept
             when it fits (with one tile of temporaries), else it is processed tile by tile.
+            The strip maxima (1/8 of C2's size in float32) are kept in either case.
         filtered: an already filtered C2 (e.g. after learned consensus), kept whole.
     """
     _, _, ha, wa = coarse_A.shape
