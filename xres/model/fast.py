@@ -324,11 +324,18 @@ class FineGrid:
 
     def flat_indices(self, cells: torch.Tensor) -> torch.Tensor:
         """Row-major flat fine indices of the r x r positions of cells (n, m) -> (n, m*r*r)."""
+        return (self.origins(cells).unsqueeze(-1) + self.offsets(cells.device)).flatten(-2)
+
+    def origins(self, cells: torch.Tensor) -> torch.Tensor:
+        """Flat fine index of each cell's first (top-left) position, same shape as cells."""
         r = self.ratio
-        offsets = (torch.arange(r, device=cells.device).repeat_interleave(r) * self.wf
-                   + torch.arange(r, device=cells.device).repeat(r))
-        base = (cells // self.w) * (r * self.wf) + (cells % self.w) * r
-        return (base.unsqueeze(-1) + offsets).flatten(-2)
+        return (cells // self.w) * (r * self.wf) + (cells % self.w) * r
+
+    def offsets(self, device) -> torch.Tensor:
+        """(r*r,) flat offsets of a cell's positions from its origin, row-major."""
+        r = self.ratio
+        return (torch.arange(r, device=device).repeat_interleave(r) * self.wf
+                + torch.arange(r, device=device).repeat(r))
 
     def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean fine feature of each cell (L, C) and the largest distance of the cell's fine
@@ -549,8 +556,9 @@ def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rou
         pick3 = pick.unsqueeze(1).expand(-1, slots, -1)
         w_pick = torch.gather(w[live], 2, pick3)
         b_pick = torch.gather(bound[live], 2, pick3).masked_fill(~on.unsqueeze(1), -1.0)
-        flat = side.target.flat_indices(cells).repeat_interleave(slots, dim=0)
-        v, i = _best(cos.view(-1, m, r2), w_pick.view(-1, m), b_pick.view(-1, m), flat)
+        origins = side.target.origins(cells).repeat_interleave(slots, dim=0)
+        v, i = _best(cos.view(-1, m, r2), w_pick.view(-1, m), b_pick.view(-1, m), origins,
+                     side.target.offsets(cells.device))
         v, i = v.view(-1, slots), i.view(-1, slots)
         val[live], idx[live] = _better(v, i, val[live], idx[live])
     open_ = torch.zeros_like(groups.present)
@@ -630,20 +638,19 @@ def _compact_unique(cells: torch.Tensor, fill: int) -> torch.Tensor:
     return out[:, :width]
 
 
-def _best(cos, weight, mag, flat):
+def _best(cos, weight, mag, origins, offsets):
     """Max over cells x fine positions of weight * cos; lowest flat index among ties.
 
-    cos (nq, m, r*r), weight and mag (nq, m) (mag < 0 = ignore), flat (nq, m*r*r)."""
-    nq, m, r2 = cos.shape
-    prod = (cos * weight.unsqueeze(2)).masked_fill_((mag < 0).unsqueeze(2), float("-inf"))
-    prod = prod.view(nq, m * r2)
-    v, arg = prod.max(dim=1)
-    i = flat.gather(1, arg.unsqueeze(1)).squeeze(1)
-    ties = ((prod == v.unsqueeze(1)).sum(dim=1) > 1) & (v > float("-inf"))
-    if ties.any():  # lowest flat index among equal maxima, like the dense argmax
-        t = ties.nonzero().squeeze(1)
-        big = torch.full_like(flat[t], 1 << 62)
-        i[t] = torch.where(prod[t] == v[t].unsqueeze(1), flat[t], big).min(dim=1).values
+    cos (nq, m, r*r) (overwritten), weight and mag (nq, m) (mag < 0 = ignore), origins
+    (nq, m) (or broadcastable) the cells' first flat indices, offsets (r*r,) their positions'.
+    Each cell's best position comes first: inside a cell row-major order is flat order, and
+    ``torch.max`` returns the first maximum. Then the lowest flat index among the cells that
+    reach the query's best."""
+    cell_best, arg = cos.mul_(weight.unsqueeze(2)).max(dim=2)  # (nq, m)
+    cell_best.masked_fill_(mag < 0, float("-inf"))
+    v = cell_best.max(dim=1).values
+    cell_flat = origins + offsets[arg]
+    i = torch.where(cell_best == v.unsqueeze(1), cell_flat, 1 << 62).amin(dim=1)
     return v, i
 
 
@@ -691,18 +698,11 @@ def _needed_cells(maps, bound, need, cells, qfeat, val, idx, grid: FineGrid, qme
 def _score_cells(rows, n, ids, maps, grid: FineGrid):
     """Best product ``map * cos`` of each of n queries (fine features ``rows``, padded to at
     least ``GEMM_ROWS``) over every fine position of the cells ``ids`` (m,), their map
-    values ``maps`` (n, m); the lowest flat index among equal products.
-
-    Each cell's best position comes first (inside a cell, row-major order is flat order, and
-    ``torch.max`` returns the first maximum), then the lowest flat index among the cells that
-    reach the query's best. A cell that the query did not need may be among them: its bound
-    is beaten by the query's best, so it cannot win the merge."""
+    values ``maps`` (n, m); the lowest flat index among equal products (``_best``). A cell
+    that the query did not need may be among them: its bound is beaten by the query's best,
+    so it cannot win the merge."""
     r2, m = grid.ratio ** 2, ids.shape[0]
     panel = grid.cells.view(grid.cells.shape[0], -1).index_select(0, ids)
     cos = (rows @ panel.view(m * r2, -1).t())[:n].view(n, m, r2)
-    cell_best, arg = cos.mul_(maps.unsqueeze(2)).max(dim=2)  # (n, m)
-    v = cell_best.max(dim=1).values
-    base = grid.flat_indices(ids.unsqueeze(0)).view(m, r2)
-    flat = torch.gather(base.expand(n, -1, -1), 2, arg.unsqueeze(2)).squeeze(2)
-    i = torch.where(cell_best == v.unsqueeze(1), flat, 1 << 62).amin(dim=1)
-    return v, i
+    return _best(cos, maps, maps.new_zeros(()).expand(n, m), grid.origins(ids),
+                 grid.offsets(ids.device))
