@@ -185,8 +185,6 @@ def c2_block(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor,
     With ``source_is_A`` corners are A cells and targets B cells, else the reverse. Rebuilt
     from the coarse features and the stored maxima when C2 is not kept whole.
     """
-    nq, m = cells.shape
-    a, b = (corners, cells) if source_is_A else (cells, corners)
     if stats.full is not None:
         lb = stats.full.shape[1]
         if source_is_A:
