@@ -55,7 +55,6 @@ STRIP = 16  # consecutive target cells (flat order) whose max |C2| is kept per r
 NEEDED_BLOCK = 64  # step 2: queries scored together over the union of their needed cells
 PROBE_UNION = 64  # step 2: a union of more needed cells than this is first probed
 PROBE_CELLS = 4  # step 2: cells per query in that probe
-PROBE_ROUNDS = 1  # step 2: probes before the union is scored
 QUERY_BATCH = 4096
 BOUND_MARGIN = 1e-5  # relative; far above float32 rounding of the bounds
 DEFAULT_TILE_BYTES = 32 << 20  # temporaries per tile
@@ -248,13 +247,9 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
         if lb > k:
             stats.row_bound[r0:r1] = vals[:, k]
         stats.row_strip[r0:r1] = strip_max(mag, 1)
-        # the tile's rows, padded to whole strips of A (zero rows: |C2| >= 0), joined with the
-        # strip the previous tile began
-        lead = r0 % STRIP
-        s0 = r0 // STRIP
-        part = strip_max(F.pad(mag, (0, 0, lead, 0)), 0)
-        done = col_strip[:, s0:s0 + part.shape[0]]
-        torch.maximum(done, part.t(), out=done)
+        # the tile's rows by strips of A; its first rows may end a strip the previous tile began
+        _merge_strips(col_strip, r0 // STRIP, strip_max(mag[:min(-r0 % STRIP, r1 - r0)], 0))
+        _merge_strips(col_strip, -(-r0 // STRIP), strip_max(mag[-r0 % STRIP:], 0))
         col_sum += block.sum(dim=0, dtype=torch.float64)
         tv, ti = mag.topk(min(k + 1, r1 - r0), dim=0)
         ti = ti + r0
@@ -268,13 +263,25 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
 
 
 def strip_max(mag: torch.Tensor, dim: int) -> torch.Tensor:
-    """Max of (n, m) non-negative values over consecutive runs of ``STRIP`` along ``dim``
-    (the last run padded with zeros)."""
+    """Max of (n, m) values over consecutive runs of ``STRIP`` along ``dim`` (the last run may
+    be shorter); no copy of ``mag``."""
     size = mag.shape[dim]
-    pad = -size % STRIP
-    if dim == 1:
-        return F.pad(mag, (0, pad)).view(mag.shape[0], -1, STRIP).amax(dim=2)
-    return F.pad(mag, (0, 0, 0, pad)).view(-1, STRIP, mag.shape[1]).amax(dim=1)
+    whole = size // STRIP * STRIP
+    parts = []
+    if whole:
+        parts.append(mag.narrow(dim, 0, whole).unflatten(dim, (-1, STRIP)).amax(dim=dim + 1))
+    if whole < size:
+        parts.append(mag.narrow(dim, whole, size - whole).amax(dim=dim, keepdim=True))
+    if not parts:  # no values: no strips
+        return mag.narrow(dim, 0, 0)
+    return torch.cat(parts, dim=dim) if len(parts) > 1 else parts[0]
+
+
+def _merge_strips(strips: torch.Tensor, first: int, part: torch.Tensor) -> None:
+    """strips[:, first:first + k] = max(strips[:, first:...], part.t()) for part (k, m)."""
+    if part.shape[0]:
+        done = strips[:, first:first + part.shape[0]]
+        torch.maximum(done, part.t(), out=done)
 
 
 def strip_cells(strips: torch.Tensor, count: int) -> torch.Tensor:
@@ -639,13 +646,14 @@ def _compact_unique(cells: torch.Tensor, fill: int) -> torch.Tensor:
 def _best(cos, weight, mag, origins, offsets):
     """Max over cells x fine positions of weight * cos; lowest flat index among ties.
 
-    cos (nq, m, r*r) (overwritten), weight and mag (nq, m) (mag < 0 = ignore), origins
+    cos (nq, m, r*r) (overwritten), weight and mag (nq, m) (mag < 0 = ignore; None: none), origins
     (nq, m) (or broadcastable) the cells' first flat indices, offsets (r*r,) their positions'.
     Each cell's best position comes first: inside a cell row-major order is flat order, and
     ``torch.max`` returns the first maximum. Then the lowest flat index among the cells that
     reach the query's best."""
     cell_best, arg = cos.mul_(weight.unsqueeze(2)).max(dim=2)  # (nq, m)
-    cell_best.masked_fill_(mag < 0, float("-inf"))
+    if mag is not None:
+        cell_best.masked_fill_(mag < 0, float("-inf"))
     v = cell_best.max(dim=1).values
     cell_flat = origins + offsets[arg]
     i = torch.where(cell_best == v.unsqueeze(1), cell_flat, 1 << 62).amin(dim=1)
@@ -672,9 +680,7 @@ def _needed_cells(maps, bound, need, cells, qfeat, val, idx, grid: FineGrid, qme
     used = need.any(dim=0).nonzero().squeeze(1)
     n = qfeat.shape[0]
     rows = qfeat if n >= GEMM_ROWS else F.pad(qfeat, (0, 0, 0, GEMM_ROWS - n))
-    for _ in range(PROBE_ROUNDS):
-        if used.numel() <= PROBE_UNION:
-            break
+    if used.numel() > PROBE_UNION:
         if qmean is None:
             estimate = rows[:n] @ grid.bounds()[0][cells[used]].t()
         else:
@@ -702,5 +708,4 @@ def _score_cells(rows, n, ids, maps, grid: FineGrid):
     r2, m = grid.ratio ** 2, ids.shape[0]
     panel = grid.cells.view(grid.cells.shape[0], -1).index_select(0, ids)
     cos = (rows @ panel.view(m * r2, -1).t())[:n].view(n, m, r2)
-    return _best(cos, maps, maps.new_zeros(()).expand(n, m), grid.origins(ids),
-                 grid.offsets(ids.device))
+    return _best(cos, maps, None, grid.origins(ids), grid.offsets(ids.device))

@@ -59,7 +59,6 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
             path); its ``moves`` list records what crossed between them. Default: all on
             ``device``.
     """
-
     from xres.devices import Placement, Slot
 
     if placement is None:
