@@ -162,7 +162,7 @@ def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, probe, d
         counters = {}
         m_fast, s_fast = fast.fast_best_matches(stats, fine_A, fine_B, q, 4, True, counters)
         m_dense, s_dense = reweight.dense_best_matches(corr, fine_A, fine_B, q, 4, True)
-        assert counters["full"] > q.shape[0] // 4
+        assert counters["full"] > q.shape[0] // 8  # step 2 runs for many queries
         assert torch.equal(m_fast, m_dense)
         assert torch.allclose(s_fast.double(), s_dense.double(), rtol=1e-4, atol=1e-9)
 

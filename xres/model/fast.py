@@ -532,43 +532,59 @@ def _group_search(side: _Side, q, weights, corners, total):
 
 def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rounds: int,
             per_round: int) -> torch.Tensor:
-    """The scoring loop shared by both steps, updating ``val`` and ``idx`` (ng, slots) in place.
+    """Step 1's scoring loop, updating ``val`` and ``idx`` (ng, slots) in place.
 
     cand (ng, U) candidate cells of each group; w, bound (ng, slots, U) each query's map value
-    there and a bound on its products there (< 0: not a candidate); outside (ng, slots) a bound
-    on every other cell. Each round, a group scores the ``per_round`` unscored candidates of
-    largest bound that one of its queries still needs (bound not beaten by its best), in one
-    matrix product of the group's fine features against those cells'. Returns settled
-    (ng, slots): nothing needed any more and the best beats ``outside``.
+    there and a bound on its products there (< 0: not a candidate; ``bound`` is consumed);
+    outside (ng, slots) a bound on every other cell. Each round, a group scores the
+    ``per_round`` unscored candidates of largest bound that one of its queries still needs
+    (bound not beaten by its best), in one matrix product of the group's fine features
+    against those cells'. Returns settled (ng, slots): nothing needed any more and the best
+    beats ``outside``.
     """
     slots, r2, u = groups.slots, side.ratio ** 2, cand.shape[1]
-    scored = torch.zeros(groups.count, u, dtype=torch.bool, device=cand.device)
-    live = torch.arange(groups.count, device=cand.device)
-    for _ in range(rounds + 1):
-        b = bound[live]
-        need = (b >= 0) & ~_beats(val[live].unsqueeze(2), b) & ~scored[live].unsqueeze(1)
-        top, pick = torch.where(need, b, -1.0).amax(dim=1).topk(min(per_round, u), dim=1)
+    dev = cand.device
+    # reach = bound with the margin of ``_beats``: a candidate is needed while
+    # reach >= best; scored and non-candidates get -1 (never needed)
+    reach = bound.mul_(1 + BOUND_MARGIN).add_(1e-30)
+    held = torch.arange(groups.count, device=dev)  # groups of the compacted arrays
+    feats, cands, ws = groups.features, cand, w
+    live = held  # positions in the compacted arrays of the groups still going
+    slot_ix = torch.arange(slots, device=dev).view(1, -1, 1)
+    for round_ in range(rounds + 1):
+        if live.numel() < held.numel() // 2:  # compact, so the bookkeeping shrinks too
+            held, feats, cands, ws, reach = (held[live], feats[live], cands[live], ws[live],
+                                             reach[live])
+            live = torch.arange(held.numel(), device=dev)
+        g = held[live]
+        r = reach if live.numel() == held.numel() else reach[live]
+        needed = torch.where(r >= val[g].unsqueeze(2), r, -1.0)
+        if round_ == rounds:  # the last pass only finds which queries are still open
+            open_ = torch.zeros_like(groups.present)
+            open_[g] = needed.amax(dim=2) >= 0
+            return ~open_ & _beats(val, outside)
+        top, pick = needed.amax(dim=1).topk(min(per_round, u), dim=1)
         on = top >= 0
         going = on.any(dim=1)
-        live, pick, on = live[going], pick[going], on[going]
-        if live.numel() == 0 or _ == rounds:  # the last pass only finds who is still open
+        live, g, pick, on = live[going], g[going], pick[going], on[going]
+        if live.numel() == 0:
             break
-        scored[live.unsqueeze(1).expand_as(pick)[on], pick[on]] = True
-        cells = torch.gather(cand[live], 1, pick).masked_fill(~on, side.no_cell)
+        rows3 = live.view(-1, 1, 1)
+        pick3 = pick.unsqueeze(1)
+        w_pick = ws[rows3, slot_ix, pick3]  # (n, slots, m)
+        ignore = (reach[rows3, slot_ix, pick3] < 0) | ~on.unsqueeze(1)
+        reach[rows3, slot_ix, pick3] = -1.0  # scored: never needed again
+        cells = torch.gather(cands[live], 1, pick).masked_fill(~on, side.no_cell)
         m = cells.shape[1]
-        cos = torch.bmm(groups.features[live], side.target.gather(cells).transpose(1, 2))
+        f = feats if live.numel() == feats.shape[0] else feats[live]
+        cos = torch.bmm(f, side.target.gather(cells).transpose(1, 2))
         cos = cos[:, :slots].contiguous() if cos.shape[1] > slots else cos
-        pick3 = pick.unsqueeze(1).expand(-1, slots, -1)
-        w_pick = torch.gather(w[live], 2, pick3)
-        b_pick = torch.gather(bound[live], 2, pick3).masked_fill(~on.unsqueeze(1), -1.0)
         origins = side.target.origins(cells).repeat_interleave(slots, dim=0)
-        v, i = _best(cos.view(-1, m, r2), w_pick.view(-1, m), b_pick.view(-1, m), origins,
+        mag = torch.where(ignore, -1.0, 1.0).view(-1, m)
+        v, i = _best(cos.view(-1, m, r2), w_pick.view(-1, m), mag, origins,
                      side.target.offsets(cells.device))
-        v, i = v.view(-1, slots), i.view(-1, slots)
-        val[live], idx[live] = _better(v, i, val[live], idx[live])
-    open_ = torch.zeros_like(groups.present)
-    open_[live] = True  # groups whose queries may still need a candidate
-    return ~open_ & _beats(val, outside)
+        val[g], idx[g] = _better(v.view(-1, slots), i.view(-1, slots), val[g], idx[g])
+    return _beats(val, outside)  # no candidate is needed any more
 
 
 def _full_search(side: _Side, q, weights, total, val, idx):
@@ -646,18 +662,22 @@ def _compact_unique(cells: torch.Tensor, fill: int) -> torch.Tensor:
 def _best(cos, weight, mag, origins, offsets):
     """Max over cells x fine positions of weight * cos; lowest flat index among ties.
 
-    cos (nq, m, r*r) (overwritten), weight and mag (nq, m) (mag < 0 = ignore; None: none), origins
-    (nq, m) (or broadcastable) the cells' first flat indices, offsets (r*r,) their positions'.
-    Each cell's best position comes first: inside a cell row-major order is flat order, and
-    ``torch.max`` returns the first maximum. Then the lowest flat index among the cells that
-    reach the query's best."""
-    cell_best, arg = cos.mul_(weight.unsqueeze(2)).max(dim=2)  # (nq, m)
+    cos (nq, m, r*r) (overwritten), weight and mag (nq, m) (mag < 0 = ignore; None: none),
+    origins (nq, m) (or broadcastable) the cells' first flat indices, offsets (r*r,) their
+    positions'. The maximum needs no indices (cheaper); only the few cells that reach a
+    query's best are searched for the position: inside a cell row-major order is flat order,
+    so its first position of the best product, then the lowest of those over the cells."""
+    products = cos.mul_(weight.unsqueeze(2))
+    cell_best = products.amax(dim=2)  # (nq, m)
     if mag is not None:
         cell_best.masked_fill_(mag < 0, float("-inf"))
-    v = cell_best.max(dim=1).values
-    cell_flat = origins + offsets[arg]
-    i = torch.where(cell_best == v.unsqueeze(1), cell_flat, 1 << 62).amin(dim=1)
-    return v, i
+    v = cell_best.amax(dim=1)
+    query, cell = ((cell_best == v.unsqueeze(1)) & (v > float("-inf")).unsqueeze(1)).nonzero(
+        as_tuple=True)
+    position = (products[query, cell] == v[query].unsqueeze(1)).byte().argmax(dim=1)
+    flat = origins.expand_as(cell_best)[query, cell] + offsets[position]
+    i = torch.full_like(v, 1 << 62, dtype=torch.long)
+    return v, i.scatter_reduce_(0, query, flat, "amin")
 
 
 def _better(v, i, val, idx):
