@@ -167,6 +167,35 @@ def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, probe, d
         assert torch.allclose(s_fast.double(), s_dense.double(), rtol=1e-4, atol=1e-9)
 
 
+@pytest.mark.parametrize("rounds", [1, 2])
+def test_group_search_settles_each_query_on_its_own(monkeypatch, rounds):
+    # step 1 settles a query once its own best beats all its bounds, even while other
+    # queries of its source cell still need candidates; a settled query has the dense answer
+    monkeypatch.setattr(fast, "GROUP_ROUNDS", rounds)
+    mixed = 0
+    for seed in range(3):
+        coarse_A, coarse_B, fine_A, fine_B = _random_case(seed, ha=6, wa=8, hb=6, wb=8, c=16)
+        corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
+        stats = fast.coarse_stats(coarse_A, coarse_B, 1 << 30)
+        q = torch.stack([torch.arange(32).repeat_interleave(24), torch.arange(24).repeat(32)], 1)
+        m_dense, s_dense = reweight.dense_best_matches(corr, fine_A, fine_B, q, 4, True)
+        side = fast._Side(stats, True, 4, fast.FineGrid(fine_A, 4), fast.FineGrid(fine_B, 4))
+        weights, corners = reweight.bilinear_corners(q, 4, 6, 8)
+        total = ((weights.double() * side.sums[corners]).sum(dim=1) + reweight.ROW_EPS).float()
+        val, idx, settled = fast._group_search(side, q, weights, corners, total)
+        assert 0 < int(settled.sum()) < q.shape[0]
+        flat = m_dense[:, 1] * 32 + m_dense[:, 0]
+        assert torch.equal(idx[settled], flat[settled])
+        _, s_fast = fast.fast_best_matches(stats, fine_A, fine_B, q, 4, True)  # = dense (above)
+        assert torch.equal(val[settled], s_fast[settled])
+        cell = (q[:, 1] // 4) * 8 + q[:, 0] // 4
+        some = torch.zeros(48, dtype=torch.bool).index_put_((cell,), settled, accumulate=True)
+        every = torch.ones(48, dtype=torch.bool)
+        every[cell[~settled]] = False
+        mixed += int((some & ~every).sum())  # cells with settled and open queries
+    assert mixed > 0
+
+
 def test_fine_grid_layout_and_bounds():
     g = torch.Generator().manual_seed(3)
     features = l2_normalise(torch.randn(1, 6, 8, 12, generator=g))
