@@ -205,6 +205,22 @@ def c2_block(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor,
     return c
 
 
+def c2_shared(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor,
+              source_is_A: bool = True) -> torch.Tensor:
+    """C2 between groups' corner cells (ng, 4) and the same target cells (m,) for all:
+    (ng, 4, m). Neighbouring groups share corners, so with C2 kept whole each distinct corner
+    is read once (the reads are scattered over a large tensor: they are the cost)."""
+    if stats.full is None:
+        return c2_block(stats, corners, cells.expand(corners.shape[0], -1), source_is_A)
+    lb = stats.full.shape[1]
+    distinct, inverse = torch.unique(corners, return_inverse=True)
+    if source_is_A:
+        flat = distinct.unsqueeze(1) * lb + cells.unsqueeze(0)
+    else:
+        flat = cells.unsqueeze(0) * lb + distinct.unsqueeze(1)
+    return stats.full.view(-1).take(flat)[inverse]
+
+
 def c2_rows(stats: CoarseStats, cells: torch.Tensor, source_is_A: bool = True) -> torch.Tensor:
     """Whole C2 rows (A cells, over B) or columns (B cells, over A) of the given cells."""
     if stats.full is not None:
@@ -613,8 +629,7 @@ def _full_search(side: _Side, q, weights, total, val, idx):
         cells = strip_cells(_kept(lowest, strips), lt)
         if cells.numel() == 0:
             continue
-        rows = c2_block(side.stats, part.corners, cells.expand(part.count, -1),
-                        side.source_is_A).float()  # (ng, 4, m)
+        rows = c2_shared(side.stats, part.corners, cells, side.source_is_A).float()  # (ng, 4, m)
         kept = ~_beats(lowest, rows.abs().amax(dim=1).mul_(beta))  # (ng, m)
         used = kept.any(dim=0)
         if not used.all():
