@@ -92,7 +92,7 @@ def child(args) -> None:
     np.savez(args.out, matches=result.matches_resized, scores=result.scores)
     print(json.dumps({"timings": timings, "total": total, "peak": peak[0],
                       "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
-                      "n": int(len(result.scores))}))
+                      "n": len(result.scores)}))
 
 
 def run_child(args, path: str, resolution: int, out: Path) -> dict | None:

@@ -45,7 +45,7 @@ class ModelConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         return cls(backbone=d["backbone"], nc_learned=bool(d["nc_learned"]),
                    nc_kernel_sizes=tuple(d["nc_kernel_sizes"]), nc_channels=tuple(d["nc_channels"]),
                    im_fe_ratio=int(d.get("im_fe_ratio", 16)),

@@ -144,8 +144,7 @@ def _official_config(args, path: Path) -> tuple[ModelConfig, str]:
 
 def load_state_dict_strict(model: torch.nn.Module, state_dict: dict, path: Path) -> None:
     """Copy weights by name; any missing or unexpected weight is an error naming it."""
-    state = {(k[len("module."):] if k.startswith("module.") else k): v
-             for k, v in state_dict.items()}
+    state = {k.removeprefix("module."): v for k, v in state_dict.items()}
     expected = model.state_dict()
     optional = {k for k in expected if k.endswith("num_batches_tracked")}
     missing = [k for k in expected if k not in state and k not in optional]

@@ -20,15 +20,16 @@ laid out cell by cell (``FineGrid``), so a cell's r x r features are one block t
 1. group search: the queries of one source coarse cell share their four corner rows, hence
    one candidate list (the union of the rows' top-K cells); every other cell is bounded by
    ``sum_k w_k * bound_k / |sum|``. Round by round, each group scores the few candidates of
-   largest |weight| that one of its queries still needs, in one matrix product, until every
-   query's best product beats all its remaining bounds.
-2. full search, for the queries left open (flat maps): whole strips, then cells, are pruned
-   per group from the corner rows' strip maxima and values alone; the exact map values of
-   the cells left are computed. Each query first scores its few needed cells of largest
-   estimate ``weight * (q . cell mean)`` (in a flat map the cosines decide, so this finds a
-   high best early), then every cell whose bound (|weight|, or |weight| times a cosine
-   bound from the cell's mean fine feature and radius) its best does not beat; a block of
-   queries is scored in one matrix product over the union of their cells.
+   largest |weight| that one of its queries still needs, in one matrix product; a query is
+   settled as soon as its own best product beats all its remaining bounds.
+2. full search, for the queries left open (flat or broad maps): whole strips, then cells,
+   are pruned per group from the corner rows' strip maxima and values alone; the exact map
+   values of the cells left are computed. Where a block of queries needs many cells, each
+   query first scores its few needed cells of largest estimate ``weight * (q . cell mean)``
+   (in a flat map the cosines decide, so this finds a high best early); then every cell
+   whose bound (|weight|, or |weight| times a cosine bound from the cell's mean fine feature
+   and radius) its best does not beat is scored, a block of queries in one matrix product
+   over the union of their cells.
 
 The argmax is therefore that of the dense search; ties go to the lowest flat index, as
 ``torch.max`` does (a cell that only ties a bound, within a margin above float32 rounding,
@@ -89,7 +90,7 @@ class CoarseStats:
     col_strip: torch.Tensor | None = None  # (Lb, ceil(La / STRIP)) max |C2| per strip of A
     info: dict = field(default_factory=dict)
 
-    def to(self, device: torch.device) -> "CoarseStats":
+    def to(self, device: torch.device) -> CoarseStats:
         moved = {k: (v.to(device) if isinstance(v, torch.Tensor) else v)
                  for k, v in self.__dict__.items()}
         return CoarseStats(**moved)
@@ -321,7 +322,7 @@ class FineGrid:
             features[0].view(c, self.h, ratio, self.w, ratio).permute(1, 3, 2, 4, 0))
         self._bounds = None
 
-    def to(self, device: torch.device) -> "FineGrid":
+    def to(self, device: torch.device) -> FineGrid:
         moved = object.__new__(FineGrid)
         moved.__dict__.update(self.__dict__, cells=self.cells.to(device), _bounds=None)
         return moved
@@ -330,7 +331,7 @@ class FineGrid:
         return self.cells.numel() * self.cells.element_size()
 
     @classmethod
-    def of(cls, features, ratio: int) -> "FineGrid":
+    def of(cls, features, ratio: int) -> FineGrid:
         return features if isinstance(features, cls) else cls(features, ratio)
 
     @property
@@ -505,7 +506,7 @@ class _Groups:
         out[self.inverse, self.slot] = values
         return out
 
-    def subset(self, groups: slice) -> "_Groups":
+    def subset(self, groups: slice) -> _Groups:
         part = object.__new__(_Groups)
         part.slots = self.slots
         for name in ("ids", "corners", "present", "weights", "total", "features"):
