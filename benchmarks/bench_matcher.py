@@ -3,6 +3,7 @@
     python benchmarks/bench_matcher.py                       # CPU: 400 720 1200 1600 px
     python benchmarks/bench_matcher.py --device cuda         # GPU: 720 .. 3840 px
     python benchmarks/bench_matcher.py --resolutions 3840 --reference-max 0
+    python benchmarks/bench_matcher.py --repeat 3             # medians of 3 runs each
 
 Each (resolution, path) runs in a fresh process so that its peak memory is its own; the
 process first runs one untimed 256 px match with the same path (inside the peak memory
@@ -11,7 +12,10 @@ per resolution: seconds per stage (backbone, coarse = correlation + mutual match
 re-weighting + extraction), total, peak memory (CPU: resident-set growth during the match, and
 the process's peak RSS; CUDA: max allocated), the speed and memory ratios of the fast path
 against the reference, whether the matches were identical (same set, same scores to 1e-5),
-and the fine stage's share of the fast path's time.
+and the fine stage's share of the fast path's time. With ``--repeat N`` each (resolution, path)
+runs N times, each in a fresh process, and the medians are printed (the fine share: the
+median of the runs' shares, with their range in the JSON rows); on a shared machine single
+runs vary by tens of percent.
 
 The pair is HPatches-sized (1024 x 768, 4:3): a photograph shipped with scikit-image and its
 warp by a homography. The checkpoint defaults to the official-format random checkpoint of
@@ -24,6 +28,7 @@ import argparse
 import json
 import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -109,6 +114,29 @@ def run_child(args, path: str, resolution: int, out: Path) -> dict | None:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def run_repeated(args, path: str, resolution: int, out: Path) -> list[dict] | None:
+    """``args.repeat`` runs in fresh processes; run k writes its matches to out (k = 0) or
+    out_k.npz. None if one failed."""
+    runs = []
+    for k in range(args.repeat):
+        r = run_child(args, path, resolution, out if k == 0 else out.with_name(f"{out.stem}_{k}.npz"))
+        if r is None:
+            return None
+        r["out"] = out if k == 0 else out.with_name(f"{out.stem}_{k}.npz")
+        runs.append(r)
+    return runs
+
+
+def summarise(runs: list[dict]) -> dict:
+    """Medians of the runs' stage times and totals, the largest peaks, the runs' fine shares."""
+    median = statistics.median
+    shares = [r["timings"].get("fine", 0) / max(r["total"], 1e-9) for r in runs]
+    peaks = [r["peak"] for r in runs if r["peak"] is not None]
+    return {"timings": {k: median([r["timings"][k] for r in runs]) for k in runs[0]["timings"]},
+            "total": median([r["total"] for r in runs]), "peak": max(peaks) if peaks else None,
+            "maxrss": max(r["maxrss"] for r in runs), "n": runs[0]["n"], "shares": shares}
+
+
 def same_matches(f: Path, d: Path) -> bool:
     a, b = np.load(f), np.load(d)
     ka = {tuple(m): s for m, s in zip(a["matches"].tolist(), a["scores"].tolist())}
@@ -125,6 +153,9 @@ def main() -> None:
     parser.add_argument("--reference-max", type=int, default=1600,
                         help="run the dense reference up to this resolution (0: never)")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="runs of each (resolution, path), each in a fresh process; "
+                             "medians are printed")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
     # child mode
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -136,6 +167,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.child:
         return child(args)
+    if args.repeat < 1:
+        parser.error("--repeat must be at least 1")
 
     gpu = args.device.startswith("cuda")
     default = "720,1200,1600,2400,3200,3840" if gpu else "400,720,1200,1600"
@@ -143,27 +176,33 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="xres-bench-"))
     args.image_a, args.image_b = make_pair(tmp)
     args.checkpoint = args.checkpoint or default_checkpoint(tmp)
-    print(f"pair 1024x768, checkpoint {args.checkpoint.name}, device {args.device}")
+    print(f"pair 1024x768, checkpoint {args.checkpoint.name}, device {args.device}"
+          + (f", medians of {args.repeat} runs" if args.repeat > 1 else ""))
     header = ("res", "path", "backbone", "coarse", "fine", "total s", "peak MB", "RSS MB",
               "speed x", "memory x", "identical", "fine %")
     print(("{:>6} {:>6} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7}").format(*header))
     rows = []
     for res in resolutions:
-        fast = run_child(args, "fast", res, tmp / f"fast_{res}.npz")
-        dense = run_child(args, "dense", res, tmp / f"dense_{res}.npz") \
+        fast_runs = run_repeated(args, "fast", res, tmp / f"fast_{res}.npz")
+        dense_runs = run_repeated(args, "dense", res, tmp / f"dense_{res}.npz") \
             if res <= args.reference_max else None
+        fast = summarise(fast_runs) if fast_runs else None
+        dense = summarise(dense_runs) if dense_runs else None
         for path, r in (("fast", fast), ("dense", dense)):
             if r is None:
                 continue
             t = r["timings"]
             row = {"resolution": res, "path": path, **{k: round(v, 3) for k, v in t.items()},
                    "total": round(r["total"], 3), "peak_mb": (r["peak"] or 0) / 2**20,
-                   "rss_mb": r["maxrss"] / 2**20, "matches": r["n"]}
+                   "rss_mb": r["maxrss"] / 2**20, "matches": r["n"], "runs": args.repeat}
             if path == "fast" and dense is not None:
                 row["speed_ratio"] = dense["total"] / r["total"]
                 row["memory_ratio"] = (dense["peak"] or 0) / max(r["peak"] or 1, 1)
-                row["identical"] = same_matches(tmp / f"fast_{res}.npz", tmp / f"dense_{res}.npz")
-            row["fine_share"] = t.get("fine", 0) / max(r["total"], 1e-9)
+                # every fast run against the first reference run
+                row["identical"] = all(same_matches(f["out"], dense_runs[0]["out"])
+                                       for f in fast_runs)
+            row["fine_share"] = statistics.median(r["shares"])
+            row["fine_share_range"] = [min(r["shares"]), max(r["shares"])]
             rows.append(row)
             print(("{:>6} {:>6} {:>9.2f} {:>8.2f} {:>8.2f} {:>8.2f} {:>8.0f} {:>8.0f} {:>8} {:>9} {:>9} {:>6.0f}%").format(
                 res, path, t.get("backbone", 0), t.get("coarse", 0), t.get("fine", 0), r["total"],
