@@ -119,11 +119,11 @@ def run_repeated(args, path: str, resolution: int, out: Path) -> list[dict] | No
     out_k.npz. None if one failed."""
     runs = []
     for k in range(args.repeat):
-        r = run_child(args, path, resolution, out if k == 0 else out.with_name(f"{out.stem}_{k}.npz"))
+        path_k = out if k == 0 else out.with_name(f"{out.stem}_{k}.npz")
+        r = run_child(args, path, resolution, path_k)
         if r is None:
             return None
-        r["out"] = out if k == 0 else out.with_name(f"{out.stem}_{k}.npz")
-        runs.append(r)
+        runs.append({**r, "out": path_k})
     return runs
 
 

@@ -320,11 +320,15 @@ class FineGrid:
         self.cells = features.new_zeros(self.no_cell + 1, ratio * ratio, c)
         self.cells[:-1].view(self.h, self.w, ratio, ratio, c).copy_(
             features[0].view(c, self.h, ratio, self.w, ratio).permute(1, 3, 2, 4, 0))
+        # (r*r,) flat offsets of a cell's positions from its origin, row-major
+        positions = torch.arange(ratio, device=features.device)
+        self.offsets = positions.repeat_interleave(ratio) * wf + positions.repeat(ratio)
         self._bounds = None
 
     def to(self, device: torch.device) -> FineGrid:
         moved = object.__new__(FineGrid)
-        moved.__dict__.update(self.__dict__, cells=self.cells.to(device), _bounds=None)
+        moved.__dict__.update(self.__dict__, cells=self.cells.to(device),
+                              offsets=self.offsets.to(device), _bounds=None)
         return moved
 
     def nbytes(self) -> int:
@@ -346,18 +350,12 @@ class FineGrid:
 
     def flat_indices(self, cells: torch.Tensor) -> torch.Tensor:
         """Row-major flat fine indices of the r x r positions of cells (n, m) -> (n, m*r*r)."""
-        return (self.origins(cells).unsqueeze(-1) + self.offsets(cells.device)).flatten(-2)
+        return (self.origins(cells).unsqueeze(-1) + self.offsets).flatten(-2)
 
     def origins(self, cells: torch.Tensor) -> torch.Tensor:
         """Flat fine index of each cell's first (top-left) position, same shape as cells."""
         r = self.ratio
         return (cells // self.w) * (r * self.wf) + (cells % self.w) * r
-
-    def offsets(self, device) -> torch.Tensor:
-        """(r*r,) flat offsets of a cell's positions from its origin, row-major."""
-        r = self.ratio
-        return (torch.arange(r, device=device).repeat_interleave(r) * self.wf
-                + torch.arange(r, device=device).repeat(r))
 
     def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean fine feature of each cell (L, C) and the largest distance of the cell's fine
@@ -493,12 +491,8 @@ class _Groups:
         self.weights = self.padded(weights, 0.0)  # (ng, slots, 4)
         self.total = self.padded(total, 1.0)  # (ng, slots)
         cell_slot = (q[:, 1] % r) * r + q[:, 0] % r
-        # (ng, rows, C), rows = max(slots, GEMM_ROWS): zero rows keep every matrix product
-        # on the kernel of the reference's large products, hence the same bits
-        features = self.padded(src.cells[gid, cell_slot], 0.0)
-        if self.slots < GEMM_ROWS:
-            features = F.pad(features, (0, 0, 0, GEMM_ROWS - self.slots))
-        self.features = features
+        # (ng, max(slots, GEMM_ROWS), C)
+        self.features = _gemm_rows(self.padded(src.cells[gid, cell_slot], 0.0))
 
     def padded(self, values: torch.Tensor, fill) -> torch.Tensor:
         """Per query (nq, ...) -> (ng, slots, ...), ``fill`` where a slot has no query."""
@@ -562,7 +556,7 @@ def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rou
     slots, r2, u = groups.slots, side.ratio ** 2, cand.shape[1]
     dev = cand.device
     # reach = bound with the margin of ``_beats``: a candidate is needed while
-    # reach >= best; scored and non-candidates get -1 (never needed)
+    # reach >= best; it is < 0 for non-candidates, and scored cells get -1
     reach = bound.mul_(1 + BOUND_MARGIN).add_(1e-30)
     held = torch.arange(groups.count, device=dev)  # groups of the compacted arrays
     feats, cands, ws = groups.features, cand, w
@@ -597,9 +591,8 @@ def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rou
         cos = torch.bmm(f, side.target.gather(cells).transpose(1, 2))
         cos = cos[:, :slots].contiguous() if cos.shape[1] > slots else cos
         origins = side.target.origins(cells).repeat_interleave(slots, dim=0)
-        mag = torch.where(ignore, -1.0, 1.0).view(-1, m)
-        v, i = _best(cos.view(-1, m, r2), w_pick.view(-1, m), mag, origins,
-                     side.target.offsets(cells.device))
+        v, i = _best(cos.view(-1, m, r2), w_pick.view(-1, m), ignore.view(-1, m), origins,
+                     side.target.offsets)
         val[g], idx[g] = _better(v.view(-1, slots), i.view(-1, slots), val[g], idx[g])
     return _beats(val, outside)  # no candidate is needed any more
 
@@ -657,6 +650,13 @@ def _full_search(side: _Side, q, weights, total, val, idx):
     return groups.per_query(val), groups.per_query(idx)
 
 
+def _gemm_rows(features: torch.Tensor) -> torch.Tensor:
+    """(..., n, C) with zero rows added up to ``GEMM_ROWS``: every matrix product of fine
+    features then takes the kernel of the reference's large products, hence its bits."""
+    n = features.shape[-2]
+    return features if n >= GEMM_ROWS else F.pad(features, (0, 0, 0, GEMM_ROWS - n))
+
+
 def _kept(lowest: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
     """Indices of the columns of bounds (ng, m) that some group's lowest best (ng, 1) does
     not beat."""
@@ -675,18 +675,18 @@ def _compact_unique(cells: torch.Tensor, fill: int) -> torch.Tensor:
     return out[:, :width]
 
 
-def _best(cos, weight, mag, origins, offsets):
+def _best(cos, weight, ignore, origins, offsets):
     """Max over cells x fine positions of weight * cos; lowest flat index among ties.
 
-    cos (nq, m, r*r) (overwritten), weight and mag (nq, m) (mag < 0 = ignore; None: none),
+    cos (nq, m, r*r) (overwritten), weight and ignore (nq, m) (True: leave out; None: none),
     origins (nq, m) (or broadcastable) the cells' first flat indices, offsets (r*r,) their
     positions'. The maximum needs no indices (cheaper); only the few cells that reach a
     query's best are searched for the position: inside a cell row-major order is flat order,
     so its first position of the best product, then the lowest of those over the cells."""
     products = cos.mul_(weight.unsqueeze(2))
     cell_best = products.amax(dim=2)  # (nq, m)
-    if mag is not None:
-        cell_best.masked_fill_(mag < 0, float("-inf"))
+    if ignore is not None:
+        cell_best.masked_fill_(ignore, float("-inf"))
     v = cell_best.amax(dim=1)
     query, cell = ((cell_best == v.unsqueeze(1)) & (v > float("-inf")).unsqueeze(1)).nonzero(
         as_tuple=True)
@@ -714,11 +714,10 @@ def _needed_cells(maps, bound, need, cells, qfeat, val, idx, grid: FineGrid, qme
     a flat map the best product is set by the cosines, so a best found this way prunes far
     more of the union than the |w| order would."""
     used = need.any(dim=0).nonzero().squeeze(1)
-    n = qfeat.shape[0]
-    rows = qfeat if n >= GEMM_ROWS else F.pad(qfeat, (0, 0, 0, GEMM_ROWS - n))
+    n, rows = qfeat.shape[0], _gemm_rows(qfeat)
     if used.numel() > PROBE_UNION:
         if qmean is None:
-            estimate = rows[:n] @ grid.bounds()[0][cells[used]].t()
+            estimate = qfeat @ grid.bounds()[0][cells[used]].t()
         else:
             estimate = qmean[:, used]
         estimate = estimate.mul_(maps[:, used]).masked_fill_(~need[:, used], float("-inf"))
@@ -744,4 +743,4 @@ def _score_cells(rows, n, ids, maps, grid: FineGrid):
     r2, m = grid.ratio ** 2, ids.shape[0]
     panel = grid.cells.view(grid.cells.shape[0], -1).index_select(0, ids)
     cos = (rows @ panel.view(m * r2, -1).t())[:n].view(n, m, r2)
-    return _best(cos, maps, None, grid.origins(ids), grid.offsets(ids.device))
+    return _best(cos, maps, None, grid.origins(ids), grid.offsets)
