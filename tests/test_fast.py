@@ -250,3 +250,72 @@ def test_bound_margin_covers_the_rounding_of_cosines():
             products = panel[r:r + fast.GEMM_ROWS] @ panel.t()
             excess = max(excess, float(products.diagonal(offset=r).max()) - 1.0)
     assert 0.0 < excess < fast.BOUND_MARGIN / 4
+
+
+@pytest.mark.parametrize("source_is_A", [True, False])
+def test_score_bounds_bound_every_dense_score(source_is_A):
+    coarse_A, coarse_B, fine_A, fine_B = _random_case(11, ha=6, wa=8, hb=5, wb=7)
+    corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
+    stats = fast.coarse_stats(coarse_A, coarse_B, 0, tile_bytes=1024)
+    s, t = (fine_A, fine_B) if source_is_A else (fine_B, fine_A)
+    h, w = s.shape[-2:]
+    q = torch.stack([torch.arange(w).repeat_interleave(h), torch.arange(h).repeat(w)], 1)
+    _, scores = reweight.dense_best_matches(corr, s, t, q, 4, source_is_A)
+    bound = fast.score_bounds(stats, q, 4, source_is_A)
+    assert torch.all(scores <= bound)
+    # and not vacuous: within a small factor of the scores for most queries
+    assert float((bound < 4 * scores.abs()).float().mean()) > 0.5
+
+
+def _backward_bound(stats):
+    def bound(cells_B):
+        return (fast.score_bounds(stats, cells_B, 4, source_is_A=False),
+                (cells_B[:, 1] // 4) * stats.shape[3] + cells_B[:, 0] // 4)
+    return bound
+
+
+@pytest.mark.parametrize("top", [1, 5, 100000])
+def test_pruned_backward_pass_gives_the_same_matches(monkeypatch, top):
+    monkeypatch.setattr(extract, "BACKWARD_CHUNK", 32)  # many passes on a small pair
+    coarse_A, coarse_B, fine_A, fine_B = _random_case(5, ha=6, wa=8, hb=6, wb=8)
+    stats = fast.coarse_stats(coarse_A, coarse_B, 0, tile_bytes=1024)
+    grids = fast.FineGrid(fine_A, 4), fast.FineGrid(fine_B, 4)
+    seen = []
+
+    def best(queries, source_is_A):
+        if not source_is_A:
+            seen.append(queries.shape[0])
+        s, t = grids if source_is_A else grids[::-1]
+        return fast.fast_best_matches(stats, s, t, queries, 4, source_is_A)
+
+    q = extract.select_queries(None, (24, 32), 4, "full")
+    mutual = len(extract.mutual_matches(best, q, q.shape[0], 4)[1])
+    whole = extract.mutual_matches(best, q, top, 4)
+    seen.clear()
+    pruned = extract.mutual_matches(best, q, top, 4, _backward_bound(stats))
+    assert torch.equal(pruned[0], whole[0]) and torch.equal(pruned[1], whole[1])
+    assert len(pruned[1]) == min(top, mutual) > 0
+    assert len(seen) > 1  # several passes
+    if top < mutual:
+        assert sum(seen) < q.shape[0]  # some pairs could not reach the top: never searched
+    else:
+        assert sum(seen) == q.shape[0]
+
+
+def test_equal_scores_keep_query_order():
+    # 200 queries, all mutual, scores in 3 values: the order among equals is query order
+    q = torch.stack([torch.arange(200), torch.zeros(200, dtype=torch.long)], 1)
+    values = (torch.arange(200) % 3).float()
+
+    def best(queries, source_is_A):
+        return queries, values[queries[:, 0]]
+
+    bound = (lambda cells: (torch.full((cells.shape[0],), 2.0), cells[:, 0] // 7))
+    for backward in (None, bound):
+        matches, scores = extract.mutual_matches(best, q, 150, 4, backward)
+        x = (matches[:, 0] / 4 - 0.5).long()
+        assert torch.equal(scores, 2 * values[x])
+        assert scores.tolist() == sorted(scores.tolist(), reverse=True)
+        for v in (0.0, 2.0, 4.0):
+            xs = x[scores == v]
+            assert torch.all(xs[1:] > xs[:-1])

@@ -426,6 +426,22 @@ def fast_best_matches(stats: CoarseStats, features_S, features_T, queries_fine: 
     return matches[inverse], best_val[inverse]
 
 
+def score_bounds(stats: CoarseStats, queries_fine: torch.Tensor, ratio: int,
+                 source_is_A: bool = True) -> torch.Tensor:
+    """An upper bound on each query's best score (N,), from the coarse statistics alone: a
+    map value is at most ``sum_k w_k max|C2_k| / |total|`` and a cosine at most 1 (with
+    ``BOUND_MARGIN`` above float32 rounding). For ``extract.mutual_matches``."""
+    ha, wa, hb, wb = stats.shape
+    h, w = (ha, wa) if source_is_A else (hb, wb)
+    strips = stats.row_strip if source_is_A else stats.col_strip
+    sums = stats.row_sum if source_is_A else stats.col_sum
+    top = strips.amax(dim=1).to(queries_fine.device)
+    weights, corners = bilinear_corners(queries_fine, ratio, h, w)
+    total = ((weights.double() * sums.to(weights.device)[corners]).sum(dim=1) + ROW_EPS).float()
+    bound = (weights * top[corners]).sum(dim=1) / total.abs()
+    return bound * (1 + BOUND_MARGIN) + 1e-30
+
+
 def _score_dtype(grid: FineGrid) -> torch.dtype:
     """Products of float32 map values and fine cosines, as in the dense reference."""
     return torch.promote_types(torch.float32, grid.cells.dtype)
