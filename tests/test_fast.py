@@ -252,31 +252,31 @@ def test_bound_margin_covers_the_rounding_of_cosines():
     assert 0.0 < excess < fast.BOUND_MARGIN / 4
 
 
-@pytest.mark.parametrize("source_is_A", [True, False])
-def test_score_bounds_bound_every_dense_score(source_is_A):
-    coarse_A, coarse_B, fine_A, fine_B = _random_case(11, ha=6, wa=8, hb=5, wb=7)
+@pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
+@pytest.mark.parametrize("seed", range(3))
+def test_pair_bounds_bound_every_mutual_pair(budget, seed):
+    coarse_A, coarse_B, fine_A, fine_B = _random_case(seed, ha=6, wa=8, hb=5, wb=7)
     corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
-    stats = fast.coarse_stats(coarse_A, coarse_B, 0, tile_bytes=1024)
-    s, t = (fine_A, fine_B) if source_is_A else (fine_B, fine_A)
-    h, w = s.shape[-2:]
-    q = torch.stack([torch.arange(w).repeat_interleave(h), torch.arange(h).repeat(w)], 1)
-    _, scores = reweight.dense_best_matches(corr, s, t, q, 4, source_is_A)
-    bound = fast.score_bounds(stats, q, 4, source_is_A)
-    assert torch.all(scores <= bound)
-    # and not vacuous: within a small factor of the scores for most queries
-    assert float((bound < 4 * scores.abs()).float().mean()) > 0.5
+    stats = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=1024)
+    q = extract.select_queries(None, (24, 32), 4, "full")
+    to_B, s_AB = reweight.dense_best_matches(corr, fine_A, fine_B, q, 4, True)
+    back, s_BA = reweight.dense_best_matches(corr, fine_B, fine_A, to_B, 4, False)
+    mutual = (back == q).all(dim=1)
+    bound = fast.pair_bounds(stats, q, to_B, s_AB, 4, fast.FineGrid(fine_A, 4))
+    total = (s_AB + s_BA)[mutual]
+    assert mutual.sum() > 10 and torch.all(total <= bound[mutual])
+    # tight: the backward score is the forward cosine times a known map value
+    assert float(((bound[mutual] - total) / total.abs()).median()) < 1e-4
 
 
-def _backward_bound(stats):
-    def bound(cells_B):
-        return (fast.score_bounds(stats, cells_B, 4, source_is_A=False),
-                (cells_B[:, 1] // 4) * stats.shape[3] + cells_B[:, 0] // 4)
+def _pair_bound(stats, grid):
+    def bound(queries, to_B, score_AB):
+        return fast.pair_bounds(stats, queries, to_B, score_AB, 4, grid)
     return bound
 
 
 @pytest.mark.parametrize("top", [1, 5, 100000])
-def test_pruned_backward_pass_gives_the_same_matches(monkeypatch, top):
-    monkeypatch.setattr(extract, "BACKWARD_CHUNK", 32)  # many passes on a small pair
+def test_pruned_backward_pass_gives_the_same_matches(top):
     coarse_A, coarse_B, fine_A, fine_B = _random_case(5, ha=6, wa=8, hb=6, wb=8)
     stats = fast.coarse_stats(coarse_A, coarse_B, 0, tile_bytes=1024)
     grids = fast.FineGrid(fine_A, 4), fast.FineGrid(fine_B, 4)
@@ -292,12 +292,12 @@ def test_pruned_backward_pass_gives_the_same_matches(monkeypatch, top):
     mutual = len(extract.mutual_matches(best, q, q.shape[0], 4)[1])
     whole = extract.mutual_matches(best, q, top, 4)
     seen.clear()
-    pruned = extract.mutual_matches(best, q, top, 4, _backward_bound(stats))
+    pruned = extract.mutual_matches(best, q, top, 4, _pair_bound(stats, grids[0]))
     assert torch.equal(pruned[0], whole[0]) and torch.equal(pruned[1], whole[1])
     assert len(pruned[1]) == min(top, mutual) > 0
-    assert len(seen) > 1  # several passes
     if top < mutual:
         assert sum(seen) < q.shape[0]  # some pairs could not reach the top: never searched
+        assert len(seen) > 1  # bands of top, 2 * top, ... pairs, then those above threshold
     else:
         assert sum(seen) == q.shape[0]
 
@@ -310,7 +310,7 @@ def test_equal_scores_keep_query_order():
     def best(queries, source_is_A):
         return queries, values[queries[:, 0]]
 
-    bound = (lambda cells: (torch.full((cells.shape[0],), 2.0), cells[:, 0] // 7))
+    bound = (lambda queries, to_B, score_AB: score_AB + 2.0)
     for backward in (None, bound):
         matches, scores = extract.mutual_matches(best, q, 150, 4, backward)
         x = (matches[:, 0] / 4 - 0.5).long()

@@ -426,20 +426,49 @@ def fast_best_matches(stats: CoarseStats, features_S, features_T, queries_fine: 
     return matches[inverse], best_val[inverse]
 
 
-def score_bounds(stats: CoarseStats, queries_fine: torch.Tensor, ratio: int,
-                 source_is_A: bool = True) -> torch.Tensor:
-    """An upper bound on each query's best score (N,), from the coarse statistics alone: a
-    map value is at most ``sum_k w_k max|C2_k| / |total|`` and a cosine at most 1 (with
-    ``BOUND_MARGIN`` above float32 rounding). For ``extract.mutual_matches``."""
+def pair_bounds(stats: CoarseStats, queries: torch.Tensor, to_B: torch.Tensor,
+                score_AB: torch.Tensor, ratio: int, grid: FineGrid) -> torch.Tensor:
+    """An upper bound on the final score of each pair (a, b) (forward + backward score)
+    should it be mutual (N,); for ``extract.mutual_matches``.
+
+    If a is the argmax of b's backward map, the backward score is b's coarse map at a's
+    cell times the cosine of the two fine features, which the forward score already holds:
+    ``score_AB = map_a(cell of b) * cosine``. Both map values are rebuilt from C2 (four
+    entries each); the bound allows for their rounding (scaled by how much the four terms
+    cancel) and for the cosine's, which the backward product sums in another order.
+    ``grid``: a fine grid (its channels and dtype set the cosine's rounding)."""
     ha, wa, hb, wb = stats.shape
-    h, w = (ha, wa) if source_is_A else (hb, wb)
-    strips = stats.row_strip if source_is_A else stats.col_strip
-    sums = stats.row_sum if source_is_A else stats.col_sum
-    top = strips.amax(dim=1).to(queries_fine.device)
-    weights, corners = bilinear_corners(queries_fine, ratio, h, w)
-    total = ((weights.double() * sums.to(weights.device)[corners]).sum(dim=1) + ROW_EPS).float()
-    bound = (weights * top[corners]).sum(dim=1) / total.abs()
-    return bound * (1 + BOUND_MARGIN) + 1e-30
+    dev = score_AB.device
+    queries, to_B = queries.to(dev), to_B.to(dev)
+    weights_a, corners_a = bilinear_corners(queries, ratio, ha, wa)
+    weights_b, corners_b = bilinear_corners(to_B, ratio, hb, wb)
+    cell_a = (queries[:, 1] // ratio) * wa + queries[:, 0] // ratio
+    cell_b = (to_B[:, 1] // ratio) * wb + to_B[:, 0] // ratio
+    sums_a = stats.row_sum.to(dev)[corners_a]
+    sums_b = stats.col_sum.to(dev)[corners_b]
+    map_a, err_a = _map_value(c2_block(stats, corners_a, cell_b[:, None])[:, :, 0],
+                              weights_a, sums_a)
+    map_b, err_b = _map_value(c2_block(stats, cell_a[:, None], corners_b)[:, 0, :],
+                              weights_b, sums_b)
+    unit = torch.finfo(_score_dtype(grid)).eps
+    cos_error = 2 * grid.cells.shape[-1] * unit  # two float dot products of unit vectors
+    reliable = map_a.abs() > 2 * err_a
+    cosine = torch.where(reliable, score_AB.abs() / (map_a.abs() - err_a).clamp(min=1e-30),
+                         torch.ones_like(score_AB))
+    cosine = (cosine * (1 + 4 * unit) + cos_error).clamp(max=1 + BOUND_MARGIN)
+    return score_AB + (map_b.abs() + err_b) * (1 + 4 * unit) * cosine
+
+
+def _map_value(rows: torch.Tensor, weights: torch.Tensor, sums: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """A coarse map's value from its four C2 entries (N, 4), bilinear weights (N, 4) and the
+    corner rows' sums (N, 4) (as ``_Groups.maps``), and a bound on its rounding error."""
+    rows = rows.float()
+    total = ((weights.double() * sums).sum(dim=1) + ROW_EPS).float()
+    value = (rows * weights).sum(dim=1) / total
+    unit = torch.finfo(torch.float32).eps
+    error = 16 * unit * (rows.abs() * weights).sum(dim=1) / total.abs() + 1e-30
+    return value, error
 
 
 def _score_dtype(grid: FineGrid) -> torch.dtype:

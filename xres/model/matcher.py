@@ -95,7 +95,7 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
     if half:
         coarse_A, coarse_B = coarse_A.half(), coarse_B.half()
     fine_shape = (fine_A.hf, fine_A.wf) if path == "fast" else tuple(fine_A.shape[-2:])
-    backward_bound = None  # the dense reference runs the whole backward pass
+    pair_bound = None  # the dense reference runs the whole backward pass
     if path == "dense":
         corr = model.filter_correlation(correlation_4d(coarse_A, coarse_B))
         clock.lap("coarse")
@@ -121,15 +121,14 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
             return fast.fast_best_matches(stats, s, t, queries.to(device),
                                           cfg.fine_coarse_ratio, source_is_A)
 
-        def backward_bound(cells_B):  # and each one's coarse cell: its group in the search
-            r = cfg.fine_coarse_ratio
-            return (fast.score_bounds(stats, cells_B, r, source_is_A=False),
-                    (cells_B[:, 1] // r) * stats.shape[3] + cells_B[:, 0] // r)
+        def pair_bound(queries, to_B, score_AB):
+            return fast.pair_bounds(stats, queries, to_B, score_AB, cfg.fine_coarse_ratio,
+                                    fine_A)
 
         queries = extract.select_queries(None, fine_shape, cfg.fine_coarse_ratio, selection,
                                          coarse_max=stats.max2_row)
     matches, scores = extract.mutual_matches(best, queries.to(device), top, cfg.fine_stride,
-                                             backward_bound)
+                                             pair_bound)
     result = PairMatches(matches.cpu().numpy().astype(np.float32), scores.float().cpu().numpy(),
                          tuple(x_A.shape[-2:]), tuple(x_B.shape[-2:]),
                          tuple(image_A.shape[:2]), tuple(image_B.shape[:2]))
