@@ -319,3 +319,68 @@ def test_equal_scores_keep_query_order():
         for v in (0.0, 2.0, 4.0):
             xs = x[scores == v]
             assert torch.all(xs[1:] > xs[:-1])
+
+
+def _dense_pairs(seed, budget):
+    coarse_A, coarse_B, fine_A, fine_B = _random_case(seed, ha=6, wa=8, hb=6, wb=8)
+    corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
+    stats = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=1024)
+    q = extract.select_queries(None, (24, 32), 4, "full")
+    to_B, s_AB = reweight.dense_best_matches(corr, fine_A, fine_B, q, 4, True)
+    back, s_BA = reweight.dense_best_matches(corr, fine_B, fine_A, to_B, 4, False)
+    return stats, (fine_A, fine_B), q, to_B, (back == q).all(dim=1), s_AB + s_BA
+
+
+@pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
+@pytest.mark.parametrize("seed", range(2))
+def test_step_two_never_drops_a_pair_that_reaches_the_threshold(monkeypatch, budget, seed):
+    monkeypatch.setattr(fast, "GROUP_ROUNDS", 1)  # many queries left to step 2
+    stats, (fine_A, fine_B), q, to_B, mutual, total = _dense_pairs(seed, budget)
+    search = fast.StagedSearch(stats, fine_A, fine_B, q, 4)
+    _, _, open_ = search.first()
+    matches, _, dropped = search.finish(float(total[mutual].topk(3).values[-1]))
+    assert 0 < dropped.sum() < open_.sum()  # some left out, not all
+    assert torch.equal(matches[~dropped], to_B[~dropped])  # the others exact
+
+
+def test_step_two_keeps_a_pair_whose_score_is_the_threshold(monkeypatch):
+    # the same fine features in both images: a mutual pair's cosine is 1, so its score is
+    # the sum of its two map values; a bound without the backward one would drop it
+    monkeypatch.setattr(fast, "GROUP_ROUNDS", 0)  # every query goes to step 2
+    coarse_A, _, fine_A, _ = _random_case(1, ha=6, wa=8, hb=6, wb=8)
+    g = torch.Generator().manual_seed(9)
+    coarse_B = l2_normalise(coarse_A + 0.3 * torch.randn(coarse_A.shape, generator=g))
+    corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
+    stats = fast.coarse_stats(coarse_A, coarse_B, 1 << 30)
+    q = extract.select_queries(None, (24, 32), 4, "full")
+    to_B, s_AB = reweight.dense_best_matches(corr, fine_A, fine_A, q, 4, True)
+    back, s_BA = reweight.dense_best_matches(corr, fine_A, fine_A, to_B, 4, False)
+    mutual = (back == q).all(dim=1)
+    checked = mutual.nonzero().squeeze(1)[:20].tolist()
+    assert len(checked) == 20
+    for k in checked:
+        search = fast.StagedSearch(stats, fine_A, fine_A, q, 4)
+        search.first()
+        matches, _, dropped = search.finish(float((s_AB + s_BA)[k]))
+        assert not dropped[k] and torch.equal(matches[k], to_B[k])
+
+
+@pytest.mark.parametrize("top", [3, 20, 100000])
+def test_staged_forward_search_gives_the_same_matches(monkeypatch, top):
+    monkeypatch.setattr(fast, "GROUP_ROUNDS", 1)
+    monkeypatch.setattr(extract, "STAGED_SHARE", 0.0)  # always in two steps
+    stats, grids, q, _, mutual, _ = _dense_pairs(3, 1 << 30)
+
+    def best(queries, source_is_A):
+        s, t = grids if source_is_A else grids[::-1]
+        return fast.fast_best_matches(stats, s, t, queries, 4, source_is_A)
+
+    counters = {}
+    whole = extract.mutual_matches(best, q, top, 4)
+    staged = extract.mutual_matches(
+        best, q, top, 4, _pair_bound(stats, grids[0]),
+        lambda queries: fast.StagedSearch(stats, *grids, queries, 4, True, counters))
+    assert torch.equal(staged[0], whole[0]) and torch.equal(staged[1], whole[1])
+    assert counters["full"] > 0
+    # a threshold exists only with more mutual pairs than top
+    assert (counters["dropped"] > 0) == (top < int(mutual.sum()))

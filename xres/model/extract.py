@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import torch
 
@@ -50,7 +51,9 @@ def select_queries(corr: torch.Tensor, fine_shape_A: tuple[int, int], ratio: int
 
 
 def mutual_matches(best: BestMatches, queries: torch.Tensor, top: int, ratio: int,
-                   pair_bound: PairBound | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                   pair_bound: PairBound | None = None,
+                   staged: Callable[[torch.Tensor], Any] | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """Bidirectional matching with a mutual check.
 
     Args:
@@ -60,17 +63,25 @@ def mutual_matches(best: BestMatches, queries: torch.Tensor, top: int, ratio: in
             pair's final score should the pair be mutual. With it the backward pass runs
             only on the pairs that can still reach the top ``top`` (``_pruned_backward``);
             the result is the same.
+        staged: with ``pair_bound``, ``staged(queries)`` -> a forward search in two steps
+            (``fast.StagedSearch``): the pairs its first step settles give a threshold
+            before its second step, which then leaves out the queries whose pair cannot
+            reach it. The result is the same.
     Returns:
         matches (M, 4) float xA yA xB yB in resized-image pixels, scores (M,), best first
         (equal scores in query order).
     """
-    to_B, score_AB = best(queries, True)
     if pair_bound is None or top <= 0:
+        to_B, score_AB = best(queries, True)
         back_to_A, score_BA = best(to_B, False)
         mutual = (back_to_A == queries).all(dim=1)
+    elif staged is None:
+        to_B, score_AB = best(queries, True)
+        mutual, score_BA, _ = _pruned_backward(best, queries, to_B, score_AB,
+                                               pair_bound(queries, to_B, score_AB), top)
     else:
-        mutual, score_BA = _pruned_backward(best, queries, to_B, score_AB,
-                                            pair_bound(queries, to_B, score_AB), top)
+        to_B, score_AB, mutual, score_BA = _staged_mutual(best, queries, top, pair_bound,
+                                                          staged(queries))
     pairs = torch.cat([queries, to_B], dim=1)[mutual].float()
     scores = (score_BA + score_AB)[mutual]
     # stable: dropping pairs that cannot reach the top leaves the others' order as it was
@@ -80,35 +91,78 @@ def mutual_matches(best: BestMatches, queries: torch.Tensor, top: int, ratio: in
     return (pairs + 0.5) * ratio, scores
 
 
-def _pruned_backward(best: BestMatches, queries, to_B, score_AB, upper, top: int
-                     ) -> tuple[torch.Tensor, torch.Tensor]:
+STAGED_SHARE = 0.05  # below this share of queries open after step 1, no staging
+
+
+def _staged_mutual(best: BestMatches, queries, top: int, pair_bound: PairBound, search):
+    """The forward search in two steps around a first backward pass: the pairs settled by
+    step 1 (``search.first()``) give ``top`` mutual pairs, whose ``top``-th best score is a
+    threshold that no left-out pair can reach (``search.finish(threshold)``). Where step 1
+    leaves few queries open, the backward pass runs once, after the whole forward search
+    (two passes would split it for little gain). Returns to_B, score_AB, mutual, score_BA
+    (N,)."""
+    to_B, score_AB, open_ = search.first()
+    if open_.sum() < STAGED_SHARE * queries.shape[0]:  # little to leave out: one pass each
+        to_B, score_AB, _ = search.finish()
+        mutual, score_BA, _ = _pruned_backward(best, queries, to_B, score_AB,
+                                               pair_bound(queries, to_B, score_AB), top)
+        return to_B, score_AB, mutual, score_BA
+    mutual = torch.zeros(queries.shape[0], dtype=torch.bool, device=queries.device)
+    score_BA = torch.zeros_like(score_AB)
+    settled = (~open_).nonzero().squeeze(1)
+    m, s, found = _pruned_backward(best, queries[settled], to_B[settled], score_AB[settled],
+                                   pair_bound(queries[settled], to_B[settled],
+                                              score_AB[settled]), top)
+    mutual[settled], score_BA[settled] = m, s
+    threshold = found.topk(top).values[-1] if found.numel() >= top else None
+    to_B, score_AB, dropped = search.finish(None if threshold is None else float(threshold))
+    rest = (open_ & ~dropped).nonzero().squeeze(1)
+    m, s, _ = _pruned_backward(best, queries[rest], to_B[rest], score_AB[rest],
+                               pair_bound(queries[rest], to_B[rest], score_AB[rest]), top,
+                               found)
+    mutual[rest], score_BA[rest] = m, s
+    return to_B, score_AB, mutual, score_BA
+
+
+def _pruned_backward(best: BestMatches, queries, to_B, score_AB, upper, top: int,
+                     found: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The mutual check and backward scores of the pairs that can reach the top ``top``.
 
     ``upper`` bounds each pair's final score if it is mutual. The pairs are searched by
-    decreasing ``upper``, in bands of ``top``, then twice as many, ... pairs. Once ``top``
+    decreasing ``upper``, in bands: ``top`` pairs, then as many as the rate of mutual pairs
+    so far says are still needed, and a quarter more (at most twice the last band). Once
+    ``top``
     mutual pairs are known, the ``top``-th best of their scores is a threshold: a pair whose
     ``upper`` is below it is either not mutual or ranked below ``top`` others, and stays
     non-mutual; every other pair is searched in one last pass. Where the mutual pairs are
     so rare that about all pairs will be needed, the rest go in one pass. Few, large passes
     keep the queries of one target cell mostly together (they share most of the search).
-    Returns
-    mutual (N,) and the backward scores (N,) (0 where not computed)."""
+    ``found``: the scores of mutual pairs known before (other pairs'). Returns mutual (N,),
+    the backward scores (N,) (0 where not computed) and the scores of all mutual pairs
+    known."""
     n = queries.shape[0]
     order = torch.argsort(upper, descending=True, stable=True)
     mutual = torch.zeros(n, dtype=torch.bool, device=queries.device)
     score_BA = torch.zeros_like(score_AB)
-    found = score_AB.new_empty(0)  # scores of the mutual pairs so far
-    start, band, last = 0, max(top, 1), False
+    found = score_AB.new_empty(0) if found is None else found  # mutual pairs' scores
+    known = found.numel()
+    start, band, last = 0, max(top - known, 1), False
     while start < n and not last:
+        rate = (found.numel() - known) / max(start, 1)  # mutual pairs per pair searched
         if 0 < top <= found.numel():
             threshold = found.topk(top).values[-1]
             level = threshold - threshold.abs() * 1e-6  # a margin
             end = start + int((upper[order[start:]] >= level).sum())  # sorted: a prefix
             last = True
-        elif start >= max(top, 256) and found.numel() * n < 1.5 * top * start:
+        elif start >= max(top, 256) and rate * n < 1.5 * (top - known):
             end = n  # at this rate of mutual pairs, about all will be needed: one pass
         else:
-            end, band = min(n, start + band), 2 * band
+            if start:  # enough pairs at the rate of mutual ones so far (and a quarter more),
+                # at most twice the last band (the rate varies along the order)
+                need = 1.25 * (top - found.numel()) / max(rate, 1e-3)
+                band = max(256, min(2 * band, int(need)))
+            end = min(n, start + band)
         chunk = order[start:end]
         if chunk.numel():
             back, score = best(to_B[chunk], False)
@@ -116,4 +170,4 @@ def _pruned_backward(best: BestMatches, queries, to_B, score_AB, upper, top: int
             mutual[chunk], score_BA[chunk] = hit, score
             found = torch.cat([found, (score + score_AB[chunk])[hit]])
         start = end
-    return mutual, score_BA
+    return mutual, score_BA, found

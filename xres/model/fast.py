@@ -386,48 +386,146 @@ def fast_best_matches(stats: CoarseStats, features_S, features_T, queries_fine: 
     receives how many queries each step settled and its seconds.
 
     Steps (module docstring): 1. ``_group_search``, 2. ``_full_search`` for the queries
-    step 1 left open. Queries are batched fullest source cell first, so that the groups of
-    a batch have similar numbers of queries.
+    step 1 left open (``StagedSearch``, which can also hold step 2 back).
     """
-    source, target = FineGrid.of(features_S, ratio), FineGrid.of(features_T, ratio)
-    n = queries_fine.shape[0]
-    dev = target.device
-    if n == 0:
-        return queries_fine.new_zeros((0, 2)), target.cells.new_zeros((0,))
-    side = _Side(stats, source_is_A, ratio, source, target)
-    uniq, inverse = _unique_by_cell(queries_fine.to(dev), ratio, source.w)
-    # fullest cells first, so a batch's groups have similar sizes (uniq is sorted by cell)
-    _, cell_of, per_cell = torch.unique_consecutive(
-        (uniq[:, 1] // ratio) * source.w + uniq[:, 0] // ratio, return_inverse=True,
-        return_counts=True)
-    by_fill = torch.argsort(-per_cell[cell_of], stable=True)
-    uniq, inverse = uniq[by_fill], torch.argsort(by_fill)[inverse]
-    count = counters if counters is not None else {}
-    best_idx = torch.empty(uniq.shape[0], dtype=torch.long, device=dev)
-    best_val = torch.empty(uniq.shape[0], dtype=_score_dtype(target), device=dev)
-    for start in range(0, uniq.shape[0], QUERY_BATCH):
-        q = uniq[start:start + QUERY_BATCH]
-        weights, corners = bilinear_corners(q, ratio, source.h, source.w)  # (nq, 4)
-        total = ((weights.double() * side.sums[corners]).sum(dim=1) + ROW_EPS).float()
+    search = StagedSearch(stats, features_S, features_T, queries_fine, ratio, source_is_A,
+                          counters)
+    search.first()
+    matches, scores, _ = search.finish()
+    return matches, scores
+
+
+class StagedSearch:
+    """``fast_best_matches`` in two calls: ``first()`` runs step 1 for every query (exact
+    answers for the queries it settles); ``finish(threshold)`` runs step 2 for the others,
+    except those whose pair cannot reach a final (forward + backward) score of
+    ``threshold`` should it be mutual (``_Relevance``): a mutual check with a top N needs
+    no more (``extract.mutual_matches``).
+
+    Queries are batched fullest source cell first, so that the groups of a batch have
+    similar numbers of queries.
+    """
+
+    def __init__(self, stats: CoarseStats, features_S, features_T, queries_fine: torch.Tensor,
+                 ratio: int, source_is_A: bool = True, counters: dict | None = None):
+        source, target = FineGrid.of(features_S, ratio), FineGrid.of(features_T, ratio)
+        self.target, self.ratio = target, ratio
+        dev = target.device
+        self.side = _Side(stats, source_is_A, ratio, source, target)
+        self.count = counters if counters is not None else {}
+        self.n = queries_fine.shape[0]
+        uniq, inverse = _unique_by_cell(queries_fine.to(dev), ratio, source.w)
+        # fullest cells first, so a batch's groups have similar sizes (uniq is sorted by cell)
+        _, cell_of, per_cell = torch.unique_consecutive(
+            (uniq[:, 1] // ratio) * source.w + uniq[:, 0] // ratio, return_inverse=True,
+            return_counts=True)
+        by_fill = torch.argsort(-per_cell[cell_of], stable=True)
+        self.uniq, self.inverse = uniq[by_fill], torch.argsort(by_fill)[inverse]
+        self.best_idx = torch.empty(uniq.shape[0], dtype=torch.long, device=dev)
+        self.best_val = torch.empty(uniq.shape[0], dtype=_score_dtype(target), device=dev)
+        self.open = torch.zeros(uniq.shape[0], dtype=torch.bool, device=dev)
+        self.dropped = torch.zeros_like(self.open)
+        self.pending = []  # per batch: (start, open positions, weights, total)
+
+    def _answers(self, mask: torch.Tensor):
+        matches = torch.stack([self.best_idx % self.target.wf, self.best_idx // self.target.wf],
+                              dim=1)
+        return matches[self.inverse], self.best_val[self.inverse], mask[self.inverse]
+
+    def first(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Step 1. Returns matches, scores and open (N,): True where step 2 is still due
+        (match and score are then the best found so far)."""
+        side, count, source = self.side, self.count, self.side.source
+        for start in range(0, self.uniq.shape[0], QUERY_BATCH):
+            q = self.uniq[start:start + QUERY_BATCH]
+            weights, corners = bilinear_corners(q, self.ratio, source.h, source.w)  # (nq, 4)
+            total = ((weights.double() * side.sums[corners]).sum(dim=1) + ROW_EPS).float()
+            tick = time.perf_counter()
+            val, idx, settled = _group_search(side, q, weights, corners, total)
+            todo = (~settled).nonzero().squeeze(1)
+            count["group"] = count.get("group", 0) + q.shape[0] - todo.numel()
+            count["t_group"] = count.get("t_group", 0.0) + time.perf_counter() - tick
+            self.best_val[start:start + q.shape[0]] = val
+            self.best_idx[start:start + q.shape[0]] = idx
+            if todo.numel():
+                self.open[start + todo] = True
+                self.pending.append((start + todo, weights[todo], total[todo]))
+        return self._answers(self.open)
+
+    def finish(self, threshold: float | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Step 2 for the open queries. Returns matches, scores (exact) and dropped (N,):
+        True for the queries left out because their pair cannot reach ``threshold``
+        (their match and score are then not the argmax's)."""
+        side, count = self.side, self.count
+        relevance = None if threshold is None else _Relevance(side, threshold)
         tick = time.perf_counter()
-        val, idx, settled = _group_search(side, q, weights, corners, total)
-        todo = (~settled).nonzero().squeeze(1)
-        count["group"] = count.get("group", 0) + q.shape[0] - todo.numel()
-        count["t_group"] = count.get("t_group", 0.0) + time.perf_counter() - tick
-        tick = time.perf_counter()
-        if todo.numel():
-            count["full"] = count.get("full", 0) + int(todo.numel())
-            val[todo], idx[todo] = _full_search(side, q[todo], weights[todo], total[todo],
-                                                val[todo], idx[todo])
+        for pos, weights, total in self.pending:
+            count["full"] = count.get("full", 0) + int(pos.numel())
+            val, idx, dropped = _full_search(side, self.uniq[pos], weights, total,
+                                             self.best_val[pos], self.best_idx[pos], relevance)
+            self.best_val[pos], self.best_idx[pos], self.dropped[pos] = val, idx, dropped
+        self.pending = []
+        count["dropped"] = count.get("dropped", 0) + int(self.dropped.sum())
         count["t_full"] = count.get("t_full", 0.0) + time.perf_counter() - tick
-        best_val[start:start + q.shape[0]] = val
-        best_idx[start:start + q.shape[0]] = idx
-    matches = torch.stack([best_idx % target.wf, best_idx // target.wf], dim=1)
-    return matches[inverse], best_val[inverse]
+        return self._answers(self.dropped)
+
+
+class _Relevance:
+    """Which open queries of step 2 can still reach a final score of ``threshold``.
+
+    Should query a's pair (a, b) be mutual, its backward score is b's coarse map at a's own
+    cell times the same cosine (``pair_bounds``), and b lies in a target cell t that a still
+    needs. For b in t that map value is at most ``beta_t * max_k |C2[cell a, t_k]|``, over the
+    four cells t_k that b's bilinear corners can be (t, its right, lower and lower-right
+    neighbours), ``beta_t`` = the largest ``sum_k w_k / |total|`` of t's fine positions. So
+    the final score is at most ``max_t (|map_a(t)| + that)`` over a's needed cells."""
+
+    def __init__(self, side: _Side, threshold: float):
+        self.threshold = threshold
+        stats, t, r = side.stats, side.target, side.ratio
+        self.ratio = r
+        sums = stats.col_sum if side.source_is_A else stats.row_sum
+        ys, xs = torch.meshgrid(torch.arange(t.h * r, device=t.device),
+                                torch.arange(t.w * r, device=t.device), indexing="ij")
+        fine = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1)
+        weights, corners = bilinear_corners(fine, r, t.h, t.w)
+        total = ((weights.double() * sums.to(t.device)[corners]).sum(dim=1) + ROW_EPS).float()
+        cell = (fine[:, 1] // r) * t.w + fine[:, 0] // r
+        self.beta = torch.zeros(t.no_cell, device=t.device).scatter_reduce(
+            0, cell, weights.sum(dim=1) / total.abs(), "amax")
+        cx, cy = torch.arange(t.no_cell, device=t.device) % t.w, torch.arange(
+            t.no_cell, device=t.device) // t.w
+        x1, y1 = (cx + 1).clamp(max=t.w - 1), (cy + 1).clamp(max=t.h - 1)
+        self.corners = torch.stack([cy * t.w + cx, cy * t.w + x1, y1 * t.w + cx, y1 * t.w + x1],
+                                   dim=1)  # (L, 4)
+
+    def reverse(self, side: _Side, own: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """(ng, m): the bound on b's map at each group's own cell ``own`` (ng,), for b in
+        each of ``cells`` (m,)."""
+        m = cells.shape[0]
+        values = c2_shared(side.stats, own.unsqueeze(1), self.corners[cells].reshape(-1),
+                           side.source_is_A).float()  # (ng, 1, 4 m)
+        return values.abs().view(-1, m, 4).amax(dim=2).mul_(self.beta[cells])
+
+    def reachable(self, side: _Side, maps, reverse, need, val, idx, own) -> torch.Tensor:
+        """(n,) queries that may reach the threshold: ``|map| + reverse`` over their needed
+        cells (maps, reverse, need (n, m)), or their best so far (val, flat index idx) plus
+        its cell's reverse bound (own (n,): their own source cells), reaches it (with a
+        margin far above the rounding of the map values and cosines). A query that needs
+        no cell is answered: it is kept."""
+        t = side.target
+        best_cell = (idx // t.wf // self.ratio) * t.w + (idx % t.wf) // self.ratio
+        at_best = c2_block(side.stats, own.unsqueeze(1), self.corners[best_cell.clamp(
+            max=t.no_cell - 1)], side.source_is_A).float().abs().amax(dim=2).squeeze(1)
+        bound = (maps.abs() + reverse).masked_fill_(~need, float("-inf")).amax(dim=1)
+        bound = torch.maximum(bound, val + at_best * self.beta[best_cell.clamp(
+            max=t.no_cell - 1)])
+        return (bound + bound.abs() * 1e-4 + 1e-30 >= self.threshold) | ~need.any(dim=1)
 
 
 def pair_bounds(stats: CoarseStats, queries: torch.Tensor, to_B: torch.Tensor,
-                score_AB: torch.Tensor, ratio: int, grid: FineGrid) -> torch.Tensor:
+                score_AB: torch.Tensor, ratio: int, grid) -> torch.Tensor:
     """An upper bound on the final score of each pair (a, b) (forward + backward score)
     should it be mutual (N,); for ``extract.mutual_matches``.
 
@@ -436,7 +534,8 @@ def pair_bounds(stats: CoarseStats, queries: torch.Tensor, to_B: torch.Tensor,
     ``score_AB = map_a(cell of b) * cosine``. Both map values are rebuilt from C2 (four
     entries each); the bound allows for their rounding (scaled by how much the four terms
     cancel) and for the cosine's, which the backward product sums in another order.
-    ``grid``: a fine grid (its channels and dtype set the cosine's rounding)."""
+    ``grid``: a ``FineGrid`` or fine features (their channels and dtype set the cosine's
+    rounding)."""
     ha, wa, hb, wb = stats.shape
     dev = score_AB.device
     queries, to_B = queries.to(dev), to_B.to(dev)
@@ -450,8 +549,10 @@ def pair_bounds(stats: CoarseStats, queries: torch.Tensor, to_B: torch.Tensor,
                               weights_a, sums_a)
     map_b, err_b = _map_value(c2_block(stats, cell_a[:, None], corners_b)[:, 0, :],
                               weights_b, sums_b)
-    unit = torch.finfo(_score_dtype(grid)).eps
-    cos_error = 2 * grid.cells.shape[-1] * unit  # two float dot products of unit vectors
+    cells = grid.cells if isinstance(grid, FineGrid) else grid
+    channels = cells.shape[-1] if isinstance(grid, FineGrid) else cells.shape[1]
+    unit = torch.finfo(torch.promote_types(torch.float32, cells.dtype)).eps
+    cos_error = 2 * channels * unit  # two float dot products of unit vectors
     reliable = map_a.abs() > 2 * err_a
     cosine = torch.where(reliable, score_AB.abs() / (map_a.abs() - err_a).clamp(min=1e-30),
                          torch.ones_like(score_AB))
@@ -642,7 +743,7 @@ def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rou
     return _beats(val, outside)  # no candidate is needed any more
 
 
-def _full_search(side: _Side, q, weights, total, val, idx):
+def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance | None = None):
     """Step 2, for the queries step 1 left open (flat maps), a chunk of groups at a time:
     every cell whose bound is not beaten by the query's best so far is scored
     (``_needed_cells``), from the exact values of the query's coarse map there.
@@ -653,10 +754,14 @@ def _full_search(side: _Side, q, weights, total, val, idx):
     first whole strips of ``STRIP`` cells from the stored strip maxima, then the cells of
     the strips left from their exact values. The bound of the cells left is |weight|
     (cos <= 1), or where that leaves many cells, the tighter
-    ``|weight| * min(1, |q . mean| + radius)`` (``FineGrid.bounds``)."""
+    ``|weight| * min(1, |q . mean| + radius)`` (``FineGrid.bounds``).
+
+    With ``relevance``, a query whose pair cannot reach its threshold is left out (dropped,
+    returned True) before any scoring."""
     grid, lt = side.target, side.target.no_cell
     groups = _Groups(side, q, weights, total)
     val, idx = groups.padded(val, float("-inf")), groups.padded(idx, 1 << 62)
+    dropped = torch.zeros_like(groups.present)
     step = FULL_CHUNK_GROUPS
     for g0 in range(0, groups.count, step):
         part = groups.subset(slice(g0, g0 + step))
@@ -681,6 +786,12 @@ def _full_search(side: _Side, q, weights, total, val, idx):
         bound = w.abs()
         kept = kept[g]
         need = ~_beats(v.unsqueeze(1), bound) & kept
+        if relevance is not None:
+            own = part.corners[:, 0]  # each group's own source cell
+            reach = relevance.reachable(side, w, relevance.reverse(side, own, cells)[g], need,
+                                        v, i, own[g])
+            need &= reach.unsqueeze(1)
+            dropped[g0 + g, s] = ~reach
         feats, qmean = part.features[g, s], None
         if need.any(dim=0).sum() > lt * TIGHTEN_SHARE:
             mean, radius = grid.bounds()
@@ -692,7 +803,7 @@ def _full_search(side: _Side, q, weights, total, val, idx):
             v[b], i[b] = _needed_cells(w[b], bound[b], need[b], cells, feats[b], v[b], i[b],
                                        grid, None if qmean is None else qmean[b])
         val[g0 + g, s], idx[g0 + g, s] = v, i
-    return groups.per_query(val), groups.per_query(idx)
+    return groups.per_query(val), groups.per_query(idx), groups.per_query(dropped)
 
 
 def _gemm_rows(features: torch.Tensor) -> torch.Tensor:

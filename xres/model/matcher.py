@@ -95,7 +95,7 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
     if half:
         coarse_A, coarse_B = coarse_A.half(), coarse_B.half()
     fine_shape = (fine_A.hf, fine_A.wf) if path == "fast" else tuple(fine_A.shape[-2:])
-    pair_bound = None  # the dense reference runs the whole backward pass
+    pair_bound = staged = None  # the dense reference runs both passes whole
     if path == "dense":
         corr = model.filter_correlation(correlation_4d(coarse_A, coarse_B))
         clock.lap("coarse")
@@ -121,6 +121,10 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
             return fast.fast_best_matches(stats, s, t, queries.to(device),
                                           cfg.fine_coarse_ratio, source_is_A)
 
+        def staged(queries):  # the forward search, its step 2 held back
+            return fast.StagedSearch(stats, fine_A, fine_B, queries.to(device),
+                                     cfg.fine_coarse_ratio, True)
+
         def pair_bound(queries, to_B, score_AB):
             return fast.pair_bounds(stats, queries, to_B, score_AB, cfg.fine_coarse_ratio,
                                     fine_A)
@@ -128,7 +132,7 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
         queries = extract.select_queries(None, fine_shape, cfg.fine_coarse_ratio, selection,
                                          coarse_max=stats.max2_row)
     matches, scores = extract.mutual_matches(best, queries.to(device), top, cfg.fine_stride,
-                                             pair_bound)
+                                             pair_bound, staged)
     result = PairMatches(matches.cpu().numpy().astype(np.float32), scores.float().cpu().numpy(),
                          tuple(x_A.shape[-2:]), tuple(x_B.shape[-2:]),
                          tuple(image_A.shape[:2]), tuple(image_B.shape[:2]))
