@@ -384,3 +384,14 @@ def test_staged_forward_search_gives_the_same_matches(monkeypatch, top):
     assert counters["full"] > 0
     # a threshold exists only with more mutual pairs than top
     assert (counters["dropped"] > 0) == (top < int(mutual.sum()))
+
+
+def test_no_query_gives_empty_answers():
+    coarse_A, coarse_B, fine_A, fine_B = _random_case(0)
+    stats = fast.coarse_stats(coarse_A, coarse_B, 1 << 30)
+    none = torch.zeros((0, 2), dtype=torch.long)
+    matches, scores = fast.fast_best_matches(stats, fine_A, fine_B, none, 4, True)
+    assert matches.shape == (0, 2) and scores.shape == (0,)
+    search = fast.StagedSearch(stats, fine_A, fine_B, none, 4)
+    assert search.first()[2].shape == (0,) and search.finish(1.0)[2].shape == (0,)
+    assert fast.pair_bounds(stats, none, none, scores, 4, fine_A).shape == (0,)

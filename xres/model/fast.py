@@ -413,8 +413,11 @@ class StagedSearch:
         dev = target.device
         self.side = _Side(stats, source_is_A, ratio, source, target)
         self.count = counters if counters is not None else {}
-        self.n = queries_fine.shape[0]
-        uniq, inverse = _unique_by_cell(queries_fine.to(dev), ratio, source.w)
+        if queries_fine.shape[0]:
+            uniq, inverse = _unique_by_cell(queries_fine.to(dev), ratio, source.w)
+        else:  # no query: empty answers
+            uniq = inverse = queries_fine.new_zeros((0, 2), device=dev)
+            inverse = inverse[:, 0]
         # fullest cells first, so a batch's groups have similar sizes (uniq is sorted by cell)
         _, cell_of, per_cell = torch.unique_consecutive(
             (uniq[:, 1] // ratio) * source.w + uniq[:, 0] // ratio, return_inverse=True,
@@ -425,7 +428,7 @@ class StagedSearch:
         self.best_val = torch.empty(uniq.shape[0], dtype=_score_dtype(target), device=dev)
         self.open = torch.zeros(uniq.shape[0], dtype=torch.bool, device=dev)
         self.dropped = torch.zeros_like(self.open)
-        self.pending = []  # per batch: (start, open positions, weights, total)
+        self.pending = []  # per batch: (open queries' positions in uniq, weights, total)
 
     def _answers(self, mask: torch.Tensor):
         matches = torch.stack([self.best_idx % self.target.wf, self.best_idx // self.target.wf],
