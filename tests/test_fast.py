@@ -88,16 +88,17 @@ def test_ties_go_to_the_lowest_flat_index(monkeypatch, step):
 @pytest.mark.parametrize("name,ckpt", [("golden_coffee_640.npz", "xrcnet_random.pth.tar"),
                                        ("golden_nc_coffee_400.npz", "xrcnet_nc_random.pth.tar")])
 @pytest.mark.parametrize("budget", [None, 64 << 10], ids=["default", "tiled"])
-def test_fast_path_identical_to_dense_on_fixtures(official_dir, name, ckpt, budget):
+@pytest.mark.parametrize("top", [2000, 50])
+def test_fast_path_identical_to_dense_on_fixtures(official_dir, name, ckpt, budget, top):
     golden = np.load(official_dir / name)
     model = load_checkpoint(official_dir / ckpt).model
     a = read_image(official_dir / "coffee_1.png")
     b = read_image(official_dir / "coffee_2.png")
     r = int(golden["resolution"])
-    dense = match_pair(model, a, b, r, path="dense")
-    quick = match_pair(model, a, b, r, path="fast", memory_budget=budget)
-    assert_same_matches(quick, dense)
-    assert len(quick.scores) == len(golden["scores"])
+    dense = match_pair(model, a, b, r, path="dense", top=top)
+    quick = match_pair(model, a, b, r, path="fast", memory_budget=budget, top=top)
+    assert_same_matches(quick, dense)  # with top 50 the pruned passes leave pairs out
+    assert len(quick.scores) == min(top, len(golden["scores"]))
 
 
 def assert_same_matches(a, b, rtol=1e-5):
