@@ -253,18 +253,24 @@ def test_bound_margin_covers_the_rounding_of_cosines():
     assert 0.0 < excess < fast.BOUND_MARGIN / 4
 
 
-@pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
-@pytest.mark.parametrize("seed", range(3))
-def test_pair_bounds_bound_every_mutual_pair(budget, seed):
-    coarse_A, coarse_B, fine_A, fine_B = _random_case(seed, ha=6, wa=8, hb=5, wb=7)
+def _dense_pairs(seed, budget, hb=6, wb=8):
+    """A random case's stats, fine features, all A queries, and the dense reference's
+    forward matches, mutual flags and pair scores."""
+    coarse_A, coarse_B, fine_A, fine_B = _random_case(seed, ha=6, wa=8, hb=hb, wb=wb)
     corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
     stats = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=1024)
     q = extract.select_queries(None, (24, 32), 4, "full")
     to_B, s_AB = reweight.dense_best_matches(corr, fine_A, fine_B, q, 4, True)
     back, s_BA = reweight.dense_best_matches(corr, fine_B, fine_A, to_B, 4, False)
-    mutual = (back == q).all(dim=1)
+    return stats, (fine_A, fine_B), q, to_B, (back == q).all(dim=1), s_AB, s_AB + s_BA
+
+
+@pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
+@pytest.mark.parametrize("seed", range(3))
+def test_pair_bounds_bound_every_mutual_pair(budget, seed):
+    stats, (fine_A, _), q, to_B, mutual, s_AB, total = _dense_pairs(seed, budget, hb=5, wb=7)
     bound = fast.pair_bounds(stats, q, to_B, s_AB, 4, fast.FineGrid(fine_A, 4))
-    total = (s_AB + s_BA)[mutual]
+    total = total[mutual]
     assert mutual.sum() > 10 and torch.all(total <= bound[mutual])
     # tight: the backward score is the forward cosine times a known map value
     assert float(((bound[mutual] - total) / total.abs()).median()) < 1e-4
@@ -322,21 +328,11 @@ def test_equal_scores_keep_query_order():
             assert torch.all(xs[1:] > xs[:-1])
 
 
-def _dense_pairs(seed, budget):
-    coarse_A, coarse_B, fine_A, fine_B = _random_case(seed, ha=6, wa=8, hb=6, wb=8)
-    corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
-    stats = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=1024)
-    q = extract.select_queries(None, (24, 32), 4, "full")
-    to_B, s_AB = reweight.dense_best_matches(corr, fine_A, fine_B, q, 4, True)
-    back, s_BA = reweight.dense_best_matches(corr, fine_B, fine_A, to_B, 4, False)
-    return stats, (fine_A, fine_B), q, to_B, (back == q).all(dim=1), s_AB + s_BA
-
-
 @pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
 @pytest.mark.parametrize("seed", range(2))
 def test_step_two_never_drops_a_pair_that_reaches_the_threshold(monkeypatch, budget, seed):
     monkeypatch.setattr(fast, "GROUP_ROUNDS", 1)  # many queries left to step 2
-    stats, (fine_A, fine_B), q, to_B, mutual, total = _dense_pairs(seed, budget)
+    stats, (fine_A, fine_B), q, to_B, mutual, _, total = _dense_pairs(seed, budget)
     search = fast.StagedSearch(stats, fine_A, fine_B, q, 4)
     _, _, open_ = search.first()
     matches, _, dropped = search.finish(float(total[mutual].topk(3).values[-1]))
@@ -370,7 +366,7 @@ def test_step_two_keeps_a_pair_whose_score_is_the_threshold(monkeypatch):
 def test_staged_forward_search_gives_the_same_matches(monkeypatch, top):
     monkeypatch.setattr(fast, "GROUP_ROUNDS", 1)
     monkeypatch.setattr(extract, "STAGED_SHARE", 0.0)  # always in two steps
-    stats, grids, q, _, mutual, _ = _dense_pairs(3, 1 << 30)
+    stats, grids, q, _, mutual, _, _ = _dense_pairs(3, 1 << 30)
 
     def best(queries, source_is_A):
         s, t = grids if source_is_A else grids[::-1]
