@@ -60,7 +60,7 @@ def test_pruning_settles_peaked_maps_early():
     stats = fast.coarse_stats(coarse, coarse, 1 << 20)
     q = torch.tensor([[1, 1], [5, 6], [7, 7]])
     counters = {}
-    m, s = fast.fast_best_matches(stats, feats, feats, q, 4, True, counters)
+    m, _ = fast.fast_best_matches(stats, feats, feats, q, 4, True, counters)
     assert m.tolist() == q.tolist()
     assert counters["group"] == 3
 
@@ -179,7 +179,7 @@ def test_group_search_settles_each_query_on_its_own(monkeypatch, rounds):
         corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
         stats = fast.coarse_stats(coarse_A, coarse_B, 1 << 30)
         q = torch.stack([torch.arange(32).repeat_interleave(24), torch.arange(24).repeat(32)], 1)
-        m_dense, s_dense = reweight.dense_best_matches(corr, fine_A, fine_B, q, 4, True)
+        m_dense, _ = reweight.dense_best_matches(corr, fine_A, fine_B, q, 4, True)
         side = fast._Side(stats, True, 4, fast.FineGrid(fine_A, 4), fast.FineGrid(fine_B, 4))
         weights, corners = reweight.bilinear_corners(q, 4, 6, 8)
         total = ((weights.double() * side.sums[corners]).sum(dim=1) + reweight.ROW_EPS).float()
