@@ -413,11 +413,7 @@ class StagedSearch:
         dev = target.device
         self.side = _Side(stats, source_is_A, ratio, source, target)
         self.count = counters if counters is not None else {}
-        if queries_fine.shape[0]:
-            uniq, inverse = _unique_by_cell(queries_fine.to(dev), ratio, source.w)
-        else:  # no query: empty answers
-            uniq = inverse = queries_fine.new_zeros((0, 2), device=dev)
-            inverse = inverse[:, 0]
+        uniq, inverse = _unique_by_cell(queries_fine.to(dev), ratio, source.w)
         # fullest cells first, so a batch's groups have similar sizes (uniq is sorted by cell)
         _, cell_of, per_cell = torch.unique_consecutive(
             (uniq[:, 1] // ratio) * source.w + uniq[:, 0] // ratio, return_inverse=True,
@@ -442,7 +438,7 @@ class StagedSearch:
         for start in range(0, self.uniq.shape[0], QUERY_BATCH):
             q = self.uniq[start:start + QUERY_BATCH]
             weights, corners = bilinear_corners(q, self.ratio, source.h, source.w)  # (nq, 4)
-            total = ((weights.double() * side.sums[corners]).sum(dim=1) + ROW_EPS).float()
+            total = _map_totals(weights, side.sums[corners])
             tick = time.perf_counter()
             val, idx, settled = _group_search(side, q, weights, corners, total)
             todo = (~settled).nonzero().squeeze(1)
@@ -461,7 +457,8 @@ class StagedSearch:
         True for the queries left out because their pair cannot reach ``threshold``
         (their match and score are then not the argmax's)."""
         side, count = self.side, self.count
-        relevance = None if threshold is None else _Relevance(side, threshold)
+        relevance = (_Relevance(side, threshold)  # its tables only where step 2 has work
+                     if threshold is not None and self.pending else None)
         tick = time.perf_counter()
         for pos, weights, total in self.pending:
             count["full"] = count.get("full", 0) + int(pos.numel())
@@ -493,7 +490,7 @@ class _Relevance:
                                 torch.arange(t.w * r, device=t.device), indexing="ij")
         fine = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1)
         weights, corners = bilinear_corners(fine, r, t.h, t.w)
-        total = ((weights.double() * sums.to(t.device)[corners]).sum(dim=1) + ROW_EPS).float()
+        total = _map_totals(weights, sums.to(t.device)[corners])
         cell = (fine[:, 1] // r) * t.w + fine[:, 0] // r
         self.beta = torch.zeros(t.no_cell, device=t.device).scatter_reduce(
             0, cell, weights.sum(dim=1) / total.abs(), "amax")
@@ -518,12 +515,12 @@ class _Relevance:
         margin far above the rounding of the map values and cosines). A query that needs
         no cell is answered: it is kept."""
         t = side.target
-        best_cell = (idx // t.wf // self.ratio) * t.w + (idx % t.wf) // self.ratio
-        at_best = c2_block(side.stats, own.unsqueeze(1), self.corners[best_cell.clamp(
-            max=t.no_cell - 1)], side.source_is_A).float().abs().amax(dim=2).squeeze(1)
+        best_cell = ((idx // t.wf // self.ratio) * t.w + (idx % t.wf) // self.ratio).clamp(
+            max=t.no_cell - 1)  # (a query with no best yet has val -inf)
+        at_best = c2_block(side.stats, own.unsqueeze(1), self.corners[best_cell],
+                           side.source_is_A).float().abs().amax(dim=2).squeeze(1)
         bound = (maps.abs() + reverse).masked_fill_(~need, float("-inf")).amax(dim=1)
-        bound = torch.maximum(bound, val + at_best * self.beta[best_cell.clamp(
-            max=t.no_cell - 1)])
+        bound = torch.maximum(bound, val + at_best * self.beta[best_cell])
         return (bound + bound.abs() * 1e-4 + 1e-30 >= self.threshold) | ~need.any(dim=1)
 
 
@@ -563,12 +560,19 @@ def pair_bounds(stats: CoarseStats, queries: torch.Tensor, to_B: torch.Tensor,
     return score_AB + (map_b.abs() + err_b) * (1 + 4 * unit) * cosine
 
 
+def _map_totals(weights: torch.Tensor, sums: torch.Tensor) -> torch.Tensor:
+    """The normaliser of coarse maps (N,) from their bilinear weights and corner rows' sums
+    (N, 4): summed in float64 (a map whose values nearly cancel gets an accurate sum), as
+    every search and bound here computes it."""
+    return ((weights.double() * sums).sum(dim=1) + ROW_EPS).float()
+
+
 def _map_value(rows: torch.Tensor, weights: torch.Tensor, sums: torch.Tensor
                ) -> tuple[torch.Tensor, torch.Tensor]:
     """A coarse map's value from its four C2 entries (N, 4), bilinear weights (N, 4) and the
     corner rows' sums (N, 4) (as ``_Groups.maps``), and a bound on its rounding error."""
     rows = rows.float()
-    total = ((weights.double() * sums).sum(dim=1) + ROW_EPS).float()
+    total = _map_totals(weights, sums)
     value = (rows * weights).sum(dim=1) / total
     unit = torch.finfo(torch.float32).eps
     error = 16 * unit * (rows.abs() * weights).sum(dim=1) / total.abs() + 1e-30
@@ -587,7 +591,8 @@ def _unique_by_cell(queries: torch.Tensor, ratio: int, width: int
     The order keeps each cell's queries together, so a batch holds whole groups; a key on one
     integer is also far cheaper than ``torch.unique(dim=0)``."""
     x, y = queries[:, 0], queries[:, 1]
-    width = max(width, int(x.max()) // ratio + 1)
+    if x.numel():  # queries beyond the grid's last whole cell widen the key
+        width = max(width, int(x.max()) // ratio + 1)
     key = ((y // ratio) * width + x // ratio) * (ratio * ratio) + (y % ratio) * ratio + x % ratio
     keys, inverse = torch.unique(key, return_inverse=True)
     cell, slot = keys // (ratio * ratio), keys % (ratio * ratio)
