@@ -80,6 +80,12 @@ def test_summarise_and_optimal():
     assert b["area"]["overall"] == pytest.approx(3.75)
     assert a["seconds_per_pair"] == 2.0 and a["peak_mem_bytes"] == 300
     assert b["peak_mem_bytes"] is None
+    # v_c is not ok at either resolution: both are incomplete, so neither is X or a best
+    assert [(x["complete"], x["n_expected"], x["n_used"]) for x in s] == [(False, 3, 2)] * 2
+    assert optimal_resolution(s) == {"i": None, "v": None, "overall": None}
+    # the same rows when only i_a and v_b are selected: both complete
+    s = summarise(rows, expected={"i_a/1-2": "i", "v_b/1-2": "v"})
+    assert [x["complete"] for x in s] == [True, True]
     assert optimal_resolution(s) == {"i": 320, "v": 640, "overall": 640}
 
 

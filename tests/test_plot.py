@@ -21,7 +21,8 @@ from xres.store import PairRow, RunStore
 
 # correct counts out of 10 matches, thresholds 1..6 (then 10 up to 10 px), every pair alike.
 # areas (1..6 px): i 4.95 / 4.80 / 4.35, v 2.55 / 3.95 / 4.35 -> overall 3.75 / 4.375 / 4.35:
-# X = 480, best illumination 320, best viewpoint 640
+# X = 480, best illumination 320; 640 px has a failed pair, so it is incomplete and never a
+# best: best viewpoint 480 (640's 4.35 is larger but not comparable)
 COUNTS = {("i", 320): [9, 10, 10, 10, 10, 10], ("i", 480): [8, 9, 10, 10, 10, 10],
           ("i", 640): [5, 7, 9, 10, 10, 10], ("v", 320): [1, 3, 5, 6, 7, 8],
           ("v", 480): [4, 7, 8, 9, 9, 9], ("v", 640): [5, 8, 9, 9, 10, 10]}
@@ -96,7 +97,8 @@ def assert_one_line_error(result, *fragments):
 
 
 def test_summary_is_the_hand_computed_one(run):
-    assert run.optimal == {"overall": 480, "i": 320, "v": 640}
+    assert run.optimal == {"overall": 480, "i": 320, "v": 480}
+    assert [s["complete"] for s in run.summary] == [True, True, False]
     for s in run.summary:
         assert s["area"]["overall"] == pytest.approx(AREAS[s["resolution"]])
     assert run.checkpoint == "my_xrcnet.pth" and run.n_pairs == 10
@@ -120,7 +122,7 @@ def test_mma_figure(run):
     np.testing.assert_allclose(lines(axes[0], "mma:runA:320")[0].get_ydata()[:6],
                                np.array(COUNTS[("i", 320)]) / 10)
     legend = [t.get_text() for t in axes[2].get_legend().get_texts()]
-    assert legend == ["320 px", "480 px (X)", "640 px"]
+    assert legend == ["320 px", "480 px (X)", "640 px (incomplete)"]
     assert len(plotted.table.rows) == 3 * 3 * 10
 
 
@@ -232,8 +234,10 @@ def test_cli_writes_every_figure(run_dir, reference_dir, tmp_path):
         for ext in ("png", "pdf", "csv"):
             assert (out / f"{stem}.{ext}").stat().st_size > 0, stem
     rows = (out / "area.csv").read_text().splitlines()
-    assert rows[0] == "run,resolution,split,area,best"
-    assert "runA,480,overall,4.375,True" in rows
+    assert rows[0] == "run,resolution,split,area,best,complete,ci_low,ci_high"
+    # every pair of a split alike: the stratified resamples all give the same areas
+    assert "runA,480,overall,4.375,True,True,4.375,4.375" in rows
+    assert "runA,640,overall,4.35,False,False,," in rows
     mma = (out / "mma.csv").read_text().splitlines()
     assert len(mma) == 1 + 90 and "runA,320,i,1,0.9" in mma
 

@@ -2,14 +2,17 @@
 
 :func:`run_summary` reads a store into a JSON-able dict::
 
-    {"run": folder, "manifest": {...}, "resolutions": [per-resolution summary, see
-     xres.eval.metrics.summarise], "optimal": {"overall": X, "i": Xi, "v": Xv},
+    {"run": folder, "manifest": {...}, "resolutions": [per-resolution summary],
+     "optimal": {"overall": X, "i": Xi, "v": Xv}, "pairs", "complete", "incomplete",
+     "common_pairs", "bootstrap" (see xres.eval.results.run_results),
      "failures": [{"resolution", "pair", "status", "reason"}, ...]}
 
 :func:`print_table` prints it as a rich table (stdout): per resolution three lines (i, v,
-all) with MMA@1/3/5/10 px, the area over 1..6 px (max 5), seconds per pair, peak memory and
-the pairs that failed; the optimal X (largest overall area) and the best per split are marked
-with ``*``.
+all) with MMA@1/3/5/10 px, the area over 1..6 px (max 5) and its 95% bootstrap interval,
+on the overall line how often the resolution is X over the resamples and whether it is as
+good as X, then seconds per pair, peak memory and the pair counts (ok/failed/oom of the
+selected pairs). The optimal X (largest overall area) and the best per split are marked
+with ``*``; an incomplete resolution is marked as such and is never X or a best.
 """
 
 from __future__ import annotations
@@ -18,21 +21,23 @@ import json
 import math
 from pathlib import Path
 
-from xres.eval.metrics import optimal_resolution, summarise
+from xres.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED
+from xres.eval.results import run_results
 from xres.store import RunStore
 
 SPLIT_NAMES = {"i": "illum", "v": "view", "overall": "all"}
 MMA_AT = (1, 3, 5, 10)
 
 
-def run_summary(store: RunStore) -> dict:
+def run_summary(store: RunStore, common_pairs: bool = False,
+                bootstrap: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> dict:
+    """The run's summary (see the module docstring); ``bootstrap`` resamples (0: none)."""
     rows = store.rows()
-    summary = summarise(rows)
+    manifest = store.manifest
     return _clean({
         "run": str(store.folder),
-        "manifest": store.manifest,
-        "resolutions": summary,
-        "optimal": optimal_resolution(summary),
+        "manifest": manifest,
+        **run_results(rows, manifest, common_pairs, bootstrap, seed),
         "failures": [{"resolution": r.resolution, "pair": r.pair, "status": r.status,
                       "reason": r.reason} for r in rows if r.status != "ok"],
     })
@@ -76,8 +81,21 @@ def _fmt(x, digits: int = 3) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
 
+def _interval(ci) -> str:
+    if not ci or ci[0] is None:
+        return "-"
+    return f"[{ci[0]:.3f}, {ci[1]:.3f}]"
+
+
+def _half_width(ci) -> str:
+    if not ci or ci[0] is None:
+        return ""
+    return f"±{(ci[1] - ci[0]) / 2:.3f}"
+
+
 def print_table(summary: dict, console=None) -> None:
-    """Print the per-resolution table and the optimal X (stdout by default)."""
+    """Print the per-resolution table, the bootstrap table and the optimal X (stdout by
+    default)."""
     from rich import box
     from rich.table import Table
 
@@ -85,12 +103,19 @@ def print_table(summary: dict, console=None) -> None:
         from xres.console import out as console
     manifest = summary.get("manifest", {})
     optimal = summary["optimal"]
+    boot = summary.get("bootstrap")
+    common = summary.get("common_pairs")
     title = (f"{manifest.get('method', '?')} on {manifest.get('dataset', '?')}, top "
              f"{manifest.get('top', '?')}, {manifest.get('device', '?')}")
+    if common is not None:
+        title += f"; areas over the {common['n']} common pairs"
     table = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 0))
-    for name, justify in (("X px", "right"), ("split", "left"),
-                          *((f"@{t}", "right") for t in MMA_AT), ("area", "left"),
-                          ("s/pair", "right"), ("peak mem", "right"), ("ok/fail/oom", "right")):
+    columns = [("X px", "right"), ("split", "left"), *((f"@{t}", "right") for t in MMA_AT),
+               ("area", "left")]
+    if boot:
+        columns.append(("95%", "left"))
+    columns += [("s/pair", "right"), ("peak mem", "right"), ("ok/fail/oom", "right")]
+    for name, justify in columns:
         table.add_column(name, justify=justify, no_wrap=True)
     for s in summary["resolutions"]:
         res = s["resolution"]
@@ -98,31 +123,98 @@ def print_table(summary: dict, console=None) -> None:
             mma = s["mma"][split]
             mark = "*" if optimal.get(split) == res else " "
             first = j == 0
-            table.add_row(
-                (f"{res}" + (" X" if optimal.get("overall") == res else "")) if first else "",
-                SPLIT_NAMES[split],
-                *[_fmt(mma[t - 1]) for t in MMA_AT],
-                _fmt(s["area"][split]) + mark,
-                _fmt(s["seconds_per_pair"], 2) if first else "",
-                format_bytes(s["peak_mem_bytes"]) if first else "",
-                f"{s['n_ok']}/{s['n_failed']}/{s['n_oom']}" if first else "",
-                end_section=split == "overall",
-            )
+            head = f"{res}" + (" X" if optimal.get("overall") == res else "")
+            head += "" if s.get("complete", True) else " !"
+            cells = [head if first else "", SPLIT_NAMES[split],
+                     *[_fmt(mma[t - 1]) for t in MMA_AT], _fmt(s["area"][split]) + mark]
+            if boot:
+                cells.append(_half_width((s.get("area_ci") or {}).get(split)))
+            cells += [_fmt(s["seconds_per_pair"], 2) if first else "",
+                      format_bytes(s["peak_mem_bytes"]) if first else "",
+                      f"{s['n_ok']}/{s['n_failed']}/{s['n_oom']}" if first else ""]
+            table.add_row(*cells, end_section=split == "overall")
     console.print(table)
-    if optimal.get("overall") is None:
-        console.print("optimal X: none (no resolution has a successful pair)")
-        return
+    if boot:
+        console.print(_bootstrap_table(summary, Table, box))
     by_res = {s["resolution"]: s for s in summary["resolutions"]}
+    if common is not None:
+        left = (f"; left out (no ok pair): {', '.join(f'{r} px' for r in common['left_out'])}"
+                if common["left_out"] else "")
+        console.print(f"--common-pairs: areas over the {common['n']} of the {common['of']} "
+                      f"selected pairs that are ok at every resolution (i {common['i']}, "
+                      f"v {common['v']}){left}")
+    if optimal.get("overall") is None:
+        console.print("optimal X: none (no resolution has every selected pair ok; see the "
+                      "incomplete ones below)" if common is None else
+                      "optimal X: none (no pair is ok at every resolution)")
+    else:
+        def describe(split: str) -> str:
+            x = optimal.get(split)
+            if x is None:
+                return "-"
+            ci = (by_res[x].get("area_ci") or {}).get(split)
+            extra = f", 95% CI {_interval(ci)}" if ci else ""
+            return f"{x} px (area {by_res[x]['area'][split]:.3f}{extra})"
 
-    def describe(split: str) -> str:
-        x = optimal.get(split)
-        return "-" if x is None else f"{x} px (area {by_res[x]['area'][split]:.3f})"
-
-    console.print(f"optimal X = {describe('overall')}; best illumination: {describe('i')}; "
-                  f"best viewpoint: {describe('v')}")
-    console.print("(MMA at 1/3/5/10 px; area under the MMA curve over 1..6 px, max 5; "
-                  "* best per split, X = optimal: largest overall area)")
+        console.print(f"optimal X = {describe('overall')}; best illumination: "
+                      f"{describe('i')}; best viewpoint: {describe('v')}")
+        if boot:
+            cheap = boot["cheapest_as_good"]
+            vs = by_res[cheap]["vs_x"]
+            why = ("X itself: every smaller resolution is significantly below X"
+                   if cheap == optimal["overall"] else
+                   f"area(X) - area({cheap}) <= 0 in {vs['p_not_below']:.1%} of the "
+                   f"resamples, >= 5%")
+            console.print(f"cheapest resolution as good as X: {cheap} px ({why})")
+            console.print(
+                f"bootstrap: {boot['resamples']} paired resamples of the "
+                f"{boot['pairs']['i'] + boot['pairs']['v']} pairs (the same pairs at every "
+                f"resolution, stratified by split: i {boot['pairs']['i']}, v "
+                f"{boot['pairs']['v']}; seed {boot['seed']}). 95%: half-width of the "
+                f"2.5%..97.5% quantile interval of the resample areas. P(X): share of the "
+                f"resamples in which the resolution has the largest overall area. As good as "
+                f"X: the 5% quantile of area(X) - area(r) over the resamples is <= 0 "
+                f"(one-sided paired bootstrap test at 5%; in brackets the share of resamples "
+                f"with area(X) - area(r) <= 0)")
+        console.print("(MMA at 1/3/5/10 px; area under the MMA curve over 1..6 px, max 5; "
+                      "* best per split, X = optimal: largest overall area)")
+    incomplete = [s for s in summary["resolutions"] if not s.get("complete", True)]
+    if incomplete:
+        listed = "; ".join(
+            f"{s['resolution']} px: {s['n_ok']} of {s['n_expected']} ok ({s['n_failed']} "
+            f"failed, {s['n_oom']} oom, {s['n_missing']} not computed)" for s in incomplete)
+        ranked = (" (with --common-pairs, ranked on the common pairs when it has them all)"
+                  if common is not None else "")
+        run = summary.get("run", "RUN")
+        hint = ("" if common is not None else
+                ", or compare on the pairs every resolution has with --common-pairs")
+        console.print(f"! incomplete (not every selected pair ok), never X or a best{ranked}: "
+                      f"{listed}; finish with 'xres sweep --resume {run}', recompute failed "
+                      f"and oom pairs with --retry oom,failed{hint}")
     n_bad = len(summary.get("failures", []))
     if n_bad:
         console.print(f"{n_bad} (resolution, pair) row(s) failed or ran out of memory and are "
                       f"left out of the MMA; see 'failures' in --json")
+
+
+def _bootstrap_table(summary: dict, Table, box):
+    """One line per bootstrapped resolution: overall area and its interval, the split
+    intervals, how often it is X, and whether it is as good as X."""
+    boot = summary["bootstrap"]
+    table = Table(title=f"paired bootstrap, {boot['resamples']} resamples, seed "
+                        f"{boot['seed']}", box=box.SIMPLE_HEAD, pad_edge=False,
+                  padding=(0, 0))
+    for name, justify in (("px", "right"), ("area", "right"), ("95% CI", "left"),
+                          ("illum 95% CI", "left"), ("view 95% CI", "left"),
+                          ("P(X)", "right"), ("as good as X", "left")):
+        table.add_column(name, justify=justify, no_wrap=True)
+    for s in summary["resolutions"]:
+        if s.get("p_best") is None:
+            continue
+        ci = s["area_ci"]
+        vs = s["vs_x"]
+        table.add_row(str(s["resolution"]), _fmt(s["area"]["overall"]),
+                      _interval(ci["overall"]), _interval(ci["i"]), _interval(ci["v"]),
+                      _fmt(s["p_best"]), f"{'yes' if vs['as_good'] else 'no'} "
+                                         f"({vs['p_not_below']:.3f})")
+    return table

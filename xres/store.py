@@ -16,6 +16,7 @@ API::
     store.check_compatible(manifest)          # XresError naming the keys that differ
     store.done_keys()                         # {(resolution, pair), ...} already stored
     store.add_row(PairRow(...))               # inserts and COMMITS this one row
+    store.delete_rows(("oom", "failed"))      # deletes rows of these statuses (--retry)
     store.rows(resolution=None)               # [PairRow], ordered by resolution, pair
     store.resolutions()                       # sorted resolutions that have rows
     store.conn                                # the sqlite3.Connection: other tables may be
@@ -26,7 +27,9 @@ API::
 Every row commits on its own, so a sweep killed at any moment loses at most the pair that was
 being computed, and a rerun skips exactly the keys in ``done_keys()`` (the primary key
 ``(resolution, pair)`` makes a duplicate impossible). All statuses count as done: a pair that
-failed (corrupt file) or ran out of memory is not retried by a resume.
+failed (corrupt file) or ran out of memory is not retried by a plain resume; ``xres sweep
+--resume RUN --retry oom,failed`` deletes those rows (:meth:`RunStore.delete_rows`) so that
+the resume computes them again.
 
 Manifest keys written by ``xres sweep`` (all JSON-serialisable): ``method`` (name),
 ``method_config`` (``method.describe()``: checkpoint sha256 and config for xrcnet),
@@ -227,6 +230,25 @@ class RunStore:
                  float(row.seconds),
                  None if row.peak_mem_bytes is None else int(row.peak_mem_bytes),
                  row.matches_path))
+
+    def delete_rows(self, statuses, table: str = "pair_rows") -> dict[str, int]:
+        """Delete (one transaction) the rows of ``table`` (``pair_rows``, or another table
+        of this file with a ``status`` column, e.g. ``inloc_rows``) whose status is one of
+        ``statuses``; returns the number deleted per status."""
+        statuses = tuple(statuses)
+        bad = [s for s in statuses if s not in STATUSES]
+        if bad:
+            raise ValueError(f"statuses must be among {STATUSES}, got {bad}")
+        tables = {r[0] for r in self.conn.execute(
+            "SELECT name FROM sqlite_master WHERE type='table'")}
+        if table not in tables:
+            return dict.fromkeys(statuses, 0)
+        counts = {}
+        with self.conn:
+            for status in statuses:
+                counts[status] = self.conn.execute(
+                    f'DELETE FROM "{table}" WHERE status = ?', (status,)).rowcount
+        return counts
 
     def rows(self, resolution: int | None = None) -> list[PairRow]:
         sql = ("SELECT resolution, pair, split, status, reason, n_matches, correct, seconds, "

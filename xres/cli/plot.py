@@ -1,7 +1,8 @@
 """``xres plot RUN [RUN ...]``: the figures of a sweep, straight from its store.
 
-HPatches runs: MMA curves (``mma``), area per resolution with the optimal X (``area``),
-cost per resolution (``cost``), against published methods (``baselines``, with
+HPatches runs: MMA curves (``mma``), area per resolution with the optimal X and the 95%
+bootstrap intervals (``area``), how often each resolution is X over the bootstrap resamples
+(``xdist``), cost per resolution (``cost``), against published methods (``baselines``, with
 ``--baseline`` / ``--baseline-dir``), matches of chosen pairs (``matches``, with ``--pairs``,
 when the sweep saved them). InLoc runs (``inloc_rows``): localised vs distance and the
 accuracy bands against resolution (``inloc``), scored with ``--inloc-gt`` or the ground truth
@@ -17,7 +18,7 @@ import click
 
 from xres.cli._errors import one_line_errors
 
-FIGURES = ("mma", "area", "cost", "baselines", "matches", "inloc")
+FIGURES = ("mma", "area", "cost", "baselines", "matches", "inloc", "xdist")
 
 
 @click.command("plot")
@@ -47,9 +48,18 @@ FIGURES = ("mma", "area", "cost", "baselines", "matches", "inloc")
               help="InLoc ground truth .mat [default: the one the sweep was given].")
 @click.option("--baseline-mat", "baseline_mats", multiple=True, metavar="FILE[:LABEL]",
               help="Published InLoc ImgList .mat to overlay (repeatable).")
+@click.option("--common-pairs", is_flag=True,
+              help="Areas over the pairs that are ok at every resolution of a run.")
+@click.option("--bootstrap", "bootstrap", type=click.IntRange(min=0), default=1000,
+              show_default=True,
+              help="Paired bootstrap resamples for the error bars and the xdist figure "
+                   "(0: none).")
+@click.option("--bootstrap-seed", type=int, default=0, show_default=True,
+              help="Seed of the bootstrap resamples.")
 @one_line_errors
 def command(runs, out_dir, formats, write_csv, figures, resolutions, baselines,
-            baseline_dirs, pairs, inloc_gt, baseline_mats):
+            baseline_dirs, pairs, inloc_gt, baseline_mats, common_pairs, bootstrap,
+            bootstrap_seed):
     """Figures of RUN(s) (run folders or their results.sqlite) as PNG / PDF."""
     from xres import console
     from xres.errors import XresError
@@ -75,7 +85,8 @@ def command(runs, out_dir, formats, write_csv, figures, resolutions, baselines,
             if not store.rows() and D.has_inloc_rows(store):
                 inloc_runs.append(D.inloc_from_store(store, inloc_gt))
             else:
-                hp_runs.append(D.run_from_store(store))
+                hp_runs.append(D.run_from_store(store, common_pairs, bootstrap,
+                                                bootstrap_seed))
     names = [r.name for r in hp_runs + inloc_runs]
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
@@ -91,6 +102,10 @@ def command(runs, out_dir, formats, write_csv, figures, resolutions, baselines,
         _note(f"note: {p} left out (baselines are .txt or .npy files)")
     if want("baselines", bool(base_list)) and not base_list:
         raise XresError("the baselines figure needs --baseline FILE or --baseline-dir DIR")
+    booted = [run for run in hp_runs if run.bootstrap]
+    if want("xdist", bool(booted)) and not booted:
+        raise XresError("the xdist figure needs the bootstrap (--bootstrap N > 0) of an "
+                        "HPatches run with a complete resolution (or --common-pairs)")
     if want("matches", bool(pair_names)) and not pair_names:
         raise XresError("the matches figure needs --pairs, e.g. --pairs v_wall/1-2")
     if (base_list or pair_names or chosen_res) and not hp_runs:
@@ -123,6 +138,9 @@ def command(runs, out_dir, formats, write_csv, figures, resolutions, baselines,
             written += save(F.mma_figure(hp_runs, palette), out_dir, fmts, write_csv)
         if want("area", True):
             written += save(F.area_figure(hp_runs, palette), out_dir, fmts, write_csv)
+        if booted and want("xdist", True):
+            written += save(F.x_distribution_figure(booted, palette), out_dir, fmts,
+                            write_csv)
         if want("cost", True):
             written += save(F.cost_figure(hp_runs, palette), out_dir, fmts, write_csv)
         if base_list and want("baselines", True):

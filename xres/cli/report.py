@@ -13,9 +13,22 @@ from xres.cli._errors import one_line_errors
 @click.argument("run", type=click.Path(path_type=Path))
 @click.option("--json", "json_path", type=click.Path(path_type=Path), default=None,
               help="Write the summary as JSON to this file ('-' for stdout, no table).")
+@click.option("--common-pairs", is_flag=True,
+              help="Areas over the pairs that are ok at every resolution (says how many), so "
+                   "resolutions with failures compare on equal terms.")
+@click.option("--bootstrap", "bootstrap", type=click.IntRange(min=0), default=1000,
+              show_default=True,
+              help="Paired bootstrap resamples of the pairs for the 95% intervals, X's "
+                   "distribution and the cheapest resolution as good as X (0: none).")
+@click.option("--bootstrap-seed", type=int, default=0, show_default=True,
+              help="Seed of the bootstrap resamples.")
 @one_line_errors
-def command(run, json_path):
-    """Print the results of RUN (a run folder or its results.sqlite)."""
+def command(run, json_path, common_pairs, bootstrap, bootstrap_seed):
+    """Print the results of RUN (a run folder or its results.sqlite).
+
+    X and the best per split come only from complete resolutions (every selected pair ok);
+    with --common-pairs from the pairs every resolution has ok.
+    """
     from xres.report import print_table, run_summary, write_json
     from xres.store import RunStore
 
@@ -23,7 +36,7 @@ def command(run, json_path):
         if store.manifest.get("dataset") == "inloc":
             _report_inloc(store, json_path)
             return
-        summary = run_summary(store)
+        summary = run_summary(store, common_pairs, bootstrap, bootstrap_seed)
     if str(json_path) != "-":
         print_table(summary)
     if json_path is not None:

@@ -72,6 +72,18 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
 @click.option("--resume", "resume", default=None,
               help="Continue RUN (folder, results.sqlite, or name under --runs-dir) with its "
                    "stored settings.")
+@click.option("--retry", "retry", default=None, metavar="oom,failed",
+              help="With a resumed run: delete its rows of these statuses first, so they are "
+                   "computed again (e.g. after freeing memory); a plain resume keeps them.")
+@click.option("--common-pairs", is_flag=True,
+              help="Table: areas over the pairs that are ok at every resolution (says how "
+                   "many), so resolutions with failures compare on equal terms.")
+@click.option("--bootstrap", "bootstrap", type=click.IntRange(min=0), default=1000,
+              show_default=True,
+              help="Table: paired bootstrap resamples of the pairs for the 95% intervals, "
+                   "X's distribution and the cheapest resolution as good as X (0: none).")
+@click.option("--bootstrap-seed", type=int, default=0, show_default=True,
+              help="Seed of the bootstrap resamples.")
 @click.option("--save-matches", is_flag=True, help="Write each pair's matches as npz.")
 @click.option("--json", "json_path", type=click.Path(path_type=Path), default=None,
               help="Also write the summary as JSON to this file ('-' for stdout).")
@@ -98,8 +110,9 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
 @one_line_errors
 def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, synth_size,
             shortlist, gt, method, checkpoint, config, minimum, maximum, step, resolutions, top,
-            device, run_name, runs_dir, resume, save_matches, json_path, devices, launcher,
-            nproc_per_node, nnodes, rdzv_endpoint, max_restarts):
+            device, run_name, runs_dir, resume, retry, common_pairs, bootstrap, bootstrap_seed,
+            save_matches, json_path, devices, launcher, nproc_per_node, nnodes, rdzv_endpoint,
+            max_restarts):
     """Evaluate a matcher at several test resolutions; print MMA, areas and the optimal X."""
     from xres import console, distributed
     from xres.errors import XresError
@@ -125,6 +138,7 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
     given = {k for k in params if _given(ctx, k)}
     range_given = any(_given(ctx, k) for k in ("minimum", "maximum", "step", "resolutions"))
 
+    retry_statuses = engine.parse_retry(retry)
     resumed = None
     if resume is not None:
         if run_name is not None:
@@ -172,7 +186,9 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
     setup = {"params": params, "dev": dev, "manifest_dev": manifest_dev,
              "rank_devs": rank_devs, "res_list": res_list, "save_matches": save_matches,
              "resumed": resumed, "run_name": run_name, "runs_dir": runs_dir,
-             "json_path": json_path}
+             "json_path": json_path, "retry": retry_statuses,
+             "table": {"common_pairs": common_pairs, "bootstrap": bootstrap,
+                       "seed": bootstrap_seed}}
     if info is not None:
         with distributed.session(info, dev) as group:
             _run_distributed(group, setup)
@@ -206,8 +222,10 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
                      f"command or 'xres sweep --resume {store.folder}' to continue", code=130)
     if counts["failed"] or counts["oom"]:
         console.note(f"note: {counts['failed']} pair(s) failed and {counts['oom']} ran out of "
-                     f"memory in this call (reasons in 'xres report {store.folder} --json -')")
-    _print_summary(store, json_path)
+                     f"memory in this call (reasons in 'xres report {store.folder} --json -'); "
+                     f"a plain resume keeps them, 'xres sweep --resume {store.folder} --retry "
+                     f"oom,failed' computes them again")
+    _print_summary(store, json_path, setup["table"])
     if params["dataset"] == "synthetic":
         console.note(HPATCHES_HINT)
     store.close()
@@ -254,7 +272,7 @@ def _dataset_and_method(setup: dict, first=None):
                if k != "devices" or v is not None}
     manifest = engine.build_manifest(matcher, ds_name, fingerprint, ds_info,
                                      setup["res_list"], params["top"], setup["manifest_dev"],
-                                     options, setup["save_matches"])
+                                     options, setup["save_matches"], pairs)
     return pairs, matcher, manifest
 
 
@@ -278,10 +296,18 @@ def _open_store(setup: dict, manifest: dict):
     store.check_compatible(manifest)
     if store.manifest.get("options") != options:
         store.set_manifest("options", options)
+    if manifest.get("pairs") and not store.manifest.get("pairs"):
+        store.set_manifest("pairs", manifest["pairs"])  # a run made before pairs were stored
     merged = distributed.merge_shards(store)
     if merged:
         console.note(f"run: merged {merged} row(s) from the shards of an interrupted "
                      f"torchrun sweep")
+    if setup["retry"]:
+        table = "inloc_rows" if setup["params"]["dataset"] == "inloc" else "pair_rows"
+        deleted = store.delete_rows(setup["retry"], table)
+        detail = ", ".join(f"{n} {status}" for status, n in deleted.items())
+        console.note(f"run: --retry {','.join(setup['retry'])}: {sum(deleted.values())} "
+                     f"row(s) deleted to be computed again ({detail})")
     n_stored = len(store.done_keys())
     if setup["params"]["dataset"] == "inloc":
         n_stored = len(engine._inloc_module().done_keys(store))
@@ -293,10 +319,11 @@ def _open_store(setup: dict, manifest: dict):
     return store
 
 
-def _print_summary(store, json_path) -> None:
+def _print_summary(store, json_path, table: dict) -> None:
+    """The table (``table``: common_pairs, bootstrap resamples and seed) and the JSON."""
     from xres.report import print_table, run_summary, write_json
 
-    summary = run_summary(store)
+    summary = run_summary(store, table["common_pairs"], table["bootstrap"], table["seed"])
     print_table(summary)
     if json_path is not None:
         write_json(summary, json_path)
@@ -397,7 +424,7 @@ def _run_distributed(group, setup: dict) -> None:
                                        skipped=payload["done"])
         engine.print_inloc_result(result, console.out, store)
     else:
-        _print_summary(store, setup["json_path"])
+        _print_summary(store, setup["json_path"], setup["table"])
     store.close()
 
 

@@ -14,7 +14,7 @@ All functions are pure (arrays in, arrays/dicts out).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -82,25 +82,49 @@ def areas(curves: dict[str, np.ndarray]) -> dict[str, float]:
     return {k: area(v) for k, v in curves.items()}
 
 
-def summarise(rows) -> list[dict]:
+def summarise(rows, expected: Mapping[str, str] | None = None,
+              resolutions: Iterable[int] = (),
+              over: Mapping[str, str] | None = None) -> list[dict]:
     """Per-resolution summary of store rows (:class:`xres.store.PairRow`).
 
+    Args:
+        expected: the selected pairs (name -> split) every resolution should have
+            (:func:`xres.eval.completeness.expected_pairs`); None: the pairs of ``rows``.
+        resolutions: resolutions listed even when they have no row (a sweep killed before
+            them).
+        over: compute the MMA over these pairs only (``--common-pairs``); None: over the
+            ``ok`` expected pairs.
+
     Pairs that failed or ran out of memory are left out of the MMA (they are counted in
-    ``n_failed`` / ``n_oom``); with no ok pair the curves are NaN.
+    ``n_failed`` / ``n_oom``); with no pair to average the curves are NaN. A resolution is
+    ``complete`` when every expected pair has an ``ok`` row, and ``comparable`` (it takes
+    part in X, the per-split bests and the bootstrap) when it is complete, or, with
+    ``over``, when every one of those pairs is ``ok`` there.
 
     Returns a list sorted by resolution of dicts with keys ``resolution``, ``mma``
-    (split -> list of 10), ``area`` (split -> float), ``n_pairs``, ``n_ok``, ``n_failed``,
-    ``n_oom``, ``seconds_per_pair`` (mean over ok pairs), ``peak_mem_bytes`` (max, or None),
-    ``mean_matches``.
+    (split -> list of 10), ``area`` (split -> float), ``n_pairs`` (rows stored), ``n_ok``,
+    ``n_failed``, ``n_oom``, ``n_expected``, ``n_missing`` (expected pairs without a row),
+    ``n_used`` (pairs the MMA is over), ``complete``, ``comparable``, ``seconds_per_pair``
+    (mean over ok pairs), ``peak_mem_bytes`` (max, or None), ``mean_matches``.
     """
-    by_res: dict[int, list] = {}
+    rows = list(rows)
+    if expected is None:
+        expected = {r.pair: r.split for r in rows}
+    use = expected if over is None else over
+    by_res: dict[int, list] = {int(r): [] for r in resolutions}
     for row in rows:
         by_res.setdefault(int(row.resolution), []).append(row)
     summary = []
     for res in sorted(by_res):
         group = by_res[res]
         ok = [r for r in group if r.status == "ok"]
-        curves = mma_curves((r.split, r.correct, r.n_matches) for r in ok)
+        ok_names = {r.pair for r in ok}
+        used = [r for r in ok if r.pair in use]
+        complete = bool(expected) and all(p in ok_names for p in expected)
+        comparable = complete if over is None else bool(over) and all(
+            p in ok_names for p in over)
+        stored = {r.pair for r in group}
+        curves = mma_curves((r.split, r.correct, r.n_matches) for r in used)
         mems = [r.peak_mem_bytes for r in ok if r.peak_mem_bytes is not None]
         summary.append({
             "resolution": res,
@@ -110,6 +134,11 @@ def summarise(rows) -> list[dict]:
             "n_ok": len(ok),
             "n_failed": sum(r.status == "failed" for r in group),
             "n_oom": sum(r.status == "oom" for r in group),
+            "n_expected": len(expected),
+            "n_missing": sum(p not in stored for p in expected),
+            "n_used": len(used),
+            "complete": complete,
+            "comparable": comparable,
             "seconds_per_pair": float(np.mean([r.seconds for r in ok])) if ok else None,
             "peak_mem_bytes": int(max(mems)) if mems else None,
             "mean_matches": float(np.mean([r.n_matches for r in ok])) if ok else None,
@@ -120,11 +149,14 @@ def summarise(rows) -> list[dict]:
 def optimal_resolution(summary: list[dict]) -> dict[str, int | None]:
     """Resolution with the largest area: ``overall`` (the optimal X), and per split.
 
-    Ties go to the smaller resolution; resolutions whose area is NaN are ignored.
+    Only comparable resolutions take part (``comparable`` in :func:`summarise`; a summary
+    without that key counts as comparable). Ties go to the smaller resolution; resolutions
+    whose area is NaN are ignored.
     """
     best: dict[str, int | None] = {}
     for split in SPLITS:
         cands = [(s["area"][split], s["resolution"]) for s in summary
-                 if s["area"][split] == s["area"][split]]  # not NaN
+                 if s.get("comparable", True)
+                 and s["area"][split] == s["area"][split]]  # not NaN
         best[split] = max(cands, key=lambda c: (c[0], -c[1]))[1] if cands else None
     return best

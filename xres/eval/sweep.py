@@ -93,6 +93,24 @@ def parse_resolutions(minimum: int | None = None, maximum: int | None = None,
     return out, notes
 
 
+RETRY_STATUSES = ("oom", "failed")
+
+
+def parse_retry(spec: str | None) -> tuple[str, ...]:
+    """``--retry oom,failed`` -> ("oom", "failed"); ``None`` -> ()."""
+    if spec is None:
+        return ()
+    wanted = [s.strip().lower() for s in str(spec).split(",") if s.strip()]
+    if "ok" in wanted:
+        raise XresError("--retry recomputes rows that have no result (oom, failed); ok rows "
+                        "are results: to recompute them start a new run with --run NEWNAME")
+    bad = [s for s in wanted if s not in RETRY_STATUSES]
+    if bad or not wanted:
+        raise XresError(f"--retry takes oom and/or failed separated by commas, like "
+                        f"--retry oom,failed; got {spec!r}")
+    return tuple(dict.fromkeys(wanted))
+
+
 # -- memory ------------------------------------------------------------------------------
 class _RssSampler:
     """Peak RSS growth of this process while the context is open (Linux /proc)."""
@@ -311,9 +329,11 @@ def open_sweep_dataset(params: dict):
 
 def build_manifest(method, dataset: str, fingerprint: str, dataset_info: dict,
                    resolutions: Sequence[int], top: int, device: str, options: dict,
-                   save_matches: bool = False) -> dict:
+                   save_matches: bool = False, pairs: Sequence[Pair] = ()) -> dict:
     """The run manifest (see :mod:`xres.store`). The checkpoint's path is left out of
-    ``method_config`` when its sha256 is there (the same file elsewhere is the same run)."""
+    ``method_config`` when its sha256 is there (the same file elsewhere is the same run).
+    ``pairs``: the selected pairs, stored as ``[[name, split], ...]`` (what a complete
+    resolution has, :mod:`xres.eval.completeness`)."""
     import datetime
     from importlib import metadata
 
@@ -334,6 +354,7 @@ def build_manifest(method, dataset: str, fingerprint: str, dataset_info: dict,
         "created": datetime.datetime.now().isoformat(timespec="seconds"),
         "peak_memory": PEAK_MEMORY_DOC["cuda" if device.startswith("cuda") else "cpu"],
         "save_matches": bool(save_matches), "options": options,
+        "pairs": [[p.name, p.split] for p in pairs],
     }
 
 

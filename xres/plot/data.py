@@ -1,7 +1,8 @@
 """The data the figures take, read from run stores and result files (no model, no plotting).
 
 - :func:`load_run`: an HPatches-style run (``pair_rows``) -> :class:`RunData` (manifest,
-  rows, per-resolution summary, optimal X); refuses a run with no finished pair.
+  rows, per-resolution summary with completeness and the paired bootstrap, optimal X; see
+  :func:`xres.eval.results.run_results`); refuses a run with no finished pair.
 - :func:`load_inloc_run`: a run with ``inloc_rows`` -> :class:`InLocRunData` (scores per
   resolution against a ground truth).
 - :func:`load_baselines`: published HPatches MMA files (``FILE[:LABEL]``, folders).
@@ -20,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from xres.errors import XresError
-from xres.eval.metrics import optimal_resolution, summarise
+from xres.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED
+from xres.eval.results import run_results
 from xres.store import PairRow, RunStore, resolve_run
 
 INLOC_TABLE = "inloc_rows"
@@ -53,10 +55,19 @@ class RunData:
     rows: list[PairRow]
     summary: list[dict]
     optimal: dict[str, int | None]
+    results: dict = field(default_factory=dict)  # pairs, common_pairs, bootstrap, ...
 
     @property
     def dataset(self) -> str:
         return str(self.manifest.get("dataset", "?"))
+
+    @property
+    def bootstrap(self) -> dict | None:
+        return self.results.get("bootstrap")
+
+    @property
+    def common_pairs(self) -> dict | None:
+        return self.results.get("common_pairs")
 
     @property
     def checkpoint(self) -> str:
@@ -105,8 +116,10 @@ def has_inloc_rows(store: RunStore) -> bool:
         return False
 
 
-def run_from_store(store: RunStore) -> RunData:
-    """The RunData of an open store (XresError when it has no finished pair)."""
+def run_from_store(store: RunStore, common_pairs: bool = False,
+                   bootstrap: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> RunData:
+    """The RunData of an open store (XresError when it has no finished pair); areas over
+    the common pairs with ``common_pairs``, ``bootstrap`` resamples (0: none)."""
     rows = store.rows()
     name = store.folder.name
     ok = [r for r in rows if r.status == "ok"]
@@ -116,19 +129,24 @@ def run_from_store(store: RunStore) -> RunData:
             reasons = sorted({(r.reason or r.status)[:60] for r in rows})
             detail = (f"{len(rows)} row(s): {counts['failed']} failed, {counts['oom']} out of "
                       f"memory (e.g. {reasons[0]!r})")
+            statuses = ",".join(s for s in ("oom", "failed") if counts[s])
+            how = (f"a plain resume keeps these rows: compute them again with 'xres sweep "
+                   f"--resume {store.folder} --retry {statuses}'")
         else:
             detail = "no rows at all"
-        raise XresError(f"run {name} ({store.folder}) has no finished pair: {detail}; rerun "
-                        f"or resume it with 'xres sweep --resume {store.folder}'")
-    summary = summarise(rows)
-    return RunData(name, store.folder, store.manifest, rows, summary,
-                   optimal_resolution(summary))
+            how = f"resume it with 'xres sweep --resume {store.folder}'"
+        raise XresError(f"run {name} ({store.folder}) has no finished pair: {detail}; {how}")
+    manifest = store.manifest
+    results = run_results(rows, manifest, common_pairs, bootstrap, seed)
+    return RunData(name, store.folder, manifest, rows, results["resolutions"],
+                   results["optimal"], results)
 
 
-def load_run(path: str | Path) -> RunData:
+def load_run(path: str | Path, common_pairs: bool = False,
+             bootstrap: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> RunData:
     """Read a run (folder or results.sqlite) for the HPatches figures."""
     with RunStore.open(path) as store:
-        return run_from_store(store)
+        return run_from_store(store, common_pairs, bootstrap, seed)
 
 
 # -- InLoc -------------------------------------------------------------------------------
@@ -186,7 +204,9 @@ def inloc_from_store(store: RunStore, gt: str | Path | None) -> InLocRunData:
         counts = {s: sum(r.status == s for r in rows) for s in ("failed", "oom")}
         raise XresError(f"InLoc run {store.folder.name} has no finished query: {len(rows)} "
                         f"row(s), {counts['failed']} failed, {counts['oom']} out of memory; "
-                        f"resume it with 'xres sweep --resume {store.folder}'")
+                        + (f"a plain resume keeps these rows: compute them again with 'xres "
+                           f"sweep --resume {store.folder} --retry oom,failed'" if rows else
+                           f"resume it with 'xres sweep --resume {store.folder}'"))
     gt_path = inloc_gt_path(store, gt)
     scores = inloc_sweep.score_store(store, gt_path)
     n_stored = {r: sum(x.resolution == r for x in rows) for r in scores}

@@ -1,12 +1,18 @@
-"""HPatches figures of one or more runs: MMA curves, area per resolution, against published
-methods, cost per resolution.
+"""HPatches figures of one or more runs: MMA curves, area per resolution (with the 95%
+bootstrap intervals as error bars), how often each resolution is X over the bootstrap
+resamples, against published methods, cost per resolution.
 
 Each function takes :class:`xres.plot.data.RunData` (rows and summaries read from the store)
 and returns a :class:`xres.plot.style.Plotted`: the figure and the table of the numbers it
 shows (``--csv``). Curves of a resolution have the resolution's colour; several runs differ by
 line style and are labelled by run name. Artists the tests look for carry a ``gid``:
 ``mma:<run>:<res>:<split>``, ``bar:<run>:<res>:<split>``, ``best:<run>:<split>``,
-``run:<run>:<res>:<split>``, ``baseline:<label>:<split>``, ``cost:<run>:<what>``.
+``run:<run>:<res>:<split>``, ``baseline:<label>:<split>``, ``cost:<run>:<what>``,
+``ci:<run>:<res>:<split>`` (error bar), ``incomplete:<run>:<res>:<split>`` (label of an
+incomplete resolution), ``pbest:<run>:<res>``, ``cheapest:<run>``.
+
+An incomplete resolution (not every selected pair ok; never X or a best) is drawn faded and
+labelled ``incomplete``, with its counts.
 """
 
 from __future__ import annotations
@@ -31,8 +37,19 @@ MIB = 2**20
 
 
 def _title(runs: Sequence[RunData], what: str) -> str:
-    return (f"{what}\n" + title_line([r.dataset for r in runs], [r.checkpoint for r in runs],
-                                     [r.n_pairs for r in runs]))
+    line = title_line([r.dataset for r in runs], [r.checkpoint for r in runs],
+                      [r.n_pairs for r in runs])
+    common = [f"{r.name}: {r.common_pairs['n']}" if len(runs) > 1 else str(r.common_pairs["n"])
+              for r in runs if r.common_pairs is not None]
+    if common:
+        line += f" | areas over the common pairs ({', '.join(common)})"
+    return f"{what}\n{line}"
+
+
+def _resolution_mark(run: RunData, s: dict) -> str:
+    if run.optimal.get("overall") == s["resolution"]:
+        return " (X)"
+    return "" if s.get("complete", True) else " (incomplete)"
 
 
 def _run_label(run: RunData, runs: Sequence[RunData], text: str) -> str:
@@ -56,7 +73,7 @@ def mma_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plott
             if not s["n_ok"]:
                 continue
             res = s["resolution"]
-            mark = " (X)" if run.optimal.get("overall") == res else ""
+            mark = _resolution_mark(run, s)
             for ax, split in zip(axes, SPLITS):
                 y = np.asarray(s["mma"][split], dtype=float)
                 ax.plot(THRESHOLDS, y, run_style(k), color=palette.resolution(res), lw=1.8,
@@ -79,8 +96,10 @@ def mma_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plott
 
 
 def area_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plotted:
-    """A bar per resolution of the area under the MMA curve (1..6 px), one panel per split;
-    the best resolution of each panel is starred, the optimal X labelled on the overall one."""
+    """A bar per resolution of the area under the MMA curve (1..6 px), one panel per split,
+    with the 95% paired-bootstrap interval as an error bar where the run has one; the best
+    resolution of each panel is starred, the optimal X labelled on the overall one; an
+    incomplete resolution is faded and labelled."""
     plt = pyplot()
     from matplotlib.patches import Patch
 
@@ -91,7 +110,8 @@ def area_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plot
     hatches = ("", "//", "..", "xx")
     fig, axes = plt.subplots(1, 3, figsize=(max(10, 1.1 * len(resolutions) * 3), 4.3),
                              sharey=True)
-    table = Table(["run", "resolution", "split", "area", "best"])
+    table = Table(["run", "resolution", "split", "area", "best", "complete", "ci_low",
+                   "ci_high"])
     top = 0.0
     for k, run in enumerate(runs):
         offset = (k - (len(runs) - 1) / 2) * width
@@ -103,17 +123,29 @@ def area_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plot
                 res, value = s["resolution"], float(s["area"][split])
                 if not np.isfinite(value):
                     continue
-                top = max(top, value)
+                complete = s.get("complete", True)
+                lo, hi = ((s.get("area_ci") or {}).get(split) or (None, None))
+                top = max(top, value, hi if hi is not None else 0.0)
                 x = slot[res] + offset
                 ax.bar(x, value, width * 0.95, color=palette.resolution(res),
-                       edgecolor="black", linewidth=0.5, hatch=hatches[k % len(hatches)],
-                       gid=f"bar:{run.name}:{res}:{split}")
-                table.add(run.name, res, split, value, res == best)
+                       alpha=1.0 if complete else 0.35, edgecolor="black", linewidth=0.5,
+                       hatch=hatches[k % len(hatches)], gid=f"bar:{run.name}:{res}:{split}")
+                if lo is not None:
+                    ax.errorbar([x], [value], yerr=[[max(0.0, value - lo)], [max(0.0, hi - value)]],
+                                fmt="none", ecolor="black", elinewidth=1, capsize=3,
+                                gid=f"ci:{run.name}:{res}:{split}")
+                table.add(run.name, res, split, value, res == best, complete,
+                          "" if lo is None else lo, "" if hi is None else hi)
+                if not complete:
+                    ax.annotate(f"incomplete\n{s['n_ok']}/{s['n_expected']} ok",
+                                (x, value / 2), ha="center", va="center", fontsize=7,
+                                rotation=90, gid=f"incomplete:{run.name}:{res}:{split}")
                 if res == best:
-                    ax.plot([x], [value + 0.08], marker="*", ms=13, color="crimson",
+                    tip = max(value, hi if hi is not None else value)
+                    ax.plot([x], [tip + 0.08], marker="*", ms=13, color="crimson",
                             markeredgecolor="black", ls="none", gid=f"best:{run.name}:{split}")
                     text = f"X = {res}" if split == "overall" else f"best {res}"
-                    ax.annotate(text, (x, value + 0.25), ha="center", fontsize=8,
+                    ax.annotate(text, (x, tip + 0.25), ha="center", fontsize=8,
                                 color="crimson")
     for ax, split in zip(axes, SPLITS):
         ax.set_title(SPLIT_TITLES[split])
@@ -127,10 +159,56 @@ def area_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plot
         axes[-1].legend(handles=[Patch(facecolor="white", edgecolor="black",
                                        hatch=hatches[k % len(hatches)], label=run.name)
                                  for k, run in enumerate(runs)], fontsize=8, loc="lower right")
-    fig.suptitle(_title(runs, "Area under the MMA curve per test resolution "
-                              "(optimal X: largest overall area)"), fontsize=10)
+    what = "Area under the MMA curve per test resolution (optimal X: largest overall area"
+    booted = [run.bootstrap for run in runs if run.bootstrap]
+    if booted:
+        what += (f"; bars: 95% paired bootstrap interval, {booted[0]['resamples']} "
+                 f"resamples")
+    fig.suptitle(_title(runs, what + ")"), fontsize=10)
     fig.tight_layout()
     return Plotted(fig, table, "area")
+
+
+def x_distribution_figure(runs: Sequence[RunData], palette: Palette | None = None
+                          ) -> Plotted:
+    """How often each resolution is X over the paired bootstrap resamples (one bar per
+    bootstrapped resolution and run); the cheapest resolution as good as X is marked."""
+    plt = pyplot()
+    runs = [run for run in runs if run.bootstrap]
+    palette = palette or Palette([r for run in runs for r in run.resolutions])
+    resolutions = sorted({s["resolution"] for run in runs for s in run.summary
+                          if s.get("p_best") is not None})
+    slot = {r: i for i, r in enumerate(resolutions)}
+    width = 0.8 / max(1, len(runs))
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.6 * len(resolutions) + 2), 3.4))
+    table = Table(["run", "resolution", "p_best", "as_good_as_x", "p_not_below"])
+    for k, run in enumerate(runs):
+        offset = (k - (len(runs) - 1) / 2) * width
+        boot = run.bootstrap
+        for s in run.summary:
+            if s.get("p_best") is None:
+                continue
+            res = s["resolution"]
+            x = slot[res] + offset
+            ax.bar(x, s["p_best"], width * 0.95, color=palette.resolution(res),
+                   edgecolor="black", linewidth=0.5, gid=f"pbest:{run.name}:{res}")
+            table.add(run.name, res, s["p_best"], s["vs_x"]["as_good"],
+                      s["vs_x"]["p_not_below"])
+            if res == boot["cheapest_as_good"]:
+                ax.plot([x], [s["p_best"] + 0.05], marker="v", ms=9, color="tab:green",
+                        markeredgecolor="black", ls="none", gid=f"cheapest:{run.name}")
+    ax.set_xticks(range(len(resolutions)), [str(r) for r in resolutions],
+                  rotation=45 if len(resolutions) > 8 else 0)
+    ax.set_xlabel("test resolution (px)")
+    ax.set_ylabel("share of resamples where it is X")
+    ax.set_ylim(0, 1.12)
+    ax.grid(axis="y", alpha=0.3)
+    first = runs[0].bootstrap
+    fig.suptitle(_title(runs, f"Distribution of X over {first['resamples']} paired bootstrap "
+                              f"resamples (seed {first['seed']}); green: the cheapest "
+                              f"resolution as good as X"), fontsize=9)
+    fig.tight_layout()
+    return Plotted(fig, table, "xdist")
 
 
 def baseline_figure(runs: Sequence[RunData], chosen: dict[str, Sequence[int]],
