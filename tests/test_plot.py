@@ -246,7 +246,9 @@ def test_cli_bad_input(run_dir, tmp_path):
     empty = tmp_path / "empty"
     with RunStore.create(empty, manifest()) as store:
         store.add_row(PairRow(320, "v_a/1-2", "v", status="oom", reason="out of memory"))
-    assert_one_line_error(invoke("plot", empty), "no finished pair", "1 out of memory")
+    assert_one_line_error(invoke("plot", empty), "no finished pair", "1 out of memory",
+                          "a plain resume keeps these rows",
+                          f"'xres sweep --resume {empty} --retry oom'")
     junk = tmp_path / "junk.txt"
     junk.write_text("hello world\n")
     assert_one_line_error(invoke("plot", run_dir, "--out", tmp_path, "--baseline", junk),
@@ -296,3 +298,38 @@ def test_palette():
     assert len({palette.method(lb) for lb in ("d2-net", "my run", "xrcnet 1600")}) == 3
     low, high = palette.resolution(320), palette.resolution(3000)
     assert low != high and palette.resolution(640) == Palette([3000, 640, 320]).resolution(640)
+
+
+def test_area_error_bars_and_x_distribution(run, tmp_path):
+    axes = F.area_figure([run]).figure.axes
+    for ax, split in zip(axes, SPLITS):
+        bars = {c.get_gid() for c in ax.collections if (c.get_gid() or "").startswith("ci:")}
+        assert bars == {f"ci:runA:320:{split}", f"ci:runA:480:{split}"}  # not 640: incomplete
+    assert run.bootstrap["resamples"] == 1000 and run.bootstrap["resolutions"] == [320, 480]
+    plotted = F.x_distribution_figure([run])
+    ax = plotted.figure.axes[0]
+    heights = {p.get_gid(): p.get_height() for p in ax.patches}
+    assert heights == {"pbest:runA:320": 0.0, "pbest:runA:480": 1.0}   # 480 on every resample
+    (cheap,) = lines(ax, "cheapest:runA")
+    assert cheap.get_xdata()[0] == pytest.approx(1.0)                 # 480's slot
+    assert [r[:3] for r in plotted.table.rows] == [["runA", 320, 0.0], ["runA", 480, 1.0]]
+
+
+def test_cli_bootstrap_options(run_dir, tmp_path):
+    out = tmp_path / "figs"
+    result = invoke("plot", run_dir, "--out", out, "--bootstrap", "0")
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in out.iterdir()) == ["area.png", "cost.png", "mma.png"]
+    assert_one_line_error(invoke("plot", run_dir, "--out", out, "--figures", "xdist",
+                                 "--bootstrap", "0"), "xdist", "--bootstrap")
+    result = invoke("plot", run_dir, "--out", out, "--figures", "xdist,area", "--common-pairs",
+                    "--csv")
+    assert result.exit_code == 0, result.output
+    rows = (out / "area.csv").read_text().splitlines()
+    # on the 9 pairs ok everywhere (4 i, 5 v) 640 px is comparable, and X: overall areas
+    # (4 x 4.95 + 5 x 2.55) / 9, (4 x 4.8 + 5 x 3.95) / 9, 4.35
+    overall = {int(r.split(",")[1]): r.split(",")[3:] for r in rows if ",overall," in r}
+    assert float(overall[320][0]) == pytest.approx((4 * 4.95 + 5 * 2.55) / 9)
+    assert float(overall[480][0]) == pytest.approx((4 * 4.8 + 5 * 3.95) / 9)
+    assert overall[640][:2] == ["4.35", "True"] and overall[640][2] == "False"
+    assert (out / "xdist.png").stat().st_size > 0

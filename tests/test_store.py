@@ -74,3 +74,19 @@ def test_row_validation_and_resolve():
         PairRow(resolution=1, pair="i_x/1-2", split="i", correct=[1, 2])
     assert resolve_run("a/b/results.sqlite").as_posix() == "a/b"
     assert resolve_run("a/b").as_posix() == "a/b"
+
+
+def test_delete_rows_by_status(tmp_path):
+    with RunStore.create(tmp_path / "run", MANIFEST) as store:
+        store.add_row(row(320, "i_a/1-2", n_matches=1))
+        store.add_row(row(320, "v_b/1-2", status="oom"))
+        store.add_row(row(640, "v_b/1-2", status="oom"))
+        store.add_row(row(640, "i_a/1-2", status="failed", reason="corrupt"))
+        assert store.delete_rows(("oom",)) == {"oom": 2}
+        assert store.done_keys() == {(320, "i_a/1-2"), (640, "i_a/1-2")}
+        assert store.delete_rows(("failed", "oom"), table="inloc_rows") == {"failed": 0,
+                                                                            "oom": 0}
+        with pytest.raises(ValueError, match="statuses must be among"):
+            store.delete_rows(("done",))
+        assert store.delete_rows(("failed", "oom")) == {"failed": 1, "oom": 0}
+        assert [(r.resolution, r.status) for r in store.rows()] == [(320, "ok")]

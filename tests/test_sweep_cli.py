@@ -30,9 +30,11 @@ class Fake:
 
     name = "fake"
 
-    def __init__(self, interrupt_at=None, oom_resolution=None, delay=0.0):
+    def __init__(self, interrupt_at=None, oom_resolution=None, delay=0.0,
+                 fail_resolution=None):
         self.calls = 0
         self.interrupt_at, self.oom_resolution, self.delay = interrupt_at, oom_resolution, delay
+        self.fail_resolution = fail_resolution
 
     def describe(self):
         return {"method": "fake", "version": 1}
@@ -44,6 +46,8 @@ class Fake:
             raise KeyboardInterrupt
         if resolution == self.oom_resolution:
             raise RuntimeError("CUDA out of memory. Tried to allocate 2.00 GiB")
+        if resolution == self.fail_resolution:
+            raise ValueError("the method rejects this pair")
         h, w = image_A.shape[:2]
         n = min(top, resolution // 8)
         xy = np.stack([np.linspace(0, w - 1, n), np.linspace(0, h - 1, n)], axis=1)
@@ -233,11 +237,61 @@ def test_oom_and_corrupt_pairs_are_recorded(tmp_path, tree, fake):
     assert (by_res[64]["n_ok"], by_res[64]["n_failed"], by_res[64]["n_oom"]) == (8, 2, 0)
     assert (by_res[96]["n_ok"], by_res[96]["n_oom"]) == (0, 10)
     assert by_res[128]["n_ok"] == 8
-    assert summary["optimal"]["overall"] in (64, 128)
+    # the two corrupt pairs fail everywhere: no resolution is complete, so no X ...
+    assert summary["optimal"]["overall"] is None and summary["complete"] == []
+    assert [by_res[r]["n_expected"] for r in (64, 96, 128)] == [10, 10, 10]
+    # ... but the 8 pairs ok at 64 and 128 px (96 has none) compare on equal terms
+    common = json.loads(CliRunner().invoke(cli, ["report", str(runs / "o"), "--json", "-",
+                                                 "--common-pairs"]).stdout)
+    assert common["common_pairs"] == {"n": 8, "i": 5, "v": 3, "of": 10,
+                                      "resolutions": [64, 128], "left_out": [96]}
+    assert common["optimal"]["overall"] in (64, 128)
+    assert common["bootstrap"]["resolutions"] == [64, 128]
     reasons = {f["pair"]: f["reason"] for f in summary["failures"] if f["resolution"] == 64}
     assert "corrupt homography" in reasons["v_tiny/1-3"]
     assert "not a readable image" in reasons["v_tiny/1-5"]
     assert "8/2/0" in result.stdout and "0/0/10" in result.stdout
+
+
+def test_retry_recomputes_exactly_the_chosen_statuses(tmp_path, tree, fake):
+    runs = tmp_path / "runs"
+    base = ["--dataset", "hpatches", "--root", tree, "--sequences", "*", "--method", "fake",
+            "--resolutions", "64,96,128", "--runs-dir", runs, "--top", 7]
+    fake["method"] = Fake(oom_resolution=96, fail_resolution=128)
+    first = sweep(*base, "--run", "r")
+    assert first.exit_code == 0, first.output
+    assert "--retry oom,failed' computes them again" in " ".join(first.stderr.split())
+    before = key_rows(runs / "r")
+    assert [r[3] for r in before] == ["ok"] * 10 + ["oom"] * 10 + ["failed"] * 10
+
+    fake["method"] = Fake()                                   # plain resume: keeps them all
+    plain = sweep("--resume", runs / "r", "--runs-dir", runs)
+    assert plain.exit_code == 0 and fake["method"].calls == 0
+    assert key_rows(runs / "r") == before
+
+    fake["method"] = Fake(fail_resolution=128)                # memory freed: retry the oom
+    retry = sweep("--resume", runs / "r", "--runs-dir", runs, "--retry", "oom")
+    assert retry.exit_code == 0, retry.output
+    assert "--retry oom: 10 row(s) deleted to be computed again (10 oom)" in " ".join(
+        retry.stderr.split())
+    assert fake["method"].calls == 10
+    after = key_rows(runs / "r")
+    assert [r[3] for r in after] == ["ok"] * 20 + ["failed"] * 10
+    assert [r for r in after if r[0] != 96] == [r for r in before if r[0] != 96]
+
+    fake["method"] = Fake()
+    again = sweep("--resume", runs / "r", "--runs-dir", runs, "--retry", "failed,oom",
+                  "--json", tmp_path / "s.json")
+    assert again.exit_code == 0, again.output
+    assert "10 row(s) deleted to be computed again (10 failed, 0 oom)" in " ".join(
+        again.stderr.split())
+    assert fake["method"].calls == 10
+    assert json.loads((tmp_path / "s.json").read_text())["complete"] == [64, 96, 128]
+    assert sweep(*base, "--run", "ref").exit_code == 0          # the same as a clean run
+    assert key_rows(runs / "r") == key_rows(runs / "ref")
+    with RunStore.open(runs / "ref") as store:
+        assert [p for p, _ in store.manifest["pairs"]] == [
+            f"{s}/1-{k}" for s in ("i_tiny", "v_tiny") for k in range(2, 7)]
 
 
 @pytest.mark.parametrize("args, fragment", [
@@ -254,6 +308,10 @@ def test_oom_and_corrupt_pairs_are_recorded(tmp_path, tree, fake):
      "no HPatches sequences"),
     (["--checkpoint", "MISSING/x.pt"], "checkpoint not found"),
     (["--resume", "MISSING"], "no xres run"),
+    (["--retry", "ok", "--resolutions", "64"], "ok rows are results"),
+    (["--retry", "oom,nope", "--resolutions", "64"], "--retry takes oom and/or failed"),
+    (["--retry", ",", "--resolutions", "64"], "--retry takes oom and/or failed"),
+    (["--bootstrap", "-5", "--resolutions", "64"], "--bootstrap"),
 ])
 def test_bad_inputs_one_line_exit_2(tmp_path, args, fragment):
     (tmp_path / "EMPTY").mkdir()

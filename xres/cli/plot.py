@@ -50,7 +50,7 @@ FIGURES = ("mma", "area", "cost", "baselines", "matches", "inloc", "xdist")
               help="Published InLoc ImgList .mat to overlay (repeatable).")
 @click.option("--common-pairs", is_flag=True,
               help="Areas over the pairs that are ok at every resolution of a run.")
-@click.option("--bootstrap", "bootstrap", type=click.IntRange(min=0), default=1000,
+@click.option("--bootstrap", "bootstrap", type=int, default=1000,
               show_default=True,
               help="Paired bootstrap resamples for the error bars and the xdist figure "
                    "(0: none).")
@@ -67,7 +67,10 @@ def command(runs, out_dir, formats, write_csv, figures, resolutions, baselines,
     from xres.plot.style import Palette, parse_formats, save
     from xres.store import RunStore
 
+    from xres.eval.bootstrap import check_resamples
+
     fmts = parse_formats(formats)
+    bootstrap = check_resamples(bootstrap)
     wanted = None
     if figures is not None:
         wanted = [f.strip() for f in figures.split(",") if f.strip()]

@@ -16,7 +16,7 @@ from xres.cli._errors import one_line_errors
 @click.option("--common-pairs", is_flag=True,
               help="Areas over the pairs that are ok at every resolution (says how many), so "
                    "resolutions with failures compare on equal terms.")
-@click.option("--bootstrap", "bootstrap", type=click.IntRange(min=0), default=1000,
+@click.option("--bootstrap", "bootstrap", type=int, default=1000,
               show_default=True,
               help="Paired bootstrap resamples of the pairs for the 95% intervals, X's "
                    "distribution and the cheapest resolution as good as X (0: none).")
@@ -29,9 +29,11 @@ def command(run, json_path, common_pairs, bootstrap, bootstrap_seed):
     X and the best per split come only from complete resolutions (every selected pair ok);
     with --common-pairs from the pairs every resolution has ok.
     """
+    from xres.eval.bootstrap import check_resamples
     from xres.report import print_table, run_summary, write_json
     from xres.store import RunStore
 
+    bootstrap = check_resamples(bootstrap)
     with RunStore.open(run) as store:
         if store.manifest.get("dataset") == "inloc":
             _report_inloc(store, json_path)

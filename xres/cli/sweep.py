@@ -78,7 +78,7 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
 @click.option("--common-pairs", is_flag=True,
               help="Table: areas over the pairs that are ok at every resolution (says how "
                    "many), so resolutions with failures compare on equal terms.")
-@click.option("--bootstrap", "bootstrap", type=click.IntRange(min=0), default=1000,
+@click.option("--bootstrap", "bootstrap", type=int, default=1000,
               show_default=True,
               help="Table: paired bootstrap resamples of the pairs for the 95% intervals, "
                    "X's distribution and the cheapest resolution as good as X (0: none).")
@@ -139,6 +139,9 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
     range_given = any(_given(ctx, k) for k in ("minimum", "maximum", "step", "resolutions"))
 
     retry_statuses = engine.parse_retry(retry)
+    from xres.eval.bootstrap import check_resamples
+
+    bootstrap = check_resamples(bootstrap)
     resumed = None
     if resume is not None:
         if run_name is not None:

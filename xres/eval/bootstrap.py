@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from xres.errors import XresError
 from xres.eval.metrics import AREA_THRESHOLDS, THRESHOLDS, pair_mma
 from xres.store import PairRow
 
@@ -63,6 +64,14 @@ class Bootstrap:
 
     def at(self, resolution: int) -> int:
         return self.resolutions.index(int(resolution))
+
+
+def check_resamples(n: int, option: str = "--bootstrap") -> int:
+    """The number of resamples a user asked for (0: no bootstrap); XresError if negative."""
+    if n < 0:
+        raise XresError(f"{option} is the number of bootstrap resamples, 0 (none) or more, "
+                        f"e.g. {option} {DEFAULT_RESAMPLES}; got {n}")
+    return int(n)
 
 
 def area_weights(n_thresholds: int = len(THRESHOLDS), upto: int = AREA_THRESHOLDS
