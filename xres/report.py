@@ -183,14 +183,14 @@ def print_table(summary: dict, console=None) -> None:
         listed = "; ".join(
             f"{s['resolution']} px: {s['n_ok']} of {s['n_expected']} ok ({s['n_failed']} "
             f"failed, {s['n_oom']} oom, {s['n_missing']} not computed)" for s in incomplete)
-        ranked = (" (with --common-pairs, ranked on the common pairs when it has them all)"
-                  if common is not None else "")
+        if common is None:
+            why = "(not every selected pair ok), never X or a best"
+            hint = ", or compare on the pairs every resolution has with --common-pairs"
+        else:
+            why, hint = "(not every selected pair ok; ranked here on the common pairs)", ""
         run = summary.get("run", "RUN")
-        hint = ("" if common is not None else
-                ", or compare on the pairs every resolution has with --common-pairs")
-        console.print(f"! incomplete (not every selected pair ok), never X or a best{ranked}: "
-                      f"{listed}; finish with 'xres sweep --resume {run}', recompute failed "
-                      f"and oom pairs with --retry oom,failed{hint}")
+        console.print(f"! incomplete {why}: {listed}; finish with 'xres sweep --resume {run}', "
+                      f"recompute failed and oom pairs with --retry oom,failed{hint}")
     n_bad = len(summary.get("failures", []))
     if n_bad:
         console.print(f"{n_bad} (resolution, pair) row(s) failed or ran out of memory and are "
