@@ -167,3 +167,19 @@ def test_bootstrap_option(tmp_path):
     assert bad.exit_code == 2 and bad.stderr.strip().splitlines() == [
         "error: --bootstrap is the number of bootstrap resamples, 0 (none) or more, e.g. "
         "--bootstrap 1000; got -1"]
+
+
+@pytest.mark.parametrize("args", [["compare", "RUN", "RUN"], ["plot", "RUN", "--pairs", "v_d/1-2",
+                                                              "--out", "OUT"]])
+def test_no_x_where_x_is_the_default_is_one_line(tmp_path, args):
+    folder = tmp_path / "n"
+    with RunStore.create(folder, manifest()) as store:
+        for res in (480, 640):
+            for pair in PAIRS[:-1]:
+                store.add_row(ok(res, pair, 5))
+    args = [str(folder) if a == "RUN" else str(tmp_path / "o") if a == "OUT" else a
+            for a in args]
+    result = invoke(*args)
+    assert result.exit_code == 2, result.output
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("error: run n has no optimal X") and "480, 640" in line

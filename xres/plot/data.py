@@ -87,6 +87,11 @@ class RunData:
 
     def at(self, resolution: int) -> dict:
         """The summary of one resolution (XresError listing the run's resolutions)."""
+        if resolution is None:  # the run's X was asked for, and it has none
+            raise XresError(f"run {self.name} has no optimal X: no resolution has every "
+                            f"selected pair ok; name a resolution (one of "
+                            f"{_listing(self.finished())}); 'xres report {self.folder} "
+                            f"--common-pairs' gives the X of the pairs every resolution has")
         for s in self.summary:
             if s["resolution"] == int(resolution):
                 return s
