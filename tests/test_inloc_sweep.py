@@ -263,6 +263,16 @@ def test_out_of_memory_recorded(tiny, tmp_path):
     store = new_store(tmp_path / "run")
     result = sweep.run_inloc_sweep(store, OOM(), [160], tiny.root, tiny.shortlist)
     assert {r.status for r in result.rows[160]} == {"oom"}
+    # --retry oom deletes them (what 'xres sweep --resume RUN --retry oom' does first) and
+    # the resume computes them again; a plain resume would have kept them
+    plain = Counting(SceneMatcher(tiny.root))
+    kept = sweep.run_inloc_sweep(store, plain, [160], tiny.root, tiny.shortlist)
+    assert {r.status for r in kept.rows[160]} == {"oom"} and plain.calls == 0
+    n = len(result.rows[160])
+    assert store.delete_rows(("oom",), table=sweep.TABLE) == {"oom": n}
+    method = Counting(SceneMatcher(tiny.root))
+    again = sweep.run_inloc_sweep(store, method, [160], tiny.root, tiny.shortlist)
+    assert {r.status for r in again.rows[160]} == {"ok"} and method.calls > 0
 
 
 def test_structural_errors(tiny, tmp_path):
