@@ -35,7 +35,8 @@ Manifest keys written by ``xres sweep`` (all JSON-serialisable): ``method`` (nam
 ``method_config`` (``method.describe()``: checkpoint sha256 and config for xrcnet),
 ``dataset`` (name), ``dataset_fingerprint``, ``dataset_info`` (root, sequence list, ...),
 ``resolutions`` (list[int]), ``top``, ``device``, ``xres_version``, ``torch_version``,
-``created`` (ISO time), ``peak_memory`` (what ``peak_mem_bytes`` measures). The keys in
+``created`` (ISO time), ``peak_memory`` (what ``peak_mem_bytes`` measures), ``pairs`` (the
+selected pairs, ``[[name, split], ...]``: what a complete resolution has). The keys in
 ``IDENTITY_KEYS`` define the results: resuming with any of them different is refused.
 
 Rows (:class:`PairRow`): ``correct[t-1]`` is the number of the ``n_matches`` stored matches

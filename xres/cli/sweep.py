@@ -3,6 +3,9 @@
 Rerunning the same command resumes the run (default name: dataset, method and a hash of the
 settings); ``--resume RUN`` continues a run with its stored settings. A run reused with a
 different checkpoint, dataset or settings is refused (start a new one with ``--run NEWNAME``).
+Rows that failed or ran out of memory count as done; ``--retry oom,failed`` deletes them first
+so that the resume computes them again. The closing table is :func:`xres.report.print_table`
+(``--common-pairs``, ``--bootstrap N``, ``--bootstrap-seed``).
 
 Under ``torchrun`` (``WORLD_SIZE`` > 1) the same command runs as one rank of a group that shares
 the jobs and the run (:mod:`xres.distributed`); ``--launcher torchrun`` prints that command.
@@ -73,8 +76,8 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
               help="Continue RUN (folder, results.sqlite, or name under --runs-dir) with its "
                    "stored settings.")
 @click.option("--retry", "retry", default=None, metavar="oom,failed",
-              help="With a resumed run: delete its rows of these statuses first, so they are "
-                   "computed again (e.g. after freeing memory); a plain resume keeps them.")
+              help="With a run that exists: delete its rows of these statuses first, so they "
+                   "are computed again (e.g. after freeing memory); a plain resume keeps them.")
 @click.option("--common-pairs", is_flag=True,
               help="Table: areas over the pairs that are ok at every resolution (says how "
                    "many), so resolutions with failures compare on equal terms.")
@@ -117,6 +120,7 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
     from xres import console, distributed
     from xres.errors import XresError
     from xres.eval import sweep as engine
+    from xres.eval.bootstrap import check_resamples
     from xres.store import RunStore
 
     if launcher == "torchrun":
@@ -139,8 +143,6 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
     range_given = any(_given(ctx, k) for k in ("minimum", "maximum", "step", "resolutions"))
 
     retry_statuses = engine.parse_retry(retry)
-    from xres.eval.bootstrap import check_resamples
-
     bootstrap = check_resamples(bootstrap)
     resumed = None
     if resume is not None:
