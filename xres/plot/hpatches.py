@@ -142,10 +142,11 @@ def area_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plot
                                 rotation=90, gid=f"incomplete:{run.name}:{res}:{split}")
                 if res == best:
                     tip = max(value, hi if hi is not None else value)
-                    ax.plot([x], [tip + 0.08], marker="*", ms=13, color="crimson",
+                    lift = 0.08 if hi is None else 0.18  # clear of the error bar's cap
+                    ax.plot([x], [tip + lift], marker="*", ms=13, color="crimson",
                             markeredgecolor="black", ls="none", gid=f"best:{run.name}:{split}")
                     text = f"X = {res}" if split == "overall" else f"best {res}"
-                    ax.annotate(text, (x, tip + 0.25), ha="center", fontsize=8,
+                    ax.annotate(text, (x, tip + lift + 0.17), ha="center", fontsize=8,
                                 color="crimson")
     for ax, split in zip(axes, SPLITS):
         ax.set_title(SPLIT_TITLES[split])
@@ -192,21 +193,23 @@ def x_distribution_figure(runs: Sequence[RunData], palette: Palette | None = Non
             x = slot[res] + offset
             ax.bar(x, s["p_best"], width * 0.95, color=palette.resolution(res),
                    edgecolor="black", linewidth=0.5, gid=f"pbest:{run.name}:{res}")
+            ax.annotate(f"{s['p_best']:.3f}", (x, s["p_best"] + 0.01), ha="center",
+                        va="bottom", fontsize=7)
             table.add(run.name, res, s["p_best"], s["vs_x"]["as_good"],
                       s["vs_x"]["p_not_below"])
             if res == boot["cheapest_as_good"]:
-                ax.plot([x], [s["p_best"] + 0.05], marker="v", ms=9, color="tab:green",
+                ax.plot([x], [s["p_best"] + 0.12], marker="v", ms=9, color="tab:green",
                         markeredgecolor="black", ls="none", gid=f"cheapest:{run.name}")
     ax.set_xticks(range(len(resolutions)), [str(r) for r in resolutions],
                   rotation=45 if len(resolutions) > 8 else 0)
     ax.set_xlabel("test resolution (px)")
     ax.set_ylabel("share of resamples where it is X")
-    ax.set_ylim(0, 1.12)
+    ax.set_ylim(0, 1.22)
     ax.grid(axis="y", alpha=0.3)
     first = runs[0].bootstrap
-    fig.suptitle(_title(runs, f"Distribution of X over {first['resamples']} paired bootstrap "
-                              f"resamples (seed {first['seed']}); green: the cheapest "
-                              f"resolution as good as X"), fontsize=9)
+    fig.suptitle(_title(runs, f"X over {first['resamples']} paired bootstrap resamples "
+                              f"(seed {first['seed']})\ngreen: the cheapest resolution as "
+                              f"good as X"), fontsize=9)
     fig.tight_layout()
     return Plotted(fig, table, "xdist")
 
