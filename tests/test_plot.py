@@ -21,7 +21,8 @@ from xres.store import PairRow, RunStore
 
 # correct counts out of 10 matches, thresholds 1..6 (then 10 up to 10 px), every pair alike.
 # areas (1..6 px): i 4.95 / 4.80 / 4.35, v 2.55 / 3.95 / 4.35 -> overall 3.75 / 4.375 / 4.35:
-# X = 480, best illumination 320, best viewpoint 640
+# X = 480, best illumination 320; 640 px has a failed pair, so it is incomplete and never a
+# best: best viewpoint 480 (640's 4.35 is larger but not comparable)
 COUNTS = {("i", 320): [9, 10, 10, 10, 10, 10], ("i", 480): [8, 9, 10, 10, 10, 10],
           ("i", 640): [5, 7, 9, 10, 10, 10], ("v", 320): [1, 3, 5, 6, 7, 8],
           ("v", 480): [4, 7, 8, 9, 9, 9], ("v", 640): [5, 8, 9, 9, 10, 10]}
@@ -96,7 +97,8 @@ def assert_one_line_error(result, *fragments):
 
 
 def test_summary_is_the_hand_computed_one(run):
-    assert run.optimal == {"overall": 480, "i": 320, "v": 640}
+    assert run.optimal == {"overall": 480, "i": 320, "v": 480}
+    assert [s["complete"] for s in run.summary] == [True, True, False]
     for s in run.summary:
         assert s["area"]["overall"] == pytest.approx(AREAS[s["resolution"]])
     assert run.checkpoint == "my_xrcnet.pth" and run.n_pairs == 10
@@ -120,7 +122,7 @@ def test_mma_figure(run):
     np.testing.assert_allclose(lines(axes[0], "mma:runA:320")[0].get_ydata()[:6],
                                np.array(COUNTS[("i", 320)]) / 10)
     legend = [t.get_text() for t in axes[2].get_legend().get_texts()]
-    assert legend == ["320 px", "480 px (X)", "640 px"]
+    assert legend == ["320 px", "480 px (X)", "640 px (incomplete)"]
     assert len(plotted.table.rows) == 3 * 3 * 10
 
 
@@ -232,8 +234,10 @@ def test_cli_writes_every_figure(run_dir, reference_dir, tmp_path):
         for ext in ("png", "pdf", "csv"):
             assert (out / f"{stem}.{ext}").stat().st_size > 0, stem
     rows = (out / "area.csv").read_text().splitlines()
-    assert rows[0] == "run,resolution,split,area,best"
-    assert "runA,480,overall,4.375,True" in rows
+    assert rows[0] == "run,resolution,split,area,best,complete,ci_low,ci_high"
+    # every pair of a split alike: the stratified resamples all give the same areas
+    assert "runA,480,overall,4.375,True,True,4.375,4.375" in rows
+    assert "runA,640,overall,4.35,False,False,," in rows
     mma = (out / "mma.csv").read_text().splitlines()
     assert len(mma) == 1 + 90 and "runA,320,i,1,0.9" in mma
 
@@ -242,7 +246,9 @@ def test_cli_bad_input(run_dir, tmp_path):
     empty = tmp_path / "empty"
     with RunStore.create(empty, manifest()) as store:
         store.add_row(PairRow(320, "v_a/1-2", "v", status="oom", reason="out of memory"))
-    assert_one_line_error(invoke("plot", empty), "no finished pair", "1 out of memory")
+    assert_one_line_error(invoke("plot", empty), "no finished pair", "1 out of memory",
+                          "a plain resume keeps these rows",
+                          f"'xres sweep --resume {empty} --retry oom'")
     junk = tmp_path / "junk.txt"
     junk.write_text("hello world\n")
     assert_one_line_error(invoke("plot", run_dir, "--out", tmp_path, "--baseline", junk),
@@ -292,3 +298,38 @@ def test_palette():
     assert len({palette.method(lb) for lb in ("d2-net", "my run", "xrcnet 1600")}) == 3
     low, high = palette.resolution(320), palette.resolution(3000)
     assert low != high and palette.resolution(640) == Palette([3000, 640, 320]).resolution(640)
+
+
+def test_area_error_bars_and_x_distribution(run, tmp_path):
+    axes = F.area_figure([run]).figure.axes
+    for ax, split in zip(axes, SPLITS):
+        bars = {c.get_gid() for c in ax.collections if (c.get_gid() or "").startswith("ci:")}
+        assert bars == {f"ci:runA:320:{split}", f"ci:runA:480:{split}"}  # not 640: incomplete
+    assert run.bootstrap["resamples"] == 1000 and run.bootstrap["resolutions"] == [320, 480]
+    plotted = F.x_distribution_figure([run])
+    ax = plotted.figure.axes[0]
+    heights = {p.get_gid(): p.get_height() for p in ax.patches}
+    assert heights == {"pbest:runA:320": 0.0, "pbest:runA:480": 1.0}   # 480 on every resample
+    (cheap,) = lines(ax, "cheapest:runA")
+    assert cheap.get_xdata()[0] == pytest.approx(1.0)                 # 480's slot
+    assert [r[:3] for r in plotted.table.rows] == [["runA", 320, 0.0], ["runA", 480, 1.0]]
+
+
+def test_cli_bootstrap_options(run_dir, tmp_path):
+    out = tmp_path / "figs"
+    result = invoke("plot", run_dir, "--out", out, "--bootstrap", "0")
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in out.iterdir()) == ["area.png", "cost.png", "mma.png"]
+    assert_one_line_error(invoke("plot", run_dir, "--out", out, "--figures", "xdist",
+                                 "--bootstrap", "0"), "xdist", "--bootstrap")
+    result = invoke("plot", run_dir, "--out", out, "--figures", "xdist,area", "--common-pairs",
+                    "--csv")
+    assert result.exit_code == 0, result.output
+    rows = (out / "area.csv").read_text().splitlines()
+    # on the 9 pairs ok everywhere (4 i, 5 v) 640 px is comparable, and X: overall areas
+    # (4 x 4.95 + 5 x 2.55) / 9, (4 x 4.8 + 5 x 3.95) / 9, 4.35
+    overall = {int(r.split(",")[1]): r.split(",")[3:] for r in rows if ",overall," in r}
+    assert float(overall[320][0]) == pytest.approx((4 * 4.95 + 5 * 2.55) / 9)
+    assert float(overall[480][0]) == pytest.approx((4 * 4.8 + 5 * 3.95) / 9)
+    assert overall[640][:2] == ["4.35", "True"] and overall[640][2] == "False"
+    assert (out / "xdist.png").stat().st_size > 0
