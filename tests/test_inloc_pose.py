@@ -90,3 +90,73 @@ def test_pnp_too_few():
     W, H, _, world, uv = scene(n=8)
     est = pose.estimate_pose(uv, world, W, H, pose.PnPOptions(min_inliers=12))
     assert est.P is None and "12 needed" in est.reason
+
+
+# -- the official rules ------------------------------------------------------------------
+@pytest.mark.parametrize("x, y, image_size, row, col", [
+    (0.0, 0.0, None, 0, 0),        # floor(0.5) = 0 -> set to 1 -> first pixel
+    (1.0, 1.0, None, 0, 0),        # floor(1.5) = 1 (1-based) -> pixel 0: one up and left
+    (2.0, 3.0, None, 2, 1),        # floor(2.5) = 2, floor(3.5) = 3 (1-based)
+    (1.49, 2.51, None, 2, 0),      # floor(1.99) = 1, floor(3.01) = 3
+    (4.0, 3.0, None, 2, 3),        # the last column x = 4: floor(4.5) = 4
+    (4.6, 3.6, None, 3, 4),        # floor(5.1) = 5, floor(4.1) = 4: the last pixel
+    (-0.7, -0.7, None, 0, 0),      # floor(-0.2) = -1: clamped to the first pixel
+    (9.0, 7.0, None, 3, 4),        # past the map: clamped to the last pixel
+    (3.0, 3.0, (10, 8), 0, 0),     # image twice XYZcut: floor(5 * 3.5 / 10) = 1, 4 * 3.5 / 8
+    (8.0, 6.0, (10, 8), 2, 3),     # floor(5 * 8.5 / 10) = 4, floor(4 * 6.5 / 8) = 3
+])
+def test_official_lifting_index(x, y, image_size, row, col):
+    xyz = np.zeros((4, 5, 3))
+    xyz[..., 0], xyz[..., 1] = np.mgrid[0:4, 0:5]  # the point tells its (row, col)
+    world, idx = pose.lift_keypoints_nearest(np.array([[x, y]]), xyz, np.eye(4), image_size)
+    assert idx.tolist() == [0]
+    assert world[0].tolist() == [row, col, 0.0]
+
+
+def test_official_lifting_drops_nan_and_applies_p_after():
+    xyz = affine_xyz()
+    xyz[1, 2, 1] = np.nan  # one NaN coordinate is enough to drop the point
+    P_after = np.eye(4)
+    P_after[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    P_after[:3, 3] = [10, 20, 30]
+    kp = np.array([[3.0, 2.0], [5.0, 4.0], [0.0, 0.0]])  # -> (1, 2) NaN, (3, 4), (0, 0)
+    world, idx = pose.lift_keypoints_nearest(kp, xyz, P_after)
+    assert idx.tolist() == [1, 2]
+    np.testing.assert_allclose(world, xyz[[3, 0], [4, 0]] @ P_after[:3, :3].T + [10, 20, 30])
+
+
+@pytest.mark.parametrize("width, height, expect", [
+    (4032, 3024, 3136 * np.tan(np.radians(0.2))),   # 10.9467 px at full size
+    (3024, 4032, 3136 * np.tan(np.radians(0.2))),   # portrait: the longer side sets f
+    (640, 480, 640 * 28 / 36 * np.tan(np.radians(0.2))),
+])
+def test_official_threshold_is_the_angle_on_the_image_plane(width, height, expect):
+    assert pose.OFFICIAL_PNP.threshold(width, height) == pytest.approx(expect, rel=1e-12)
+    assert pose.OFFICIAL_PNP.threshold(4032, 3024) == pytest.approx(10.9467, abs=1e-4)
+    assert pose.XRES_PNP.threshold(4032, 3024) == 12.0  # xres's own, unchanged
+
+
+def test_official_settings():
+    o = pose.OFFICIAL_PNP
+    assert (o.max_iterations, o.min_iterations, o.success_prob, o.trials_mult) == \
+        (10000, 0, 0.95, 1.0)
+    assert (o.min_matches, o.min_inliers, o.loss) == (3, 1, "TRIVIAL")
+    assert o.describe()["angle_deg"] == 0.2
+
+
+@pytest.mark.parametrize("n, found", [(2, False), (3, True), (4, True)])
+def test_official_pnp_nan_only_below_three(n, found):
+    W, H, P, world, uv = scene(n=n, seed=2)
+    est = pose.estimate_pose(uv, world, W, H, pose.OFFICIAL_PNP)
+    assert (est.P is not None) == found
+    if not found:
+        assert "at least 3" in est.reason
+
+
+def test_official_pnp_exact_with_outliers():
+    W, H, P, world, uv = scene()
+    uv = uv.copy()
+    uv[:90] = np.random.default_rng(1).uniform([0, 0], [W, H], size=(90, 2))
+    est = pose.estimate_pose(uv, world, W, H, pose.OFFICIAL_PNP)
+    np.testing.assert_allclose(est.P, P, atol=1e-6)
+    assert est.num_inliers >= 210 and est.inliers[90:].all()

@@ -15,6 +15,19 @@ only dependency; pycolmap 4.2 is about 135 MB, all of COLMAP, for one call), its
 ``estimate_absolute_pose`` is LO-RANSAC around a P3P minimal solver followed by robust
 non-linear refinement on the inliers, and it takes a RANSAC seed, so a rerun gives the very
 same pose (which resume and the tests rely on).
+
+Two settings of each step (:mod:`xres.eval.inloc_sweep` picks them):
+
+- lifting: ``nearest`` (the official rule, :func:`lift_keypoints_nearest`) or ``bilinear``
+  (xres's own, :func:`lift_keypoints`);
+- PnP: :data:`OFFICIAL_PNP` (the published pipeline's LO-RANSAC settings, mapped to PoseLib)
+  or :data:`XRES_PNP` (xres's own, ``PnPOptions()``).
+
+Normalised coordinates (the official match files): ``x_norm = (x + 0.5) / W`` for a native
+pixel x of an image W px wide, so that [0, 1] spans the pixel areas. With it, the official
+query rays ``K^-1 [W x_norm, H y_norm, 1]`` with ``K = [f 0 W/2; 0 f H/2; 0 0 1]`` are exactly
+the rays of :func:`query_intrinsics` (principal point ``(W - 1) / 2`` in xres's pixel-centre
+convention).
 """
 
 from __future__ import annotations
@@ -97,6 +110,41 @@ def lift_keypoints(keypoints: np.ndarray, xyz: np.ndarray, P_after: np.ndarray,
     return world, idx
 
 
+def lift_keypoints_nearest(keypoints: np.ndarray, xyz: np.ndarray, P_after: np.ndarray,
+                           image_size: tuple[int, int] | None = None
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """The official lifting: cutout keypoints -> world points through XYZcut, nearest pixel.
+
+    With ``x_norm = (x + 0.5) / W_img`` (see the module docstring), the 1-based column is
+    ``floor(W_xyz * x_norm)`` (row: the same with y and heights), a 0 set to 1, clamped to
+    the map; no interpolation. The 1-based index used as it stands means the point read is
+    ``XYZcut[max(floor(y + 0.5), 1) - 1, max(floor(x + 0.5), 1) - 1]`` when the sizes agree:
+    one pixel up and left of the nearest (as in the official code). Points with any NaN
+    coordinate are dropped; then ``X' = P_after[:3, :3] X + P_after[:3, 3]``.
+
+    Args:
+        keypoints: (N, 2) x y native pixels of the cutout image.
+        xyz: the cutout's XYZcut (H, W, 3), scan frame.
+        P_after: (4, 4) scan to world.
+        image_size: (width, height) of the cutout image [default: XYZcut's].
+
+    Returns:
+        (M, 3) world points and (M,) indices of the keypoints they come from.
+    """
+    kp = np.asarray(keypoints, dtype=np.float64).reshape(-1, 2)
+    H, W = xyz.shape[:2]
+    w_img, h_img = (W, H) if image_size is None else image_size
+    col = np.floor(W * (kp[:, 0] + 0.5) / w_img).astype(np.int64)
+    row = np.floor(H * (kp[:, 1] + 0.5) / h_img).astype(np.int64)
+    col = np.clip(np.where(col == 0, 1, col), 1, W) - 1  # 1-based -> 0-based
+    row = np.clip(np.where(row == 0, 1, row), 1, H) - 1
+    pts = np.asarray(xyz[row, col], dtype=np.float64)
+    idx = np.flatnonzero(np.all(np.isfinite(pts), axis=1))
+    P_after = np.asarray(P_after, dtype=np.float64)
+    world = pts[idx] @ P_after[:3, :3].T + P_after[:3, 3]
+    return world, idx
+
+
 @dataclass(frozen=True)
 class PnPOptions:
     """Robust PnP settings.
@@ -107,6 +155,17 @@ class PnPOptions:
         min_inliers: a pose with fewer inliers counts as not found.
         seed: RANSAC seed (same input, same pose).
         min_iterations, max_iterations: RANSAC iteration bounds.
+        angle_deg: when set, the inlier threshold is this angle instead of
+            ``max_error_full``: PoseLib measures the error on the image plane, so the angle
+            becomes ``f tan(angle)`` px (exact on the optical axis; off-axis a pixel error e
+            is an angle of about ``e cos^2(a) / f`` radially at angle a from the axis, so the
+            test is up to cos^2 stricter there: 0.12 instead of 0.2 degrees in the corners
+            of an InLoc query).
+        success_prob: RANSAC confidence for the adaptive iteration count.
+        trials_mult: PoseLib's multiplier of that adaptive count (1: the textbook count).
+        min_matches: fewer 2D-3D matches give no pose without trying.
+        loss: PoseLib loss of the final refinement on the inliers (``TRIVIAL``: least
+            squares; ``CAUCHY`` with scale ``0.5 * threshold``: robust).
     """
 
     max_error_full: float = 12.0
@@ -114,9 +173,34 @@ class PnPOptions:
     seed: int = 0
     min_iterations: int = 1000
     max_iterations: int = 100000
+    angle_deg: float | None = None
+    success_prob: float = 0.9999
+    trials_mult: float = 3.0
+    min_matches: int = 4
+    loss: str = "CAUCHY"
 
     def threshold(self, width: int, height: int) -> float:
+        """Inlier threshold in px of a ``width`` x ``height`` query."""
+        if self.angle_deg is not None:
+            f = FOCAL_FULL * max(width, height) / FULL_WIDTH
+            return float(f * np.tan(np.radians(self.angle_deg)))
         return self.max_error_full * max(width, height) / FULL_WIDTH
+
+    def describe(self) -> dict:
+        """The settings as JSON values (part of a run's identity)."""
+        from dataclasses import asdict
+
+        return asdict(self)
+
+
+# xres's own settings (the default of PnPOptions(), kept for the tests and old runs)
+XRES_PNP = PnPOptions()
+# the published pipeline (ht_lo_ransac_p3p): 0.2 degrees, at most 10000 iterations, shrunk
+# adaptively to 95% confidence, no minimum; least-squares refinement on the inliers; a pose
+# is NaN only with fewer than 3 matches or when no sample gives one
+OFFICIAL_PNP = PnPOptions(angle_deg=0.2, min_inliers=1, min_iterations=0,
+                          max_iterations=10000, success_prob=0.95, trials_mult=1.0,
+                          min_matches=3, loss="TRIVIAL")
 
 
 @dataclass
@@ -148,16 +232,19 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, width: int, height
     none = np.zeros(n, dtype=bool)
     if n != p3.shape[0]:
         raise ValueError(f"{n} 2D points but {p3.shape[0]} 3D points")
-    if n < 4:
-        return PoseEstimate(None, 0, none, f"{n} 2D-3D matches; PnP needs at least 4")
+    if n < options.min_matches:
+        return PoseEstimate(None, 0, none, f"{n} 2D-3D matches; PnP needs at least "
+                                           f"{options.min_matches}")
     K = query_intrinsics(width, height) if K is None else np.asarray(K, dtype=np.float64)
     camera = {"model": "PINHOLE", "width": int(width), "height": int(height),
               "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
     thr = options.threshold(width, height)
     ransac = {"max_reproj_error": thr, "seed": options.seed,
               "min_iterations": options.min_iterations,
-              "max_iterations": options.max_iterations}
-    bundle = {"loss_scale": 0.5 * thr}
+              "max_iterations": options.max_iterations,
+              "success_prob": options.success_prob,
+              "dyn_num_trials_mult": options.trials_mult}
+    bundle = {"loss_type": options.loss, "loss_scale": 0.5 * thr}
     pose, info = poselib.estimate_absolute_pose(p2, p3, camera, ransac, bundle)
     inliers = np.asarray(info.get("inliers", none), dtype=bool).reshape(-1)
     if inliers.shape[0] != n:
