@@ -94,16 +94,17 @@ def test_pnp_too_few():
 
 # -- the official rules ------------------------------------------------------------------
 @pytest.mark.parametrize("x, y, image_size, row, col", [
-    (0.0, 0.0, None, 0, 0),        # floor(0.5) = 0 -> set to 1 -> first pixel
-    (1.0, 1.0, None, 0, 0),        # floor(1.5) = 1 (1-based) -> pixel 0: one up and left
-    (2.0, 3.0, None, 2, 1),        # floor(2.5) = 2, floor(3.5) = 3 (1-based)
-    (1.49, 2.51, None, 2, 0),      # floor(1.99) = 1, floor(3.01) = 3
-    (4.0, 3.0, None, 2, 3),        # the last column x = 4: floor(4.5) = 4
-    (4.6, 3.6, None, 3, 4),        # floor(5.1) = 5, floor(4.1) = 4: the last pixel
-    (-0.7, -0.7, None, 0, 0),      # floor(-0.2) = -1: clamped to the first pixel
+    (0.0, 0.0, None, 0, 0),        # floor(0) = 0 -> set to 1 -> the first pixel
+    (1.0, 1.0, None, 0, 0),        # floor(1) = 1, 1-based -> pixel 0
+    (2.0, 3.0, None, 2, 1),        # 1-based 2 and 3
+    (1.49, 2.51, None, 1, 0),      # floor: no rounding, no interpolation
+    (4.0, 3.0, None, 2, 3),
+    (4.6, 3.6, None, 2, 3),
+    (5.0, 4.0, None, 3, 4),        # x = W, y = H (x_norm = 1): the last pixel
+    (-0.7, -0.7, None, 0, 0),      # floor(-0.7) = -1: clamped to the first pixel
     (9.0, 7.0, None, 3, 4),        # past the map: clamped to the last pixel
-    (3.0, 3.0, (10, 8), 0, 0),     # image twice XYZcut: floor(5 * 3.5 / 10) = 1, 4 * 3.5 / 8
-    (8.0, 6.0, (10, 8), 2, 3),     # floor(5 * 8.5 / 10) = 4, floor(4 * 6.5 / 8) = 3
+    (3.0, 3.0, (10, 8), 0, 0),     # image twice XYZcut: floor(5 * 3 / 10) = floor(4 * 3 / 8) = 1
+    (8.0, 6.0, (10, 8), 2, 3),     # floor(5 * 8 / 10) = 4, floor(4 * 6 / 8) = 3
 ])
 def test_official_lifting_index(x, y, image_size, row, col):
     xyz = np.zeros((4, 5, 3))
@@ -134,6 +135,11 @@ def test_official_threshold_is_the_angle_on_the_image_plane(width, height, expec
     assert pose.OFFICIAL_PNP.threshold(width, height) == pytest.approx(expect, rel=1e-12)
     assert pose.OFFICIAL_PNP.threshold(4032, 3024) == pytest.approx(10.9467, abs=1e-4)
     assert pose.XRES_PNP.threshold(4032, 3024) == 12.0  # xres's own, unchanged
+
+
+def test_official_query_intrinsics():
+    K = pose.official_query_intrinsics(4032, 3024)
+    assert K.tolist() == [[3136, 0, 2016], [0, 3136, 1512], [0, 0, 1]]
 
 
 def test_official_settings():

@@ -6,6 +6,8 @@ Layout under ``root``::
     database/cutouts/<floor>/<scan>/<name>.jpg                 database cutouts
     database/cutouts/<floor>/<scan>/<name>.jpg.mat             XYZcut (H, W, 3), NaN = no depth
     database/alignments/<floor>/transformations/<building>_trans_<scan>.txt
+    database/scans/<floor>/<building>_scan_<scan>.ptx.mat      the scan: variable A, a cell
+                                                               with A{1..3} XYZ, A{5..7} RGB
 
 Conventions (stated once):
 - A cutout is named by its path under ``database/cutouts``, e.g.
@@ -38,6 +40,7 @@ from xres.errors import XresError
 QUERY_DIR = Path("query", "iphone7")
 CUTOUT_DIR = Path("database", "cutouts")
 ALIGNMENT_DIR = Path("database", "alignments")
+SCAN_DIR = Path("database", "scans")
 P_AFTER_LINES = (7, 8, 9, 10)  # zero-based line numbers of P_after in an alignment file
 NAN_POSE = np.full((3, 4), np.nan)
 _QUERY_GLOB = ("IMG_*.JPG", "IMG_*.jpg")
@@ -96,6 +99,12 @@ def alignment_path(root: str | Path, name: str) -> Path:
             / f"{c.building}_trans_{c.scan}.txt")
 
 
+def scan_path(root: str | Path, name: str) -> Path:
+    """The scan (``.ptx.mat``) a cutout comes from."""
+    c = parse_cutout_name(name)
+    return Path(root) / SCAN_DIR / c.floor / f"{c.building}_scan_{c.scan}.ptx.mat"
+
+
 def find_queries(root: str | Path) -> list[str]:
     """Names of the query images (``IMG_0731.JPG``, ...), sorted.
 
@@ -147,6 +156,66 @@ def read_xyzcut(path: str | Path) -> np.ndarray:
         raise XresError(f"XYZcut in {path} has shape {xyz.shape} ({xyz.dtype}); expected "
                         f"numeric (H, W, 3)")
     return xyz.astype(np.float64, copy=False)
+
+
+@dataclass
+class Scan:
+    """A scan's point cloud: ``xyz`` (N, 3) in the scan's frame, ``rgb`` (N, 3) as stored
+    (uint8 or float 0..255). Points without a finite XYZ are left out."""
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+
+
+def read_scan(path: str | Path) -> Scan:
+    """A scan ``.ptx.mat``: variable ``A``, a cell of at least 7 equally sized arrays,
+    ``A{1..3}`` X, Y, Z and ``A{5..7}`` R, G, B (``A{4}``, the intensity, is not used).
+
+    Raises:
+        FileNotFoundError: no such file (the message names it).
+        XresError: unreadable, no ``A``, or not that cell.
+    """
+    path = Path(path)
+    mat = _loadmat(path, "scan file")
+    if "A" not in mat:
+        keys = sorted(k for k in mat if not k.startswith("__"))
+        raise XresError(f"{path} has no A (variables: {keys}); expected the InLoc scan cell "
+                        f"A with A{{1..3}} XYZ and A{{5..7}} RGB")
+    cell = np.asarray(mat["A"])
+    items = list(cell.ravel()) if cell.dtype == object else []
+    sizes = {np.asarray(a).size for a in items[:7]}
+    if len(items) < 7 or len(sizes) != 1:
+        raise XresError(f"A in {path} is {cell.dtype} {cell.shape} with element sizes "
+                        f"{sorted(sizes)}; expected a cell of 7 equally sized arrays "
+                        f"(X, Y, Z, intensity, R, G, B)")
+    xyz = np.stack([np.asarray(items[i], dtype=np.float64).ravel(order="F")
+                    for i in range(3)], axis=1)
+    rgb_items = [np.asarray(items[i]).ravel(order="F") for i in range(4, 7)]
+    rgb = np.stack(rgb_items, axis=1)
+    if rgb.dtype != np.uint8:
+        rgb = rgb.astype(np.float64)
+    ok = np.all(np.isfinite(xyz), axis=1)
+    return Scan(xyz[ok], rgb[ok])
+
+
+def write_scan(path: str | Path, xyz: np.ndarray, rgb: np.ndarray) -> Path:
+    """Write a scan ``.ptx.mat`` in the release's format (``A``: X, Y, Z, intensity, R, G,
+    B, each (rows, cols) like a PTX grid; the intensity is the grey level / 255)."""
+    import scipy.io
+
+    xyz, rgb = np.asarray(xyz), np.asarray(rgb)
+    shape = xyz.shape[:-1] if xyz.ndim == 3 else (xyz.shape[0], 1)
+    cell = np.empty((1, 7), dtype=object)
+    for i in range(3):
+        cell[0, i] = xyz[..., i].reshape(shape).astype(np.float32)
+    cell[0, 3] = (rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+                  / 255.0).reshape(shape)
+    for i in range(3):
+        cell[0, 4 + i] = rgb[..., i].reshape(shape).astype(np.uint8)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    scipy.io.savemat(str(path), {"A": cell})
+    return path
 
 
 def read_alignment(path: str | Path) -> np.ndarray:

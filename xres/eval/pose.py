@@ -23,11 +23,12 @@ Two settings of each step (:mod:`xres.eval.inloc_sweep` picks them):
 - PnP: :data:`OFFICIAL_PNP` (the published pipeline's LO-RANSAC settings, mapped to PoseLib)
   or :data:`XRES_PNP` (xres's own, ``PnPOptions()``).
 
-Normalised coordinates (the official match files): ``x_norm = (x + 0.5) / W`` for a native
-pixel x of an image W px wide, so that [0, 1] spans the pixel areas. With it, the official
-query rays ``K^-1 [W x_norm, H y_norm, 1]`` with ``K = [f 0 W/2; 0 f H/2; 0 0 1]`` are exactly
-the rays of :func:`query_intrinsics` (principal point ``(W - 1) / 2`` in xres's pixel-centre
-convention).
+Normalised coordinates (the official match files): the official extraction writes a match's
+coordinates divided by the image's size, ``x_norm = x / W``, where x is the matcher's
+coordinate as it stands (XRCNet's ``(cell + 0.5) * stride``, scaled to the native image).
+The official query rays are ``K^-1 [W x_norm, H y_norm, 1] = K^-1 [x, y, 1]`` with
+``K = [f 0 W/2; 0 f H/2; 0 0 1]`` (:func:`official_query_intrinsics`), half a pixel from
+:func:`query_intrinsics`'s principal point ``(W - 1) / 2`` (xres's pixel-centre convention).
 """
 
 from __future__ import annotations
@@ -45,6 +46,13 @@ def query_intrinsics(width: int, height: int) -> np.ndarray:
     f = FOCAL_FULL * max(width, height) / FULL_WIDTH
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0],
                      [0.0, 0.0, 1.0]])
+
+
+def official_query_intrinsics(width: int, height: int) -> np.ndarray:
+    """K (3, 3) of the official pipeline: the same f, principal point ``(W / 2, H / 2)``."""
+    K = query_intrinsics(width, height)
+    K[:2, 2] = [width / 2.0, height / 2.0]
+    return K
 
 
 def bilinear_xyz(xyz: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -115,11 +123,10 @@ def lift_keypoints_nearest(keypoints: np.ndarray, xyz: np.ndarray, P_after: np.n
                            ) -> tuple[np.ndarray, np.ndarray]:
     """The official lifting: cutout keypoints -> world points through XYZcut, nearest pixel.
 
-    With ``x_norm = (x + 0.5) / W_img`` (see the module docstring), the 1-based column is
+    With ``x_norm = x / W_img`` (see the module docstring), the 1-based column is
     ``floor(W_xyz * x_norm)`` (row: the same with y and heights), a 0 set to 1, clamped to
-    the map; no interpolation. The 1-based index used as it stands means the point read is
-    ``XYZcut[max(floor(y + 0.5), 1) - 1, max(floor(x + 0.5), 1) - 1]`` when the sizes agree:
-    one pixel up and left of the nearest (as in the official code). Points with any NaN
+    the map; no interpolation. When the sizes agree the point read is
+    ``XYZcut[max(floor(y), 1) - 1, max(floor(x), 1) - 1]`` (0-based). Points with any NaN
     coordinate are dropped; then ``X' = P_after[:3, :3] X + P_after[:3, 3]``.
 
     Args:
@@ -134,8 +141,8 @@ def lift_keypoints_nearest(keypoints: np.ndarray, xyz: np.ndarray, P_after: np.n
     kp = np.asarray(keypoints, dtype=np.float64).reshape(-1, 2)
     H, W = xyz.shape[:2]
     w_img, h_img = (W, H) if image_size is None else image_size
-    col = np.floor(W * (kp[:, 0] + 0.5) / w_img).astype(np.int64)
-    row = np.floor(H * (kp[:, 1] + 0.5) / h_img).astype(np.int64)
+    col = np.floor(W * kp[:, 0] / w_img).astype(np.int64)
+    row = np.floor(H * kp[:, 1] / h_img).astype(np.int64)
     col = np.clip(np.where(col == 0, 1, col), 1, W) - 1  # 1-based -> 0-based
     row = np.clip(np.where(row == 0, 1, row), 1, H) - 1
     pts = np.asarray(xyz[row, col], dtype=np.float64)
