@@ -21,6 +21,7 @@ from xres.methods.base import Matches
 from xres.store import RunStore
 
 RES = 320
+XRES = sweep.XRES_PIPELINE  # xres's own pipeline: exact on exact matches
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +145,7 @@ def test_scene_layout(scene):
 def test_exact_matches_localise_exactly(scene, tmp_path):
     store = new_store(tmp_path / "run")
     result = sweep.run_inloc_sweep(store, SceneMatcher(scene.root), [RES], scene.root,
-                                   scene.shortlist, gt=scene.gt, top=2000)
+                                   scene.shortlist, gt=scene.gt, top=2000, pipeline=XRES)
     check_localised(result, scene, RES, max_m=1e-4, max_deg=0.01)
     assert result.computed == 4 and result.note is None
     s = result.scores[RES]
@@ -155,13 +156,14 @@ def test_exact_matches_localise_exactly(scene, tmp_path):
 def test_resume_and_exports(scene, tmp_path):
     store = new_store(tmp_path / "run")
     method = Counting(SceneMatcher(scene.root))
-    first = sweep.run_inloc_sweep(store, method, [RES], scene.root, scene.shortlist)
+    first = sweep.run_inloc_sweep(store, method, [RES], scene.root, scene.shortlist,
+                                  pipeline=XRES)
     assert first.scores is None and "scoring skipped" in first.note
     assert method.calls == 40
     store.close()
     store = RunStore.open(tmp_path / "run")
     again = sweep.run_inloc_sweep(store, method, [RES, 200], scene.root, scene.shortlist,
-                                  gt=scene.gt)
+                                  gt=scene.gt, pipeline=XRES)
     assert method.calls == 80 and again.computed == 4 and again.skipped == 4
     assert sorted(again.scores) == [200, RES]
     assert sweep.stored_resolutions(store) == [200, RES]
@@ -184,7 +186,7 @@ def test_resume_and_exports(scene, tmp_path):
 def test_sift_localises(scene, tmp_path):
     store = new_store(tmp_path / "run")
     result = sweep.run_inloc_sweep(store, Sift(), [RES], scene.root, scene.shortlist,
-                                   gt=scene.gt, n_cutouts=4)
+                                   gt=scene.gt, n_cutouts=4, pipeline=XRES)
     check_localised(result, scene, RES, max_m=0.02, max_deg=0.5, n_cutouts=4)
     assert result.scores[RES].percent["both"].tolist() == [100, 100, 100]
 
@@ -230,7 +232,7 @@ def test_bad_input_recorded_per_query(tiny, tmp_path):
 
     store = new_store(tmp_path / "run")
     result = sweep.run_inloc_sweep(store, SceneMatcher(root), [160], root, shortlist,
-                                   gt=tiny.gt, n_cutouts=len(broken) + 6)
+                                   gt=tiny.gt, n_cutouts=len(broken) + 6, pipeline=XRES)
     rows = {r.query: r for r in result.rows[160]}
     for q in tiny.queries:  # every real query is still localised from its other cutouts
         reasons = {c.name: c.reason for c in rows[q].cutouts}
@@ -286,3 +288,133 @@ def test_structural_errors(tiny, tmp_path):
     shutil.rmtree(tiny.root / "query")
     with pytest.raises(XresError, match="no queries found"):
         sweep.run_inloc_sweep(store, Never(), [160], tiny.root, tiny.shortlist)
+
+
+# -- the official pipeline: official lifting and PnP, DensePV re-ranking -----------------
+def check_densepv_entry(row):
+    entry = row.to_imglist_entry()
+    scores = {c.name: c.score for c in row.cutouts}
+    assert entry.topNscore.tolist() == sorted(entry.topNscore.tolist(), reverse=True)
+    assert entry.topNscore.tolist() == [scores[n] for n in entry.topNname]
+    assert all(c.score == 0 for c in row.cutouts if c.P is None)  # no pose: 0
+    assert entry.top1 == row.top1 and np.array_equal(entry.P1, row.P)
+    return entry
+
+
+def test_official_pipeline_localises(scene, tmp_path):
+    store = new_store(tmp_path / "run")
+    result = sweep.run_inloc_sweep(store, SceneMatcher(scene.root), [RES], scene.root,
+                                   scene.shortlist, gt=scene.gt)
+    for row in result.rows[RES]:
+        assert row.status == "ok", row.reason
+        assert inloc.cutout_floor(row.top1) == scene.floors[row.query]
+        pos, ori = pose_error(row.P, scene.poses[row.query])
+        # the official coordinates are half a pixel (query) and up to one pixel (cutout)
+        # from the scene's pixel-centre ones: centimetres, not the exact pose
+        assert pos < 0.3 and ori < 5, (row.query, pos, ori)
+        entry = check_densepv_entry(row)
+        assert entry.topNscore[0] > 1 and scene.shortlists[row.query][0] != row.top1
+    stored = sweep.read_rows(store, RES)  # the scores survive the store
+    assert [[c.score for c in r.cutouts] for r in stored] == \
+        [[c.score for c in r.cutouts] for r in result.rows[RES]]
+    assert result.scores[RES].percent["both"].tolist() == [100, 100, 100]
+
+
+class Planted:
+    """Exact matches (SceneMatcher, sparse) except for one wrong cutout per query, which
+    gets ``n`` matches consistent with a wrong pose (the wrong cutout's own camera): more
+    PnP inliers than any right cutout, but a rendering that does not look like the query."""
+
+    name = "planted"
+
+    def __init__(self, scene, wrong: dict[str, str], n: int = 1500):
+        self.inner = SceneMatcher(scene.root, step=12)
+        self.root, self.wrong, self.n = scene.root, wrong, n
+
+    def describe(self):
+        return {}
+
+    def match(self, a, b, resolution, top):
+        from xres.eval import pose
+
+        va, vb = self.inner._view(a), self.inner._view(b)
+        if self.wrong.get(va.name) != vb.name:
+            return self.inner.match(a, b, resolution, top)
+        xyz = inloc.read_xyzcut(inloc.xyz_path(self.root, vb.name))
+        P_after = inloc.read_alignment(inloc.alignment_path(self.root, vb.name))
+        xs, ys = np.meshgrid(np.arange(1, vb.width, 3), np.arange(1, vb.height, 3))
+        kp_b = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+        world, idx = pose.lift_keypoints_nearest(kp_b, xyz, P_after)
+        K = pose.official_query_intrinsics(va.width, va.height)
+        kp_a = pose.project(vb.P, K, world)
+        inside = np.all((kp_a >= 0) & (kp_a < [va.width, va.height]), axis=1)
+        keep = np.flatnonzero(inside)[: self.n]
+        return Matches(kp_a[keep], kp_b[idx[keep]], np.ones(keep.size))
+
+
+def test_densepv_picks_the_right_cutout_over_more_inliers(scene, tmp_path):
+    """The reason DensePV exists: a wrong cutout (the other floor's, first in every
+    shortlist) with far more PnP inliers; ranked by inliers it wins, DensePV beats it."""
+    wrong = {q: scene.shortlists[q][0] for q in scene.queries}
+    assert all(inloc.cutout_floor(wrong[q]) != scene.floors[q] for q in scene.queries)
+    method = Planted(scene, wrong)
+    by = {}
+    for name, pipe in (("densepv", sweep.OFFICIAL_PIPELINE),
+                       ("inliers", dataclasses.replace(sweep.OFFICIAL_PIPELINE,
+                                                       rank="inliers"))):
+        result = sweep.run_inloc_sweep(new_store(tmp_path / name), method, [RES], scene.root,
+                                       scene.shortlist, gt=scene.gt, pipeline=pipe)
+        by[name] = {r.query: r for r in result.rows[RES]}
+    for q in scene.queries:
+        planted = next(c for c in by["densepv"][q].cutouts if c.name == wrong[q])
+        right = [c for c in by["densepv"][q].cutouts
+                 if inloc.cutout_floor(c.name) == scene.floors[q]]
+        assert planted.n_inliers > 1000 > max(c.n_inliers for c in right)
+        assert by["inliers"][q].top1 == wrong[q]                  # fooled by the inliers
+        row = by["densepv"][q]
+        assert row.top1 != wrong[q] and row.top1 in {c.name for c in right}
+        assert planted.score < max(c.score for c in right)
+        assert pose_error(row.P, scene.poses[q])[0] < 0.3
+        check_densepv_entry(row)
+
+
+def test_densepv_needs_the_scans(tiny, tmp_path):
+    q = tiny.queries[0]
+    scan = inloc.scan_path(tiny.root, next(n for n in tiny.shortlists[q]
+                                           if inloc.cutout_floor(n) == tiny.floors[q]))
+    scan.unlink()  # one scan missing: its cutouts score 0, the reason names the file
+    result = sweep.run_inloc_sweep(new_store(tmp_path / "a"), SceneMatcher(tiny.root), [160],
+                                   tiny.root, tiny.shortlist)
+    reasons = [c.reason for r in result.rows[160] for c in r.cutouts if c.reason]
+    assert any(f"DensePV: scan file not found: {scan}" in why for why in reasons)
+    shutil.rmtree(tiny.root / inloc.SCAN_DIR)  # no scan folder: nothing starts
+    with pytest.raises(XresError, match=r"scan folder not found: .*database/scans.*"
+                                        r"--inloc-rank inliers"):
+        sweep.run_inloc_sweep(new_store(tmp_path / "b"), SceneMatcher(tiny.root), [160],
+                              tiny.root, tiny.shortlist)
+    # ranked by inliers, no scan is needed
+    result = sweep.run_inloc_sweep(new_store(tmp_path / "c"), SceneMatcher(tiny.root), [160],
+                                   tiny.root, tiny.shortlist, pipeline=XRES)
+    assert {r.status for r in result.rows[160]} == {"ok"}
+
+
+def test_densepv_reads_each_scan_once_and_keeps_renders(scene, tiny):
+    from xres.data.images import read_image
+
+    q = scene.queries[0]
+    image = read_image(inloc.query_path(scene.root, q))
+    name = next(n for n in scene.shortlists[q] if inloc.cutout_floor(n) == scene.floors[q])
+    scan = inloc.parse_cutout_name(name).scan
+    same_scan = [n for n in scene.cutouts if inloc.parse_cutout_name(n).scan == scan]
+    ctx = sweep._DensePV(scene.root, "auto")
+    first = ctx.score(q, image, name, scene.poses[q])
+    for other in same_scan:
+        assert ctx.score(q, image, other, scene.poses[q]) == first  # one scan, one render
+    assert len(same_scan) == 6 and ctx.scan_reads == 1 and len(ctx.renders) == 1
+    assert first > 1
+    # 160 x 120 queries are 20 x 15 at 1/8: smaller than one 25-px descriptor, score 0
+    q = tiny.queries[0]
+    small = sweep._DensePV(tiny.root, "auto")
+    name = next(n for n in tiny.shortlists[q] if inloc.cutout_floor(n) == tiny.floors[q])
+    assert small.score(q, read_image(inloc.query_path(tiny.root, q)), name,
+                       tiny.poses[q]) == 0

@@ -13,6 +13,9 @@ Written under ``out_dir`` (the ``--root`` of the sweep)::
     query/iphone7/IMG_1000.JPG ...
     database/cutouts/DUC1/001/DUC_cutout_001_0_0.jpg (+ .jpg.mat with XYZcut, single)
     database/alignments/DUC1/transformations/DUC_trans_001.txt
+    database/scans/DUC1/DUC_scan_001.ptx.mat   the scan's point cloud (variable A: X, Y, Z,
+                          intensity, R, G, B on an azimuth x elevation grid, scan frame;
+                          colours from the textures blurred like a scanner's spot)
     shortlist_top10.mat   ImgList: queryname, topNname (same-floor cutouts by overlap, with
                           other-floor distractors, one of them first), topNscore
     gt.mat                DUC1_RefList, DUC2_RefList (the official ground-truth format)
@@ -32,8 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from xres.data.inloc import (CUTOUT_DIR, QUERY_DIR, GroundTruthPose, ImgListEntry,
-                             alignment_path, write_alignment, write_ground_truth,
-                             write_imglist)
+                             alignment_path, scan_path, write_alignment, write_ground_truth,
+                             write_imglist, write_scan)
 from xres.errors import XresError
 from xres.eval.pose import query_intrinsics
 from xres.methods.base import Matches
@@ -210,6 +213,39 @@ def render(planes: list[Plane], textures: list[np.ndarray], view: View,
     return np.clip(np.rint(small), 0, 255).astype(np.uint8)
 
 
+def scan_cloud(planes: list[Plane], textures: list[np.ndarray], centre: np.ndarray,
+               step_deg: float = 0.5, blur_texels: float = 2.0
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """A laser scan from ``centre``: (rows, cols, 3) world points (NaN where a ray hits
+    nothing) and (rows, cols, 3) uint8 colours, every ``step_deg`` in azimuth (columns) and
+    elevation (rows, +90 to -90 degrees)."""
+    import cv2
+
+    az = np.radians(np.arange(0.0, 360.0, step_deg))
+    el = np.radians(90.0 - np.arange(0.0, 180.0 + 1e-9, step_deg))
+    A, E = np.meshgrid(az, el)
+    dirs = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    with np.errstate(invalid="ignore"):  # rays that hit nothing: inf * 0
+        s, index = raycast(planes, np.asarray(centre, float), dirs)
+        xyz = np.asarray(centre, float)[None] + s[:, None] * dirs
+    xyz[index < 0] = np.nan
+    rgb = np.zeros((dirs.shape[0], 3), dtype=np.uint8)
+    for k, (pl, tex) in enumerate(zip(planes, textures)):
+        hit = np.flatnonzero(index == k)
+        if hit.size == 0:
+            continue
+        soft = cv2.GaussianBlur(tex, (0, 0), blur_texels) if blur_texels > 0 else tex
+        o, u, v = (np.asarray(a, dtype=float) for a in (pl.origin, pl.u, pl.v))
+        th, tw = tex.shape[:2]
+        a = (xyz[hit] - o) @ u * tw / pl.width
+        b = (xyz[hit] - o) @ v * th / pl.height
+        col = np.clip(np.floor(a).astype(int), 0, tw - 1)
+        row = np.clip(np.floor(b).astype(int), 0, th - 1)
+        rgb[hit] = soft[row, col]
+    shape = (el.size, az.size, 3)
+    return xyz.reshape(shape), rgb.reshape(shape)
+
+
 # -- the room ----------------------------------------------------------------------------
 def _photo(name: str) -> np.ndarray:
     import skimage.data
@@ -311,7 +347,7 @@ def _overlap(planes: list[Plane], query_xyz: np.ndarray, view: View) -> float:
 def make_inloc_scene(out_dir: str | Path, seed: int = 0, size: tuple[int, int] = (640, 480),
                      queries_per_floor: int = 3, scans_per_floor: int = 2,
                      yaw_step: int = 60, shortlist_size: int = 10, distractors: int = 2,
-                     jpeg_quality: int = 95) -> InLocScene:
+                     jpeg_quality: int = 95, scan_step_deg: float | None = 0.5) -> InLocScene:
     """Write a synthetic InLoc-like scene under ``out_dir`` (see the module docstring).
 
     Args:
@@ -351,6 +387,11 @@ def make_inloc_scene(out_dir: str | Path, seed: int = 0, size: tuple[int, int] =
             path.parent.mkdir(parents=True, exist_ok=True)
             write_alignment(path, P_after, before)
             to_scan = np.linalg.inv(P_after)
+            if scan_step_deg is not None:
+                xyz_w, rgb = scan_cloud(planes, textures, centre, scan_step_deg)
+                xyz_s = xyz_w @ to_scan[:3, :3].T + to_scan[:3, 3]
+                write_scan(scan_path(out, f"{floor}/{scan}/{BUILDING}_cutout_{scan}_0_0.jpg"),
+                           xyz_s, rgb)
             for yaw in range(0, 360, yaw_step):
                 name = f"{floor}/{scan}/{BUILDING}_cutout_{scan}_{yaw}_0.jpg"
                 view = View(name, "cutout", floor, K_cut, look(centre, yaw), W, H, scan)

@@ -45,8 +45,10 @@ def _cubic(x: np.ndarray) -> np.ndarray:
             + (-0.5 * ax3 + 2.5 * ax2 - 4 * ax + 2) * ((ax > 1) & (ax <= 2)))
 
 
-def _contributions(n_in: int, n_out: int, scale: float) -> np.ndarray:
-    """(n_out, n_in) weights of MATLAB ``imresize``'s bicubic kernel along one axis."""
+def _contributions(n_in: int, n_out: int, scale: float):
+    """(n_out, n_in) sparse weights of MATLAB ``imresize``'s bicubic kernel along one axis."""
+    import scipy.sparse
+
     width = 4.0
     if scale < 1:  # antialiasing: the kernel stretched by 1 / scale
         width /= scale
@@ -63,9 +65,9 @@ def _contributions(n_in: int, n_out: int, scale: float) -> np.ndarray:
     w /= w.sum(axis=1, keepdims=True)
     mirror = np.concatenate([np.arange(n_in), np.arange(n_in)[::-1]])  # symmetric padding
     idx = mirror[(idx.astype(np.int64) - 1) % (2 * n_in)]
-    M = np.zeros((n_out, n_in))
-    np.add.at(M, (np.repeat(np.arange(n_out), taps), idx.ravel()), w.ravel())
-    return M
+    # duplicates (mirrored taps) are summed by the conversion
+    return scipy.sparse.coo_matrix((w.ravel(), (np.repeat(np.arange(n_out), taps),
+                                                idx.ravel())), shape=(n_out, n_in)).tocsr()
 
 
 def imresize(image: np.ndarray, scale: float = SCALE) -> np.ndarray:
@@ -84,9 +86,11 @@ def imresize(image: np.ndarray, scale: float = SCALE) -> np.ndarray:
     def finish(x):
         return np.clip(np.rint(x), 0, 255) if is_u8 else x
 
-    flat = a.reshape(H, W, -1).astype(np.float64)
-    tmp = finish(np.einsum("oh,hwc->owc", rows, flat))
-    out = finish(np.einsum("ow,hwc->hoc", cols, tmp))
+    C = a.reshape(H, W, -1).shape[2]
+    flat = a.reshape(H, W * C).astype(np.float64)
+    tmp = finish(rows @ flat).reshape(out_h, W, C)                      # along y
+    out = finish(cols @ tmp.transpose(1, 0, 2).reshape(W, out_h * C))   # along x
+    out = out.reshape(out_w, out_h, C).transpose(1, 0, 2)
     out = out.reshape((out_h, out_w) + a.shape[2:])
     return out.astype(np.uint8) if is_u8 else out
 

@@ -1,10 +1,21 @@
 """The InLoc sweep: per (resolution, query), localise the query against its shortlist.
 
 Per resolution and query: match the query with each of its (at most 10) shortlisted cutouts
-through the method at that resolution; lift the cutout keypoints to world points (XYZcut,
-bilinear, points without depth dropped; the scan's ``P_after``); robust PnP
-(:mod:`xres.eval.pose`); the cutout whose pose has the most inliers comes first (the ImgList
-convention: cutouts sorted by inliers, ties in shortlist order; its pose is ``P{1}``).
+through the method at that resolution; lift the cutout keypoints to world points (XYZcut and
+the scan's ``P_after``); robust PnP (:mod:`xres.eval.pose`); rank the cutouts and take the
+best one's pose as ``P{1}``. How each step is done is an :class:`InLocPipeline`:
+
+- the default, :data:`OFFICIAL_PIPELINE`, is the published one (the official
+  ``eval_inloc_compute_poses.m`` on the InLoc demo code): nearest-pixel lifting with the
+  official coordinates, the official LO-RANSAC P3P settings, and dense pose verification
+  (:mod:`xres.eval.densepv`) re-ranking the cutouts by their DensePV score (descending,
+  ties in shortlist order; ``topNscore`` holds the scores);
+- :data:`XRES_PIPELINE` is xres's own earlier one: bilinear lifting, xres's PnP settings,
+  the cutouts ranked by PnP inliers (those with a pose first, ties in shortlist order).
+
+DensePV reads each cutout's scan (``database/scans/...ptx.mat``) once per run (the last few
+are kept, moved to the world frame) and keeps the last renders; before any work the sweep
+checks that the scans of every shortlisted cutout exist.
 
 Every (resolution, query) result is written to the ``inloc_rows`` table of the run's store
 as soon as it exists and committed on its own, keyed (resolution, query): a rerun skips the
@@ -20,6 +31,7 @@ or a ``sqlite3.Connection``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sqlite3
 import time
@@ -31,18 +43,99 @@ from pathlib import Path
 
 import numpy as np
 
-from xres.data.inloc import (NAN_POSE, ImgListEntry, alignment_path, cutout_path,
+from xres.data.inloc import (NAN_POSE, SCAN_DIR, ImgListEntry, alignment_path, cutout_path,
                              find_queries, query_path, read_alignment, read_ground_truth,
-                             read_shortlist, read_xyzcut, write_benchmark_txt,
-                             write_imglist, xyz_path)
+                             read_scan, read_shortlist, read_xyzcut, scan_path,
+                             write_benchmark_txt, write_imglist, xyz_path)
 from xres.errors import XresError
 from xres.eval.inloc_score import InLocScore, score_entries
-from xres.eval.pose import PnPOptions, estimate_pose, lift_keypoints
+from xres.eval.pose import (OFFICIAL_PNP, XRES_PNP, PnPOptions, estimate_pose,
+                            lift_keypoints, lift_keypoints_nearest,
+                            official_query_intrinsics, query_intrinsics)
 
 TABLE = "inloc_rows"
 SHORTLIST_TOP = 10
 DEFAULT_TOP = 5000
 STATUSES = ("ok", "failed", "oom")
+LIFTINGS = ("official", "bilinear")
+PNPS = ("official", "xres")
+RANKINGS = ("densepv", "inliers")
+
+
+@dataclass(frozen=True)
+class InLocPipeline:
+    """How a query is localised from its matches (see the module docstring).
+
+    Attributes:
+        lifting: ``official`` (nearest XYZcut pixel, ``x_norm = x / W``, query principal
+            point ``W / 2``) or ``bilinear`` (xres: bilinear XYZcut, principal point
+            ``(W - 1) / 2``).
+        pnp: ``official`` (:data:`xres.eval.pose.OFFICIAL_PNP`) or ``xres``
+            (:data:`xres.eval.pose.XRES_PNP`).
+        rank: ``densepv`` (official) or ``inliers`` (xres).
+        dsift: dense SIFT backend of DensePV: ``auto``, ``vlfeat`` or ``opencv``
+            (:mod:`xres.eval.dsift`).
+    """
+
+    lifting: str = "official"
+    pnp: str = "official"
+    rank: str = "densepv"
+    dsift: str = "auto"
+
+    def __post_init__(self):
+        for name, allowed in (("lifting", LIFTINGS), ("pnp", PNPS), ("rank", RANKINGS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"InLoc {name} must be one of {', '.join(allowed)}, got "
+                                 f"{getattr(self, name)!r}")
+
+    @property
+    def pnp_options(self) -> PnPOptions:
+        return OFFICIAL_PNP if self.pnp == "official" else XRES_PNP
+
+    def resolved(self) -> InLocPipeline:
+        """The same with ``dsift`` resolved to the backend that will run (``auto`` ->
+        ``vlfeat`` where installed, else ``opencv``); ``dsift`` is moot without DensePV.
+
+        Raises:
+            XresError: ``vlfeat`` asked for but not installed.
+        """
+        from xres.eval.dsift import resolve_backend
+
+        if self.rank != "densepv":
+            return dataclasses.replace(self, dsift="none")
+        try:
+            return dataclasses.replace(self, dsift=resolve_backend(self.dsift))
+        except ValueError as exc:
+            raise XresError(str(exc)) from None
+
+    def describe(self) -> dict:
+        """What the numbers depend on (a run's identity): the choices, the PnP settings
+        and, with DensePV, the dense SIFT backend and its version."""
+        from xres.eval.dsift import vlfeat_version
+
+        p = self.resolved()
+        d = {"lifting": p.lifting, "pnp": p.pnp, "rank": p.rank, "dsift": p.dsift,
+             "pnp_settings": p.pnp_options.describe()}
+        if p.dsift == "vlfeat":
+            d["vlfeat"] = vlfeat_version()
+        if p.dsift == "opencv":
+            import cv2
+
+            d["opencv"] = cv2.__version__
+        return d
+
+    @property
+    def name(self) -> str:
+        """``official``, ``xres`` or the choices joined (``official+inliers``...)."""
+        if (self.lifting, self.pnp, self.rank) == ("official", "official", "densepv"):
+            return "official"
+        if (self.lifting, self.pnp, self.rank) == ("bilinear", "xres", "inliers"):
+            return "xres"
+        return f"lifting={self.lifting},pnp={self.pnp},rank={self.rank}"
+
+
+OFFICIAL_PIPELINE = InLocPipeline()
+XRES_PIPELINE = InLocPipeline(lifting="bilinear", pnp="xres", rank="inliers")
 
 _SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS {TABLE} (
@@ -70,17 +163,23 @@ class CutoutResult:
     n_inliers: int = 0
     P: np.ndarray | None = None
     reason: str | None = None
+    score: float | None = None     # DensePV score; None when ranked by inliers
+    pv_seconds: float = 0.0        # time spent in DensePV (render + dense SIFT)
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "n_matches": self.n_matches, "n_lifted": self.n_lifted,
-                "n_inliers": self.n_inliers,
-                "P": None if self.P is None else np.asarray(self.P).tolist(),
-                "reason": self.reason}
+        d = {"name": self.name, "n_matches": self.n_matches, "n_lifted": self.n_lifted,
+             "n_inliers": self.n_inliers,
+             "P": None if self.P is None else np.asarray(self.P).tolist(),
+             "reason": self.reason}
+        if self.score is not None:
+            d["score"], d["pv_seconds"] = float(self.score), float(self.pv_seconds)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> CutoutResult:
         return cls(d["name"], d["n_matches"], d["n_lifted"], d["n_inliers"],
-                   None if d["P"] is None else np.array(d["P"], dtype=float), d["reason"])
+                   None if d["P"] is None else np.array(d["P"], dtype=float), d["reason"],
+                   d.get("score"), d.get("pv_seconds", 0.0))
 
 
 @dataclass
@@ -97,15 +196,27 @@ class InLocRow:
     cutouts: list[CutoutResult] = field(default_factory=list)
     seconds: float = 0.0
 
+    @property
+    def ranked_by_densepv(self) -> bool:
+        return any(c.score is not None for c in self.cutouts)
+
     def to_imglist_entry(self) -> ImgListEntry:
-        """The ImgList entry: cutouts sorted by inliers (ties in shortlist order), the
-        best first with its pose as ``P{1}``; NaN poses where none was found."""
-        order = sorted(range(len(self.cutouts)),
-                       key=lambda i: (-(self.cutouts[i].P is not None),
-                                      -self.cutouts[i].n_inliers, i))
+        """The ImgList entry, the best cutout first with its pose as ``P{1}``; NaN poses
+        where none was found. Rows with DensePV scores: by score, descending, ties in
+        shortlist order (a cutout without pose scored 0), ``topNscore`` the scores; other
+        rows: those with a pose first, by inliers, ties in shortlist order, ``topNscore``
+        the inlier counts."""
+        if self.ranked_by_densepv:
+            order = sorted(range(len(self.cutouts)),
+                           key=lambda i: (-(self.cutouts[i].score or 0.0), i))
+        else:
+            order = sorted(range(len(self.cutouts)),
+                           key=lambda i: (-(self.cutouts[i].P is not None),
+                                          -self.cutouts[i].n_inliers, i))
         cs = [self.cutouts[i] for i in order]
         return ImgListEntry(self.query, [c.name for c in cs],
-                            np.array([float(c.n_inliers) for c in cs]),
+                            np.array([float(c.score or 0.0) if self.ranked_by_densepv
+                                      else float(c.n_inliers) for c in cs]),
                             [NAN_POSE.copy() if c.P is None else np.asarray(c.P, float)
                              for c in cs])
 
@@ -229,14 +340,90 @@ def _short(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
+class _DensePV:
+    """DensePV scores of (query, cutout, pose), with the scans read once and kept (the
+    last ``scans``, in the world frame: float32 XYZ and per-point grey), the last
+    ``renders`` renders kept, and the query at 1/8 made once."""
+
+    def __init__(self, root: Path, backend: str, scans: int = 2, renders: int = 32):
+        self.root, self.backend = Path(root), backend
+        self.n_scans, self.n_renders = scans, renders
+        self.scans: OrderedDict[Path, tuple | Exception] = OrderedDict()
+        self.renders: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self.query: tuple[tuple, tuple[np.ndarray, np.ndarray]] | None = None
+        self.scan_reads = 0
+
+    @staticmethod
+    def _lru_put(cache: OrderedDict, key, value, size: int) -> None:
+        cache[key] = value
+        cache.move_to_end(key)
+        while len(cache) > size:
+            cache.popitem(last=False)
+
+    def _scan(self, name: str) -> tuple[Path, np.ndarray, np.ndarray]:
+        from xres.eval.densepv import rgb2gray
+
+        path = scan_path(self.root, name)
+        if path not in self.scans:
+            self.scan_reads += 1
+            try:
+                scan = read_scan(path)
+                P_after = read_alignment(alignment_path(self.root, name))
+                xyz = (scan.xyz @ P_after[:3, :3].T + P_after[:3, 3]).astype(np.float32)
+                item: tuple | Exception = (xyz, rgb2gray(scan.rgb).astype(np.float32))
+            except (XresError, OSError) as exc:
+                item = exc
+            self._lru_put(self.scans, path, item, self.n_scans)
+        self.scans.move_to_end(path)
+        item = self.scans[path]
+        if isinstance(item, Exception):
+            raise item
+        return (path, *item)
+
+    def small_query(self, query: str, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from xres.eval.densepv import small_query
+
+        key = (query, image.shape)
+        if self.query is None or self.query[0] != key:
+            self.query = (key, small_query(image))
+        return self.query[1]
+
+    def score(self, query: str, image: np.ndarray, cutout: str, P: np.ndarray) -> float:
+        """The DensePV score of pose ``P`` of ``query`` against ``cutout``'s scan.
+
+        Raises:
+            XresError, OSError: the scan or its alignment cannot be read.
+        """
+        from xres.eval.densepv import densepv_score, render_points
+
+        grey_q, K = self.small_query(query, image)
+        h, w = grey_q.shape
+        path, xyz, grey = self._scan(cutout)
+        key = (path, np.asarray(P, dtype=np.float64).tobytes(), w, h, K.tobytes())
+        if key not in self.renders:
+            self._lru_put(self.renders, key, render_points(xyz, grey, P, K, w, h),
+                          self.n_renders)
+        self.renders.move_to_end(key)
+        synth, valid = self.renders[key]
+        return densepv_score(grey_q, synth, valid, self.backend)
+
+
 def localise_query(method, root: Path, query: str, cutouts: Sequence[str], resolution: int,
                    top: int = DEFAULT_TOP, pnp: PnPOptions | None = None,
-                   cache: _CutoutCache | None = None) -> InLocRow:
-    """Localise one query at one resolution against its cutouts (see module docstring)."""
+                   cache: _CutoutCache | None = None,
+                   pipeline: InLocPipeline | None = None,
+                   densepv: _DensePV | None = None) -> InLocRow:
+    """Localise one query at one resolution against its cutouts (see module docstring).
+
+    ``pipeline`` defaults to :data:`OFFICIAL_PIPELINE`; ``pnp``, when given, replaces its
+    PnP settings.
+    """
     from xres.data.images import read_image
 
+    pipeline = (pipeline or OFFICIAL_PIPELINE).resolved()
     cache = cache or _CutoutCache(Path(root))
-    pnp = pnp or PnPOptions()
+    pnp = pnp or pipeline.pnp_options
+    official = pipeline.lifting == "official"
     start = time.perf_counter()
     row = InLocRow(int(resolution), query)
     try:
@@ -246,6 +433,7 @@ def localise_query(method, root: Path, query: str, cutouts: Sequence[str], resol
         row.cutouts = [CutoutResult(n, reason="query not read") for n in cutouts]
         return row
     height, width = image_q.shape[:2]
+    K = (official_query_intrinsics if official else query_intrinsics)(width, height)
     for name in cutouts:
         res = CutoutResult(name)
         row.cutouts.append(res)
@@ -267,13 +455,28 @@ def localise_query(method, root: Path, query: str, cutouts: Sequence[str], resol
             res.reason = "no matches"
             continue
         ch, cw = cut.image.shape[:2]
-        world, idx = lift_keypoints(matches.keypoints_B, cut.xyz, cut.P_after, (cw, ch))
+        lift = lift_keypoints_nearest if official else lift_keypoints
+        world, idx = lift(matches.keypoints_B, cut.xyz, cut.P_after, (cw, ch))
         res.n_lifted = int(idx.size)
-        if idx.size < 4:
-            res.reason = f"{idx.size} of {res.n_matches} matches have depth; PnP needs 4"
+        if idx.size < pnp.min_matches:
+            res.reason = (f"{idx.size} of {res.n_matches} matches have depth; PnP needs "
+                          f"{pnp.min_matches}")
             continue
-        est = estimate_pose(np.asarray(matches.keypoints_A)[idx], world, width, height, pnp)
+        est = estimate_pose(np.asarray(matches.keypoints_A)[idx], world, width, height, pnp,
+                            K=K)
         res.n_inliers, res.P, res.reason = est.num_inliers, est.P, est.reason
+    if row.status != "oom" and pipeline.rank == "densepv":
+        densepv = densepv or _DensePV(Path(root), pipeline.dsift)
+        for res in row.cutouts:
+            res.score = 0.0  # no pose (or no scan): 0, as in the official code
+            if res.P is None:
+                continue
+            t0 = time.perf_counter()
+            try:
+                res.score = densepv.score(query, image_q, res.name, res.P)
+            except (XresError, OSError) as exc:
+                res.reason = f"DensePV: {_short(exc)}"
+            res.pv_seconds = time.perf_counter() - t0
     row.seconds = time.perf_counter() - start
     if row.status == "oom":
         return row
@@ -282,7 +485,11 @@ def localise_query(method, root: Path, query: str, cutouts: Sequence[str], resol
     if best is None:
         row.status = "failed"
         detail = "; ".join(f"{c.name}: {c.reason}" for c in row.cutouts) or "empty shortlist"
-        row.reason = f"no usable matches (no cutout gave a pose): {detail}"
+        if any(c.P is not None for c in row.cutouts):
+            row.reason = (f"the best DensePV score ({entry.top1}) has no pose (P{{1}} is "
+                          f"NaN): {detail}")
+        else:
+            row.reason = f"no usable matches (no cutout gave a pose): {detail}"
         row.top1 = entry.top1
     else:
         row.top1, row.n_inliers, row.P = best.name, best.n_inliers, best.P
@@ -300,7 +507,8 @@ def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
                     top: int = DEFAULT_TOP, progress: Callable | None = None,
                     pnp: PnPOptions | None = None,
                     n_cutouts: int = SHORTLIST_TOP,
-                    only: Collection[tuple[int, str]] | None = None) -> InLocSweepResult:
+                    only: Collection[tuple[int, str]] | None = None,
+                    pipeline: InLocPipeline | None = None) -> InLocSweepResult:
     """Localise every shortlisted query at every resolution, storing each result as made.
 
     Args:
@@ -311,7 +519,8 @@ def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
         shortlist: ImgList .mat with each query's cutouts (the first ``n_cutouts`` used).
         gt: ground truth .mat; without it the poses are stored and scoring is skipped.
         top: at most this many matches per (query, cutout).
-        pnp: PnP settings (default :class:`PnPOptions`).
+        pnp: PnP settings replacing the pipeline's (default: the pipeline's).
+        pipeline: how queries are localised (default :data:`OFFICIAL_PIPELINE`).
         n_cutouts: cutouts per query taken from the shortlist.
         progress: ``progress(total, description)`` context manager yielding
             ``advance(n=1, label=None)`` (``xres.console.progress``); None for silence.
@@ -323,10 +532,17 @@ def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
         Every stored row per requested resolution, and scores when ``gt`` is given.
 
     Raises:
-        XresError: no queries under ``root``, unreadable shortlist or ground truth.
+        XresError: no queries under ``root``, unreadable shortlist or ground truth, no
+            scan folder for DensePV, or dense SIFT backend ``vlfeat`` not installed.
     """
     root = Path(root)
+    pipeline = (pipeline or OFFICIAL_PIPELINE).resolved()
     find_queries(root)  # structural: the release layout has queries at all
+    if pipeline.rank == "densepv" and not (root / SCAN_DIR).is_dir():
+        raise XresError(f"scan folder not found: {root / SCAN_DIR} (DensePV renders each "
+                        f"cutout's scan <floor>/<building>_scan_<scan>.ptx.mat from there); "
+                        f"add the InLoc scans, or rank by PnP inliers with --inloc-rank "
+                        f"inliers")
     lists = read_shortlist(shortlist, top=n_cutouts)
     gt_map = read_ground_truth(gt) if gt is not None else None
     resolutions = [int(r) for r in resolutions]
@@ -338,10 +554,12 @@ def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
     todo = [key for key in keys if key not in done]
     skipped = len(keys) - len(todo)
     cache = _CutoutCache(root)
+    densepv = _DensePV(root, pipeline.dsift) if pipeline.rank == "densepv" else None
     progress = progress or _no_progress
     with progress(len(todo), "InLoc") as advance:
         for r, q in todo:
-            row = localise_query(method, root, q, lists[q], r, top, pnp, cache)
+            row = localise_query(method, root, q, lists[q], r, top, pnp, cache, pipeline,
+                                 densepv)
             add_row(store, row)
             advance(1, f"InLoc {r}px {q}")
     return collect_result(store, resolutions, lists, gt_map, computed=len(todo),
