@@ -418,3 +418,74 @@ def test_densepv_reads_each_scan_once_and_keeps_renders(scene, tiny):
     name = next(n for n in tiny.shortlists[q] if inloc.cutout_floor(n) == tiny.floors[q])
     assert small.score(q, read_image(inloc.query_path(tiny.root, q)), name,
                        tiny.poses[q]) == 0
+
+
+# -- the command line --------------------------------------------------------------------
+def sweep_args(scene, runs, *extra):
+    return ["sweep", "--dataset", "inloc", "--root", str(scene.root), "--shortlist",
+            str(scene.shortlist), "--gt", str(scene.gt), "--method", "sift", "--top", "300",
+            "--resolutions", str(RES), "--runs-dir", str(runs), *extra]
+
+
+@pytest.mark.slow
+def test_cli_runs_the_official_pipeline_and_keeps_it_in_the_identity(scene, tmp_path):
+    from cli_helpers import one_line_error
+
+    from xres.eval import dsift
+
+    runner = CliRunner()
+    run = runner.invoke(cli, sweep_args(scene, tmp_path, "--run", "a"))
+    assert run.exit_code == 0, run.output
+    with RunStore.open(tmp_path / "a") as store:
+        manifest = store.manifest
+        rows = sweep.read_rows(store)
+    pipe = manifest["method_config"]["inloc_pipeline"]
+    assert {k: pipe[k] for k in ("lifting", "pnp", "rank")} == {
+        "lifting": "official", "pnp": "official", "rank": "densepv"}
+    assert pipe["dsift"] == dsift.resolve_backend("auto")
+    assert pipe["pnp_settings"]["angle_deg"] == 0.2
+    assert manifest["options"]["inloc_rank"] == "densepv"
+    assert len(rows) == 4 and all(r.ranked_by_densepv for r in rows)
+    # another pipeline is another run: the same run name is refused, nothing is touched
+    for extra in (["--inloc-rank", "inliers"], ["--inloc-lifting", "bilinear"],
+                  ["--inloc-pnp", "xres"], ["--dsift", "opencv"]):
+        if extra == ["--dsift", "opencv"] and pipe["dsift"] == "opencv":
+            continue
+        again = runner.invoke(cli, sweep_args(scene, tmp_path, "--run", "a", *extra))
+        one_line_error(again, "method_config")
+    # the default names differ per pipeline
+    xres = runner.invoke(cli, sweep_args(scene, tmp_path, "--inloc-rank", "inliers",
+                                         "--inloc-lifting", "bilinear", "--inloc-pnp", "xres"))
+    assert xres.exit_code == 0, xres.output
+    named = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("inloc-"))
+    assert len(named) == 1
+    with RunStore.open(tmp_path / named[0]) as store:
+        assert store.manifest["method_config"]["inloc_pipeline"]["rank"] == "inliers"
+        assert not any(r.ranked_by_densepv for r in sweep.read_rows(store))
+
+
+@pytest.mark.parametrize("extra, error", [
+    (["--dsift", "vlfeat"], "needs VLFeat's library"),
+    (["--dsift", "vlfeat", "--inloc-rank", "inliers", "--run", "b"], None),  # moot: no DensePV
+])
+def test_cli_bad_pipeline_options(scene, tmp_path, monkeypatch, extra, error):
+    from cli_helpers import one_line_error
+
+    from xres.eval import dsift
+
+    monkeypatch.setattr(dsift, "_libvl", lambda: None)
+    run = CliRunner().invoke(cli, sweep_args(scene, tmp_path, *extra))
+    if error is None:
+        assert run.exit_code == 0, run.output
+        return
+    one_line_error(run, error)
+    assert not any(tmp_path.iterdir())  # refused before any run was made
+
+
+def test_cli_missing_scan_folder(tiny, tmp_path):
+    from cli_helpers import one_line_error
+
+    shutil.rmtree(tiny.root / inloc.SCAN_DIR)
+    run = CliRunner().invoke(cli, sweep_args(tiny, tmp_path, "--resolutions", "160"))
+    one_line_error(run, f"scan folder not found: {tiny.root / inloc.SCAN_DIR}")
+    assert not any(p.name.startswith("inloc-") for p in tmp_path.iterdir())  # no run made

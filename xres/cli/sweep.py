@@ -19,7 +19,9 @@ from xres.cli._errors import one_line_errors
 DATASETS = ("synthetic", "hpatches", "inloc")
 # options restored from the manifest by --resume when not given on the command line
 RESUMABLE = ("dataset", "root", "sequences", "image_list", "synth_sequences", "seed",
-             "synth_size", "shortlist", "gt", "method", "checkpoint", "config", "top", "device")
+             "synth_size", "shortlist", "gt", "method", "checkpoint", "config", "top", "device",
+             "inloc_lifting", "inloc_pnp", "inloc_rank", "dsift")
+INLOC_OPTIONS = ("inloc_lifting", "inloc_pnp", "inloc_rank", "dsift")
 # options of --launcher torchrun, left out of the command it prints
 LAUNCH_OPTIONS = ("launcher", "nproc_per_node", "nnodes", "rdzv_endpoint", "max_restarts")
 NPROC_WORDS = ("gpu", "cpu", "auto")
@@ -45,6 +47,22 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
               help="InLoc: ImgList .mat with each query's shortlisted cutouts.")
 @click.option("--gt", type=click.Path(path_type=Path), default=None,
               help="InLoc: ground-truth .mat to score the poses (optional).")
+@click.option("--inloc-lifting", type=click.Choice(["official", "bilinear"]),
+              default="official", show_default=True,
+              help="InLoc: cutout keypoints to 3D: official (nearest XYZcut pixel, the "
+                   "official coordinates) or bilinear (xres's own).")
+@click.option("--inloc-pnp", type=click.Choice(["official", "xres"]), default="official",
+              show_default=True,
+              help="InLoc: PnP settings: official (LO-RANSAC P3P, 0.2 deg, <= 10000 "
+                   "iterations, 95%) or xres (12 px at 4032, >= 12 inliers).")
+@click.option("--inloc-rank", type=click.Choice(["densepv", "inliers"]), default="densepv",
+              show_default=True,
+              help="InLoc: rank the cutouts by dense pose verification (official; needs "
+                   "database/scans) or by PnP inliers (xres's own).")
+@click.option("--dsift", type=click.Choice(["auto", "vlfeat", "opencv"]), default="auto",
+              show_default=True,
+              help="InLoc DensePV dense SIFT: vlfeat (libvlfeat1, as vl_phow), opencv "
+                   "(SIFT on a grid), auto (vlfeat where installed).")
 @click.option("--method", default="xrcnet", show_default=True,
               help="Matcher: xrcnet or sift (SIFT + mutual nearest neighbours, no checkpoint).")
 @click.option("--checkpoint", "-c", type=click.Path(path_type=Path), default=None,
@@ -97,9 +115,10 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
 @click.pass_context
 @one_line_errors
 def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, synth_size,
-            shortlist, gt, method, checkpoint, config, minimum, maximum, step, resolutions, top,
-            device, run_name, runs_dir, resume, save_matches, json_path, devices, launcher,
-            nproc_per_node, nnodes, rdzv_endpoint, max_restarts):
+            shortlist, gt, inloc_lifting, inloc_pnp, inloc_rank, dsift, method, checkpoint,
+            config, minimum, maximum, step, resolutions, top, device, run_name, runs_dir,
+            resume, save_matches, json_path, devices, launcher, nproc_per_node, nnodes,
+            rdzv_endpoint, max_restarts):
     """Evaluate a matcher at several test resolutions; print MMA, areas and the optimal X."""
     from xres import console, distributed
     from xres.errors import XresError
@@ -121,7 +140,9 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
     params = {"dataset": dataset, "root": root, "sequences": sequences,
               "image_list": image_list, "synth_sequences": synth_sequences, "seed": seed,
               "synth_size": synth_size, "shortlist": shortlist, "gt": gt, "method": method,
-              "checkpoint": checkpoint, "config": config, "top": top, "device": device}
+              "checkpoint": checkpoint, "config": config, "top": top, "device": device,
+              "inloc_lifting": inloc_lifting, "inloc_pnp": inloc_pnp, "inloc_rank": inloc_rank,
+              "dsift": dsift}
     given = {k for k in params if _given(ctx, k)}
     range_given = any(_given(ctx, k) for k in ("minimum", "maximum", "step", "resolutions"))
 
@@ -190,7 +211,8 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
             result = engine.run_inloc(store=store, method=matcher, resolutions=res_list,
                                       root=params["root"], shortlist=params["shortlist"],
                                       gt=params["gt"], top=params["top"],
-                                      progress=console.progress)
+                                      progress=console.progress,
+                                      pipeline=_inloc_pipeline(params))
             engine.print_inloc_result(result, console.out, store)
             store.close()
             return
@@ -240,6 +262,7 @@ def _dataset_and_method(setup: dict, first=None):
         else:
             fingerprint, ds_info, ds_name = engine.inloc_fingerprint(params["root"],
                                                                      params["shortlist"])
+            engine._inloc_module().check_scan_folder(params["root"], _inloc_pipeline(params))
             pairs = []
     extra = {"devices": setup["rank_devs"]} if setup["rank_devs"] else {}
     try:
@@ -251,11 +274,22 @@ def _dataset_and_method(setup: dict, first=None):
         raise XresError(f"method {params['method']!r} does not take several devices "
                         f"(--devices); use --device") from None
     options = {k: (str(v) if isinstance(v, Path) else v) for k, v in params.items()
-               if k != "devices" or v is not None}
+               if (k != "devices" or v is not None)
+               and (k not in INLOC_OPTIONS or params["dataset"] == "inloc")}
     manifest = engine.build_manifest(matcher, ds_name, fingerprint, ds_info,
                                      setup["res_list"], params["top"], setup["manifest_dev"],
                                      options, setup["save_matches"])
+    if params["dataset"] == "inloc":  # the pipeline makes the numbers: part of the identity
+        manifest["method_config"] = {**manifest["method_config"],
+                                     "inloc_pipeline": _inloc_pipeline(params).describe()}
     return pairs, matcher, manifest
+
+
+def _inloc_pipeline(params: dict):
+    """The InLoc pipeline of the sweep's options (dense SIFT backend resolved)."""
+    from xres.eval import sweep as engine
+
+    return engine._inloc_module().pipeline_from_options(params)
 
 
 def _open_store(setup: dict, manifest: dict):
@@ -354,7 +388,8 @@ def _run_distributed(group, setup: dict) -> None:
             return engine.run_inloc(store=shard, method=matcher, resolutions=res_list,
                                     root=params["root"], shortlist=params["shortlist"],
                                     gt=None, top=params["top"], only=only,
-                                    progress=distributed.progress_factory(advance))
+                                    progress=distributed.progress_factory(advance),
+                                    pipeline=_inloc_pipeline(params))
         return engine.run_sweep(shard, matcher, pairs, res_list, params["top"],
                                 setup["dev"], setup["save_matches"], advance=advance,
                                 note=lambda m: console.note(f"note: rank {group.rank}: {m}"),

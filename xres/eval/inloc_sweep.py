@@ -134,6 +134,23 @@ class InLocPipeline:
         return f"lifting={self.lifting},pnp={self.pnp},rank={self.rank}"
 
 
+def pipeline_from_options(options: dict) -> InLocPipeline:
+    """The pipeline of the sweep's options ``inloc_lifting``, ``inloc_pnp``, ``inloc_rank``
+    and ``dsift`` (missing ones: the official choice), ``dsift`` resolved.
+
+    Raises:
+        XresError: an unknown choice, or ``dsift`` ``vlfeat`` without the library.
+    """
+    try:
+        pipe = InLocPipeline(lifting=options.get("inloc_lifting") or "official",
+                             pnp=options.get("inloc_pnp") or "official",
+                             rank=options.get("inloc_rank") or "densepv",
+                             dsift=options.get("dsift") or "auto")
+    except ValueError as exc:
+        raise XresError(str(exc)) from None
+    return pipe.resolved()
+
+
 OFFICIAL_PIPELINE = InLocPipeline()
 XRES_PIPELINE = InLocPipeline(lifting="bilinear", pnp="xres", rank="inliers")
 
@@ -408,6 +425,15 @@ class _DensePV:
         return densepv_score(grey_q, synth, valid, self.backend)
 
 
+def check_scan_folder(root: str | Path, pipeline: InLocPipeline) -> None:
+    """Raise XresError when DensePV is to run and ``root`` has no scan folder."""
+    folder = Path(root) / SCAN_DIR
+    if pipeline.rank == "densepv" and not folder.is_dir():
+        raise XresError(f"scan folder not found: {folder} (DensePV renders each cutout's "
+                        f"scan <floor>/<building>_scan_<scan>.ptx.mat from there); add the "
+                        f"InLoc scans, or rank by PnP inliers with --inloc-rank inliers")
+
+
 def localise_query(method, root: Path, query: str, cutouts: Sequence[str], resolution: int,
                    top: int = DEFAULT_TOP, pnp: PnPOptions | None = None,
                    cache: _CutoutCache | None = None,
@@ -538,11 +564,7 @@ def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
     root = Path(root)
     pipeline = (pipeline or OFFICIAL_PIPELINE).resolved()
     find_queries(root)  # structural: the release layout has queries at all
-    if pipeline.rank == "densepv" and not (root / SCAN_DIR).is_dir():
-        raise XresError(f"scan folder not found: {root / SCAN_DIR} (DensePV renders each "
-                        f"cutout's scan <floor>/<building>_scan_<scan>.ptx.mat from there); "
-                        f"add the InLoc scans, or rank by PnP inliers with --inloc-rank "
-                        f"inliers")
+    check_scan_folder(root, pipeline)
     lists = read_shortlist(shortlist, top=n_cutouts)
     gt_map = read_ground_truth(gt) if gt is not None else None
     resolutions = [int(r) for r in resolutions]
