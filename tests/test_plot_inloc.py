@@ -119,3 +119,24 @@ def test_cli(inloc_run, tmp_path):
     result = CliRunner().invoke(cli, ["plot", str(folder), "--out", str(out)])
     assert result.exit_code == 2 and "--inloc-gt" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("pipeline, label", [
+    (None, "xres pipeline"),
+    ({"lifting": "bilinear", "pnp": "xres", "rank": "inliers"}, "xres pipeline"),
+    ({"lifting": "official", "pnp": "official", "rank": "densepv", "dsift": "vlfeat"},
+     "official pipeline, DensePV (vlfeat)"),
+    ({"lifting": "official", "pnp": "official", "rank": "inliers"},
+     "lifting official, PnP official, ranked by inliers"),
+])
+def test_curves_say_which_pipeline(inloc_run, pipeline, label):
+    from xres.plot.inloc import pipeline_label
+
+    manifest = {} if pipeline is None else {"method_config": {"inloc_pipeline": pipeline}}
+    assert pipeline_label(manifest) == label
+    folder, gt, _ = inloc_run
+    run = load_inloc_run(folder, gt)
+    run.manifest = {**run.manifest, **manifest}
+    both = inloc_curve_figure([run]).figure.axes[-1]
+    labels = [ln.get_label() for ln in both.get_lines() if ln.get_gid()]
+    assert labels == [f"1600 px ({label})", f"3000 px ({label})"]

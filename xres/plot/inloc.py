@@ -23,6 +23,21 @@ from xres.plot.style import Palette, Plotted, Table, pyplot, run_style, title_li
 BAND_COLOURS = ("tab:red", "tab:orange", "tab:green")
 
 
+def pipeline_label(manifest: dict) -> str:
+    """Which localisation pipeline made a run's poses (its manifest's
+    ``method_config.inloc_pipeline``; runs without one were made by xres's own, before the
+    official one was the default)."""
+    pipe = (manifest.get("method_config") or {}).get("inloc_pipeline")
+    if not pipe:
+        return "xres pipeline"
+    choice = (pipe.get("lifting"), pipe.get("pnp"), pipe.get("rank"))
+    if choice == ("official", "official", "densepv"):
+        return f"official pipeline, DensePV ({pipe.get('dsift')})"
+    if choice == ("bilinear", "xres", "inliers"):
+        return "xres pipeline"
+    return f"lifting {choice[0]}, PnP {choice[1]}, ranked by {choice[2]}"
+
+
 def _floors(runs: Sequence[InLocRunData]) -> list[str]:
     first = next(iter(runs[0].scores.values()))
     floors = [f for f in first.floors if f != ALL_FLOORS]
@@ -64,6 +79,7 @@ def inloc_curve_figure(runs: Sequence[InLocRunData], baselines: Sequence[Baselin
             for ax, floor in zip(axes, floors):
                 t, y = score.curve(floor, thresholds)
                 name = f"{run.name} {res} px" if len(runs) > 1 else f"{res} px"
+                name += f" ({pipeline_label(run.manifest)})"
                 ax.plot(t, y, run_style(k), color=palette.resolution(res), lw=2.2, label=name,
                         gid=f"inloc:{run.name}:{res}:{floor}")
                 for ti, v in zip(t, y):
