@@ -114,6 +114,15 @@ def small_query(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # -- the synthetic side ------------------------------------------------------------------
+def transform(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``points @ R.T + t`` (N, 3), in the points' dtype, as three fused column sums: a
+    (N, 3) x (3, 3) BLAS product is tens of times slower here (threads for nine numbers)."""
+    pts = np.asarray(points)
+    R, t = np.asarray(R, dtype=pts.dtype), np.asarray(t, dtype=pts.dtype).ravel()
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    return np.stack([x * R[i, 0] + y * R[i, 1] + z * R[i, 2] + t[i] for i in range(3)], axis=1)
+
+
 def render_points(points: np.ndarray, values: np.ndarray, P: np.ndarray, K: np.ndarray,
                   width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """Z-buffered point rendering (step 2 of the module docstring).
@@ -130,7 +139,7 @@ def render_points(points: np.ndarray, values: np.ndarray, P: np.ndarray, K: np.n
     pts = np.asarray(points)
     vals = np.asarray(values, dtype=np.float64)
     P = np.asarray(P, dtype=np.float64)
-    cam = pts @ P[:, :3].T.astype(pts.dtype) + P[:, 3].astype(pts.dtype)
+    cam = transform(pts, P[:, :3], P[:, 3])
     z = cam[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = K[0, 0] * cam[:, 0] / z + K[0, 1] * cam[:, 1] / z + K[0, 2]

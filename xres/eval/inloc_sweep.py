@@ -378,7 +378,7 @@ class _DensePV:
             cache.popitem(last=False)
 
     def _scan(self, name: str) -> tuple[Path, np.ndarray, np.ndarray]:
-        from xres.eval.densepv import rgb2gray
+        from xres.eval.densepv import rgb2gray, transform
 
         path = scan_path(self.root, name)
         if path not in self.scans:
@@ -386,7 +386,7 @@ class _DensePV:
             try:
                 scan = read_scan(path)
                 P_after = read_alignment(alignment_path(self.root, name))
-                xyz = (scan.xyz @ P_after[:3, :3].T + P_after[:3, 3]).astype(np.float32)
+                xyz = transform(scan.xyz, P_after[:3, :3], P_after[:3, 3]).astype(np.float32)
                 item: tuple | Exception = (xyz, rgb2gray(scan.rgb).astype(np.float32))
             except (XresError, OSError) as exc:
                 item = exc
