@@ -140,6 +140,14 @@ def test_scene_layout(scene):
     assert np.allclose(P[:3, :3] @ P[:3, :3].T, np.eye(3))
     gt = inloc.read_ground_truth(scene.gt)
     assert {q: g.floor for q, g in gt.items()} == scene.floors
+    # the scan of the cutout: its points, moved by P_after, lie on the room's surfaces
+    scan = inloc.read_scan(inloc.scan_path(scene.root, name))
+    world = scan.xyz @ P[:3, :3].T + P[:3, 3]
+    assert scan.xyz.shape[0] > 100_000 and scan.rgb.dtype == np.uint8 and scan.rgb.any()
+    assert world.min(axis=0) == pytest.approx([0, 0, 0], abs=1e-4)
+    assert world.max(axis=0) == pytest.approx([8, 6, 3], abs=1e-4)
+    on_a_wall = np.min(np.abs(np.concatenate([world, world - [8, 6, 3]], 1)), axis=1) < 1e-4
+    assert on_a_wall.mean() > 0.8  # the rest: the free-standing panel
 
 
 def test_exact_matches_localise_exactly(scene, tmp_path):
@@ -446,6 +454,8 @@ def test_cli_runs_the_official_pipeline_and_keeps_it_in_the_identity(scene, tmp_
     assert pipe["pnp_settings"]["angle_deg"] == 0.2
     assert manifest["options"]["inloc_rank"] == "densepv"
     assert len(rows) == 4 and all(r.ranked_by_densepv for r in rows)
+    assert "InLoc pipeline: official (lifting official, PnP official, ranked by densepv" \
+        in run.stderr
     # another pipeline is another run: the same run name is refused, nothing is touched
     for extra in (["--inloc-rank", "inliers"], ["--inloc-lifting", "bilinear"],
                   ["--inloc-pnp", "xres"], ["--dsift", "opencv"]):

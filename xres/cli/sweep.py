@@ -208,11 +208,14 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
     # 4. the sweep
     try:
         if params["dataset"] == "inloc":
+            pipe = _inloc_pipeline(params)
+            console.note(f"InLoc pipeline: {pipe.name} (lifting {pipe.lifting}, PnP "
+                         f"{pipe.pnp}, ranked by {pipe.rank}"
+                         + (f", dense SIFT {pipe.dsift})" if pipe.rank == "densepv" else ")"))
             result = engine.run_inloc(store=store, method=matcher, resolutions=res_list,
                                       root=params["root"], shortlist=params["shortlist"],
                                       gt=params["gt"], top=params["top"],
-                                      progress=console.progress,
-                                      pipeline=_inloc_pipeline(params))
+                                      progress=console.progress, pipeline=pipe)
             engine.print_inloc_result(result, console.out, store)
             store.close()
             return
