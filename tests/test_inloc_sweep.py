@@ -499,3 +499,24 @@ def test_cli_missing_scan_folder(tiny, tmp_path):
     run = CliRunner().invoke(cli, sweep_args(tiny, tmp_path, "--resolutions", "160"))
     one_line_error(run, f"scan folder not found: {tiny.root / inloc.SCAN_DIR}")
     assert not any(p.name.startswith("inloc-") for p in tmp_path.iterdir())  # no run made
+
+
+def test_scan_cache_budget(scene):
+    """Scans stay once read while they fit the budget; beyond it the least recently used
+    go (the one just read always stays); the scores do not change."""
+    from xres.data.images import read_image
+
+    q = scene.queries[0]
+    image = read_image(inloc.query_path(scene.root, q))
+    by_scan = {}
+    for n in scene.cutouts:
+        by_scan.setdefault(inloc.scan_path(scene.root, n), n)
+    names = list(by_scan.values())  # one cutout of each of the 4 scans
+    big = sweep._DensePV(scene.root, "auto")
+    none = sweep._DensePV(scene.root, "auto", scan_cache_gb=0)
+    for _ in range(2):
+        for n in names:
+            assert big.score(q, image, n, scene.poses[q]) == \
+                none.score(q, image, n, scene.poses[q])
+    assert big.scan_reads == 4 and len(big.scans) == 4
+    assert none.scan_reads == 8 and len(none.scans) == 1

@@ -63,6 +63,9 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
               show_default=True,
               help="InLoc DensePV dense SIFT: vlfeat (libvlfeat1, as vl_phow), opencv "
                    "(SIFT on a grid), auto (vlfeat where installed).")
+@click.option("--scan-cache-gb", type=click.FloatRange(min=0), default=4.0, show_default=True,
+              help="InLoc DensePV: memory for the scans kept once read (the least recently "
+                   "used go first; the numbers do not depend on it).")
 @click.option("--method", default="xrcnet", show_default=True,
               help="Matcher: xrcnet or sift (SIFT + mutual nearest neighbours, no checkpoint).")
 @click.option("--checkpoint", "-c", type=click.Path(path_type=Path), default=None,
@@ -115,10 +118,10 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
 @click.pass_context
 @one_line_errors
 def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, synth_size,
-            shortlist, gt, inloc_lifting, inloc_pnp, inloc_rank, dsift, method, checkpoint,
-            config, minimum, maximum, step, resolutions, top, device, run_name, runs_dir,
-            resume, save_matches, json_path, devices, launcher, nproc_per_node, nnodes,
-            rdzv_endpoint, max_restarts):
+            shortlist, gt, inloc_lifting, inloc_pnp, inloc_rank, dsift, scan_cache_gb, method,
+            checkpoint, config, minimum, maximum, step, resolutions, top, device, run_name,
+            runs_dir, resume, save_matches, json_path, devices, launcher, nproc_per_node,
+            nnodes, rdzv_endpoint, max_restarts):
     """Evaluate a matcher at several test resolutions; print MMA, areas and the optimal X."""
     from xres import console, distributed
     from xres.errors import XresError
@@ -193,7 +196,7 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
     setup = {"params": params, "dev": dev, "manifest_dev": manifest_dev,
              "rank_devs": rank_devs, "res_list": res_list, "save_matches": save_matches,
              "resumed": resumed, "run_name": run_name, "runs_dir": runs_dir,
-             "json_path": json_path}
+             "json_path": json_path, "scan_cache_gb": scan_cache_gb}
     if info is not None:
         with distributed.session(info, dev) as group:
             _run_distributed(group, setup)
@@ -215,7 +218,8 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
             result = engine.run_inloc(store=store, method=matcher, resolutions=res_list,
                                       root=params["root"], shortlist=params["shortlist"],
                                       gt=params["gt"], top=params["top"],
-                                      progress=console.progress, pipeline=pipe)
+                                      progress=console.progress, pipeline=pipe,
+                                      scan_cache_gb=scan_cache_gb)
             engine.print_inloc_result(result, console.out, store)
             store.close()
             return
@@ -392,7 +396,8 @@ def _run_distributed(group, setup: dict) -> None:
                                     root=params["root"], shortlist=params["shortlist"],
                                     gt=None, top=params["top"], only=only,
                                     progress=distributed.progress_factory(advance),
-                                    pipeline=_inloc_pipeline(params))
+                                    pipeline=_inloc_pipeline(params),
+                                    scan_cache_gb=setup["scan_cache_gb"])
         return engine.run_sweep(shard, matcher, pairs, res_list, params["top"],
                                 setup["dev"], setup["save_matches"], advance=advance,
                                 note=lambda m: console.note(f"note: rank {group.rank}: {m}"),

@@ -13,9 +13,10 @@ best one's pose as ``P{1}``. How each step is done is an :class:`InLocPipeline`:
 - :data:`XRES_PIPELINE` is xres's own earlier one: bilinear lifting, xres's PnP settings,
   the cutouts ranked by PnP inliers (those with a pose first, ties in shortlist order).
 
-DensePV reads each cutout's scan (``database/scans/...ptx.mat``) once per run (the last few
-are kept, moved to the world frame) and keeps the last renders; before any work the sweep
-checks that the scans of every shortlisted cutout exist.
+DensePV reads each cutout's scan (``database/scans/...ptx.mat``) when first needed and keeps
+it, moved to the world frame, within a memory budget (``scan_cache_gb``; the least recently
+used go first), and keeps the last renders; before any work the sweep checks that the scan
+folder exists.
 
 Every (resolution, query) result is written to the ``inloc_rows`` table of the run's store
 as soon as it exists and committed on its own, keyed (resolution, query): a rerun skips the
@@ -357,14 +358,19 @@ def _short(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
-class _DensePV:
-    """DensePV scores of (query, cutout, pose), with the scans read once and kept (the
-    last ``scans``, in the world frame: float32 XYZ and per-point grey), the last
-    ``renders`` renders kept, and the query at 1/8 made once."""
+SCAN_CACHE_GB = 4.0
 
-    def __init__(self, root: Path, backend: str, scans: int = 2, renders: int = 32):
+
+class _DensePV:
+    """DensePV scores of (query, cutout, pose). Scans are kept once read, in the world frame
+    (float32 XYZ and per-point grey, 16 bytes a point), the least recently used dropped
+    beyond ``scan_cache_gb`` (the last one read is always kept); the last ``renders``
+    renders are kept, and the query at 1/8 is made once per query."""
+
+    def __init__(self, root: Path, backend: str, scan_cache_gb: float = SCAN_CACHE_GB,
+                 renders: int = 32):
         self.root, self.backend = Path(root), backend
-        self.n_scans, self.n_renders = scans, renders
+        self.max_bytes, self.n_renders = int(scan_cache_gb * 2**30), renders
         self.scans: OrderedDict[Path, tuple | Exception] = OrderedDict()
         self.renders: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self.query: tuple[tuple, tuple[np.ndarray, np.ndarray]] | None = None
@@ -390,12 +396,24 @@ class _DensePV:
                 item: tuple | Exception = (xyz, rgb2gray(scan.rgb).astype(np.float32))
             except (XresError, OSError) as exc:
                 item = exc
-            self._lru_put(self.scans, path, item, self.n_scans)
+            self.scans[path] = item
+            self._trim_scans(keep=path)
         self.scans.move_to_end(path)
         item = self.scans[path]
         if isinstance(item, Exception):
             raise item
         return (path, *item)
+
+    def _trim_scans(self, keep: Path) -> None:
+        def size(item):
+            return 0 if isinstance(item, Exception) else sum(a.nbytes for a in item)
+
+        total = sum(size(v) for v in self.scans.values())
+        for path in list(self.scans):
+            if total <= self.max_bytes:
+                break
+            if path != keep:
+                total -= size(self.scans.pop(path))
 
     def small_query(self, query: str, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         from xres.eval.densepv import small_query
@@ -534,7 +552,8 @@ def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
                     pnp: PnPOptions | None = None,
                     n_cutouts: int = SHORTLIST_TOP,
                     only: Collection[tuple[int, str]] | None = None,
-                    pipeline: InLocPipeline | None = None) -> InLocSweepResult:
+                    pipeline: InLocPipeline | None = None,
+                    scan_cache_gb: float = SCAN_CACHE_GB) -> InLocSweepResult:
     """Localise every shortlisted query at every resolution, storing each result as made.
 
     Args:
@@ -547,6 +566,7 @@ def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
         top: at most this many matches per (query, cutout).
         pnp: PnP settings replacing the pipeline's (default: the pipeline's).
         pipeline: how queries are localised (default :data:`OFFICIAL_PIPELINE`).
+        scan_cache_gb: memory for the scans DensePV keeps (does not change a number).
         n_cutouts: cutouts per query taken from the shortlist.
         progress: ``progress(total, description)`` context manager yielding
             ``advance(n=1, label=None)`` (``xres.console.progress``); None for silence.
@@ -576,7 +596,8 @@ def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
     todo = [key for key in keys if key not in done]
     skipped = len(keys) - len(todo)
     cache = _CutoutCache(root)
-    densepv = _DensePV(root, pipeline.dsift) if pipeline.rank == "densepv" else None
+    densepv = (_DensePV(root, pipeline.dsift, scan_cache_gb)
+               if pipeline.rank == "densepv" else None)
     progress = progress or _no_progress
     with progress(len(todo), "InLoc") as advance:
         for r, q in todo:
