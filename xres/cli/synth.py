@@ -12,7 +12,9 @@ from xres.cli._errors import one_line_errors
 @click.command("synth")
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--kind", type=click.Choice(["hpatches", "inloc"]), default="hpatches",
-              show_default=True, help="hpatches: i_/v_ sequences; inloc: an InLoc-like scene.")
+              show_default=True,
+              help="hpatches: i_/v_ sequences; inloc: an InLoc-like scene (with scan point "
+                   "clouds, so DensePV runs on it).")
 @click.option("--sequences", type=click.IntRange(min=1), default=8, show_default=True,
               help="Number of sequences (hpatches kind; i and v alternate).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
