@@ -426,7 +426,7 @@ def merge_shards(store, remove: bool = True) -> int:
     """
     import json
 
-    from xres.store import IDENTITY_KEYS, _canon
+    from xres.store import identity_differences, pair_columns, with_legacy
 
     conn: sqlite3.Connection = store.conn
     main = store.manifest
@@ -442,7 +442,9 @@ def merge_shards(store, remove: bool = True) -> int:
             if remove:
                 shutil.rmtree(path.parent, ignore_errors=True)
             continue
-        differ = [k for k in IDENTITY_KEYS if _canon(stored.get(k)) != _canon(main.get(k))]
+        # a shard of an older xres lacks the newer identity keys: read as the run's legacy
+        legacy = {k: main[k] for k in ("evaluation",) if k in main}
+        differ = identity_differences(with_legacy(stored, legacy), with_legacy(main, legacy))
         if differ:
             raise XresError(f"shard {path} was made with other settings than the run "
                             f"({', '.join(differ)}); move it away and rerun")
@@ -456,6 +458,13 @@ def merge_shards(store, remove: bool = True) -> int:
             before = conn.total_changes
             with conn:
                 for table in copy:
+                    if table == "pair_rows":  # by name: an older shard lacks newer columns
+                        names = [c for c in pair_columns(conn, "shard")
+                                 if c in pair_columns(conn)]
+                        cols = ", ".join(names)
+                        conn.execute(f"INSERT OR IGNORE INTO main.pair_rows ({cols}) "
+                                     f"SELECT {cols} FROM shard.pair_rows")
+                        continue
                     conn.execute(f"INSERT OR IGNORE INTO main.{table} SELECT * FROM "
                                  f"shard.{table}")
             added += conn.total_changes - before

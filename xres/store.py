@@ -32,11 +32,19 @@ Manifest keys written by ``xres sweep`` (all JSON-serialisable): ``method`` (nam
 ``method_config`` (``method.describe()``: checkpoint sha256 and config for xrcnet),
 ``dataset`` (name), ``dataset_fingerprint``, ``dataset_info`` (root, sequence list, ...),
 ``resolutions`` (list[int]), ``top``, ``device``, ``xres_version``, ``torch_version``,
-``created`` (ISO time), ``peak_memory`` (what ``peak_mem_bytes`` measures). The keys in
-``IDENTITY_KEYS`` define the results: resuming with any of them different is refused.
+``created`` (ISO time), ``peak_memory`` (what ``peak_mem_bytes`` measures), ``protocol``
+(``xres`` or ``official``: how matches are scaled back to native pixels, see
+:mod:`xres.eval.protocol`), ``evaluation`` (the fixed settings of the evaluation code that
+change numbers: the homography RANSAC, InLoc's PnP and shortlist). The keys in
+``IDENTITY_KEYS`` define the results: resuming with any of them different is refused. A key
+added after runs existed is read from an older manifest that lacks it as the value that run
+was made with (``LEGACY_IDENTITY``, or the ``legacy`` the caller passes).
 
 Rows (:class:`PairRow`): ``correct[t-1]`` is the number of the ``n_matches`` stored matches
-whose reprojection error is <= t px (t = 1..10, native pixels of image k).
+whose reprojection error is <= t px (t = 1..10, native pixels of image k). ``h_error`` is the
+mean corner error (native px of image k) of the RANSAC homography estimated from the matches
+(``inf``: fewer than 4 matches or RANSAC failed; ``None``: not computed, e.g. a row of a store
+made before schema version 2, whose ``pair_rows`` gets the column when the store is opened).
 """
 
 from __future__ import annotations
@@ -50,11 +58,16 @@ from xres.errors import XresError
 
 DB_NAME = "results.sqlite"
 MATCHES_DIR = "matches"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: pair_rows.h_error
 THRESHOLDS = tuple(range(1, 11))
 STATUSES = ("ok", "failed", "oom")
 IDENTITY_KEYS = ("method", "method_config", "dataset", "dataset_fingerprint", "resolutions",
-                 "top", "device")
+                 "top", "device", "protocol", "evaluation")
+# identity keys that runs made before them lack, and the value such a run was made with
+# ("evaluation" depends on the dataset: the sweep passes it, see xres.eval.sweep)
+LEGACY_IDENTITY = {"protocol": "xres"}
+PAIR_COLUMNS = ("resolution", "pair", "split", "status", "reason", "n_matches", "correct",
+                "seconds", "peak_mem_bytes", "matches_path", "h_error")
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS manifest (
@@ -72,6 +85,7 @@ CREATE TABLE IF NOT EXISTS pair_rows (
     seconds        REAL    NOT NULL,
     peak_mem_bytes INTEGER,
     matches_path   TEXT,             -- relative to the run folder
+    h_error        REAL,             -- homography corner error, px (NULL: not computed)
     PRIMARY KEY (resolution, pair)
 );
 """
@@ -91,6 +105,7 @@ class PairRow:
     seconds: float = 0.0
     peak_mem_bytes: int | None = None
     matches_path: str | None = None
+    h_error: float | None = None
 
     def __post_init__(self) -> None:
         if self.split not in ("i", "v"):
@@ -176,6 +191,7 @@ class RunStore:
             conn.close()
             raise XresError(f"{db} is not an xres run store (tables manifest and pair_rows "
                             f"missing)")
+        _migrate(conn)
         return cls(folder, conn)
 
     @staticmethod
@@ -202,10 +218,16 @@ class RunStore:
             self.conn.execute("INSERT OR REPLACE INTO manifest VALUES (?, ?)",
                               (key, json.dumps(value)))
 
-    def check_compatible(self, manifest: dict, keys: tuple[str, ...] = IDENTITY_KEYS) -> None:
-        """Refuse (XresError) when ``manifest`` differs from the stored one on ``keys``."""
-        stored = self.manifest
-        differ = [k for k in keys if _canon(stored.get(k)) != _canon(manifest.get(k))]
+    def check_compatible(self, manifest: dict, keys: tuple[str, ...] = IDENTITY_KEYS,
+                         legacy: dict | None = None) -> None:
+        """Refuse (XresError) when ``manifest`` differs from the stored one on ``keys``.
+
+        A key a manifest lacks counts as ``legacy[key]`` (default ``LEGACY_IDENTITY``): the
+        value runs made before that key existed were made with.
+        """
+        stored = with_legacy(self.manifest, legacy)
+        manifest = with_legacy(manifest, legacy)
+        differ = identity_differences(stored, manifest, keys)
         if differ:
             detail = "; ".join(f"{k}: stored {_short(stored.get(k))}, now "
                                f"{_short(manifest.get(k))}" for k in differ)
@@ -221,16 +243,19 @@ class RunStore:
         """Insert (or replace) one row and commit it."""
         with self.conn:
             self.conn.execute(
-                "INSERT OR REPLACE INTO pair_rows VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                f"INSERT OR REPLACE INTO pair_rows ({', '.join(PAIR_COLUMNS)}) VALUES "
+                f"({', '.join('?' * len(PAIR_COLUMNS))})",
                 (int(row.resolution), row.pair, row.split, row.status, row.reason,
                  int(row.n_matches), json.dumps([int(c) for c in row.correct]),
                  float(row.seconds),
                  None if row.peak_mem_bytes is None else int(row.peak_mem_bytes),
-                 row.matches_path))
+                 row.matches_path, None if row.h_error is None else float(row.h_error)))
 
     def rows(self, resolution: int | None = None) -> list[PairRow]:
+        # a store opened read-only before its migration has no h_error column: NULL
+        h_error = "h_error" if "h_error" in pair_columns(self.conn) else "NULL"
         sql = ("SELECT resolution, pair, split, status, reason, n_matches, correct, seconds, "
-               "peak_mem_bytes, matches_path FROM pair_rows")
+               f"peak_mem_bytes, matches_path, {h_error} FROM pair_rows")
         args: tuple = ()
         if resolution is not None:
             sql += " WHERE resolution = ?"
@@ -238,12 +263,41 @@ class RunStore:
         sql += " ORDER BY resolution, pair"
         return [PairRow(resolution=r[0], pair=r[1], split=r[2], status=r[3], reason=r[4],
                         n_matches=r[5], correct=json.loads(r[6]), seconds=r[7],
-                        peak_mem_bytes=r[8], matches_path=r[9])
+                        peak_mem_bytes=r[8], matches_path=r[9], h_error=r[10])
                 for r in self.conn.execute(sql, args)]
 
     def resolutions(self) -> list[int]:
         return [int(r[0]) for r in self.conn.execute(
             "SELECT DISTINCT resolution FROM pair_rows ORDER BY resolution")]
+
+
+def with_legacy(stored: dict, legacy: dict | None = None) -> dict:
+    """``stored`` with the identity keys it lacks set to their legacy values."""
+    legacy = LEGACY_IDENTITY if legacy is None else {**LEGACY_IDENTITY, **legacy}
+    return {**{k: v for k, v in legacy.items() if k not in stored}, **stored}
+
+
+def identity_differences(stored: dict, manifest: dict,
+                         keys: tuple[str, ...] = IDENTITY_KEYS) -> list[str]:
+    """The identity keys on which two manifests differ (missing keys read as None)."""
+    return [k for k in keys if _canon(stored.get(k)) != _canon(manifest.get(k))]
+
+
+def pair_columns(conn: sqlite3.Connection, schema: str = "main") -> list[str]:
+    return [r[1] for r in conn.execute(f"PRAGMA {schema}.table_info(pair_rows)")]
+
+
+def _migrate(conn: sqlite3.Connection) -> None:
+    """Schema 1 -> 2: add the nullable ``h_error`` column (old rows: not computed). A store
+    that cannot be written (read-only file) stays as it is and reads ``h_error`` as None."""
+    if "h_error" in pair_columns(conn):
+        return
+    try:
+        with conn:
+            conn.execute("ALTER TABLE pair_rows ADD COLUMN h_error REAL")
+        conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+    except sqlite3.OperationalError:
+        pass
 
 
 def _connect(db: Path) -> sqlite3.Connection:

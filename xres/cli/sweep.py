@@ -19,7 +19,8 @@ from xres.cli._errors import one_line_errors
 DATASETS = ("synthetic", "hpatches", "inloc")
 # options restored from the manifest by --resume when not given on the command line
 RESUMABLE = ("dataset", "root", "sequences", "image_list", "synth_sequences", "seed",
-             "synth_size", "shortlist", "gt", "method", "checkpoint", "config", "top", "device")
+             "synth_size", "shortlist", "gt", "method", "checkpoint", "config", "top", "device",
+             "protocol")
 # options of --launcher torchrun, left out of the command it prints
 LAUNCH_OPTIONS = ("launcher", "nproc_per_node", "nnodes", "rdzv_endpoint", "max_restarts")
 NPROC_WORDS = ("gpu", "cpu", "auto")
@@ -62,6 +63,12 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
                    "720..3840 by 200 on CUDA].")
 @click.option("--top", type=click.IntRange(min=1), default=2000, show_default=True,
               help="Matches kept per pair (top-N by score).")
+@click.option("--protocol", type=click.Choice(["xres", "official"]), default="xres",
+              show_default=True,
+              help="How matches return to native pixels: xres (x by the width ratio, y by the "
+                   "height ratio) or official (both by the height ratio, as the official "
+                   "HPatches script; a pair without matches makes its split's MMA NaN). Part "
+                   "of the run's identity.")
 @click.option("--device", default="auto", show_default=True,
               help="cpu, cuda, cuda:N or auto (the first GPU if there is one, else the CPU).")
 @click.option("--run", "--run-name", "run_name", default=None,
@@ -98,7 +105,7 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
 @one_line_errors
 def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, synth_size,
             shortlist, gt, method, checkpoint, config, minimum, maximum, step, resolutions, top,
-            device, run_name, runs_dir, resume, save_matches, json_path, devices, launcher,
+            protocol, device, run_name, runs_dir, resume, save_matches, json_path, devices, launcher,
             nproc_per_node, nnodes, rdzv_endpoint, max_restarts):
     """Evaluate a matcher at several test resolutions; print MMA, areas and the optimal X."""
     from xres import console, distributed
@@ -121,7 +128,8 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
     params = {"dataset": dataset, "root": root, "sequences": sequences,
               "image_list": image_list, "synth_sequences": synth_sequences, "seed": seed,
               "synth_size": synth_size, "shortlist": shortlist, "gt": gt, "method": method,
-              "checkpoint": checkpoint, "config": config, "top": top, "device": device}
+              "checkpoint": checkpoint, "config": config, "top": top, "device": device,
+              "protocol": protocol}
     given = {k for k in params if _given(ctx, k)}
     range_given = any(_given(ctx, k) for k in ("minimum", "maximum", "step", "resolutions"))
 
@@ -144,6 +152,11 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
             params[key] = Path(params[key]).expanduser().resolve()
     params["sequences"] = [s for item in params["sequences"] or () for s in
                            str(item).split(",") if s.strip()]
+
+    params["protocol"] = params.get("protocol") or "xres"  # runs of an older xres: xres
+    if params["dataset"] == "inloc" and params["protocol"] != "xres":
+        raise XresError("--protocol official reproduces the official HPatches script; InLoc "
+                        "runs use --protocol xres")
 
     # 1. cheap checks first: device, resolutions, checkpoint
     if info is None:
@@ -198,7 +211,8 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
         with console.progress(total, "sweep") as advance:
             counts = engine.run_sweep(store, matcher, pairs, res_list, params["top"], dev,
                                       save_matches, advance=advance,
-                                      note=lambda m: console.note(f"note: {m}"))
+                                      note=lambda m: console.note(f"note: {m}"),
+                                      protocol=params["protocol"])
     except KeyboardInterrupt:
         kept = len(store.done_keys())
         store.close()
@@ -254,7 +268,7 @@ def _dataset_and_method(setup: dict, first=None):
                if k != "devices" or v is not None}
     manifest = engine.build_manifest(matcher, ds_name, fingerprint, ds_info,
                                      setup["res_list"], params["top"], setup["manifest_dev"],
-                                     options, setup["save_matches"])
+                                     options, setup["save_matches"], params["protocol"])
     return pairs, matcher, manifest
 
 
@@ -275,8 +289,13 @@ def _open_store(setup: dict, manifest: dict):
         if store is None:
             store = RunStore.create(folder, manifest)
             console.note(f"run: {folder} (new)")
-    store.check_compatible(manifest)
-    if store.manifest.get("options") != options:
+    legacy = engine.legacy_identity(manifest["dataset"])
+    store.check_compatible(manifest, legacy=legacy)
+    stored = store.manifest
+    for key in legacy:  # a run of an older xres: record what it was made with
+        if key not in stored:
+            store.set_manifest(key, legacy[key])
+    if stored.get("options") != options:
         store.set_manifest("options", options)
     merged = distributed.merge_shards(store)
     if merged:
@@ -358,7 +377,8 @@ def _run_distributed(group, setup: dict) -> None:
         return engine.run_sweep(shard, matcher, pairs, res_list, params["top"],
                                 setup["dev"], setup["save_matches"], advance=advance,
                                 note=lambda m: console.note(f"note: rank {group.rank}: {m}"),
-                                only=only, matches_folder=folder)
+                                only=only, matches_folder=folder,
+                                protocol=params["protocol"])
 
     # 4. every rank its share; rank 0 shows the group's progress, then merges the shards
     try:

@@ -3,7 +3,8 @@
 - Per pair: image-1 keypoints are projected through the ground-truth homography ``H_1_k``
   and compared with the matched image-k keypoints, in native pixels; a match is correct at
   threshold t when its error is <= t (t = 1..10 px). Per-pair MMA = correct / n (0 when the
-  pair has no matches, which still counts in the mean).
+  pair has no matches, which still counts in the mean; under ``--protocol official`` NaN,
+  as the official script's 0 / 0, see :mod:`xres.eval.protocol`).
 - MMA curve = mean of the per-pair MMA over the pairs of a split (``i`` illumination, ``v``
   viewpoint) or over all pairs (``overall``).
 - Area = trapezoidal integral of the MMA curve over thresholds 1..6 with unit spacing
@@ -50,20 +51,24 @@ def correct_counts(keypoints_A: np.ndarray, keypoints_B: np.ndarray, H: np.ndarr
     return [int(np.count_nonzero(err <= t)) for t in thresholds]
 
 
-def pair_mma(correct: Sequence[int], n_matches: int) -> np.ndarray:
-    """Per-pair MMA at each threshold: correct / n, zeros when n == 0."""
+def pair_mma(correct: Sequence[int], n_matches: int, protocol: str = "xres") -> np.ndarray:
+    """Per-pair MMA at each threshold: correct / n; when n == 0 zeros (``xres``) or NaNs
+    (``official``: the official script's 0 / 0)."""
     correct = np.asarray(correct, dtype=np.float64)
-    return correct / n_matches if n_matches > 0 else np.zeros_like(correct)
+    if n_matches > 0:
+        return correct / n_matches
+    return np.full_like(correct, np.nan) if protocol == "official" else np.zeros_like(correct)
 
 
-def mma_curves(pairs: Iterable[tuple[str, Sequence[int], int]]) -> dict[str, np.ndarray]:
+def mma_curves(pairs: Iterable[tuple[str, Sequence[int], int]],
+               protocol: str = "xres") -> dict[str, np.ndarray]:
     """MMA curves from ``(split, correct, n_matches)`` per pair.
 
     Returns ``{"i", "v", "overall"}`` -> (10,) arrays; a split without pairs gives NaNs.
     """
     per = {"i": [], "v": []}
     for split, correct, n in pairs:
-        per[split].append(pair_mma(correct, n))
+        per[split].append(pair_mma(correct, n, protocol))
     everything = per["i"] + per["v"]
     out = {}
     for key, values in (("i", per["i"]), ("v", per["v"]), ("overall", everything)):
@@ -72,17 +77,23 @@ def mma_curves(pairs: Iterable[tuple[str, Sequence[int], int]]) -> dict[str, np.
     return out
 
 
+def trapezoid(y: Sequence[float], x: Sequence[float] | None = None, dx: float = 1.0) -> float:
+    """Trapezoidal integral: ``np.trapezoid`` (NumPy >= 2.0), ``np.trapz`` before it."""
+    integrate = getattr(np, "trapezoid", None) or np.trapz
+    return float(integrate(np.asarray(y, dtype=np.float64), x=x, dx=dx))
+
+
 def area(curve: Sequence[float], upto: int = AREA_THRESHOLDS) -> float:
     """Trapezoidal area of an MMA curve over thresholds 1..``upto`` (unit spacing)."""
     curve = np.asarray(curve, dtype=np.float64)
-    return float(np.trapezoid(curve[:upto], dx=1.0))
+    return trapezoid(curve[:upto], dx=1.0)
 
 
 def areas(curves: dict[str, np.ndarray]) -> dict[str, float]:
     return {k: area(v) for k, v in curves.items()}
 
 
-def summarise(rows) -> list[dict]:
+def summarise(rows, protocol: str = "xres") -> list[dict]:
     """Per-resolution summary of store rows (:class:`xres.store.PairRow`).
 
     Pairs that failed or ran out of memory are left out of the MMA (they are counted in
@@ -91,7 +102,8 @@ def summarise(rows) -> list[dict]:
     Returns a list sorted by resolution of dicts with keys ``resolution``, ``mma``
     (split -> list of 10), ``area`` (split -> float), ``n_pairs``, ``n_ok``, ``n_failed``,
     ``n_oom``, ``seconds_per_pair`` (mean over ok pairs), ``peak_mem_bytes`` (max, or None),
-    ``mean_matches``.
+    ``mean_matches``, ``homography`` (:func:`homography_summary`). ``protocol``: how a pair
+    without matches counts (:func:`pair_mma`).
     """
     by_res: dict[int, list] = {}
     for row in rows:
@@ -100,7 +112,7 @@ def summarise(rows) -> list[dict]:
     for res in sorted(by_res):
         group = by_res[res]
         ok = [r for r in group if r.status == "ok"]
-        curves = mma_curves((r.split, r.correct, r.n_matches) for r in ok)
+        curves = mma_curves(((r.split, r.correct, r.n_matches) for r in ok), protocol)
         mems = [r.peak_mem_bytes for r in ok if r.peak_mem_bytes is not None]
         summary.append({
             "resolution": res,
@@ -113,8 +125,45 @@ def summarise(rows) -> list[dict]:
             "seconds_per_pair": float(np.mean([r.seconds for r in ok])) if ok else None,
             "peak_mem_bytes": int(max(mems)) if mems else None,
             "mean_matches": float(np.mean([r.n_matches for r in ok])) if ok else None,
+            "homography": homography_summary(ok),
         })
     return summary
+
+
+def homography_summary(ok_rows) -> dict | None:
+    """Homography accuracy of one resolution's ok rows (:mod:`xres.eval.homography`).
+
+    Returns None when a row has no ``h_error`` (made before xres computed it), else
+    ``{"thresholds_px": [1, 3, 5], "n_pairs", "n_failed"`` (infinite error), ``"within"``
+    and ``"auc"``: split -> list of 3 (NaN for a split without pairs)``}``.
+    """
+    from xres.eval.homography import HOMOGRAPHY_THRESHOLDS, error_auc, fraction_within
+
+    ok_rows = list(ok_rows)
+    if not ok_rows or any(r.h_error is None for r in ok_rows):
+        return None
+    errors = {"i": [r.h_error for r in ok_rows if r.split == "i"],
+              "v": [r.h_error for r in ok_rows if r.split == "v"]}
+    errors["overall"] = errors["i"] + errors["v"]
+    return {"thresholds_px": list(HOMOGRAPHY_THRESHOLDS), "n_pairs": len(ok_rows),
+            "n_failed": sum(not np.isfinite(r.h_error) for r in ok_rows),
+            "within": {k: fraction_within(v) for k, v in errors.items()},
+            "auc": {k: error_auc(v) for k, v in errors.items()}}
+
+
+def optimal_homography(summary: list[dict]) -> dict[str, int | None]:
+    """Resolution with the largest homography AUC at 3 px (overall and per split); ties go to
+    the smaller resolution; resolutions without the metric or with a NaN AUC are ignored."""
+    from xres.eval.homography import HOMOGRAPHY_THRESHOLDS, X_THRESHOLD
+
+    k = HOMOGRAPHY_THRESHOLDS.index(X_THRESHOLD)
+    best: dict[str, int | None] = {}
+    for split in SPLITS:
+        cands = [(s["homography"]["auc"][split][k], s["resolution"]) for s in summary
+                 if s.get("homography") and s["homography"]["auc"][split][k]
+                 == s["homography"]["auc"][split][k]]
+        best[split] = max(cands, key=lambda c: (c[0], -c[1]))[1] if cands else None
+    return best
 
 
 def optimal_resolution(summary: list[dict]) -> dict[str, int | None]:

@@ -11,6 +11,9 @@ any moment resumes with the same call and ends with exactly one row per key.
 - Out of memory (MemoryError, torch.cuda.OutOfMemoryError, a RuntimeError saying "out of
   memory" / "can't allocate memory") stores that pair and the remaining pairs of that
   resolution as ``oom`` (without trying them) and goes on with the next resolution.
+- The matches are scaled by the run's ``protocol`` (:mod:`xres.eval.protocol`) before they
+  are scored and saved; each ok row also gets the corner error of the RANSAC homography
+  estimated from them (``h_error``, :mod:`xres.eval.homography`).
 - Peak memory per pair (``peak_mem_bytes``): on CUDA, ``torch.cuda.max_memory_allocated``
   during the pair (absolute: it includes the model's weights); on CPU, the growth of the
   process resident set (RSS sampled every 2 ms from ``/proc/self/statm``) over its value
@@ -30,7 +33,9 @@ import numpy as np
 
 from xres.data.base import Pair
 from xres.errors import XresError
+from xres.eval.homography import homography_error
 from xres.eval.metrics import correct_counts
+from xres.eval.protocol import DEFAULT_PROTOCOL, apply_protocol
 from xres.store import PairRow, RunStore
 
 STRIDE = 16
@@ -181,7 +186,7 @@ def matches_relpath(resolution: int, pair_name: str) -> str:
 
 
 def evaluate_pair(method, pair: Pair, resolution: int, top: int, device: str,
-                  run_folder: Path | None = None) -> PairRow:
+                  run_folder: Path | None = None, protocol: str = DEFAULT_PROTOCOL) -> PairRow:
     """Match and score one pair at one resolution; load/method errors become ``failed``.
 
     Out-of-memory errors propagate (the caller decides for the whole resolution).
@@ -200,6 +205,9 @@ def evaluate_pair(method, pair: Pair, resolution: int, top: int, device: str,
         return PairRow(**base, status="failed", reason=_reason(exc))
     kA = np.asarray(matches.keypoints_A, dtype=np.float64).reshape(-1, 2)[:top]
     kB = np.asarray(matches.keypoints_B, dtype=np.float64).reshape(-1, 2)[:top]
+    kA = apply_protocol(protocol, kA, image_A.shape[:2], resolution)
+    kB = apply_protocol(protocol, kB, image_B.shape[:2], resolution)
+    h_error = homography_error(kA, kB, H, width=image_A.shape[1], height=image_A.shape[0])
     rel = None
     if run_folder is not None:
         rel = matches_relpath(resolution, pair.name)
@@ -210,7 +218,7 @@ def evaluate_pair(method, pair: Pair, resolution: int, top: int, device: str,
                  scores=np.asarray(matches.scores, dtype=np.float64)[:top])
         os.replace(tmp, path)
     return PairRow(**base, status="ok", n_matches=len(kA), correct=correct_counts(kA, kB, H),
-                   seconds=seconds, peak_mem_bytes=peak[0], matches_path=rel)
+                   seconds=seconds, peak_mem_bytes=peak[0], matches_path=rel, h_error=h_error)
 
 
 def _reason(exc: BaseException) -> str:
@@ -222,10 +230,12 @@ def run_sweep(store: RunStore, method, pairs: Sequence[Pair], resolutions: Seque
               advance: Callable[..., None] | None = None,
               note: Callable[[str], None] | None = None,
               only: Collection[tuple[int, str]] | None = None,
-              matches_folder: Path | None = None) -> dict:
+              matches_folder: Path | None = None,
+              protocol: str = DEFAULT_PROTOCOL) -> dict:
     """Run the missing (resolution, pair) keys into ``store``.
 
     Args:
+        protocol: ``xres`` or ``official`` (:mod:`xres.eval.protocol`).
         advance: progress callback ``advance(n=1, label=None)`` (``xres.console.progress``).
         note: called with a message for the user (e.g. an out-of-memory resolution).
         only: just these ``(resolution, pair name)`` keys (a rank's share, see
@@ -252,7 +262,7 @@ def run_sweep(store: RunStore, method, pairs: Sequence[Pair], resolutions: Seque
         for index, pair in enumerate(todo):
             label = f"{resolution} px {pair.name}"
             try:
-                row = evaluate_pair(method, pair, resolution, top, device, folder)
+                row = evaluate_pair(method, pair, resolution, top, device, folder, protocol)
             except Exception as exc:  # only out-of-memory is handled here; others re-raised
                 if not is_oom(exc):
                     raise
@@ -309,9 +319,50 @@ def open_sweep_dataset(params: dict):
     return open_dataset(name, root=params.get("root"))
 
 
+def evaluation_settings(dataset: str) -> dict:
+    """The fixed settings of the evaluation code that change a run's numbers (the manifest's
+    ``evaluation``): InLoc's PnP and shortlist, or the homography RANSAC of the others."""
+    from dataclasses import asdict
+
+    if dataset == "inloc":
+        from xres.eval.inloc_sweep import SHORTLIST_TOP
+        from xres.eval.pose import FOCAL_FULL, FULL_WIDTH, PnPOptions
+
+        return {"inloc": {"pnp": asdict(PnPOptions()), "cutouts_per_query": SHORTLIST_TOP,
+                          "query_focal_px": FOCAL_FULL, "query_full_width_px": FULL_WIDTH,
+                          "lift": "XYZcut bilinear, points without depth dropped"}}
+    from xres.eval.homography import RANSAC
+
+    return {"homography": dict(RANSAC)}
+
+
+# What runs made before these identity keys existed were made with (the settings of that
+# time, written out: a later change of the settings must not make old runs look alike).
+_LEGACY_EVALUATION = {
+    "inloc": {"inloc": {"pnp": {"max_error_full": 12.0, "min_inliers": 12, "seed": 0,
+                                "min_iterations": 1000, "max_iterations": 100000},
+                        "cutouts_per_query": 10, "query_focal_px": 3136.0,
+                        "query_full_width_px": 4032,
+                        "lift": "XYZcut bilinear, points without depth dropped"}},
+    # homography errors were not computed then; the rows it adds to such a run are computed
+    # with these settings (the resolutions whose old rows lack them show no homography metric)
+    "other": {"homography": {"estimator": "cv2.findHomography RANSAC",
+                             "reproj_threshold_px": 3.0, "max_iters": 10000,
+                             "confidence": 0.999,
+                             "corners": "(0,0) (W,0) (W,H) (0,H) of image 1, mean distance "
+                                        "in image k"}},
+}
+
+
+def legacy_identity(dataset: str) -> dict:
+    """The identity values a manifest of an older xres lacks (see ``xres.store``)."""
+    evaluation = _LEGACY_EVALUATION["inloc" if dataset == "inloc" else "other"]
+    return {"protocol": DEFAULT_PROTOCOL, "evaluation": evaluation}
+
+
 def build_manifest(method, dataset: str, fingerprint: str, dataset_info: dict,
                    resolutions: Sequence[int], top: int, device: str, options: dict,
-                   save_matches: bool = False) -> dict:
+                   save_matches: bool = False, protocol: str = DEFAULT_PROTOCOL) -> dict:
     """The run manifest (see :mod:`xres.store`). The checkpoint's path is left out of
     ``method_config`` when its sha256 is there (the same file elsewhere is the same run)."""
     import datetime
@@ -334,17 +385,23 @@ def build_manifest(method, dataset: str, fingerprint: str, dataset_info: dict,
         "created": datetime.datetime.now().isoformat(timespec="seconds"),
         "peak_memory": PEAK_MEMORY_DOC["cuda" if device.startswith("cuda") else "cpu"],
         "save_matches": bool(save_matches), "options": options,
+        "protocol": protocol, "evaluation": evaluation_settings(dataset),
     }
 
 
 def default_run_name(manifest: dict) -> str:
-    """``<dataset>-<method>-<6 hex of the identity keys>``: same settings, same run."""
+    """``<dataset>-<method>-<6 hex of the identity keys>``: same settings, same run.
+
+    Identity keys added later enter the hash only where they differ from their legacy value,
+    so an older run keeps its name (and is resumed by the same command)."""
     import hashlib
     import json
 
     from xres.store import IDENTITY_KEYS
 
-    key = json.dumps({k: manifest.get(k) for k in IDENTITY_KEYS}, sort_keys=True)
+    legacy = legacy_identity(str(manifest.get("dataset")))
+    key = json.dumps({k: manifest.get(k) for k in IDENTITY_KEYS
+                      if k not in legacy or manifest.get(k) != legacy[k]}, sort_keys=True)
     return f"{manifest['dataset']}-{manifest['method']}-{hashlib.sha256(key.encode()).hexdigest()[:6]}"
 
 

@@ -63,6 +63,11 @@ class RunData:
         return checkpoint_label(self.manifest)
 
     @property
+    def protocol(self) -> str:
+        """``xres`` or ``official`` (runs made before xres stored it: ``xres``)."""
+        return str(self.manifest.get("protocol") or "xres")
+
+    @property
     def pairs(self) -> list[str]:
         return sorted({r.pair for r in self.rows})
 
@@ -120,8 +125,9 @@ def run_from_store(store: RunStore) -> RunData:
             detail = "no rows at all"
         raise XresError(f"run {name} ({store.folder}) has no finished pair: {detail}; rerun "
                         f"or resume it with 'xres sweep --resume {store.folder}'")
-    summary = summarise(rows)
-    return RunData(name, store.folder, store.manifest, rows, summary,
+    manifest = store.manifest
+    summary = summarise(rows, str(manifest.get("protocol") or "xres"))
+    return RunData(name, store.folder, manifest, rows, summary,
                    optimal_resolution(summary))
 
 

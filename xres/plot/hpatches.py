@@ -31,8 +31,9 @@ MIB = 2**20
 
 
 def _title(runs: Sequence[RunData], what: str) -> str:
+    protocols = " vs ".join(dict.fromkeys(r.protocol for r in runs))
     return (f"{what}\n" + title_line([r.dataset for r in runs], [r.checkpoint for r in runs],
-                                     [r.n_pairs for r in runs]))
+                                     [r.n_pairs for r in runs]) + f" | protocol {protocols}")
 
 
 def _run_label(run: RunData, runs: Sequence[RunData], text: str) -> str:
