@@ -17,6 +17,7 @@ VERBS = {
     "info": "info",
     "sweep": "sweep",
     "report": "report",
+    "export": "export",
     "synth": "synth",
     "plot": "plot",
     "heatmap": "heatmap",
