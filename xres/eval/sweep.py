@@ -401,7 +401,8 @@ def default_run_name(manifest: dict) -> str:
 
     legacy = legacy_identity(str(manifest.get("dataset")))
     key = json.dumps({k: manifest.get(k) for k in IDENTITY_KEYS
-                      if k not in legacy or manifest.get(k) != legacy[k]}, sort_keys=True)
+                      if k not in legacy or manifest.get(k, legacy[k]) != legacy[k]},
+                     sort_keys=True)
     return f"{manifest['dataset']}-{manifest['method']}-{hashlib.sha256(key.encode()).hexdigest()[:6]}"
 
 
