@@ -9,8 +9,9 @@ infinity count as a failure with an infinite error: such a pair is never within 
 
 Per resolution (and split): the fraction of pairs whose error is <= 1 / 3 / 5 px, and the
 AUC of the cumulative error curve up to 1 / 3 / 5 px, normalised by the threshold (1.0: every
-pair exact), as glue-factory reports it: recall r(e) = fraction of pairs with error <= e,
-area of r over [0, t] with the curve's points at (0, 0) and at each sorted error, divided by t.
+pair exact), as glue-factory reports it: the curve goes through (0, 0) and (e_k, k / n) for
+the sorted errors e_1 <= ... <= e_n, linear between these points and flat from the last error
+below t up to t; its trapezoidal area over [0, t] divided by t.
 
 All functions are pure (arrays in, floats out).
 """
