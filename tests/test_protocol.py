@@ -18,6 +18,7 @@ from xres.eval.sweep import (build_manifest, default_run_name, evaluate_pair,
 from xres.methods import registry
 from xres.methods.base import Matches
 from xres.model.resize import resized_shape
+from xres.errors import XresError
 from xres.store import PairRow, RunStore
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -228,3 +229,22 @@ def test_read_only_old_store_reads_h_error_as_none(tmp_path, fake):
     rows = store.rows()
     assert len(rows) == 9 and {r.h_error for r in rows} == {None}
     conn.close()
+
+
+def test_shard_of_an_older_xres_is_merged(tmp_path):
+    from xres.distributed import merge_shards, shard_folder
+
+    manifest = build_manifest(Fake(), "hpatches", "fp", {}, [64], 5, "cpu", {})
+    store = RunStore.create(tmp_path / "run", manifest)
+    store.add_row(PairRow(64, "i_a/1-2", "i", n_matches=1, h_error=0.5))
+    shard = RunStore.create(shard_folder(tmp_path / "run", 0), manifest)
+    shard.add_row(PairRow(64, "v_a/1-2", "v", n_matches=2))
+    shard.close()
+    _make_old(shard_folder(tmp_path / "run", 0))
+    assert merge_shards(store) == 1
+    assert [(r.pair, r.h_error) for r in store.rows()] == [("i_a/1-2", 0.5), ("v_a/1-2", None)]
+    # a shard made with another protocol is refused
+    other = RunStore.create(shard_folder(tmp_path / "run", 1), dict(manifest, protocol="official"))
+    other.close()
+    with pytest.raises(XresError, match="protocol"):
+        merge_shards(store)
