@@ -248,3 +248,18 @@ def test_shard_of_an_older_xres_is_merged(tmp_path):
     other.close()
     with pytest.raises(XresError, match="protocol"):
         merge_shards(store)
+
+
+def test_figure_titles_name_the_protocol(tmp_path, fake):
+    from xres.plot import hpatches as F
+    from xres.plot.data import load_run
+
+    tree = make_tree(tmp_path / "hp")
+    runs = tmp_path / "runs"
+    base = ["--dataset", "hpatches", "--root", tree, "--sequences", "*", "--method", "fake",
+            "--resolutions", "64", "--runs-dir", runs]
+    assert sweep(*base, "--run", "x").exit_code == 0
+    assert sweep(*base, "--run", "o", "--protocol", "official").exit_code == 0
+    x, o = load_run(runs / "x"), load_run(runs / "o")
+    assert "| protocol official" in F.area_figure([o]).figure._suptitle.get_text()
+    assert "| protocol xres vs official" in F.mma_figure([x, o]).figure._suptitle.get_text()

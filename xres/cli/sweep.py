@@ -105,8 +105,8 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
 @one_line_errors
 def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, synth_size,
             shortlist, gt, method, checkpoint, config, minimum, maximum, step, resolutions, top,
-            protocol, device, run_name, runs_dir, resume, save_matches, json_path, devices, launcher,
-            nproc_per_node, nnodes, rdzv_endpoint, max_restarts):
+            protocol, device, run_name, runs_dir, resume, save_matches, json_path, devices,
+            launcher, nproc_per_node, nnodes, rdzv_endpoint, max_restarts):
     """Evaluate a matcher at several test resolutions; print MMA, areas and the optimal X."""
     from xres import console, distributed
     from xres.errors import XresError
