@@ -115,3 +115,16 @@ def test_baseline_bad_format(tmp_path):
     np.save(npy, np.arange(3))
     with pytest.raises(XresError, match="D2-Net"):
         read_baseline(npy)
+
+
+def test_trapezoid_falls_back_to_trapz_before_numpy_2(monkeypatch):
+    """NumPy < 2.0 has ``np.trapz`` only (pyproject allows numpy>=1.24)."""
+    import numpy as np
+
+    from xres.eval import metrics
+
+    calls = []
+    monkeypatch.delattr(np, "trapezoid", raising=False)
+    monkeypatch.setattr(np, "trapz", lambda y, x=None, dx=1.0: calls.append(dx) or 7.0,
+                        raising=False)
+    assert metrics.area([1.0] * 10) == 7.0 and calls == [1.0]
