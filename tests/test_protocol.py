@@ -263,3 +263,22 @@ def test_figure_titles_name_the_protocol(tmp_path, fake):
     x, o = load_run(runs / "x"), load_run(runs / "o")
     assert "| protocol official" in F.area_figure([o]).figure._suptitle.get_text()
     assert "| protocol xres vs official" in F.mma_figure([x, o]).figure._suptitle.get_text()
+
+
+def test_report_says_why_official_mma_is_nan(tmp_path):
+    from rich.console import Console
+
+    from xres.report import print_table, run_summary
+
+    store = RunStore.create(tmp_path / "run", {"method": "m", "dataset": "hpatches",
+                                               "protocol": "official"})
+    for row in _rows(0):
+        store.add_row(row)
+    summary = run_summary(store)
+    assert summary["resolutions"][0]["n_no_match"] == 1
+    assert summary["resolutions"][0]["area"]["overall"] is None     # NaN in the JSON: null
+    console = Console(record=True, width=300)
+    print_table(summary, console)
+    text = console.export_text()
+    assert "protocol official: pair(s) without matches (640 px: 1)" in text
+    assert "optimal X = 640" not in text

@@ -101,6 +101,18 @@ def _homography_cells(s: dict, split: str, optimal_h: dict) -> tuple[str, str]:
             "/".join(_fmt(v, 2) for v in h["auc"][split]) + mark)
 
 
+def _print_no_match_note(summary: dict, console) -> None:
+    """Under the official protocol a pair without matches makes its split's MMA NaN."""
+    if summary.get("protocol") != "official":
+        return
+    hit = [f"{s['resolution']} px: {s['n_no_match']}" for s in summary["resolutions"]
+           if s.get("n_no_match")]
+    if hit:
+        console.print(f"protocol official: pair(s) without matches ({', '.join(hit)}) make "
+                      f"the MMA of their split and the overall MMA NaN there, as the official "
+                      f"script's 0 / 0 (protocol xres counts them as 0)")
+
+
 def _print_homography_x(summary: dict, console) -> None:
     optimal_h = summary.get("optimal_homography") or {}
     x = optimal_h.get("overall")
@@ -155,6 +167,7 @@ def print_table(summary: dict, console=None) -> None:
                 end_section=split == "overall",
             )
     console.print(table)
+    _print_no_match_note(summary, console)
     if optimal.get("overall") is None:
         console.print("optimal X: none (no resolution has a successful pair)")
         return

@@ -102,8 +102,9 @@ def summarise(rows, protocol: str = "xres") -> list[dict]:
     Returns a list sorted by resolution of dicts with keys ``resolution``, ``mma``
     (split -> list of 10), ``area`` (split -> float), ``n_pairs``, ``n_ok``, ``n_failed``,
     ``n_oom``, ``seconds_per_pair`` (mean over ok pairs), ``peak_mem_bytes`` (max, or None),
-    ``mean_matches``, ``homography`` (:func:`homography_summary`). ``protocol``: how a pair
-    without matches counts (:func:`pair_mma`).
+    ``mean_matches``, ``n_no_match`` (ok pairs without a match), ``homography``
+    (:func:`homography_summary`). ``protocol``: how a pair without matches counts
+    (:func:`pair_mma`).
     """
     by_res: dict[int, list] = {}
     for row in rows:
@@ -125,6 +126,7 @@ def summarise(rows, protocol: str = "xres") -> list[dict]:
             "seconds_per_pair": float(np.mean([r.seconds for r in ok])) if ok else None,
             "peak_mem_bytes": int(max(mems)) if mems else None,
             "mean_matches": float(np.mean([r.n_matches for r in ok])) if ok else None,
+            "n_no_match": sum(r.n_matches == 0 for r in ok),
             "homography": homography_summary(ok),
         })
     return summary
