@@ -98,3 +98,10 @@ def test_h_error_round_trips_through_the_store(tmp_path):
     store.add_row(_row(320, "v_a/1-2", 1.25))
     store.add_row(PairRow(320, "v_b/1-2", "v", status="failed", reason="x"))
     assert [r.h_error for r in store.rows()] == [float("inf"), 1.25, None]
+
+
+def test_an_incomplete_resolution_is_never_the_homography_x():
+    summary = summarise([_row(320, "i_a/1-2", 0.5), _row(640, "i_a/1-2", 2.0)])
+    assert optimal_homography(summary)["overall"] == 320
+    summary[0]["comparable"] = False        # what the completeness check marks
+    assert optimal_homography(summary)["overall"] == 640

@@ -155,14 +155,16 @@ def homography_summary(ok_rows) -> dict | None:
 
 def optimal_homography(summary: list[dict]) -> dict[str, int | None]:
     """Resolution with the largest homography AUC at 3 px (overall and per split); ties go to
-    the smaller resolution; resolutions without the metric or with a NaN AUC are ignored."""
+    the smaller resolution; resolutions without the metric or with a NaN AUC are ignored, and
+    so are those marked ``comparable: False`` (incomplete ones, as for the MMA's X)."""
     from xres.eval.homography import HOMOGRAPHY_THRESHOLDS, X_THRESHOLD
 
     k = HOMOGRAPHY_THRESHOLDS.index(X_THRESHOLD)
     best: dict[str, int | None] = {}
     for split in SPLITS:
         cands = [(s["homography"]["auc"][split][k], s["resolution"]) for s in summary
-                 if s.get("homography") and s["homography"]["auc"][split][k]
+                 if s.get("comparable", True) and s.get("homography")
+                 and s["homography"]["auc"][split][k]
                  == s["homography"]["auc"][split][k]]
         best[split] = max(cands, key=lambda c: (c[0], -c[1]))[1] if cands else None
     return best
