@@ -3,7 +3,9 @@
 :func:`run_summary` reads a store into a JSON-able dict::
 
     {"run": folder, "manifest": {...}, "resolutions": [per-resolution summary],
-     "optimal": {"overall": X, "i": Xi, "v": Xv}, "pairs", "complete", "incomplete",
+     "optimal": {"overall": X, "i": Xi, "v": Xv},
+     "optimal_homography": {"overall", "i", "v"} (largest homography AUC@3 px),
+     "protocol": "xres" | "official", "pairs", "complete", "incomplete",
      "common_pairs", "bootstrap" (see xres.eval.results.run_results),
      "failures": [{"resolution", "pair", "status", "reason"}, ...]}
 
@@ -13,6 +15,9 @@ on the overall line how often the resolution is X over the resamples and whether
 good as X, then seconds per pair, peak memory and the pair counts (ok/failed/oom of the
 selected pairs). The optimal X (largest overall area) and the best per split are marked
 with ``*``; an incomplete resolution is marked as such and is never X or a best.
+Beside MMA, the homography accuracy (:mod:`xres.eval.homography`): the fraction of pairs
+whose corner error is within 1/3/5 px and the AUC up to 1/3/5 px, with its own X (largest
+overall AUC@3 px, marked ``H``), which can differ from MMA's.
 """
 
 from __future__ import annotations
@@ -41,6 +46,11 @@ def run_summary(store: RunStore, common_pairs: bool = False,
         "failures": [{"resolution": r.resolution, "pair": r.pair, "status": r.status,
                       "reason": r.reason} for r in rows if r.status != "ok"],
     })
+
+
+def run_protocol(manifest: dict) -> str:
+    """The run's protocol (``xres`` for runs made before xres stored it)."""
+    return str(manifest.get("protocol") or "xres")
 
 
 def _clean(obj):
@@ -93,6 +103,61 @@ def _half_width(ci) -> str:
     return f"±{(ci[1] - ci[0]) / 2:.3f}"
 
 
+def _homography_table(summary: dict, Table, box):
+    """The homography accuracy, one line per (resolution, split) that has it (a table of its
+    own, so the MMA table fits a terminal); None when no resolution has it."""
+    rows = [s for s in summary["resolutions"] if s.get("homography")]
+    if not rows:
+        return None
+    optimal_h = summary.get("optimal_homography") or {}
+    table = Table(title="homography accuracy (RANSAC H from the matches, corner error)",
+                  box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1))
+    for name, justify in (("px", "right"), ("split", "left"), ("<=1/3/5 px", "right"),
+                          ("AUC@1/3/5", "left"), ("no H", "right")):
+        table.add_column(name, justify=justify, no_wrap=True)
+    for s in rows:
+        h, res = s["homography"], s["resolution"]
+        for j, split in enumerate(("i", "v", "overall")):
+            mark = "*" if optimal_h.get(split) == res else " "
+            if split == "overall" and optimal_h.get("overall") == res:
+                mark = "H"
+            table.add_row(f"{res}" if j == 0 else "", SPLIT_NAMES[split],
+                          "/".join(_fmt(v, 2) for v in h["within"][split]),
+                          "/".join(_fmt(v, 2) for v in h["auc"][split]) + mark,
+                          f"{h['n_failed']}/{h['n_pairs']}" if j == 0 else "",
+                          end_section=split == "overall")
+    return table
+
+
+def _print_no_match_note(summary: dict, console) -> None:
+    """Under the official protocol a pair without matches makes its split's MMA NaN."""
+    if summary.get("protocol") != "official":
+        return
+    hit = [f"{s['resolution']} px: {s['n_no_match']}" for s in summary["resolutions"]
+           if s.get("n_no_match")]
+    if hit:
+        console.print(f"protocol official: pair(s) without matches ({', '.join(hit)}) make "
+                      f"the MMA of their split and the overall MMA NaN there, as the official "
+                      f"script's 0 / 0 (protocol xres counts them as 0)")
+
+
+def _print_homography_x(summary: dict, console) -> None:
+    optimal_h = summary.get("optimal_homography") or {}
+    x = optimal_h.get("overall")
+    if x is None:
+        console.print("homography X: none (no resolution has homography errors for all its "
+                      "ok pairs; runs of an older xres did not compute them)")
+        return
+    s = next(r for r in summary["resolutions"] if r["resolution"] == x)
+    h = s["homography"]
+    console.print(f"homography X = {x} px (AUC@3 px {h['auc']['overall'][1]:.3f}; "
+                  f"{h['n_failed']} of {h['n_pairs']} pairs without a homography); MMA's X "
+                  f"= {summary['optimal'].get('overall')} px")
+    console.print("(H: RANSAC homography from the matches, mean error of image 1's corners, "
+                  "native px; fraction of pairs within 1/3/5 px and AUC of the error curve up "
+                  "to 1/3/5 px; H marks the largest overall AUC@3)")
+
+
 def print_table(summary: dict, console=None) -> None:
     """Print the per-resolution table, the bootstrap table and the optimal X (stdout by
     default)."""
@@ -106,7 +171,8 @@ def print_table(summary: dict, console=None) -> None:
     boot = summary.get("bootstrap")
     common = summary.get("common_pairs")
     title = (f"{manifest.get('method', '?')} on {manifest.get('dataset', '?')}, top "
-             f"{manifest.get('top', '?')}, {manifest.get('device', '?')}")
+             f"{manifest.get('top', '?')}, {manifest.get('device', '?')}, protocol "
+             f"{run_protocol(manifest)}")
     if common is not None:
         title += f"; areas over the {common['n']} common pairs"
     table = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 0))
@@ -134,8 +200,12 @@ def print_table(summary: dict, console=None) -> None:
                       f"{s['n_ok']}/{s['n_failed']}/{s['n_oom']}" if first else ""]
             table.add_row(*cells, end_section=split == "overall")
     console.print(table)
+    _print_no_match_note(summary, console)
     if boot:
         console.print(_bootstrap_table(summary, Table, box))
+    h_table = _homography_table(summary, Table, box)
+    if h_table is not None:
+        console.print(h_table)
     by_res = {s["resolution"]: s for s in summary["resolutions"]}
     if common is not None:
         left = (f"; left out (no ok pair): {', '.join(f'{r} px' for r in common['left_out'])}"
@@ -176,6 +246,7 @@ def print_table(summary: dict, console=None) -> None:
                 f"X: the 5% quantile of area(X) - area(r) over the resamples is <= 0 "
                 f"(one-sided paired bootstrap test at 5%; in brackets the share of resamples "
                 f"with area(X) - area(r) <= 0)")
+        _print_homography_x(summary, console)
         console.print("(MMA at 1/3/5/10 px; area under the MMA curve over 1..6 px, max 5; "
                       "* best per split, X = optimal: largest overall area)")
     incomplete = [s for s in summary["resolutions"] if not s.get("complete", True)]

@@ -23,7 +23,7 @@ DATASETS = ("synthetic", "hpatches", "inloc")
 # options restored from the manifest by --resume when not given on the command line
 RESUMABLE = ("dataset", "root", "sequences", "image_list", "synth_sequences", "seed",
              "synth_size", "shortlist", "gt", "method", "checkpoint", "config", "top", "device",
-             "inloc_lifting", "inloc_pnp", "inloc_rank", "dsift")
+             "inloc_lifting", "inloc_pnp", "inloc_rank", "dsift", "protocol")
 INLOC_OPTIONS = ("inloc_lifting", "inloc_pnp", "inloc_rank", "dsift")
 # options of --launcher torchrun, left out of the command it prints
 LAUNCH_OPTIONS = ("launcher", "nproc_per_node", "nnodes", "rdzv_endpoint", "max_restarts")
@@ -86,6 +86,12 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
                    "720..3840 by 200 on CUDA].")
 @click.option("--top", type=click.IntRange(min=1), default=2000, show_default=True,
               help="Matches kept per pair (top-N by score).")
+@click.option("--protocol", type=click.Choice(["xres", "official"]), default="xres",
+              show_default=True,
+              help="How matches return to native pixels: xres (x by the width ratio, y by the "
+                   "height ratio) or official (both by the height ratio, as the official "
+                   "HPatches script; a pair without matches makes its split's MMA NaN). Part "
+                   "of the run's identity.")
 @click.option("--device", default="auto", show_default=True,
               help="cpu, cuda, cuda:N or auto (the first GPU if there is one, else the CPU).")
 @click.option("--run", "--run-name", "run_name", default=None,
@@ -134,9 +140,9 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
 @one_line_errors
 def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, synth_size,
             shortlist, gt, inloc_lifting, inloc_pnp, inloc_rank, dsift, scan_cache_gb, method,
-            checkpoint, config, minimum, maximum, step, resolutions, top, device, run_name,
-            runs_dir, resume, retry, common_pairs, bootstrap, bootstrap_seed, save_matches,
-            json_path, devices, launcher, nproc_per_node, nnodes, rdzv_endpoint,
+            checkpoint, config, minimum, maximum, step, resolutions, top, protocol, device,
+            run_name, runs_dir, resume, retry, common_pairs, bootstrap, bootstrap_seed,
+            save_matches, json_path, devices, launcher, nproc_per_node, nnodes, rdzv_endpoint,
             max_restarts):
     """Evaluate a matcher at several test resolutions; print MMA, areas and the optimal X."""
     from xres import console, distributed
@@ -162,7 +168,7 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
               "synth_size": synth_size, "shortlist": shortlist, "gt": gt, "method": method,
               "checkpoint": checkpoint, "config": config, "top": top, "device": device,
               "inloc_lifting": inloc_lifting, "inloc_pnp": inloc_pnp, "inloc_rank": inloc_rank,
-              "dsift": dsift}
+              "dsift": dsift, "protocol": protocol}
     given = {k for k in params if _given(ctx, k)}
     range_given = any(_given(ctx, k) for k in ("minimum", "maximum", "step", "resolutions"))
 
@@ -187,6 +193,11 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
             params[key] = Path(params[key]).expanduser().resolve()
     params["sequences"] = [s for item in params["sequences"] or () for s in
                            str(item).split(",") if s.strip()]
+
+    params["protocol"] = params.get("protocol") or "xres"  # runs of an older xres: xres
+    if params["dataset"] == "inloc" and params["protocol"] != "xres":
+        raise XresError("--protocol official reproduces the official HPatches script; InLoc "
+                        "runs use --protocol xres")
 
     # 1. cheap checks first: device, resolutions, checkpoint
     if info is None:
@@ -248,7 +259,8 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
         with console.progress(total, "sweep") as advance:
             counts = engine.run_sweep(store, matcher, pairs, res_list, params["top"], dev,
                                       save_matches, advance=advance,
-                                      note=lambda m: console.note(f"note: {m}"))
+                                      note=lambda m: console.note(f"note: {m}"),
+                                      protocol=params["protocol"])
     except KeyboardInterrupt:
         kept = len(store.done_keys())
         store.close()
@@ -308,7 +320,7 @@ def _dataset_and_method(setup: dict, first=None):
                and (k not in INLOC_OPTIONS or params["dataset"] == "inloc")}
     manifest = engine.build_manifest(matcher, ds_name, fingerprint, ds_info,
                                      setup["res_list"], params["top"], setup["manifest_dev"],
-                                     options, setup["save_matches"], pairs)
+                                     options, setup["save_matches"], pairs, params["protocol"])
     if params["dataset"] == "inloc":  # the pipeline makes the numbers: part of the identity
         manifest["method_config"] = {**manifest["method_config"],
                                      "inloc_pipeline": _inloc_pipeline(params).describe()}
@@ -339,8 +351,13 @@ def _open_store(setup: dict, manifest: dict):
         if store is None:
             store = RunStore.create(folder, manifest)
             console.note(f"run: {folder} (new)")
-    store.check_compatible(manifest)
-    if store.manifest.get("options") != options:
+    legacy = engine.legacy_identity(manifest["dataset"])
+    store.check_compatible(manifest, legacy=legacy)
+    stored = store.manifest
+    for key in legacy:  # a run of an older xres: record what it was made with
+        if key not in stored:
+            store.set_manifest(key, legacy[key])
+    if stored.get("options") != options:
         store.set_manifest("options", options)
     if manifest.get("pairs") and not store.manifest.get("pairs"):
         store.set_manifest("pairs", manifest["pairs"])  # a run made before pairs were stored
@@ -433,7 +450,8 @@ def _run_distributed(group, setup: dict) -> None:
         return engine.run_sweep(shard, matcher, pairs, res_list, params["top"],
                                 setup["dev"], setup["save_matches"], advance=advance,
                                 note=lambda m: console.note(f"note: rank {group.rank}: {m}"),
-                                only=only, matches_folder=folder)
+                                only=only, matches_folder=folder,
+                                protocol=params["protocol"])
 
     # 4. every rank its share; rank 0 shows the group's progress, then merges the shards
     try:

@@ -6,6 +6,7 @@
                      "area_ci" (split -> [lo, hi] or None), "p_best", "vs_x"
                      ({"p_not_below", "diff_q05", "as_good"}) on the comparable ones],
      "optimal": {"overall": X, "i": ..., "v": ...},     # comparable resolutions only
+     "optimal_homography": {...}, "protocol": "xres" | "official",
      "pairs": {"expected", "i", "v", "source"},          # the selected pairs
      "complete": [...], "incomplete": [...],              # resolutions
      "common_pairs": None or {"n", "i", "v", "of", "resolutions", "left_out"},
@@ -31,7 +32,7 @@ from xres.eval.bootstrap import (
 )
 from xres.eval.completeness import common_pairs as find_common_pairs
 from xres.eval.completeness import expected_pairs
-from xres.eval.metrics import SPLITS, optimal_resolution, summarise
+from xres.eval.metrics import SPLITS, optimal_homography, optimal_resolution, summarise
 from xres.store import PairRow
 
 AS_GOOD_TEST = (f"one-sided paired bootstrap test: r is as good as X when the one-sided "
@@ -52,18 +53,23 @@ def run_results(rows: Sequence[PairRow], manifest: Mapping, common_pairs: bool =
         over, constraining, left_out = find_common_pairs(rows, expected, resolutions)
         common = {"n": len(over), **_split_counts(over), "of": len(expected),
                   "resolutions": constraining, "left_out": left_out}
-    summary = summarise(rows, expected, resolutions, over)
+    protocol = str(manifest.get("protocol") or "xres")  # runs of an older xres: xres
+    summary = summarise(rows, expected, resolutions, over, protocol)
     optimal = optimal_resolution(summary)
     results = {
         "resolutions": summary,
         "optimal": optimal,
+        "optimal_homography": optimal_homography(summary),
+        "protocol": protocol,
         "pairs": {"expected": len(expected), **_split_counts(expected), "source": source},
         "complete": [s["resolution"] for s in summary if s["complete"]],
         "incomplete": [s["resolution"] for s in summary if not s["complete"]],
         "common_pairs": common,
         "bootstrap": None,
     }
-    ranked = [s["resolution"] for s in summary if s["comparable"] and s["n_used"]]
+    # a NaN area (protocol official: a pair without matches) is never ranked, as in X
+    ranked = [s["resolution"] for s in summary if s["comparable"] and s["n_used"]
+              and s["area"]["overall"] == s["area"]["overall"]]
     if bootstrap and ranked and optimal["overall"] is not None:
         pairs = over if over is not None else expected
         names = list(pairs)

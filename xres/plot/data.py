@@ -74,6 +74,11 @@ class RunData:
         return checkpoint_label(self.manifest)
 
     @property
+    def protocol(self) -> str:
+        """``xres`` or ``official`` (runs made before xres stored it: ``xres``)."""
+        return str(self.manifest.get("protocol") or "xres")
+
+    @property
     def pairs(self) -> list[str]:
         return sorted({r.pair for r in self.rows})
 

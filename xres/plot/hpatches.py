@@ -43,7 +43,8 @@ def _title(runs: Sequence[RunData], what: str) -> str:
               for r in runs if r.common_pairs is not None]
     if common:
         line += f" | areas over the common pairs ({', '.join(common)})"
-    return f"{what}\n{line}"
+    protocols = " vs ".join(dict.fromkeys(r.protocol for r in runs))
+    return f"{what}\n{line} | protocol {protocols}"
 
 
 def _resolution_mark(run: RunData, s: dict) -> str:
