@@ -94,16 +94,256 @@ def test_env_info():
         distributed.env_info({"WORLD_SIZE": "two", "RANK": "0"})
     assert distributed.rank_device("cuda", "sift", info) == ("cpu", "cpu")
     assert distributed.rank_device("cpu", "xrcnet", info) == ("cpu", "cpu")
-    assert distributed.choose_backend("cpu", info, {}) == "gloo"
-    assert distributed.choose_backend("cpu", info, {"XRES_DIST_BACKEND": "nccl"}) == "nccl"
-    with pytest.raises(XresError, match="must be gloo or nccl"):
-        distributed.choose_backend("cpu", info, {"XRES_DIST_BACKEND": "mpi"})
     import torch
 
     if not torch.cuda.is_available():
         assert distributed.rank_device("auto", "xrcnet", info) == ("cpu", "cpu")
         with pytest.raises(XresError, match="CUDA is not available"):
             distributed.rank_device("cuda", "xrcnet", info)
+
+
+# -- the group: one backend, a short wait to form it --------------------------------------------
+class _FakeDist:
+    """torch.distributed as a rank sees it, without forming a group: records the backend."""
+
+    def __init__(self):
+        self.backends = []
+
+    def init_process_group(self, backend, **kwargs):
+        self.backends.append(backend)
+
+    def new_group(self, backend=None, **kwargs):
+        return ("group", backend)
+
+
+def mock_gpus(monkeypatch, count):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: count > 0)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: count)
+
+
+# (--device, --devices, GPUs each rank sees, ranks per node, nodes)
+RANK_CONFIGS = [
+    ("cpu", None, 0, 3, 1),
+    ("cuda", None, 2, 2, 1),                              # a GPU each: cuda:LOCAL_RANK
+    ("cuda:0", None, 2, 2, 1),                            # two ranks on one GPU
+    ("cuda", None, 1, 2, 2),                              # Slurm's per-task binding
+    ("cuda", "cuda:0,cuda:1", 2, 2, 1),                   # one --devices group for every rank
+    ("cuda", "cuda:0,cuda:1;cuda:2,cuda:3", 4, 2, 1),     # the documented per-rank groups
+    ("cuda", "cuda:0,cuda:1;cuda:2,cuda:3", 4, 2, 2),
+]
+
+
+@pytest.mark.parametrize("spec,devices,gpus,per_node,nodes", RANK_CONFIGS)
+def test_every_rank_of_a_group_chooses_the_same_backend(monkeypatch, spec, devices, gpus,
+                                                        per_node, nodes):
+    import torch.distributed
+
+    mock_gpus(monkeypatch, gpus)
+    fake = _FakeDist()
+    monkeypatch.setattr(torch.distributed, "init_process_group", fake.init_process_group)
+    monkeypatch.setattr(torch.distributed, "new_group", fake.new_group)
+    world = per_node * nodes
+    used = []
+    for rank in range(world):
+        info = distributed.DistInfo(rank, world, rank % per_node, per_node)
+        device = distributed.rank_device(spec, "xrcnet", info)[0]
+        split = distributed.rank_devices(devices, info)
+        used.append(split[0] if split else device)
+        distributed.Group(info, used[-1])
+    assert len(fake.backends) == world
+    assert set(fake.backends) == {"gloo"}, list(zip(used, fake.backends))
+
+
+def free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def rank_env(rank, world, port, **extra):
+    env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK")}
+    env.update(WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK="0", LOCAL_WORLD_SIZE="1",
+               MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), OMP_NUM_THREADS="1", **extra)
+    return env
+
+
+def test_a_group_that_never_forms_fails_fast_with_one_line(tmp_path, data):
+    """A restarted attempt whose other rank never comes: a one-line error after the short
+    init timeout (not the 2 h of the set-up), and the rows in shards stay for the next run."""
+    base, _ = data
+    folder = tmp_path / "runs" / "r"
+    with RunStore.create(folder, {"method": "sift"}) as store:
+        shard = distributed.open_shard(store.folder, 1, store.manifest)
+        shard.add_row(row(64, "a/1-2", 1))
+        shard.close()
+    proc = subprocess.run([sys.executable, "-m", "xres", *sweep_args(base / "syn", tmp_path /
+                                                                      "runs", "r")],
+                          cwd=tmp_path, env=rank_env(0, 2, free_port(),
+                                                     XRES_DIST_INIT_TIMEOUT_S="2"),
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: rank 0: the group of 2 ranks did "
+                                                   "not form within 2 s"), proc.stderr
+    assert "the next run merges them" in lines[0]
+    assert distributed.shard_paths(folder) == [distributed.shard_folder(folder, 1) /
+                                               "results.sqlite"]
+
+
+def test_bad_timeouts_are_one_line_errors(monkeypatch):
+    for value, fragment in [("soon", "must be a number of seconds"), ("0", "must be positive")]:
+        monkeypatch.setenv(distributed.INIT_TIMEOUT_ENV, value)
+        with pytest.raises(XresError, match=fragment):
+            distributed.Group(distributed.DistInfo(0, 2, 0, 2))
+
+
+@pytest.mark.slow
+def test_nodes_with_private_run_folders_are_refused_before_any_work(tmp_path, data):
+    """Two "nodes" on one host: each rank's cwd is its own, so the same relative --runs-dir
+    is a private folder per node. Every rank stops with one line before computing."""
+    base, _ = data
+    nodes = [tmp_path / "node0", tmp_path / "node1"]
+    port = free_port()
+    procs = []
+    for rank, cwd in enumerate(nodes):
+        cwd.mkdir()
+        args = sweep_args(base / "syn", "runs", "p", "--run-name")
+        procs.append(subprocess.Popen([sys.executable, "-m", "xres", *args], cwd=cwd,
+                                      env=rank_env(rank, 2, port,
+                                                   XRES_DIST_SHARED_WAIT_S="0.5"),
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                      text=True))
+    outs = [p.communicate(timeout=180) for p in procs]
+    for proc, (stdout, stderr) in zip(procs, outs):
+        assert proc.returncode == 2, stderr[-2000:]
+        assert "optimal X" not in stdout
+        assert "rank(s) 1 do not see the run folder runs/p" in stderr, stderr[-2000:]
+        assert "nothing was computed" in stderr
+    with RunStore.open(nodes[0] / "runs" / "p") as store:
+        assert store.rows() == []
+    assert not (nodes[0] / "runs" / "p" / distributed.SHARDS_DIR).exists()
+    assert not (nodes[1] / "runs").exists()             # rank 1 wrote nothing anywhere
+    assert not list((nodes[0] / "runs" / "p").glob(distributed.MARKER_PREFIX + "*"))
+
+
+class _CountingGroup:
+    """What run_share needs of a Group, with the counters in a dict."""
+
+    rank, world_size, device, backend = 0, 1, "cpu", "gloo"
+
+    def __init__(self):
+        self.counts = {}
+
+    def add(self, name, n=1):
+        self.counts[name] = self.counts.get(name, 0) + n
+        return self.counts[name]
+
+    def log(self, message):
+        pass
+
+    def finished(self):
+        self.add("finished")
+
+
+def test_stored_row_count_leaves_out_rows_found_in_the_shard(tmp_path):
+    manifest = {"method": "m", "top": 5}
+    folder = tmp_path / "run"
+    shard = distributed.open_shard(folder, 0, manifest)
+    shard.add_row(row(64, "a/1-2", 1))                     # an earlier attempt's row
+    shard.close()
+    share = [(64, "a/1-2"), (64, "a/1-3")]
+
+    def run(shard, only, advance):
+        advance(1, "resuming: 1 stored")                  # what run_sweep does for a skip
+        shard.add_row(row(64, "a/1-3", 2))
+        advance(1, "64 px a/1-3")
+
+    group = _CountingGroup()
+    assert distributed.run_share(group, folder, manifest, share, run) == 1
+    assert group.counts["rows"] == 1 and group.counts["done"] == 2
+
+
+def test_missing_rows_after_a_merge():
+    keys = [(64, "a"), (64, "b"), (96, "a")]
+    assert distributed.missing_rows({(64, "a"), (96, "a")}, keys) == [(64, "b")]
+    assert distributed.missing_rows(set(keys), keys) == []
+
+
+def test_shards_never_use_wal(tmp_path, monkeypatch):
+    from xres import store as store_module
+
+    modes = []
+    real = store_module._connect
+
+    def spy(db, *args, **kwargs):
+        conn = real(db, *args, **kwargs)
+        modes.append(conn.execute("PRAGMA journal_mode").fetchone()[0])
+        return conn
+
+    monkeypatch.setattr(store_module, "_connect", spy)
+    shard = distributed.open_shard(tmp_path / "run", 0, {"method": "m"})
+    shard.add_row(row(64, "a/1-2", 1))
+    shard.close()
+    shard = distributed.open_shard(tmp_path / "run", 0, {"method": "m"})  # reopened
+    shard.close()
+    assert modes == ["delete", "delete"]
+    assert not list((tmp_path / "run").rglob("*-wal"))
+
+
+def test_only_rank_0_opens_the_main_store_on_resume(tmp_path, data, monkeypatch):
+    """``--resume`` under torchrun: rank 1 gets the stored settings from rank 0 through the
+    group and never opens the run's store itself (its WAL is not for several hosts)."""
+    import contextlib
+
+    from xres import console
+    from xres.cli import sweep as sweep_cli
+
+    monkeypatch.setattr(console.err, "_file", None)     # back to sys.stderr afterwards
+    base, _ = data
+    opened = []
+    real_open = RunStore.open.__func__
+
+    def spy(cls, path, *args, **kwargs):
+        opened.append(str(path))
+        return real_open(cls, path, *args, **kwargs)
+
+    with RunStore.open(base / "runs" / "single") as store:
+        manifest = store.manifest
+
+    class Rank1:
+        info = distributed.DistInfo(1, 2, 1, 2)
+        is_main, rank = False, 1
+
+        def from_main(self, step):
+            return manifest                                 # rank 0's answer
+
+        def agree(self, step):
+            return step()
+
+    class Reached(Exception):
+        pass
+
+    def stop(group, setup):
+        raise Reached(setup["params"]["method"])
+
+    @contextlib.contextmanager
+    def session(*args, **kwargs):
+        yield Rank1()
+
+    monkeypatch.setattr(RunStore, "open", classmethod(spy))
+    monkeypatch.setattr(distributed, "session", session)
+    monkeypatch.setattr(sweep_cli, "_run_distributed", stop)
+    for k, v in {"WORLD_SIZE": "2", "RANK": "1", "LOCAL_RANK": "1"}.items():
+        monkeypatch.setenv(k, v)
+    result = CliRunner().invoke(cli, ["sweep", "--resume", str(base / "runs" / "single")])
+    distributed.release_messages()
+    assert isinstance(result.exception, Reached), result.output
+    assert str(result.exception) == "sift"                  # the stored settings arrived
+    assert opened == []
 
 
 # -- shards ---------------------------------------------------------------------------------

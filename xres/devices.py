@@ -1,7 +1,21 @@
-"""Devices parsed once at the entry point: ``cpu``, ``cuda``, ``cuda:1``, ``auto``."""
+"""Devices parsed once at the entry point: ``cpu``, ``cuda``, ``cuda:1``, ``auto``; the
+precision rules that go with them; placing the model's stages on several devices.
+
+Precision (recorded in a sweep's manifest, :func:`precision_settings`):
+
+- fp32 everywhere on CPU. On CUDA the coarse correlation (and learned consensus) runs in
+  fp16, as the official evaluation, when *every* device of the process is CUDA
+  (:func:`half_correlation`): one rule for one device and for a ``--devices`` split, so a
+  split over ``cpu,cuda:0`` runs (and records) fp32 whatever stage lands where.
+- No TF32: matching runs inside :func:`exact_precision`, which turns TF32 off for matrix
+  products and cuDNN convolutions (PyTorch enables it for cuDNN convolutions by default on
+  Ampere and newer, about 1e-3 relative in the backbone), so a GPU's fp32 stages round as
+  the CPU's do, and the fast path's bounds hold (``xres.model.fast.bound_margin``).
+"""
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import torch
@@ -34,6 +48,35 @@ def parse_device(spec: str | torch.device | None) -> torch.device:
 def parse_devices(spec: str) -> list[torch.device]:
     """A comma-separated device list (``cuda:0,cuda:1``)."""
     return [parse_device(part) for part in spec.split(",") if part.strip()]
+
+
+def half_correlation(devices) -> bool:
+    """Whether the coarse correlation runs in fp16: when every device is CUDA (the official
+    evaluation's setting), never on a list with a CPU in it."""
+    devices = [parse_device(d) if not isinstance(d, torch.device) else d for d in devices]
+    return bool(devices) and all(d.type == "cuda" for d in devices)
+
+
+@contextmanager
+def exact_precision():
+    """No TF32 in fp32 matrix products and cuDNN convolutions within the block; the
+    previous settings come back after it. Used as a decorator by the matcher."""
+    matmul, cudnn = torch.backends.cuda.matmul, torch.backends.cudnn
+    saved = (matmul.allow_tf32, cudnn.allow_tf32)
+    matmul.allow_tf32 = cudnn.allow_tf32 = False
+    try:
+        yield
+    finally:
+        matmul.allow_tf32, cudnn.allow_tf32 = saved
+
+
+def precision_settings(half: bool) -> dict:
+    """The precision a match runs with (inside :func:`exact_precision`), for the manifest."""
+    with exact_precision():
+        return {"coarse_correlation": "fp16" if half else "fp32",
+                "other_stages": "fp32",
+                "tf32_matmul": bool(torch.backends.cuda.matmul.allow_tf32),
+                "tf32_cudnn": bool(torch.backends.cudnn.allow_tf32)}
 
 
 # --- placing the model's stages on devices (the paper's multi-GPU inference) ---------------
@@ -89,9 +132,13 @@ def parse_slots(spec: str | None) -> list[Slot]:
 
 
 def free_memory(device: torch.device) -> int:
-    """Free bytes on a device (CUDA: driver figure; CPU: MemAvailable)."""
+    """Free bytes on a device. CUDA: the driver's free figure plus what PyTorch's caching
+    allocator holds but no tensor uses (the driver counts that cache as used, so a plan or
+    budget would otherwise shrink after a large pair, and the same pair run another way);
+    CPU: MemAvailable."""
     if device.type == "cuda":
-        return int(torch.cuda.mem_get_info(device)[0])
+        cached = torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device)
+        return int(torch.cuda.mem_get_info(device)[0]) + max(0, int(cached))
     try:
         with open("/proc/meminfo") as f:
             for line in f:

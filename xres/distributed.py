@@ -63,12 +63,16 @@ from pathlib import Path
 from xres.errors import XresError
 
 SHARDS_DIR = "shards"
+SHARD_JOURNAL = "delete"  # shards never use WAL: rank files on a filesystem of several hosts
 LOGS_DIR = "logs"
 COST_EXPONENT = 4.0
+BACKEND = "gloo"
+# forming the group waits this long (s) for every rank at most, then fails with one line
+INIT_TIMEOUT_ENV = "XRES_DIST_INIT_TIMEOUT_S"
+DEFAULT_INIT_TIMEOUT_S = 300
 # collectives wait this long (s) for the slowest rank's set-up (dataset, model) at most
 TIMEOUT_ENV = "XRES_DIST_TIMEOUT_S"
 DEFAULT_TIMEOUT_S = 2 * 3600
-BACKEND_ENV = "XRES_DIST_BACKEND"
 # test hook: "RANK:N" makes that rank leave with os._exit(3) when it starts its N-th match
 CRASH_ENV = "XRES_TEST_CRASH"
 
@@ -166,45 +170,59 @@ def rank_devices(spec: str | None, info: DistInfo | None) -> list[str] | None:
 
 
 # -- the process group ----------------------------------------------------------------------
-def choose_backend(device: str, info: DistInfo, environ: dict | None = None) -> str:
-    """``XRES_DIST_BACKEND`` if set; else gloo for CPU ranks, and nccl for CUDA ranks that
-    surely have a GPU each (``cuda:LOCAL_RANK`` of several, or one rank per node). Ranks
-    that may share a GPU (each sees one, or ``--device cuda:N``) use gloo, since NCCL
-    refuses two ranks on one device; the group carries only the plan and the counters."""
-    env = os.environ if environ is None else environ
-    forced = env.get(BACKEND_ENV, "").strip().lower()
-    if forced:
-        if forced not in ("gloo", "nccl"):
-            raise XresError(f"{BACKEND_ENV} must be gloo or nccl, got {forced!r}")
-        return forced
-    if not device.startswith("cuda"):
-        return "gloo"
-    import torch
+def choose_backend(device: str | None = None, info: DistInfo | None = None) -> str:
+    """The group's backend: gloo on every rank, whatever its device.
 
-    index = torch.device(device).index or 0
-    own = info.local_world_size == 1 or (torch.cuda.device_count() > 1
-                                         and index == info.local_rank)
-    return "nccl" if own else "gloo"
+    Every rank of a group must choose the same backend, and a choice from each rank's device
+    cannot be made to agree (``--device cuda:0`` on every rank, a ``--devices`` group per
+    rank, CPU ranks beside GPU ones; NCCL also refuses two ranks on one GPU). The group
+    carries only the plan and a few counters, which gloo moves through host memory."""
+    return BACKEND
+
+
+def _timeout(name: str, default: float) -> float:
+    text = os.environ.get(name, "")
+    try:
+        value = float(text) if text.strip() else float(default)
+    except ValueError:
+        raise XresError(f"{name} must be a number of seconds, got {text!r}") from None
+    if value <= 0:
+        raise XresError(f"{name} must be positive, got {text!r}")
+    return value
 
 
 class Group:
-    """The initialised process group of this rank: broadcast, counters, and the wait."""
+    """The initialised process group of this rank: broadcast, counters, and the wait.
 
-    def __init__(self, info: DistInfo, device: str):
+    Forming the group waits at most ``XRES_DIST_INIT_TIMEOUT_S`` (default 5 min): a rank
+    that never comes (a failed restart, a wrong rendezvous address) gives a one-line error
+    instead of a hang. The collectives of the set-up (rank 0 making the dataset or merging
+    shards while the others wait) run on a second group that waits up to
+    ``XRES_DIST_TIMEOUT_S`` (default 2 h).
+    """
+
+    def __init__(self, info: DistInfo, device: str | None = None):
         import torch.distributed as dist
 
         self.info, self.device = info, device
         self.rank, self.world_size = info.rank, info.world_size
         self.is_main = info.is_main
         self.backend = choose_backend(device, info)
-        kwargs = {}
-        if self.backend == "nccl":
-            import torch
-
-            torch.cuda.set_device(torch.device(device))
-            kwargs["device_id"] = torch.device(device)
-        timeout = float(os.environ.get(TIMEOUT_ENV, DEFAULT_TIMEOUT_S))
-        dist.init_process_group(self.backend, timeout=timedelta(seconds=timeout), **kwargs)
+        init_s = _timeout(INIT_TIMEOUT_ENV, DEFAULT_INIT_TIMEOUT_S)
+        setup_s = _timeout(TIMEOUT_ENV, DEFAULT_TIMEOUT_S)
+        try:
+            dist.init_process_group(self.backend, timeout=timedelta(seconds=init_s))
+            self._pg = dist.new_group(backend=self.backend,
+                                      timeout=timedelta(seconds=setup_s))
+        except (RuntimeError, ValueError, OSError) as exc:  # DistStoreError is a RuntimeError
+            if dist.is_initialized():
+                dist.destroy_process_group()
+            first = " ".join(str(exc).split())[:200] or type(exc).__name__
+            raise XresError(
+                f"rank {self.rank}: the group of {self.world_size} ranks did not form within "
+                f"{init_s:g} s ({first}); rows stored so far are kept and the next run merges "
+                f"them; check that every rank started and the rendezvous address "
+                f"(MASTER_ADDR:MASTER_PORT, torchrun --rdzv-endpoint), then rerun") from None
         self._dist = dist
         try:
             self._kv = dist.distributed_c10d._get_default_store()
@@ -243,16 +261,49 @@ class Group:
     def broadcast(self, obj):
         """Rank 0's ``obj`` on every rank."""
         box = [obj]
-        device = None
-        if self.backend == "nccl":
-            import torch
-
-            device = torch.device(self.device)
-        self._dist.broadcast_object_list(box, src=0, device=device)
+        self._dist.broadcast_object_list(box, src=0, group=self._pg)
         return box[0]
 
+    def gather(self, obj) -> list:
+        """Every rank's ``obj``, in rank order, on every rank."""
+        out = [None] * self.world_size
+        self._dist.all_gather_object(out, obj, group=self._pg)
+        return out
+
     def barrier(self) -> None:
-        self._dist.barrier()
+        self._dist.barrier(group=self._pg)
+
+    def from_main(self, step: Callable[[], object]):
+        """``step()`` run on rank 0, its value on every rank. If it raises, rank 0 raises
+        the error and every other rank a one-line ``rank 0 stopped: ...`` (none waits)."""
+        value = None
+        if self.is_main:
+            try:
+                value = {"value": step()}
+            except BaseException as exc:
+                self.broadcast({"error": _one_line(exc)})
+                raise
+        value = self.broadcast(value)
+        if "error" in value:
+            raise XresError(f"rank 0 stopped: {value['error']}")
+        return value["value"]
+
+    def agree(self, step: Callable[[], object]):
+        """``step()`` on every rank; if it raises on any, every rank stops (that rank with its
+        own error, the others with ``rank R stopped: ...``), so that no rank waits for one
+        that has left."""
+        try:
+            value, error = step(), None
+        except Exception as exc:  # noqa: BLE001 (re-raised below, after the others know)
+            value, error = None, exc
+        errors = self.gather(None if error is None else _one_line(error))
+        if error is not None:
+            raise error
+        failed = [(rank, text) for rank, text in enumerate(errors) if text is not None]
+        if failed:
+            rank, text = failed[0]
+            raise XresError(f"rank {rank} stopped: {text}")
+        return value
 
     @contextmanager
     def main_first(self):
@@ -289,6 +340,10 @@ class Group:
         on_poll()
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
 _HELD: list = []
 
 
@@ -310,9 +365,13 @@ def release_messages() -> None:
 
 
 @contextmanager
-def session(info: DistInfo, device: str):
+def session(info: DistInfo, device: str | None = None):
     """The process group for the block; the console's stderr is given back at the end."""
-    group = Group(info, device)
+    try:
+        group = Group(info, device)
+    except BaseException:
+        release_messages()  # every rank says why it stopped
+        raise
     try:
         yield group
     finally:
@@ -388,6 +447,69 @@ def assign_jobs(jobs: Sequence[Key], world_size: int,
     return [sorted(s) for s in shares]
 
 
+# -- the run folder every rank must share -----------------------------------------------------
+MARKER_PREFIX = ".xres-group-"
+# a rank that does not see rank 0's marker at once looks again for this long (s): a network
+# filesystem may show a new file to other hosts a little later (attribute caching)
+SHARED_WAIT_ENV = "XRES_DIST_SHARED_WAIT_S"
+DEFAULT_SHARED_WAIT_S = 30.0
+
+
+def marker_path(run_folder: Path, token: str) -> Path:
+    return Path(run_folder) / f"{MARKER_PREFIX}{token}"
+
+
+def write_marker(run_folder: Path, token: str) -> Path:
+    """Rank 0: the file every rank must see in the run folder before any work."""
+    path = marker_path(run_folder, token)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(token)
+    return path
+
+
+def sees_marker(run_folder: Path, token: str, wait_s: float | None = None) -> bool:
+    """Whether this rank sees rank 0's marker (with its token) in ``run_folder``; creates
+    nothing."""
+    wait_s = _timeout(SHARED_WAIT_ENV, DEFAULT_SHARED_WAIT_S) if wait_s is None else wait_s
+    path = marker_path(run_folder, token)
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            if path.read_text() == token:
+                return True
+        except OSError:
+            pass
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(min(1.0, wait_s / 10))
+
+
+def check_shared_folder(group: Group, run_folder: Path, token: str) -> None:
+    """Every rank checks that it sees rank 0's marker in the run folder, before any rank
+    writes there; if one does not, every rank stops with the same one-line error (rows of a
+    private folder would never reach the run).
+
+    Raises:
+        XresError: some rank does not see the folder rank 0 wrote.
+    """
+    seen = group.gather(group.is_main or sees_marker(run_folder, token))
+    if group.is_main:
+        marker_path(run_folder, token).unlink(missing_ok=True)
+    blind = [rank for rank, ok in enumerate(seen) if not ok]
+    if blind:
+        ranks = ", ".join(map(str, blind))
+        raise XresError(f"rank(s) {ranks} do not see the run folder {run_folder} that rank 0 "
+                        f"writes: --runs-dir must be on a filesystem every node shares (NFS, "
+                        f"Lustre, GPFS, ...; not a node's local disk or /tmp); nothing was "
+                        f"computed")
+
+
+def missing_rows(done: Iterable[Key], keys: Iterable[Key]) -> list[Key]:
+    """The jobs of the run (``keys``) that the store still lacks after the merge."""
+    have = set(done)
+    return [k for k in keys if k not in have]
+
+
 # -- shards ---------------------------------------------------------------------------------
 def shard_folder(run_folder: Path, rank: int) -> Path:
     return Path(run_folder) / SHARDS_DIR / f"rank-{rank:05d}"
@@ -403,17 +525,24 @@ def shard_paths(run_folder: Path) -> list[Path]:
 
 def open_shard(run_folder: Path, rank: int, manifest: dict):
     """This rank's shard: a :class:`xres.store.RunStore` in ``<run>/shards/rank-NNNNN`` with
-    the run's manifest and a rollback journal (one self-contained file per writer)."""
+    the run's manifest and a rollback journal from its creation on (one self-contained file
+    per writer; SQLite's WAL needs shared memory, which hosts do not share)."""
     from xres.store import RunStore
 
     folder = shard_folder(run_folder, rank)
     if RunStore.exists(folder):
-        shard = RunStore.open(folder)
+        shard = RunStore.open(folder, journal=SHARD_JOURNAL)
         shard.check_compatible(manifest)
     else:
-        shard = RunStore.create(folder, manifest)
-    shard.conn.execute("PRAGMA journal_mode=DELETE")
+        shard = RunStore.create(folder, manifest, journal=SHARD_JOURNAL)
     return shard
+
+
+def _row_count(conn: sqlite3.Connection) -> int:
+    """Rows of a store or shard, in every results table it has."""
+    tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    return sum(conn.execute(f"SELECT count(*) FROM {t}").fetchone()[0]
+               for t in ("pair_rows", "inloc_rows") if t in tables)
 
 
 def merge_shards(store, remove: bool = True) -> int:
@@ -480,6 +609,10 @@ class _CrashAt:
     def describe(self):
         return self._method.describe()
 
+    def warm_up(self):  # not a match: does not count
+        if hasattr(self._method, "warm_up"):
+            self._method.warm_up()
+
     def match(self, *args, **kwargs):
         self._calls += 1
         if self._calls == self._at:
@@ -512,26 +645,30 @@ def run_share(group: Group, run_folder: Path, manifest: dict, share: Sequence[Ke
     """Run this rank's ``share`` into its shard and count it in the group.
 
     ``run(shard, only, advance)`` runs the jobs ``only`` into ``shard`` calling
-    ``advance(n=1, label=None)`` per stored row. Returns the rows this rank stored.
+    ``advance(n=1, label=None)`` per row (also for rows it skips as already stored). Returns
+    the rows this rank added to its shard, which is what the group's ``rows`` counter counts
+    (rows found in the shard were stored by an earlier attempt and are no work of this one).
     """
     shard = open_shard(run_folder, group.rank, manifest)
-    stored = [0]
+    before = _row_count(shard.conn)
+    advanced = [0]
 
     def advance(n: int = 1, label: str | None = None) -> None:
-        stored[0] += n
+        advanced[0] += n
         group.add("done", n)
-        group.log(f"{label or 'row'} stored ({stored[0]}/{len(share)})")
+        group.log(f"{label or 'row'} ({advanced[0]}/{len(share)})")
         on_progress()
 
     group.log(f"{len(share)} job(s) on {group.device} ({group.backend}, {group.world_size} ranks)")
     try:
         run(shard, set(share), advance)
+        stored = _row_count(shard.conn) - before
     finally:
         shard.close()
-    group.add("rows", stored[0])
+    group.add("rows", stored)
     group.finished()
-    group.log(f"finished: {stored[0]} row(s) in {shard_folder(run_folder, group.rank)}")
-    return stored[0]
+    group.log(f"finished: {stored} row(s) stored in {shard_folder(run_folder, group.rank)}")
+    return stored
 
 
 def global_bar(group: Group, advance: Callable[..., None], start: int, label: str):

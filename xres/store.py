@@ -125,8 +125,9 @@ class RunStore:
 
     # -- opening -------------------------------------------------------------------------
     @classmethod
-    def create(cls, path: str | Path, manifest: dict) -> RunStore:
-        """Create a new run at ``path`` (folder or .sqlite) with ``manifest``.
+    def create(cls, path: str | Path, manifest: dict, journal: str = "wal") -> RunStore:
+        """Create a new run at ``path`` (folder or .sqlite) with ``manifest``; ``journal``:
+        SQLite journal mode (``wal``, or ``delete`` for files written from several hosts).
 
         Raises:
             XresError: a run already exists there, or the folder cannot be written.
@@ -137,7 +138,7 @@ class RunStore:
                             f"{folder} or choose another name with --run NEWNAME")
         try:
             folder.mkdir(parents=True, exist_ok=True)
-            conn = _connect(folder / DB_NAME)
+            conn = _connect(folder / DB_NAME, journal)
         except (OSError, sqlite3.Error) as exc:
             raise XresError(f"cannot write the run folder {folder}: {exc}; choose a writable "
                             f"place with --runs-dir DIR") from None
@@ -154,8 +155,9 @@ class RunStore:
         return cls(folder, conn)
 
     @classmethod
-    def open(cls, path: str | Path) -> RunStore:
-        """Open an existing run (folder or its results.sqlite).
+    def open(cls, path: str | Path, journal: str = "wal") -> RunStore:
+        """Open an existing run (folder or its results.sqlite); ``journal`` as in
+        :meth:`create`.
 
         Raises:
             FileNotFoundError: no run there.
@@ -167,7 +169,7 @@ class RunStore:
             raise FileNotFoundError(f"no xres run at {folder} (expected {db}); list runs "
                                     f"with 'ls xres-runs' or start one with 'xres sweep'")
         try:
-            conn = _connect(db)
+            conn = _connect(db, journal)
             tables = {r[0] for r in conn.execute(
                 "SELECT name FROM sqlite_master WHERE type='table'")}
         except sqlite3.Error as exc:
@@ -246,9 +248,11 @@ class RunStore:
             "SELECT DISTINCT resolution FROM pair_rows ORDER BY resolution")]
 
 
-def _connect(db: Path) -> sqlite3.Connection:
+def _connect(db: Path, journal: str = "wal") -> sqlite3.Connection:
+    if journal not in ("wal", "delete"):
+        raise ValueError(f"journal must be 'wal' or 'delete', got {journal!r}")
     conn = sqlite3.connect(str(db), timeout=30)
-    conn.execute("PRAGMA journal_mode=WAL")
+    conn.execute(f"PRAGMA journal_mode={journal.upper()}")
     conn.execute("PRAGMA synchronous=NORMAL")
     return conn
 

@@ -103,8 +103,6 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
     """Evaluate a matcher at several test resolutions; print MMA, areas and the optimal X."""
     from xres import console, distributed
     from xres.errors import XresError
-    from xres.eval import sweep as engine
-    from xres.store import RunStore
 
     if launcher == "torchrun":
         console.out.print(_torchrun_line(ctx, device, nproc_per_node, nnodes, rdzv_endpoint,
@@ -115,15 +113,34 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
         raise XresError(f"{', '.join(stray)} only go with --launcher torchrun (which prints "
                         f"the command); add --launcher torchrun or leave them out")
     info = distributed.env_info()
-    if info is not None and not info.is_main:
+    if info is None:
+        return _sweep(ctx, None)
+    if not info.is_main:
         distributed.hold_messages()  # rank > 0: messages go to its log file
+    # the group first (gloo: no device needed), so that rank 0 alone opens the run's store
+    with distributed.session(info) as group:
+        _sweep(ctx, group)
 
-    params = {"dataset": dataset, "root": root, "sequences": sequences,
-              "image_list": image_list, "synth_sequences": synth_sequences, "seed": seed,
-              "synth_size": synth_size, "shortlist": shortlist, "gt": gt, "method": method,
-              "checkpoint": checkpoint, "config": config, "top": top, "device": device}
+
+def _sweep(ctx: click.Context, group) -> None:
+    """The sweep of ``ctx``'s options: one process (``group`` None), or one rank of a
+    torchrun group."""
+    from xres import console, distributed
+    from xres.errors import XresError
+    from xres.eval import sweep as engine
+    from xres.store import RunStore
+
+    o = ctx.params
+    info = None if group is None else group.info
+    main = group is None or group.is_main
+    params = {k: o[k] for k in ("dataset", "root", "sequences", "image_list",
+                                "synth_sequences", "seed", "synth_size", "shortlist", "gt",
+                                "method", "checkpoint", "config", "top", "device")}
     given = {k for k in params if _given(ctx, k)}
     range_given = any(_given(ctx, k) for k in ("minimum", "maximum", "step", "resolutions"))
+    minimum, maximum, step, resolutions = (o["minimum"], o["maximum"], o["step"],
+                                           o["resolutions"])
+    resume, run_name, runs_dir, devices = o["resume"], o["run_name"], o["runs_dir"], o["devices"]
 
     resumed = None
     if resume is not None:
@@ -132,51 +149,66 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
         path = Path(resume)
         if not path.exists() and (runs_dir / resume).exists():
             path = runs_dir / resume
-        resumed = RunStore.open(path)
-        stored = resumed.manifest.get("options", {})
+
+        def open_resumed():
+            nonlocal resumed
+            resumed = RunStore.open(path)
+            return resumed.manifest
+
+        # under torchrun rank 0 alone opens the store (WAL is not for several hosts)
+        resumed_manifest = open_resumed() if group is None else group.from_main(open_resumed)
+        stored = resumed_manifest.get("options", {})
         for key in RESUMABLE:
             if key not in given and key in stored:
                 params[key] = stored[key]
-        if not range_given and "resolutions" in resumed.manifest:
-            resolutions = ",".join(map(str, resumed.manifest["resolutions"]))
+        if not range_given and "resolutions" in resumed_manifest:
+            resolutions = ",".join(map(str, resumed_manifest["resolutions"]))
     for key in ("root", "image_list", "shortlist", "gt", "checkpoint", "config"):
         if params[key] is not None:
             params[key] = Path(params[key]).expanduser().resolve()
     params["sequences"] = [s for item in params["sequences"] or () for s in
                            str(item).split(",") if s.strip()]
 
-    # 1. cheap checks first: device, resolutions, checkpoint
-    if info is None:
-        dev = manifest_dev = engine.resolve_device(params["device"], params["method"])
-    else:
-        dev, manifest_dev = distributed.rank_device(params["device"], params["method"], info)
-    rank_devs = distributed.rank_devices(devices, info)
-    if rank_devs and params["method"] != "sift":
-        dev = rank_devs[0]
-        manifest_dev = dev if info is None else dev.split(":")[0]
-    res_list, notes = engine.parse_resolutions(minimum, maximum, step, resolutions, device=dev)
-    for message in notes:
-        console.note(f"note: {message}")
-    from xres.methods.registry import FACTORIES, NEEDS_CHECKPOINT, default_checkpoint
+    # 1. cheap checks first: device, resolutions, checkpoint (every rank: all stop or none)
+    def checks():
+        if info is None:
+            dev = engine.resolve_device(params["device"], params["method"])
+        else:
+            dev = distributed.rank_device(params["device"], params["method"], info)[0]
+        rank_devs = distributed.rank_devices(devices, info)
+        used = [dev]
+        if rank_devs and params["method"] != "sift":
+            dev, used = rank_devs[0], rank_devs
+        res_list, notes = engine.parse_resolutions(minimum, maximum, step, resolutions,
+                                                   device=dev)
+        if main:
+            for message in notes:
+                console.note(f"note: {message}")
+        from xres.methods.registry import FACTORIES, NEEDS_CHECKPOINT, default_checkpoint
 
-    if params["method"] not in FACTORIES:
-        raise XresError(f"unknown method {params['method']!r}; expected one of "
-                        f"{', '.join(FACTORIES)}")
-    if params["method"] in NEEDS_CHECKPOINT:
-        ckpt = params["checkpoint"]
-        if ckpt is None:
-            params["checkpoint"] = default_checkpoint()
-        elif not Path(ckpt).is_file():
-            raise FileNotFoundError(f"checkpoint not found: {ckpt}")
+        if params["method"] not in FACTORIES:
+            raise XresError(f"unknown method {params['method']!r}; expected one of "
+                            f"{', '.join(FACTORIES)}")
+        if params["method"] in NEEDS_CHECKPOINT:
+            ckpt = params["checkpoint"]
+            if ckpt is None:
+                params["checkpoint"] = default_checkpoint()
+            elif not Path(ckpt).is_file():
+                raise FileNotFoundError(f"checkpoint not found: {ckpt}")
+        # the device kind, not its spelling: auto, cuda, cuda:0 and torchrun's cuda:N agree
+        return dev, engine.recorded_device(used), rank_devs, res_list, ",".join(used)
+
+    dev, manifest_dev, rank_devs, res_list, used = (checks() if group is None
+                                                    else group.agree(checks))
     params["devices"] = devices
-    setup = {"params": params, "dev": dev, "manifest_dev": manifest_dev,
-             "rank_devs": rank_devs, "res_list": res_list, "save_matches": save_matches,
+    setup = {"params": params, "dev": dev, "used": used, "manifest_dev": manifest_dev,
+             "rank_devs": rank_devs, "res_list": res_list, "save_matches": o["save_matches"],
              "resumed": resumed, "run_name": run_name, "runs_dir": runs_dir,
-             "json_path": json_path}
-    if info is not None:
-        with distributed.session(info, dev) as group:
-            _run_distributed(group, setup)
+             "json_path": o["json_path"]}
+    if group is not None:
+        _run_distributed(group, setup)
         return
+    save_matches, json_path = o["save_matches"], o["json_path"]
 
     # 2. dataset and method
     pairs, matcher, manifest = _dataset_and_method(setup)
@@ -196,8 +228,8 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
             return
         total = len(res_list) * len(pairs)
         with console.progress(total, "sweep") as advance:
-            counts = engine.run_sweep(store, matcher, pairs, res_list, params["top"], dev,
-                                      save_matches, advance=advance,
+            counts = engine.run_sweep(store, matcher, pairs, res_list, params["top"],
+                                      setup["used"], save_matches, advance=advance,
                                       note=lambda m: console.note(f"note: {m}"))
     except KeyboardInterrupt:
         kept = len(store.done_keys())
@@ -314,38 +346,41 @@ def _run_distributed(group, setup: dict) -> None:
     inloc = params["dataset"] == "inloc"
     pairs, matcher, manifest = _dataset_and_method(setup, first=group.main_first())
     matcher = distributed.with_test_hook(matcher, group.rank)
-    if not group.is_main and setup["resumed"] is not None:
-        setup["resumed"].close()  # rank 0 alone opens the run's store
 
     # 3. rank 0: the store, leftover shards merged, and the plan; broadcast to every rank
-    store, payload = None, None
-    if group.is_main:
-        try:
-            store = _open_store(setup, manifest)
-            if inloc:
-                from xres.data.inloc import read_shortlist
+    store = None
 
-                module = engine._inloc_module()
-                names = list(read_shortlist(params["shortlist"], top=module.SHORTLIST_TOP))
-                done, table = module.done_keys(store), module.TABLE
-            else:
-                names, done, table = [p.name for p in pairs], store.done_keys(), "pair_rows"
-            keys = [(r, n) for r in res_list for n in names]
-            jobs = [k for k in keys if k not in done]
-            costs = distributed.expected_costs(
-                res_list, distributed.measured_seconds(store.conn, table))
-            payload = {"folder": str(store.folder), "total": len(keys),
-                       "done": len(keys) - len(jobs), "names": names,
-                       "plan": distributed.assign_jobs(jobs, group.world_size, costs),
-                       "token": uuid.uuid4().hex[:12]}
-        except BaseException as exc:
-            group.broadcast({"error": " ".join(str(exc).split()) or type(exc).__name__})
-            raise
-    payload = group.broadcast(payload)
-    if "error" in payload:
-        raise XresError(f"rank 0 stopped: {payload['error']}")
+    def plan():
+        nonlocal store
+        store = _open_store(setup, manifest)
+        if inloc:
+            from xres.data.inloc import read_shortlist
+
+            module = engine._inloc_module()
+            names = list(read_shortlist(params["shortlist"], top=module.SHORTLIST_TOP))
+            done, table = module.done_keys(store), module.TABLE
+        else:
+            names, done, table = [p.name for p in pairs], store.done_keys(), "pair_rows"
+        keys = [(r, n) for r in res_list for n in names]
+        jobs = [k for k in keys if k not in done]
+        costs = distributed.expected_costs(
+            res_list, distributed.measured_seconds(store.conn, table))
+        token = uuid.uuid4().hex[:12]
+        distributed.write_marker(store.folder, token)  # every rank must see it (below)
+        return {"folder": str(store.folder), "total": len(keys),
+                "done": len(keys) - len(jobs), "names": names,
+                "plan": distributed.assign_jobs(jobs, group.world_size, costs),
+                "token": token}
+
+    payload = group.from_main(plan)
     group.token = payload["token"]
     folder = Path(payload["folder"])
+    try:  # before any rank writes into the folder: is it the one rank 0 sees?
+        distributed.check_shared_folder(group, folder, payload["token"])
+    except XresError:
+        if store is not None:
+            store.close()
+        raise
     log_path = group.open_log(folder)
     share = [tuple(k) for k in payload["plan"][group.rank]]
 
@@ -356,7 +391,7 @@ def _run_distributed(group, setup: dict) -> None:
                                     gt=None, top=params["top"], only=only,
                                     progress=distributed.progress_factory(advance))
         return engine.run_sweep(shard, matcher, pairs, res_list, params["top"],
-                                setup["dev"], setup["save_matches"], advance=advance,
+                                setup["used"], setup["save_matches"], advance=advance,
                                 note=lambda m: console.note(f"note: rank {group.rank}: {m}"),
                                 only=only, matches_folder=folder)
 
@@ -383,10 +418,14 @@ def _run_distributed(group, setup: dict) -> None:
         raise SystemExit(130) from None
     merged = distributed.merge_shards(store)
     written = group.add("rows", 0)
-    if merged < written:
-        console.note(f"note: the ranks stored {written} row(s) but {merged} reached "
-                     f"{folder}; with several nodes --runs-dir must be on a filesystem all "
-                     f"nodes share; rerun to compute the rest")
+    keys = [(r, n) for r in res_list for n in payload["names"]]
+    done = engine._inloc_module().done_keys(store) if inloc else store.done_keys()
+    missing = distributed.missing_rows(done, keys)
+    if missing:  # no table and no X from a part of the run
+        store.close()
+        raise XresError(f"{len(missing)} of {len(keys)} job(s) are missing from {folder} "
+                        f"after the merge (the ranks stored {written} row(s), {merged} "
+                        f"reached it); rerun the same command to compute them")
     if inloc:
         from xres.data.inloc import read_ground_truth
 

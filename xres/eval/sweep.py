@@ -11,8 +11,11 @@ any moment resumes with the same call and ends with exactly one row per key.
 - Out of memory (MemoryError, torch.cuda.OutOfMemoryError, a RuntimeError saying "out of
   memory" / "can't allocate memory") stores that pair and the remaining pairs of that
   resolution as ``oom`` (without trying them) and goes on with the next resolution.
+- Before the first timed pair a method with ``warm_up()`` runs it once, untimed
+  (:func:`warm_up`): the first call in a process pays for the device's start-up.
 - Peak memory per pair (``peak_mem_bytes``): on CUDA, ``torch.cuda.max_memory_allocated``
-  during the pair (absolute: it includes the model's weights); on CPU, the growth of the
+  during the pair (absolute: it includes the model's weights), summed over the CUDA
+  devices of a split (``--devices``); on CPU, the growth of the
   process resident set (RSS sampled every 2 ms from ``/proc/self/statm``) over its value
   just before the pair; None where neither can be measured.
 """
@@ -37,7 +40,8 @@ STRIDE = 16
 CPU_RESOLUTIONS = (320, 480, 640)
 GPU_RANGE = (720, 3840, 200)
 PEAK_MEMORY_DOC = {
-    "cuda": "torch.cuda.max_memory_allocated during the pair (includes the model)",
+    "cuda": "torch.cuda.max_memory_allocated during the pair (includes the model), summed "
+            "over the process's CUDA devices",
     "cpu": "growth of the process RSS during the pair over its value before it "
            "(sampled every 2 ms from /proc/self/statm)",
 }
@@ -130,18 +134,29 @@ class _RssSampler:
         return False
 
 
+def _cuda_devices(device: str | Sequence[str]) -> list[str]:
+    items = device.split(",") if isinstance(device, str) else [str(d) for d in device]
+    cuda = [item.strip().split("#")[0] for item in items if item.strip().startswith("cuda")]
+    return list(dict.fromkeys(cuda))
+
+
 @contextmanager
-def measure_peak(device: str):
-    """Yields a one-item list that holds the peak memory in bytes (or None) afterwards."""
+def measure_peak(device: str | Sequence[str]):
+    """Yields a one-item list that holds the peak memory in bytes (or None) afterwards.
+
+    ``device``: one device or several (``cuda:0,cuda:1``, a model split): with CUDA devices,
+    the sum over them of each one's peak allocated memory; without, the RSS growth."""
     result: list[int | None] = [None]
-    if device.startswith("cuda"):
+    cuda = _cuda_devices(device)
+    if cuda:
         import torch
 
-        torch.cuda.reset_peak_memory_stats(device)
+        for name in cuda:
+            torch.cuda.reset_peak_memory_stats(name)
         try:
             yield result
         finally:
-            result[0] = int(torch.cuda.max_memory_allocated(device))
+            result[0] = sum(int(torch.cuda.max_memory_allocated(name)) for name in cuda)
     else:
         with _RssSampler() as sampler:
             yield result
@@ -168,7 +183,7 @@ def _free_memory(device: str) -> None:
     import gc
 
     gc.collect()
-    if device.startswith("cuda"):
+    if _cuda_devices(device):
         import torch
 
         torch.cuda.empty_cache()
@@ -217,6 +232,19 @@ def _reason(exc: BaseException) -> str:
     return " ".join(f"{type(exc).__name__}: {exc}".split())[:500]
 
 
+def warm_up(method) -> None:
+    """One untimed match of the method's own small pair (``method.warm_up()``, where it has
+    one), so that no stored time includes the process's start-up on a device (CUDA context,
+    cuBLAS/cuDNN handles, first-use kernel choice); once per process and method."""
+    if getattr(method, "_xres_warmed", False) or not hasattr(method, "warm_up"):
+        return
+    method.warm_up()
+    try:
+        method._xres_warmed = True
+    except AttributeError:  # a method that takes no attributes warms up again next call
+        pass
+
+
 def run_sweep(store: RunStore, method, pairs: Sequence[Pair], resolutions: Sequence[int],
               top: int, device: str = "cpu", save_matches: bool = False,
               advance: Callable[..., None] | None = None,
@@ -247,6 +275,8 @@ def run_sweep(store: RunStore, method, pairs: Sequence[Pair], resolutions: Seque
         counts["skipped"] = skipped
         advance(skipped, f"resuming: {skipped} stored")
     folder = (Path(matches_folder or store.folder)) if save_matches else None
+    if any((r, p.name) not in done for r in resolutions for p in wanted[r]):
+        warm_up(method)
     for resolution in resolutions:
         todo = [p for p in wanted[resolution] if (resolution, p.name) not in done]
         for index, pair in enumerate(todo):
@@ -290,6 +320,17 @@ def resolve_device(spec: str | None, method: str = "xrcnet") -> str:
     return str(parse_device(spec))
 
 
+def recorded_device(devices: str | Sequence[str]) -> str:
+    """What a run records as its device (an identity key): the kind of the devices it runs
+    on, not their spelling or number. ``cuda``, ``cuda:0``, ``cuda:3`` -> ``cuda``; ``cpu``
+    -> ``cpu``; a model split over both kinds (``cpu,cuda:0``) -> ``cpu+cuda``. So a
+    default single-GPU run resumes under torchrun, with ``--devices``, or on another GPU."""
+    items = devices.split(",") if isinstance(devices, str) else [str(d) for d in devices]
+    kinds = sorted({item.strip().lower().split(":")[0].split("#")[0] for item in items
+                    if item.strip()})
+    return "+".join(kinds) or "cpu"
+
+
 def open_sweep_dataset(params: dict):
     """The dataset of the sweep options (``dataset``, ``root``, ``sequences``, ...)."""
     from xres.data.base import open_dataset
@@ -313,7 +354,10 @@ def build_manifest(method, dataset: str, fingerprint: str, dataset_info: dict,
                    resolutions: Sequence[int], top: int, device: str, options: dict,
                    save_matches: bool = False) -> dict:
     """The run manifest (see :mod:`xres.store`). The checkpoint's path is left out of
-    ``method_config`` when its sha256 is there (the same file elsewhere is the same run)."""
+    ``method_config`` when its sha256 is there (the same file elsewhere is the same run).
+    ``device`` is the recorded kind (:func:`recorded_device`); a method with a precision
+    rule (``half``) also gets its precision settings recorded (``precision``: fp16 or fp32
+    correlation, TF32 off), beside ``method_config``'s ``precision``, which is an identity."""
     import datetime
     from importlib import metadata
 
@@ -326,15 +370,20 @@ def build_manifest(method, dataset: str, fingerprint: str, dataset_info: dict,
         torch_version = metadata.version("torch")
     except metadata.PackageNotFoundError:
         torch_version = None
-    return {
+    manifest = {
         "method": method.name, "method_config": config, "dataset": dataset,
         "dataset_fingerprint": fingerprint, "dataset_info": dataset_info,
         "resolutions": [int(r) for r in resolutions], "top": int(top), "device": device,
         "xres_version": xres.__version__, "torch_version": torch_version,
         "created": datetime.datetime.now().isoformat(timespec="seconds"),
-        "peak_memory": PEAK_MEMORY_DOC["cuda" if device.startswith("cuda") else "cpu"],
+        "peak_memory": PEAK_MEMORY_DOC["cuda" if "cuda" in device else "cpu"],
         "save_matches": bool(save_matches), "options": options,
     }
+    if hasattr(method, "half"):
+        from xres.devices import precision_settings
+
+        manifest["precision"] = precision_settings(bool(method.half))
+    return manifest
 
 
 def default_run_name(manifest: dict) -> str:

@@ -32,7 +32,7 @@ class XRCNetMethod:
                  config: str | Path | None = None, selection: str = "partial",
                  devices: str | list | None = None, memory_budget: int | None = None,
                  path: str = "fast"):
-        from xres.devices import parse_device, parse_slots
+        from xres.devices import half_correlation, parse_device, parse_slots
 
         if isinstance(devices, (list, tuple)):
             devices = ",".join(map(str, devices))
@@ -40,7 +40,10 @@ class XRCNetMethod:
         self.device = self.slots[0].device if self.slots else parse_device(device)
         self.loaded: LoadedCheckpoint = load_checkpoint(checkpoint, config)
         self.model = self.loaded.model.to(self.device)
-        if self.device.type == "cuda" and self.model.NeighConsensus is not None:
+        # one rule for one device and a split: fp16 correlation when every device is CUDA
+        self.half = half_correlation([s.device for s in self.slots] if self.slots
+                                     else [self.device])
+        if self.half and self.model.NeighConsensus is not None:
             self.model.NeighConsensus.half()  # fp16 correlation path, as the official code
         self.selection = selection
         self.memory_budget = memory_budget
@@ -50,7 +53,7 @@ class XRCNetMethod:
 
     def describe(self) -> dict:
         """What defines the results (not the path or the device split: they give the same)."""
-        precision = "fp16 correlation" if self.device.type == "cuda" else "fp32"
+        precision = "fp16 correlation" if self.half else "fp32"
         return {"method": self.name, "checkpoint": str(self.loaded.path),
                 "checkpoint_sha256": self.loaded.sha256, "config": self.loaded.config.to_dict(),
                 "selection": self.selection, "precision": precision}
@@ -65,12 +68,27 @@ class XRCNetMethod:
         need = stage_memory(max(h, hb), max(w, wb))
         return plan_placement(self.slots, need)
 
+    WARM_UP_PX = 256
+
+    def warm_up(self) -> None:
+        """One untimed match of a small fixed pair on this method's devices: the first call
+        in a process pays for CUDA's context, cuBLAS/cuDNN handles and first-use kernel
+        choices (``xres.eval.sweep`` calls it before the first timed pair)."""
+        rng = np.random.default_rng(0)
+        image = rng.integers(0, 256, (self.WARM_UP_PX * 3 // 4, self.WARM_UP_PX, 3),
+                             dtype=np.uint8)
+        placement = self.placement_for(image, image, self.WARM_UP_PX)
+        match_pair(self.model, image, image[:, ::-1].copy(), self.WARM_UP_PX, 10,
+                   self.selection, self.device, half=self.half, path=self.path,
+                   memory_budget=self.memory_budget, placement=placement)
+
     def match(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int,
               top: int) -> Matches:
         placement = self.placement_for(image_A, image_B, resolution)
         self.last_timings = {}
         result = match_pair(self.model, image_A, image_B, resolution, top, self.selection,
-                            self.device, path=self.path, memory_budget=self.memory_budget,
+                            self.device, half=self.half, path=self.path,
+                            memory_budget=self.memory_budget,
                             timings=self.last_timings, placement=placement)
         self.last_placement = placement
         return result.to_native()

@@ -1,7 +1,8 @@
 """Match extraction, as the official evaluation: queries, both directions, mutual check, top-N.
 
 - queries: ``full`` = every fine cell of A; ``partial`` = the ratio x ratio fine cells of the
-  top 50% coarse cells of A ranked by their maximum in the final 4D correlation.
+  top 50% coarse cells of A ranked by their maximum in the final 4D correlation (equal
+  maxima in cell order: every sort where a tie can decide is stable).
 - A -> B best match per query, then B -> A from that match; keep the mutual ones.
 - score = sum of both directions' scores; sort descending (equal scores in query order);
   keep ``top``. Given bounds on the pairs' scores, the backward pass skips the pairs that
@@ -43,7 +44,8 @@ def select_queries(corr: torch.Tensor, fine_shape_A: tuple[int, int], ratio: int
         coarse_max = corr.reshape(ha * wa, hb * wb).max(dim=1).values
     wa = fine_shape_A[1] // ratio
     count = int(coarse_max.numel() * PARTIAL_FRACTION)
-    order = torch.sort(coarse_max.float(), descending=True).indices[:count].cpu()
+    # stable: fp16 maxima tie a lot, and the cut at count must not depend on tie order
+    order = torch.sort(coarse_max.float(), descending=True, stable=True).indices[:count].cpu()
     cx, cy = order % wa, order // wa
     cells = [torch.stack([cx * ratio + dx, cy * ratio + dy], dim=1)
              for dy in range(ratio) for dx in range(ratio)]

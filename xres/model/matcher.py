@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from xres.devices import exact_precision
 from xres.methods.base import Matches
 from xres.model import extract, fast, reweight
 from xres.model.correlation import correlation_4d
@@ -41,6 +42,7 @@ PATHS = ("fast", "dense")
 
 
 @torch.no_grad()
+@exact_precision()
 def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resolution: int,
                top: int = 2000, selection: str = "partial",
                device: torch.device | str = "cpu", half: bool | None = None,
@@ -51,7 +53,8 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
     Args:
         path: ``fast`` (tiled coarse statistics + exact pruning, ``xres.model.fast``) or
             ``dense`` (the straightforward reference). Both return the same matches.
-        half: fp16 coarse correlation (default: on CUDA, as the official evaluation).
+        half: fp16 coarse correlation (default: when every stage's device is CUDA,
+            ``xres.devices.half_correlation``). Runs without TF32 (``exact_precision``).
         memory_budget: bytes of 4D correlation the fast path may hold (default: a share of
             the device's free memory).
         timings: filled with seconds per stage (backbone, coarse, fine) when given.
@@ -72,7 +75,9 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
     dev_backbone, dev_coarse = placement.device("backbone"), placement.device("coarse")
     device = placement.device("fine")
     if half is None:
-        half = dev_coarse.type == "cuda"
+        from xres.devices import half_correlation
+
+        half = half_correlation([s.device for s in placement.stages.values()])
     cfg = model.config
     clock = _Clock({s.device for s in placement.stages.values()}, timings)
     model.FeatureExtraction.to(dev_backbone)
@@ -142,9 +147,10 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
 
 def default_budget(device: torch.device) -> int:
     """Bytes of 4D correlation to hold at once: 40% of free memory (CPU RAM or GPU)."""
-    if device.type == "cuda":
-        free, _ = torch.cuda.mem_get_info(device)
-        return int(free * 0.4)
+    if device.type == "cuda":  # free memory, PyTorch's unused cache counted as free
+        from xres.devices import free_memory
+
+        return int(free_memory(device) * 0.4)
     try:
         with open("/proc/meminfo") as f:
             info = {line.split(":")[0]: int(line.split()[1]) * 1024 for line in f}
