@@ -249,3 +249,36 @@ def test_partial_selection_breaks_ties_by_cell_order():
     expected = sorted(range(1040), key=lambda i: -values[i])[:520]   # Python sorts stably
     cells = (queries[:520, 1] // 4) * 40 + queries[:520, 0] // 4
     assert cells.tolist() == expected
+
+
+# -- the first backbone call of a process ---------------------------------------------------
+FIRST_CALL = """
+import hashlib, sys, torch
+from xres.data.images import read_image
+from xres.eval.sweep import warm_up
+from xres.methods.xrcnet import XRCNetMethod
+from xres.model.resize import to_network_input
+
+method = XRCNetMethod(sys.argv[1] + "/xrcnet_random.pth.tar")
+warm_up(method)                                  # what run_sweep does before its first pair
+x = to_network_input(read_image(sys.argv[1] + "/coffee_1.png"), 640, torch.device("cpu"))
+with torch.no_grad():
+    first, later = (method.model.features(x)[0] for _ in range(2))
+print(hashlib.md5(first.numpy().tobytes()).hexdigest(), torch.equal(first, later))
+"""
+
+
+@pytest.mark.slow
+def test_first_backbone_call_after_the_warm_up_equals_later_calls(official_dir):
+    """Without a warm-up, the first 640 px forward of a fresh process gave other bits than
+    later calls in about 1 process of 3 on this 2-core CPU (half the rows: one thread's
+    share); the bits depend on how the work is split between threads, as 1 and 2 threads
+    give different features. After the warm-up, every fresh process gives the same."""
+    import subprocess
+    import sys
+
+    outs = [subprocess.run([sys.executable, "-c", FIRST_CALL, str(official_dir)],
+                           capture_output=True, text=True, timeout=300, check=True).stdout
+            for _ in range(3)]
+    assert [o.split()[1] for o in outs] == ["True"] * 3
+    assert len({o.split()[0] for o in outs}) == 1
