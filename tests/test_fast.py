@@ -392,3 +392,87 @@ def test_no_query_gives_empty_answers():
     search = fast.StagedSearch(stats, fine_A, fine_B, none, 4)
     assert search.first()[2].shape == (0,) and search.finish(1.0)[2].shape == (0,)
     assert fast.pair_bounds(stats, none, none, scores, 4, fine_A).shape == (0,)
+
+
+# -- what "identical" means per precision and mode (docs/distributed.md) -------------------
+class _Operand:
+    """What ``unit_roundoff`` reads of a tensor: its dtype and whether it is on CUDA."""
+
+    def __init__(self, dtype, is_cuda=False):
+        self.dtype, self.is_cuda = dtype, is_cuda
+
+
+@pytest.mark.parametrize("operands,tf32,margin", [
+    ([_Operand(torch.float32)], False, fast.BOUND_MARGIN),             # the CPU: unchanged
+    ([_Operand(torch.float32), _Operand(torch.float64)], True, fast.BOUND_MARGIN),
+    ([_Operand(torch.float16), _Operand(torch.float32)], False, 16 * 2.0 ** -11),
+    ([_Operand(torch.bfloat16)], False, 16 * 2.0 ** -8),
+    ([_Operand(torch.float32, is_cuda=True)], False, fast.BOUND_MARGIN),
+    ([_Operand(torch.float32, is_cuda=True)], True, 16 * 2.0 ** -11),  # TF32 products
+])
+def test_bound_margin_follows_the_active_precision(operands, tf32, margin):
+    matmul = torch.backends.cuda.matmul
+    saved = matmul.allow_tf32
+    matmul.allow_tf32 = tf32
+    try:
+        assert fast.bound_margin(*operands) == margin
+    finally:
+        matmul.allow_tf32 = saved
+
+
+def _tf32(x: torch.Tensor) -> torch.Tensor:
+    """x rounded to TF32's 10-bit mantissa (nearest, ties away), as tensor cores read it."""
+    bits = x.contiguous().view(torch.int32)
+    return ((bits + (1 << 12)) & ~((1 << 13) - 1)).view(torch.float32)
+
+
+def test_tf32_margin_covers_the_cosines_of_emulated_tf32_products():
+    # with TF32 products unit self-cosines exceed 1 by far more than the fp32 margin: the
+    # margin taken from the active precision covers that (4x room)
+    g = torch.Generator().manual_seed(1)
+    features = l2_normalise(torch.randn(1, 256, 32, 32, generator=g))[0].flatten(1).t()
+    rounded = _tf32(features)
+    excess = float((rounded * rounded).sum(dim=1).max()) - 1.0
+    assert excess > fast.BOUND_MARGIN                                   # the old margin fails
+    assert excess < 16 * fast.TF32_UNIT / 4
+
+
+@pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
+def test_fp16_correlation_gives_the_dense_matches(budget):
+    """fp16 coarse features (CPU fp16 products): the same matches as the dense reference at
+    the same precision; the scores agree to fp16 rounding of the map (the reference sums
+    the map in fp16, the fast path in fp32 from the same fp16 entries)."""
+    for seed in range(6):
+        g = torch.Generator().manual_seed(seed)
+        unit = [l2_normalise(torch.randn(1, 64, h, w, generator=g))
+                for h, w in ((6, 7), (5, 8), (24, 28), (20, 32))]
+        coarse_A, coarse_B, fine_A, fine_B = unit[0].half(), unit[1].half(), unit[2], unit[3]
+        corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
+        stats = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=4 * 8 * 2 * 64)
+        h, w = fine_A.shape[-2:]
+        q = torch.stack([torch.arange(w).repeat_interleave(h), torch.arange(h).repeat(w)], 1)
+        m_dense, s_dense = reweight.dense_best_matches(corr, fine_A, fine_B, q, 4, True)
+        m_fast, s_fast = fast.fast_best_matches(stats, fine_A, fine_B, q, 4, True)
+        assert torch.equal(m_fast, m_dense)
+        weights, cells = reweight.bilinear_corners(q, 4, 6, 7)
+        raw = (corr.reshape(42, -1)[cells].float() * weights.unsqueeze(2)).sum(1)
+        cond = raw.abs().sum(1) / raw.sum(1).abs().clamp(min=1e-30)
+        tol = 8 * 2.0 ** -11 * s_dense.abs().float() * cond.clamp(min=1) + 1e-6
+        assert torch.all((s_fast.float() - s_dense.float()).abs() <= tol)
+
+
+@pytest.mark.slow
+def test_tiled_mode_on_the_demo_checkpoint_keeps_the_matches(official_dir):
+    """Tiled: C2 entries are rebuilt from the features by other products than the dense
+    tensor's, so they differ in their last bits; the set of matches is the dense one, each
+    score within 1e-5 relative, and only matches of scores equal to that rounding may swap
+    places in the order (as seen at 640 px on the demo checkpoint)."""
+    from xres.assets import demo_checkpoint
+
+    model = load_checkpoint(demo_checkpoint()).model
+    a = read_image(official_dir / "coffee_1.png")
+    b = read_image(official_dir / "coffee_2.png")
+    dense = match_pair(model, a, b, 640, path="dense")
+    tiled = match_pair(model, a, b, 640, path="fast", memory_budget=64 << 10)
+    assert_same_matches(tiled, dense)
+    assert len(tiled.scores) == 2000

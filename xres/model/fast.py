@@ -58,6 +58,11 @@ PROBE_UNION = 512  # step 2: a union of more needed cells than this is first pro
 PROBE_CELLS = 4  # step 2: cells per query in that probe
 QUERY_BATCH = 4096
 BOUND_MARGIN = 1e-5  # relative; far above float32 rounding of the bounds
+# the margin in units of the coarsest rounding of the operands (fp16 or TF32 products):
+# C2 = C0 (C0 / max) (C0 / max) rounds about 5 times, and two computations of one entry
+# (a tile's and a rebuilt one) may each round the other way
+MARGIN_UNITS = 16
+TF32_UNIT = 2.0 ** -11  # unit roundoff of TF32's 10-bit mantissa
 DEFAULT_TILE_BYTES = 32 << 20  # temporaries per tile
 # fine cosines come from matrix products of at least this many rows: products of fewer rows
 # take another kernel, whose last bits differ from the reference's (which breaks near-ties)
@@ -98,6 +103,25 @@ class CoarseStats:
     def nbytes(self) -> int:
         return sum(v.numel() * v.element_size() for v in self.__dict__.values()
                    if isinstance(v, torch.Tensor))
+
+
+def unit_roundoff(*tensors: torch.Tensor) -> float:
+    """The largest unit roundoff of products of these tensors: their dtype's (fp16 2^-11,
+    bf16 2^-8, fp32 2^-24), or TF32's where fp32 CUDA products may use it."""
+    unit = max(torch.finfo(t.dtype).eps / 2 for t in tensors)
+    if (any(t.is_cuda and t.dtype == torch.float32 for t in tensors)
+            and torch.backends.cuda.matmul.allow_tf32):
+        unit = max(unit, TF32_UNIT)
+    return unit
+
+
+def bound_margin(*tensors: torch.Tensor) -> float:
+    """The relative margin by which a product must beat a bound (``_beats``), for products
+    of ``tensors`` (coarse features, fine features): ``BOUND_MARGIN`` in fp32 (unchanged on
+    the CPU), ``MARGIN_UNITS`` roundoffs of fp16 or TF32 where those are active (a cosine
+    of unit vectors then exceeds 1, and two computations of one C2 entry differ, by a few
+    of their roundoffs)."""
+    return max(BOUND_MARGIN, MARGIN_UNITS * unit_roundoff(*tensors))
 
 
 def mm_block(c: torch.Tensor, max_row: torch.Tensor, max_col: torch.Tensor) -> torch.Tensor:
@@ -521,7 +545,8 @@ class _Relevance:
                            side.source_is_A).float().abs().amax(dim=2).squeeze(1)
         bound = (maps.abs() + reverse).masked_fill_(~need, float("-inf")).amax(dim=1)
         bound = torch.maximum(bound, val + at_best * self.beta[best_cell])
-        return (bound + bound.abs() * 1e-4 + 1e-30 >= self.threshold) | ~need.any(dim=1)
+        margin = max(1e-4, side.margin)
+        return (bound + bound.abs() * margin + 1e-30 >= self.threshold) | ~need.any(dim=1)
 
 
 def pair_bounds(stats: CoarseStats, queries: torch.Tensor, to_B: torch.Tensor,
@@ -545,18 +570,21 @@ def pair_bounds(stats: CoarseStats, queries: torch.Tensor, to_B: torch.Tensor,
     cell_b = (to_B[:, 1] // ratio) * wb + to_B[:, 0] // ratio
     sums_a = stats.row_sum.to(dev)[corners_a]
     sums_b = stats.col_sum.to(dev)[corners_b]
+    coarse_unit = 2 * unit_roundoff(stats.coarse_A)  # an fp16 C2 entry's own rounding
     map_a, err_a = _map_value(c2_block(stats, corners_a, cell_b[:, None])[:, :, 0],
-                              weights_a, sums_a)
+                              weights_a, sums_a, coarse_unit)
     map_b, err_b = _map_value(c2_block(stats, cell_a[:, None], corners_b)[:, 0, :],
-                              weights_b, sums_b)
+                              weights_b, sums_b, coarse_unit)
     cells = grid.cells if isinstance(grid, FineGrid) else grid
     channels = cells.shape[-1] if isinstance(grid, FineGrid) else cells.shape[1]
-    unit = torch.finfo(torch.promote_types(torch.float32, cells.dtype)).eps
+    unit = max(torch.finfo(torch.promote_types(torch.float32, cells.dtype)).eps,
+               2 * unit_roundoff(cells))
     cos_error = 2 * channels * unit  # two float dot products of unit vectors
     reliable = map_a.abs() > 2 * err_a
     cosine = torch.where(reliable, score_AB.abs() / (map_a.abs() - err_a).clamp(min=1e-30),
                          torch.ones_like(score_AB))
-    cosine = (cosine * (1 + 4 * unit) + cos_error).clamp(max=1 + BOUND_MARGIN)
+    cosine = (cosine * (1 + 4 * unit) + cos_error).clamp(max=1 + bound_margin(
+        stats.coarse_A, cells))
     return score_AB + (map_b.abs() + err_b) * (1 + 4 * unit) * cosine
 
 
@@ -567,14 +595,15 @@ def _map_totals(weights: torch.Tensor, sums: torch.Tensor) -> torch.Tensor:
     return ((weights.double() * sums).sum(dim=1) + ROW_EPS).float()
 
 
-def _map_value(rows: torch.Tensor, weights: torch.Tensor, sums: torch.Tensor
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+def _map_value(rows: torch.Tensor, weights: torch.Tensor, sums: torch.Tensor,
+               entry_unit: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """A coarse map's value from its four C2 entries (N, 4), bilinear weights (N, 4) and the
-    corner rows' sums (N, 4) (as ``_Groups.maps``), and a bound on its rounding error."""
+    corner rows' sums (N, 4) (as ``_Groups.maps``), and a bound on its rounding error
+    (``entry_unit``: the relative rounding of the entries themselves, e.g. fp16's)."""
     rows = rows.float()
     total = _map_totals(weights, sums)
     value = (rows * weights).sum(dim=1) / total
-    unit = torch.finfo(torch.float32).eps
+    unit = max(torch.finfo(torch.float32).eps, entry_unit)
     error = 16 * unit * (rows.abs() * weights).sum(dim=1) / total.abs() + 1e-30
     return value, error
 
@@ -601,10 +630,12 @@ def _unique_by_cell(queries: torch.Tensor, ratio: int, width: int
     return uniq, inverse
 
 
-def _beats(value: torch.Tensor, bound: torch.Tensor) -> torch.Tensor:
-    """value > bound with a relative margin: a product that only ties a bound (up to rounding)
-    is not settled, so exact ties with unvisited cells are resolved like the dense argmax."""
-    return value > bound * (1 + BOUND_MARGIN) + 1e-30
+def _beats(value: torch.Tensor, bound: torch.Tensor, margin: float = BOUND_MARGIN
+           ) -> torch.Tensor:
+    """value > bound with a relative margin (``bound_margin``): a product that only ties a
+    bound (up to rounding) is not settled, so exact ties with unvisited cells are resolved
+    like the dense argmax."""
+    return value > bound * (1 + margin) + 1e-30
 
 
 class _Side:
@@ -618,6 +649,8 @@ class _Side:
         self.bound = stats.row_bound if source_is_A else stats.col_bound
         self.sums = stats.row_sum if source_is_A else stats.col_sum
         self.strips = stats.row_strip if source_is_A else stats.col_strip
+        # the precision of this search's products sets the margin of every bound test
+        self.margin = bound_margin(stats.coarse_A, source.cells, target.cells)
         self.no_cell = target.no_cell
 
 
@@ -711,7 +744,7 @@ def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rou
     dev = cand.device
     # reach = bound with the margin of ``_beats``: a candidate is needed while
     # reach >= best; it is < 0 for non-candidates, and scored cells get -1
-    reach = bound.mul_(1 + BOUND_MARGIN).add_(1e-30)
+    reach = bound.mul_(1 + side.margin).add_(1e-30)
     held = torch.arange(groups.count, device=dev)  # groups of the compacted arrays
     feats, cands, ws = groups.features, cand, w
     live = held  # positions in the compacted arrays of the groups still going
@@ -727,7 +760,7 @@ def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rou
         if round_ == rounds:  # the last pass only finds which queries are still open
             open_ = torch.zeros_like(groups.present)
             open_[g] = needed.amax(dim=2) >= 0
-            return ~open_ & _beats(val, outside)
+            return ~open_ & _beats(val, outside, side.margin)
         top, pick = needed.amax(dim=1).topk(min(per_round, u), dim=1)
         on = top >= 0
         going = on.any(dim=1)
@@ -748,7 +781,7 @@ def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rou
         v, i = _best(cos.view(-1, m, r2), w_pick.view(-1, m), ignore.view(-1, m), origins,
                      side.target.offsets)
         val[g], idx[g] = _better(v.view(-1, slots), i.view(-1, slots), val[g], idx[g])
-    return _beats(val, outside)  # no candidate is needed any more
+    return _beats(val, outside, side.margin)  # no candidate is needed any more
 
 
 def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance | None = None):
@@ -774,15 +807,15 @@ def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance
     for g0 in range(0, groups.count, step):
         part = groups.subset(slice(g0, g0 + step))
         beta = (part.weights.sum(dim=2) / part.total.abs()).amax(dim=1)  # (ng,)
-        beta = (beta * (1 + BOUND_MARGIN)).unsqueeze(1)
+        beta = (beta * (1 + side.margin)).unsqueeze(1)
         lowest = val[g0:g0 + step].masked_fill(~part.present, float("inf")).amin(dim=1)
         lowest = lowest.unsqueeze(1)
         strips = side.strips[part.corners].amax(dim=1).mul_(beta)  # (ng, strips)
-        cells = strip_cells(_kept(lowest, strips), lt)
+        cells = strip_cells(_kept(lowest, strips, side.margin), lt)
         if cells.numel() == 0:
             continue
         rows = c2_shared(side.stats, part.corners, cells, side.source_is_A).float()  # (ng, 4, m)
-        kept = ~_beats(lowest, rows.abs().amax(dim=1).mul_(beta))  # (ng, m)
+        kept = ~_beats(lowest, rows.abs().amax(dim=1).mul_(beta), side.margin)  # (ng, m)
         used = kept.any(dim=0)
         if not used.all():
             cells, rows, kept = cells[used], rows[:, :, used], kept[:, used]
@@ -793,7 +826,7 @@ def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance
         w, v, i = w[g, s], val[g0 + g, s], idx[g0 + g, s]  # present queries only
         bound = w.abs()
         kept = kept[g]
-        need = ~_beats(v.unsqueeze(1), bound) & kept
+        need = ~_beats(v.unsqueeze(1), bound, side.margin) & kept
         if relevance is not None:
             own = part.corners[:, 0]  # each group's own source cell
             reach = relevance.reachable(side, w, relevance.reverse(side, own, cells)[g], need,
@@ -805,11 +838,12 @@ def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance
             mean, radius = grid.bounds()
             qmean = feats @ mean[cells].t()
             bound = qmean.abs().add_(radius[cells]).clamp_(max=1.0).mul_(w).abs_()
-            need &= ~_beats(v.unsqueeze(1), bound)
+            need &= ~_beats(v.unsqueeze(1), bound, side.margin)
         for b0 in range(0, g.numel(), NEEDED_BLOCK):  # neighbours share most needed cells
             b = slice(b0, b0 + NEEDED_BLOCK)
             v[b], i[b] = _needed_cells(w[b], bound[b], need[b], cells, feats[b], v[b], i[b],
-                                       grid, None if qmean is None else qmean[b])
+                                       grid, None if qmean is None else qmean[b],
+                                       side.margin)
         val[g0 + g, s], idx[g0 + g, s] = v, i
     return groups.per_query(val), groups.per_query(idx), groups.per_query(dropped)
 
@@ -821,10 +855,11 @@ def _gemm_rows(features: torch.Tensor) -> torch.Tensor:
     return features if n >= GEMM_ROWS else F.pad(features, (0, 0, 0, GEMM_ROWS - n))
 
 
-def _kept(lowest: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
+def _kept(lowest: torch.Tensor, bounds: torch.Tensor, margin: float = BOUND_MARGIN
+          ) -> torch.Tensor:
     """Indices of the columns of bounds (ng, m) that some group's lowest best (ng, 1) does
     not beat."""
-    return (~_beats(lowest, bounds)).any(dim=0).nonzero().squeeze(1)
+    return (~_beats(lowest, bounds, margin)).any(dim=0).nonzero().squeeze(1)
 
 
 def _compact_unique(cells: torch.Tensor, fill: int) -> torch.Tensor:
@@ -867,7 +902,8 @@ def _better(v, i, val, idx):
     return torch.where(better, v, val), torch.where(better, i, idx)
 
 
-def _needed_cells(maps, bound, need, cells, qfeat, val, idx, grid: FineGrid, qmean=None):
+def _needed_cells(maps, bound, need, cells, qfeat, val, idx, grid: FineGrid, qmean=None,
+                  margin: float = BOUND_MARGIN):
     """Score, for queries (n,), every one of ``cells`` (m,) that they ``need`` (n, m): whose
     bound (n, m) their best so far does not beat (``maps`` (n, m) are their map values
     there), in one matrix product over the union of those cells (a plain dense product where
@@ -890,7 +926,7 @@ def _needed_cells(maps, bound, need, cells, qfeat, val, idx, grid: FineGrid, qme
         v, i = _score_cells(rows, n, cells[probe], maps[:, probe], grid)
         val, idx = _better(v, i, val, idx)
         need[:, probe] = False
-        need &= ~_beats(val.unsqueeze(1), bound)
+        need &= ~_beats(val.unsqueeze(1), bound, margin)
         used = need.any(dim=0).nonzero().squeeze(1)
     if used.numel() == 0:
         return val, idx
