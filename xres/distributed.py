@@ -2,9 +2,10 @@
 
 ``torchrun`` (``torch.distributed.run``) starts the processes and sets ``WORLD_SIZE``,
 ``RANK``, ``LOCAL_RANK``; ``xres sweep`` sees them (:func:`env_info`) and runs as one rank of
-a group: gloo on CPU, nccl when each rank has its own GPU (``--device cuda``/``auto`` gives
-rank ``cuda:LOCAL_RANK``), gloo where ranks may share one (:func:`choose_backend`). The group
-only carries the plan and a few counters. Nothing else schedules work.
+a group, formed before anything else (``--device cuda``/``auto`` gives rank
+``cuda:LOCAL_RANK``). Every rank uses gloo (:func:`choose_backend`): the group only carries
+the plan and a few counters, and a backend chosen per device could differ between ranks.
+Nothing else schedules work.
 
 Design: one store, each row exactly once, through per-rank *shards*.
 
@@ -23,6 +24,12 @@ Design: one store, each row exactly once, through per-rank *shards*.
 3. When every rank has finished, rank 0 copies the shards' rows into the store in one
    transaction (``INSERT OR IGNORE`` on the key: the store's row wins) and deletes them.
 
+Before any work every rank must see a marker rank 0 writes into the run folder
+(:func:`check_shared_folder`): a folder the nodes do not share is refused with one line. After
+the merge rank 0 refuses to print a table from a store that lacks some job of the run.
+Rank 0 alone opens the run's store (WAL, one host); with ``--resume`` the others get its
+settings through the group.
+
 Hence a rank that dies loses only the job it was computing (that row is in no shard): the
 rows it committed are merged by the next run, and the rerun -- of the same ``torchrun``
 command, or a single-process ``xres sweep`` (which merges shards too) -- computes the rest.
@@ -34,16 +41,18 @@ K restarts, then torchrun exits non-zero; out-of-memory is not a crash, it is st
 Progress: ranks count their stored rows in the process group's key-value store (the
 ``torchrun`` rendezvous store); rank 0 shows the global bar. Every rank logs its jobs to
 ``<run>/logs/rank-NNNNN.log``; the messages of ranks other than 0 go there instead of
-stderr. Multi-node runs need ``--runs-dir`` on a filesystem all nodes share (rank 0 checks
-that it sees every row the other ranks wrote).
+stderr. Multi-node runs need ``--runs-dir`` on a filesystem all nodes share (checked above).
 
 Out of memory: a rank records the rest of *its* share of that resolution as ``oom``, as a
-single process does for the rest of the resolution. The manifest records the device type
-(``cuda``, as a single process with ``--device cuda`` does), so a rerun may use another GPU count.
+single process does for the rest of the resolution. The manifest records the device kind
+(``cuda``, as a single process with ``--device cuda`` or ``auto`` does), so a rerun may use
+another GPU count.
 
-Environment: ``XRES_DIST_BACKEND`` (gloo/nccl) overrides the backend, ``XRES_DIST_TIMEOUT_S``
-bounds the collectives of the set-up (default 2 h; the final wait polls and has none), and
-``XRES_TEST_CRASH=RANK:N`` (tests) makes that rank ``os._exit(3)`` at its N-th match.
+Environment: ``XRES_DIST_INIT_TIMEOUT_S`` bounds the forming of the group (default 300 s; then
+one line and exit 2), ``XRES_DIST_TIMEOUT_S`` the collectives of the set-up (default 2 h; the
+final wait polls and has none), ``XRES_DIST_SHARED_WAIT_S`` how long a rank looks for rank 0's
+marker (default 30 s), and ``XRES_TEST_CRASH=RANK:N`` (tests) makes that rank ``os._exit(3)``
+at its N-th match.
 """
 
 from __future__ import annotations
