@@ -344,6 +344,7 @@ def _run_distributed(group, setup: dict) -> None:
 
     params, res_list = setup["params"], setup["res_list"]
     inloc = params["dataset"] == "inloc"
+    group.device = setup["used"]  # for its log (the group itself needs no device)
     pairs, matcher, manifest = _dataset_and_method(setup, first=group.main_first())
     matcher = distributed.with_test_hook(matcher, group.rank)
 
