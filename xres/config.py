@@ -10,6 +10,8 @@ from pathlib import Path
 from xres.errors import XresError
 
 KNOWN_CONFIGS = ("xrcnet.json", "dualrcnet.json")
+# the backbones' strides: coarse features at 1/16 of the image, fine ones at 1/4
+BACKBONE_STRIDES = {"im_fe_ratio": 16, "fine_coarse_ratio": 4}
 
 
 @dataclass(frozen=True)
@@ -37,6 +39,33 @@ class ModelConfig:
         """Image pixels per fine cell (4)."""
         return self.im_fe_ratio // self.fine_coarse_ratio
 
+    def validate(self, source: str = "config") -> ModelConfig:
+        """Self, checked: XresError naming ``source`` and the value that cannot work."""
+
+        def bad(what: str) -> XresError:
+            return XresError(f"{source}: {what}")
+
+        if not isinstance(self.backbone, str):
+            raise bad(f"backbone must be a name, got {self.backbone!r}")
+        for name, values in (("kernel_sizes", self.nc_kernel_sizes),
+                             ("channels", self.nc_channels)):
+            if not values or not all(_is_int(v) and v >= 1 for v in values):
+                raise bad(f"NCNet {name} must be a list of positive integers, got "
+                          f"{list(values)!r}")
+        if not all(k % 2 == 1 for k in self.nc_kernel_sizes):
+            raise bad(f"NCNet kernel_sizes must be odd, got {list(self.nc_kernel_sizes)}")
+        if len(self.nc_kernel_sizes) != len(self.nc_channels):
+            raise bad(f"NCNet kernel_sizes {list(self.nc_kernel_sizes)} and channels "
+                      f"{list(self.nc_channels)} must have the same length")
+        if self.nc_learned and self.nc_channels[-1] != 1:
+            raise bad(f"NCNet channels must end with 1, got {list(self.nc_channels)}")
+        for name, expected in BACKBONE_STRIDES.items():
+            value = getattr(self, name)
+            if value != expected:
+                raise bad(f"{name} must be {expected} (the backbones give coarse features "
+                          f"at 1/16 and fine ones at 1/4), got {value!r}")
+        return self
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d.pop("extra")
@@ -47,26 +76,56 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
         return cls(backbone=d["backbone"], nc_learned=bool(d["nc_learned"]),
-                   nc_kernel_sizes=tuple(d["nc_kernel_sizes"]), nc_channels=tuple(d["nc_channels"]),
-                   im_fe_ratio=int(d.get("im_fe_ratio", 16)),
-                   fine_coarse_ratio=int(d.get("fine_coarse_ratio", 4)))
+                   nc_kernel_sizes=_int_tuple(d["nc_kernel_sizes"], "nc_kernel_sizes"),
+                   nc_channels=_int_tuple(d["nc_channels"], "nc_channels"),
+                   im_fe_ratio=_int(d.get("im_fe_ratio", 16), "im_fe_ratio"),
+                   fine_coarse_ratio=_int(d.get("fine_coarse_ratio", 4), "fine_coarse_ratio"))
 
 
-def from_official_json(config: dict) -> ModelConfig:
-    """Settings from an official training config (``configs/xrcnet.json`` layout).
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _int(value, name: str) -> int:
+    if _is_int(value) or (isinstance(value, float) and value.is_integer()):
+        return int(value)
+    raise ValueError(f"{name} must be an integer, got {value!r}")
+
+
+def _int_tuple(value, name: str) -> tuple[int, ...]:
+    if _is_int(value):  # ``5`` for ``[5]``: an easy slip, refused rather than guessed
+        raise ValueError(f"{name} must be a list of integers like [3, 3], got {value!r}")
+    if not isinstance(value, (list, tuple)):
+        raise ValueError(f"{name} must be a list of integers like [3, 3], got {value!r}")
+    return tuple(_int(v, name) for v in value)
+
+
+def from_official_json(config: dict, source: str = "config") -> ModelConfig:
+    """Settings from an official training config (``configs/xrcnet.json`` layout), checked
+    (:meth:`ModelConfig.validate`); errors name ``source``.
 
     Defaults are the official loader's: NC learned unless ``NCNet.learned`` is false.
     """
+    if not isinstance(config, dict):
+        raise XresError(f"{source}: expected a JSON object like the official "
+                        f"configs/xrcnet.json, got a {type(config).__name__}")
     nc = config.get("NCNet", {})
-    return ModelConfig(
-        backbone=config.get("backbone", "resnet101fpn_3_1024_4"),
-        nc_learned=bool(nc.get("learned", True)),
-        nc_kernel_sizes=tuple(nc.get("kernel_sizes", (3, 3))),
-        nc_channels=tuple(nc.get("channels", (16, 1))),
-        im_fe_ratio=int(config.get("im_fe_ratio", 16)),
-        fine_coarse_ratio=int(config.get("fine_coarse_ratio", 4)),
-        extra={"training": config.get("training", {})},
-    )
+    if not isinstance(nc, dict):
+        raise XresError(f"{source}: NCNet must be an object with kernel_sizes, channels and "
+                        f"learned, got {nc!r}")
+    try:
+        model = ModelConfig(
+            backbone=config.get("backbone", "resnet101fpn_3_1024_4"),
+            nc_learned=bool(nc.get("learned", True)),
+            nc_kernel_sizes=_int_tuple(nc.get("kernel_sizes", (3, 3)), "NCNet.kernel_sizes"),
+            nc_channels=_int_tuple(nc.get("channels", (16, 1)), "NCNet.channels"),
+            im_fe_ratio=_int(config.get("im_fe_ratio", 16), "im_fe_ratio"),
+            fine_coarse_ratio=_int(config.get("fine_coarse_ratio", 4), "fine_coarse_ratio"),
+            extra={"training": config.get("training", {})},
+        )
+    except ValueError as exc:
+        raise XresError(f"{source}: {exc}") from None
+    return model.validate(source)
 
 
 def read_config_file(path: str | Path) -> dict:

@@ -7,15 +7,17 @@ Two accepted formats:
 - ``.npy`` (D2-Net benchmark cache): a pickled 3-tuple ``(i_err, v_err, stats)`` where
   ``i_err`` / ``v_err`` map threshold 1..15 to the SUM over pairs of the per-pair fraction
   of correct matches, and ``stats[0]`` lists each pair's split. The sums are divided by the
-  number of pairs of the split (260 / 280 on the official 540 pairs). The file is unpickled:
-  load only trusted files.
+  number of pairs of the split (260 / 280 on the official 540 pairs). The pickle is read by
+  :func:`xres.safeload.load_npy`, which allows only numpy arrays and builtin containers, so a
+  crafted file cannot run code.
+
+Every MMA value must be finite and in [0, 1]; a file that breaks this is refused by name.
 
 :func:`read_baseline` returns ``{"i", "v", "overall"}`` -> (10,) MMA at thresholds 1..10.
 """
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 
 import numpy as np
@@ -36,9 +38,12 @@ def read_baseline(path: str | Path) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"baseline file not found: {path}")
-    if path.suffix == ".npy":
-        return _read_npy(path)
-    return _read_txt(path)
+    curves = _read_npy(path) if path.suffix == ".npy" else _read_txt(path)
+    for split, values in curves.items():
+        bad = [f"{v:g}" for v in values if not (np.isfinite(v) and 0.0 <= v <= 1.0)]
+        if bad:
+            raise _bad(path, f"MMA {split} has value(s) {', '.join(bad[:3])} outside [0, 1]")
+    return curves
 
 
 def _read_txt(path: Path) -> dict[str, np.ndarray]:
@@ -68,15 +73,16 @@ def _read_txt(path: Path) -> dict[str, np.ndarray]:
 
 
 def _read_npy(path: Path) -> dict[str, np.ndarray]:
+    from xres.safeload import load_npy
+
+    data = load_npy(path)
     try:
-        data = np.load(path, allow_pickle=True)
         i_err, v_err, stats = data
         seq_type = [str(s) for s in stats[0]]
         n_i = seq_type.count("i") or N_PAIRS["i"]
         n_v = seq_type.count("v") or N_PAIRS["v"]
         i_sum = np.array([float(i_err[t]) for t in range(1, 11)])
         v_sum = np.array([float(v_err[t]) for t in range(1, 11)])
-    except (ValueError, TypeError, KeyError, IndexError, AttributeError, OSError, EOFError,
-            pickle.UnpicklingError) as exc:  # any malformed content: one clear message
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:  # any malformed content: one clear message
         raise _bad(path, f"cannot read it as a D2-Net cache ({type(exc).__name__})") from None
     return {"i": i_sum / n_i, "v": v_sum / n_v, "overall": (i_sum + v_sum) / (n_i + n_v)}

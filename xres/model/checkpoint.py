@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import pickle
-import re
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +29,7 @@ from xres.config import ModelConfig, from_official_json, known_config, read_conf
 from xres.errors import XresError
 from xres.model.backbone import BACKBONES
 from xres.model.xrcnet import XRCNet
+from xres.safeload import torch_load
 
 XRES_FORMAT = 1
 
@@ -67,17 +66,7 @@ def read_checkpoint_file(path: str | Path) -> dict:
     if not _looks_like_torch_file(path):
         raise XresError(f"{path} is not a PyTorch checkpoint (neither a torch zip archive nor a "
                         f"pickle); expected an official .pth/.pth.tar or an xres checkpoint")
-    try:
-        with torch.serialization.safe_globals([argparse.Namespace]):
-            obj = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        found = re.search(r"GLOBAL ([\w.]+)", str(exc))
-        what = f" ({found.group(1)})" if found else ""
-        raise XresError(f"{path} is not a loadable checkpoint: it needs code beyond weights "
-                        f"and argparse.Namespace{what}, which xres never executes") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError, TypeError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise XresError(f"{path} is not a PyTorch checkpoint ({first})") from None
+    obj = torch_load(path, "a PyTorch checkpoint", allowed=(argparse.Namespace,))
     if not isinstance(obj, dict):
         raise XresError(f"{path} is not a checkpoint: it holds a {type(obj).__name__}, "
                         f"expected a dict with 'state_dict'")
@@ -103,7 +92,7 @@ def load_checkpoint(path: str | Path, config_file: str | Path | None = None) -> 
     obj = read_checkpoint_file(path)
     meta: dict = {}
     if obj.get("xres_format") is not None:
-        config = ModelConfig.from_dict(obj["config"])
+        config = _xres_config(obj.get("config"), path)
         source = "xres"
         meta = dict(obj.get("meta") or {})
     elif "state_dict" in obj:
@@ -115,35 +104,67 @@ def load_checkpoint(path: str | Path, config_file: str | Path | None = None) -> 
         raise XresError(f"{path} is not a checkpoint: no 'state_dict' among its keys "
                         f"({', '.join(map(str, list(obj)[:6]))})")
     if config_file is not None:
-        config = from_official_json(read_config_file(config_file))
+        config = from_official_json(read_config_file(config_file), source=str(config_file))
         source += f", config overridden by {Path(config_file).name}"
     if config.backbone not in BACKBONES:
         raise XresError(f"{path}: unknown backbone {config.backbone!r}, not in "
                         f"{{{', '.join(BACKBONES)}}}")
-    model = XRCNet(config)
+    if not isinstance(obj["state_dict"], dict):
+        raise XresError(f"{path}: 'state_dict' is a {type(obj['state_dict']).__name__}, "
+                        f"expected a dict of weight name -> tensor")
+    try:
+        model = XRCNet(config)
+    except (ValueError, TypeError, RuntimeError) as exc:
+        raise XresError(f"{path}: its config cannot build a model ({exc})") from None
     load_state_dict_strict(model, obj["state_dict"], path)
     model.eval()
     return LoadedCheckpoint(model, config, source, file_sha256(path), path, meta)
+
+
+def _xres_config(raw, path: Path) -> ModelConfig:
+    """The config stored in an xres-format checkpoint, checked."""
+    if not isinstance(raw, dict):
+        raise XresError(f"{path}: xres checkpoint whose 'config' is "
+                        f"{'missing' if raw is None else 'a ' + type(raw).__name__}; expected "
+                        f"the dict 'xres train' writes (backbone, nc_learned, ...)")
+    missing = [k for k in ("backbone", "nc_learned", "nc_kernel_sizes", "nc_channels")
+               if k not in raw]
+    if missing:
+        raise XresError(f"{path}: xres checkpoint config lacks {', '.join(missing)}")
+    try:
+        return ModelConfig.from_dict(raw).validate(str(path))
+    except (TypeError, ValueError) as exc:
+        raise XresError(f"{path}: xres checkpoint config is invalid ({exc})") from None
 
 
 def _official_config(args, path: Path) -> tuple[ModelConfig, str]:
     if args is None:
         return ModelConfig(), "state_dict without args (config assumed xrcnet.json)"
     if getattr(args, "config", None):
-        return from_official_json(known_config(args.config)), \
+        return from_official_json(known_config(args.config), source=str(path)), \
             f"official (args.config={Path(args.config).name})"
     if getattr(args, "backbone", None):
-        config = ModelConfig(
-            backbone=args.backbone, nc_learned=True,
-            nc_kernel_sizes=tuple(getattr(args, "ncons_kernel_sizes", (3, 3))),
-            nc_channels=tuple(getattr(args, "ncons_channels", (16, 1))),
-            fine_coarse_ratio=int(getattr(args, "fine_coarse_ratio", 4)))
+        try:
+            config = ModelConfig(
+                backbone=args.backbone, nc_learned=True,
+                nc_kernel_sizes=tuple(getattr(args, "ncons_kernel_sizes", (3, 3))),
+                nc_channels=tuple(getattr(args, "ncons_channels", (16, 1))),
+                fine_coarse_ratio=int(getattr(args, "fine_coarse_ratio", 4))).validate(
+                str(path))
+        except (TypeError, ValueError) as exc:
+            raise XresError(f"{path}: its args do not describe a model ({exc}); pass "
+                            f"--config FILE") from None
         return config, "official (args.backbone, DualRC-Net layout)"
     raise XresError(f"{path}: args has neither 'config' nor 'backbone'; pass --config FILE")
 
 
 def load_state_dict_strict(model: torch.nn.Module, state_dict: dict, path: Path) -> None:
-    """Copy weights by name; any missing or unexpected weight is an error naming it."""
+    """Copy weights by name; any missing or unexpected weight is an error naming it, and so
+    is a weight that is not finite (NaN or infinite)."""
+    odd = [k for k in state_dict if not isinstance(k, str)]
+    if odd:
+        raise XresError(f"{path}: state_dict has non-text key(s) ({_names(list(map(repr, odd)))}); "
+                        f"expected weight names like 'module.FeatureExtraction...'")
     state = {k.removeprefix("module."): v for k, v in state_dict.items()}
     expected = model.state_dict()
     optional = {k for k in expected if k.endswith("num_batches_tracked")}
@@ -166,6 +187,9 @@ def load_state_dict_strict(model: torch.nn.Module, state_dict: dict, path: Path)
             shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
             raise XresError(f"{path}: weight {name} has shape {shape}, expected "
                             f"{tuple(target.shape)}")
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise XresError(f"{path}: weight {name} holds NaN or infinite values; the "
+                            f"checkpoint is damaged (retrain, or use an earlier checkpoint)")
         with torch.no_grad():
             target.copy_(value.to(target.dtype))
 

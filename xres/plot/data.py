@@ -231,7 +231,11 @@ def baseline_files(specs: Iterable[str], dirs: Iterable[str | Path] = (),
         if not d.is_dir():
             raise NotADirectoryError(f"baseline folder not found: {d}")
         files = sorted(p for p in d.iterdir() if p.is_file() and not p.name.startswith("."))
-        chosen += [(p, p.stem) for p in files if p.suffix in suffixes]
+        found = [(p, p.stem) for p in files if p.suffix in suffixes]
+        if not found:
+            raise XresError(f"baseline folder {d} has no {' or '.join(suffixes)} file; give "
+                            f"the cache-top folder of the official release")
+        chosen += found
         skipped += [p for p in files if p.suffix not in suffixes]
     labels = [label for _, label in chosen]
     twice = sorted({lb for lb in labels if labels.count(lb) > 1})
@@ -322,5 +326,14 @@ def load_matches(run: RunData, row: PairRow) -> tuple[np.ndarray, np.ndarray]:
     path = resolve_run(run.folder) / row.matches_path
     if not path.is_file():
         raise FileNotFoundError(f"saved matches not found: {path}")
-    with np.load(path) as data:
-        return np.asarray(data["keypoints_A"], float), np.asarray(data["keypoints_B"], float)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            kA = np.asarray(data["keypoints_A"], float).reshape(-1, 2)
+            kB = np.asarray(data["keypoints_B"], float).reshape(-1, 2)
+    except (OSError, ValueError, KeyError, EOFError) as exc:
+        raise XresError(f"saved matches {path} are damaged ({type(exc).__name__}); rerun the "
+                        f"sweep with --save-matches into a new run") from None
+    if len(kA) != len(kB) or not (np.isfinite(kA).all() and np.isfinite(kB).all()):
+        raise XresError(f"saved matches {path} are damaged (unequal lengths or non-finite "
+                        f"coordinates)")
+    return kA, kB

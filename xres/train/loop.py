@@ -30,6 +30,7 @@ from xres.errors import XresError
 from xres.model.backbone import BACKBONES
 from xres.model.checkpoint import save_xres_checkpoint
 from xres.model.xrcnet import XRCNet
+from xres.safeload import torch_load
 from xres.train import data as tdata
 from xres.train.loss import strong_loss
 
@@ -96,8 +97,37 @@ class TrainConfig:
                             f"{', '.join(sorted(known))}")
         d = dict(d)
         if "milestones" in d:
-            d["milestones"] = tuple(int(m) for m in d["milestones"])
+            values = d["milestones"]
+            if not isinstance(values, (list, tuple)) or not all(
+                    _is_type(m, int) for m in values):
+                raise XresError(f"training setting milestones must be a list of epoch "
+                                f"numbers like [5, 10, 15], got {values!r}")
+            d["milestones"] = tuple(int(m) for m in values)
+        for f in fields(cls):
+            if f.name in d and f.name != "milestones" and not _is_type(d[f.name], f.type):
+                raise XresError(f"training setting {f.name} must be {_TYPE_WORDS[f.type]}, "
+                                f"got {d[f.name]!r}")
         return cls(**d)
+
+
+_TYPE_WORDS = {"int": "an integer", "float": "a number", "bool": "true or false",
+               "str": "a text", "str | None": "a text or null"}
+
+
+def _is_type(value, kind) -> bool:
+    """Whether a JSON value fits a field annotation (``int``, ``float``, ``str | None``, ...)."""
+    kind = kind if isinstance(kind, str) else getattr(kind, "__name__", str(kind))
+    if kind in ("int", int):
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind == "float":
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind == "bool":
+        return isinstance(value, bool)
+    if kind == "str":
+        return isinstance(value, str)
+    if kind == "str | None":
+        return value is None or isinstance(value, str)
+    return True
 
 
 def config_from_file(path: str | Path) -> dict:
@@ -115,6 +145,10 @@ def config_from_file(path: str | Path) -> dict:
     if not any(k in raw for k in ("training", "optimizer", "numKey", "NCNet")):
         TrainConfig.from_dict(raw)  # names unknown keys
         return raw
+    for section in ("training", "optimizer", "NCNet"):
+        if section in raw and not isinstance(raw[section], dict):
+            raise XresError(f"config {path}: {section} must be a JSON object, got "
+                            f"{raw[section]!r}")
     out: dict = {}
     for src, dst in (("backbone", "backbone"), ("image_size", "image_size"),
                      ("numKey", "num_key")):
@@ -138,8 +172,12 @@ def config_from_file(path: str | Path) -> dict:
     if raw.get("NCNet", {}).get("learned", False):
         raise XresError(f"{path}: learned neighbourhood consensus (NCNet.learned) is not "
                         f"trained by xres; set it to false (the XRCNet setting)")
-    if int(raw.get("gauss_size", 3)) != 3:
-        raise XresError(f"{path}: gauss_size {raw['gauss_size']} not supported (only 3)")
+    if raw.get("gauss_size", 3) != 3:
+        raise XresError(f"{path}: gauss_size {raw['gauss_size']!r} not supported (only 3)")
+    try:
+        TrainConfig.from_dict(out)  # wrong value types, named by the xres key
+    except XresError as exc:
+        raise XresError(f"config {path}: {exc}") from None
     return out
 
 
@@ -169,11 +207,7 @@ def load_backbone_weights(model: XRCNet, path: str | Path) -> int:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"backbone weights not found: {path}")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is a user error here
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise XresError(f"{path} is not a readable PyTorch state dict ({first})") from None
+    obj = torch_load(path, "a readable PyTorch state dict of tensors")
     if isinstance(obj, dict) and isinstance(obj.get("state_dict"), dict):
         obj = obj["state_dict"]
     if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
@@ -342,6 +376,24 @@ def read_run_config(out: Path) -> tuple[TrainConfig, str]:
         raise XresError(f"{path} is damaged ({exc}); start a new run with --out") from None
 
 
+def _load_state(path: Path, model, opt, sched, device) -> RunState:
+    """The model, optimiser and schedule of ``state.pt`` (read without running anything);
+    a truncated or foreign file is one XresError."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: the run has no finished epoch to resume; "
+                                f"start a new run with --out")
+    saved = torch_load(path, "a training state written by 'xres train'", map_location=device)
+    try:
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["optimizer"])
+        sched.load_state_dict(saved["scheduler"])
+        return RunState(int(saved["epoch"]), float(saved["best"]), list(saved["history"]))
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        raise XresError(f"{path} is not a training state written by 'xres train' ({first}); "
+                        f"start a new run with --out") from None
+
+
 def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, command: str = "",
           device: torch.device | str = "cpu", progress=None, log=None,
           epochs: int | None = None) -> RunState:
@@ -362,11 +414,7 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, command: s
     opt, sched = build_optimiser(model, cfg)
     state = RunState()
     if resume:
-        saved = torch.load(out / "state.pt", map_location=device, weights_only=True)
-        model.load_state_dict(saved["model"])
-        opt.load_state_dict(saved["optimizer"])
-        sched.load_state_dict(saved["scheduler"])
-        state = RunState(int(saved["epoch"]), float(saved["best"]), list(saved["history"]))
+        state = _load_state(out / "state.pt", model, opt, sched, device)
     else:
         out.mkdir(parents=True, exist_ok=True)
         write_run_config(out, cfg, command)
