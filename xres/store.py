@@ -12,6 +12,10 @@ API::
 
     store = RunStore.create(path, manifest)   # new run; refuses if one is already there
     store = RunStore.open(path)               # existing run (folder or .sqlite)
+    store = RunStore.open(path, readonly=True)  # for report/plot: needs no write access
+    RunStore.is_blank(path)                   # a store whose creation never finished
+    store.lock()                              # one writer per run (XresError if another)
+    store.check_files(root, files)            # refuse content changed since the run began
     store.manifest                            # dict, JSON values (see MANIFEST_KEYS)
     store.check_compatible(manifest)          # XresError naming the keys that differ
     store.done_keys()                         # {(resolution, pair), ...} already stored
@@ -22,6 +26,16 @@ API::
                                               # added to the same file (e.g. ``inloc_rows``)
     store.folder, store.db_path, store.matches_dir
     store.close()  /  with RunStore.open(p) as store: ...
+
+Creation is atomic: the schema and manifest are written into a temporary file that is
+renamed to ``results.sqlite`` once complete, so a kill or a full disk during creation leaves
+no half-made store (and one left by an older xres, with no manifest and no rows, counts as
+blank: the same command makes it again). A sweep holds ``fcntl.flock`` on ``<run>/.lock``
+(released by the kernel when the process dies), so a second sweep on the same run is
+refused at once. The content of the dataset files is fingerprinted in the table
+``dataset_files`` (blake2b per file, re-read only when its size or mtime changed), so a resume
+on files changed since the run began is refused, naming them. Stored content is checked when
+read: bad JSON, wrong lengths or an unknown status are one error naming the file.
 
 Every row commits on its own, so a sweep killed at any moment loses at most the pair that was
 being computed, and a rerun skips exactly the keys in ``done_keys()`` (the primary key
@@ -41,8 +55,11 @@ whose reprojection error is <= t px (t = 1..10, native pixels of image k).
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import sqlite3
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -73,6 +90,16 @@ CREATE TABLE IF NOT EXISTS pair_rows (
     peak_mem_bytes INTEGER,
     matches_path   TEXT,             -- relative to the run folder
     PRIMARY KEY (resolution, pair)
+);
+"""
+LOCK_NAME = ".lock"
+FILES_TABLE = "dataset_files"
+_FILES_SCHEMA = f"""
+CREATE TABLE IF NOT EXISTS {FILES_TABLE} (
+    path     TEXT PRIMARY KEY,       -- relative to the dataset root
+    size     INTEGER NOT NULL,
+    mtime_ns INTEGER NOT NULL,
+    digest   TEXT NOT NULL           -- blake2b (16 bytes, hex) of the content
 );
 """
 
@@ -114,14 +141,44 @@ def resolve_run(path: str | Path) -> Path:
     return path
 
 
+def resolve_db(path: str | Path) -> Path:
+    """The store file of a RUN argument: the file itself when one is named (``X.sqlite``),
+    else the folder's ``results.sqlite``."""
+    path = Path(path).expanduser()
+    if path.suffix in (".sqlite", ".db") or path.is_file():
+        return path
+    return path / DB_NAME
+
+
+def explain_sqlite_error(exc: BaseException, db: str | Path | None = None) -> str:
+    """One line for an SQLite error: what happened to which file, and what to do."""
+    where = f" {db}" if db is not None else ""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    low = text.lower()
+    if "locked" in low or "busy" in low:
+        return (f"the run store{where} is locked by another process ({text}); wait for it "
+                f"to finish, then rerun the same command (stored rows are kept)")
+    if "full" in low:
+        return (f"the disk holding the run store{where} is full ({text}); free some space, "
+                f"then rerun the same command to continue (stored rows are kept)")
+    if "readonly" in low or "read-only" in low:
+        return (f"the run store{where} cannot be written ({text}); make it writable or "
+                f"copy the run folder somewhere writable and resume it there")
+    if "not a database" in low or "malformed" in low:
+        return (f"the run store{where} is damaged ({text}); restore it from a copy or "
+                f"start a new run with --run NEWNAME")
+    return f"the run store{where} failed ({text}); stored rows are kept"
+
+
 class RunStore:
     """A run's SQLite store. Use :meth:`create` or :meth:`open`, not the constructor."""
 
-    def __init__(self, folder: Path, conn: sqlite3.Connection):
+    def __init__(self, folder: Path, conn: sqlite3.Connection, db_path: Path | None = None):
         self.folder = folder
-        self.db_path = folder / DB_NAME
+        self.db_path = db_path or folder / DB_NAME
         self.matches_dir = folder / MATCHES_DIR
         self.conn = conn
+        self._lock = None  # the open lock file while this store holds the run's lock
 
     # -- opening -------------------------------------------------------------------------
     @classmethod
@@ -132,58 +189,137 @@ class RunStore:
             XresError: a run already exists there, or the folder cannot be written.
         """
         folder = resolve_run(path)
-        if (folder / DB_NAME).exists():
+        db = folder / DB_NAME
+        if db.exists() and not cls.is_blank(folder):
             raise XresError(f"a run already exists at {folder}; resume it with --resume "
                             f"{folder} or choose another name with --run NEWNAME")
+        tmp = folder / f".{DB_NAME}.creating-{os.getpid()}"
         try:
             folder.mkdir(parents=True, exist_ok=True)
-            conn = _connect(folder / DB_NAME)
+            tmp.unlink(missing_ok=True)
+            conn = sqlite3.connect(str(tmp), timeout=30)
         except (OSError, sqlite3.Error) as exc:
             raise XresError(f"cannot write the run folder {folder}: {exc}; choose a writable "
                             f"place with --runs-dir DIR") from None
-        try:
+        try:  # the whole store in a temporary file, renamed into place once complete
             conn.executescript(_SCHEMA)
             conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             with conn:
                 conn.executemany("INSERT OR REPLACE INTO manifest VALUES (?, ?)",
                                  [(k, json.dumps(v)) for k, v in manifest.items()])
-        except sqlite3.Error as exc:
             conn.close()
-            raise XresError(f"cannot write the run store {folder / DB_NAME}: {exc}; choose "
-                            f"a writable place with --runs-dir DIR") from None
+            for leftover in (db.with_name(db.name + "-wal"), db.with_name(db.name + "-shm")):
+                leftover.unlink(missing_ok=True)  # of a blank store being replaced
+            os.replace(tmp, db)
+            conn = _connect(db)
+        except (OSError, sqlite3.Error) as exc:
+            conn.close()
+            tmp.unlink(missing_ok=True)
+            raise XresError(f"cannot write the run store {db}: {exc}; free some space or "
+                            f"choose a writable place with --runs-dir DIR") from None
         return cls(folder, conn)
 
     @classmethod
-    def open(cls, path: str | Path) -> RunStore:
-        """Open an existing run (folder or its results.sqlite).
+    def open(cls, path: str | Path, readonly: bool = False) -> RunStore:
+        """Open an existing run (folder, its results.sqlite, or another .sqlite file).
+
+        ``readonly``: for reading (report, plot): opened with SQLite's ``mode=ro``, so a run
+        the user may read but not write works, and nothing is written.
 
         Raises:
             FileNotFoundError: no run there.
             XresError: the file is not an xres run store.
         """
         folder = resolve_run(path)
-        db = folder / DB_NAME
+        db = resolve_db(path)
         if not db.exists():
             raise FileNotFoundError(f"no xres run at {folder} (expected {db}); list runs "
                                     f"with 'ls xres-runs' or start one with 'xres sweep'")
         try:
-            conn = _connect(db)
-            tables = {r[0] for r in conn.execute(
-                "SELECT name FROM sqlite_master WHERE type='table'")}
+            conn = _connect_readonly(db) if readonly else _connect(db)
+            tables = _tables(conn)
         except sqlite3.Error as exc:
             raise XresError(f"{db} is not a readable xres run store: {exc}") from None
         if not {"manifest", "pair_rows"} <= tables:
             conn.close()
+            blank = " (its creation was interrupted: rerun the command that made it)" \
+                if not tables else ""
             raise XresError(f"{db} is not an xres run store (tables manifest and pair_rows "
-                            f"missing)")
-        return cls(folder, conn)
+                            f"missing){blank}")
+        store = cls(folder, conn, db)
+        store.manifest  # noqa: B018 - checks its JSON now, naming the file
+        return store
 
     @staticmethod
     def exists(path: str | Path) -> bool:
-        return (resolve_run(path) / DB_NAME).exists()
+        return resolve_db(path).exists()
+
+    @staticmethod
+    def is_blank(path: str | Path) -> bool:
+        """Whether the store there holds nothing: zero bytes, no tables, or neither manifest
+        nor rows (a creation killed by an older xres). Such a store is made again."""
+        db = resolve_db(path)
+        if not db.exists():
+            return False
+        if db.stat().st_size == 0:
+            return True
+        try:
+            conn = _connect_readonly(db)
+            try:
+                tables = _tables(conn)
+                if not tables:
+                    return True
+                if not {"manifest", "pair_rows"} <= tables:
+                    return False
+                n = conn.execute("SELECT (SELECT COUNT(*) FROM manifest) + "
+                                 "(SELECT COUNT(*) FROM pair_rows)").fetchone()[0]
+                return n == 0
+            finally:
+                conn.close()
+        except sqlite3.Error:
+            return False
+
+    @classmethod
+    def open_for_writing(cls, path: str | Path, manifest: dict) -> tuple[RunStore, bool]:
+        """(store, created): the run there, made with ``manifest`` when there is none or
+        only a blank one, with its write lock held (taken before anything is created).
+
+        Raises:
+            XresError: another process holds the run's lock, or the folder is not writable.
+        """
+        folder = resolve_run(path)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise XresError(f"cannot write the run folder {folder}: {exc}; choose a writable "
+                            f"place with --runs-dir DIR") from None
+        lock = _acquire_lock(folder)
+        try:
+            if cls.exists(folder) and not cls.is_blank(folder):
+                store, created = cls.open(folder), False
+            else:
+                store, created = cls.create(folder, manifest), True
+        except BaseException:
+            lock.close()
+            raise
+        store._lock = lock
+        return store, created
+
+    def lock(self) -> None:
+        """Hold the run's write lock (``<run>/.lock``; released at close, or by the kernel
+        when the process dies).
+
+        Raises:
+            XresError: another process holds it.
+        """
+        if self._lock is None:
+            self._lock = _acquire_lock(self.folder)
 
     def close(self) -> None:
         self.conn.close()
+        if self._lock is not None:
+            self._lock.close()  # releases the flock
+            self._lock = None
 
     def __enter__(self) -> RunStore:
         return self
@@ -194,13 +330,24 @@ class RunStore:
     # -- manifest ------------------------------------------------------------------------
     @property
     def manifest(self) -> dict:
-        return {k: json.loads(v) for k, v in self.conn.execute("SELECT key, value FROM manifest")}
+        out = {}
+        for key, value in self.conn.execute("SELECT key, value FROM manifest"):
+            try:
+                out[key] = json.loads(value)
+            except (TypeError, ValueError):
+                raise XresError(f"{self.db_path} is damaged: manifest entry {key!r} is not "
+                                f"JSON; restore the file from a copy or start a new run "
+                                f"with --run NEWNAME") from None
+        return out
 
     def set_manifest(self, key: str, value) -> None:
         """Add or change one manifest entry (not an identity key of a run with rows)."""
-        with self.conn:
-            self.conn.execute("INSERT OR REPLACE INTO manifest VALUES (?, ?)",
-                              (key, json.dumps(value)))
+        try:
+            with self.conn:
+                self.conn.execute("INSERT OR REPLACE INTO manifest VALUES (?, ?)",
+                                  (key, json.dumps(value)))
+        except sqlite3.Error as exc:
+            raise XresError(explain_sqlite_error(exc, self.db_path)) from None
 
     def check_compatible(self, manifest: dict, keys: tuple[str, ...] = IDENTITY_KEYS) -> None:
         """Refuse (XresError) when ``manifest`` differs from the stored one on ``keys``."""
@@ -218,15 +365,23 @@ class RunStore:
             "SELECT resolution, pair FROM pair_rows")}
 
     def add_row(self, row: PairRow) -> None:
-        """Insert (or replace) one row and commit it."""
-        with self.conn:
-            self.conn.execute(
-                "INSERT OR REPLACE INTO pair_rows VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (int(row.resolution), row.pair, row.split, row.status, row.reason,
-                 int(row.n_matches), json.dumps([int(c) for c in row.correct]),
-                 float(row.seconds),
-                 None if row.peak_mem_bytes is None else int(row.peak_mem_bytes),
-                 row.matches_path))
+        """Insert (or replace) one row and commit it.
+
+        Raises:
+            XresError: SQLite could not write (locked, disk full, read-only), saying what to
+                do; the rows committed before are kept.
+        """
+        try:
+            with self.conn:
+                self.conn.execute(
+                    "INSERT OR REPLACE INTO pair_rows VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (int(row.resolution), row.pair, row.split, row.status, row.reason,
+                     int(row.n_matches), json.dumps([int(c) for c in row.correct]),
+                     float(row.seconds),
+                     None if row.peak_mem_bytes is None else int(row.peak_mem_bytes),
+                     row.matches_path))
+        except sqlite3.Error as exc:
+            raise XresError(explain_sqlite_error(exc, self.db_path)) from None
 
     def rows(self, resolution: int | None = None) -> list[PairRow]:
         sql = ("SELECT resolution, pair, split, status, reason, n_matches, correct, seconds, "
@@ -236,14 +391,107 @@ class RunStore:
             sql += " WHERE resolution = ?"
             args = (int(resolution),)
         sql += " ORDER BY resolution, pair"
-        return [PairRow(resolution=r[0], pair=r[1], split=r[2], status=r[3], reason=r[4],
-                        n_matches=r[5], correct=json.loads(r[6]), seconds=r[7],
-                        peak_mem_bytes=r[8], matches_path=r[9])
-                for r in self.conn.execute(sql, args)]
+        return [self._row(r) for r in self.conn.execute(sql, args)]
+
+    def _row(self, r: tuple) -> PairRow:
+        """A stored row, checked: damaged content is an XresError naming the file."""
+        try:
+            correct = json.loads(r[6])
+            if not isinstance(correct, list):
+                raise ValueError(f"correct is {type(correct).__name__}, expected a list")
+            row = PairRow(resolution=int(r[0]), pair=str(r[1]), split=r[2], status=r[3],
+                          reason=r[4], n_matches=int(r[5]), correct=correct,
+                          seconds=float(r[7]), peak_mem_bytes=r[8], matches_path=r[9])
+            if row.n_matches < 0 or any(c < 0 or c > row.n_matches for c in row.correct):
+                raise ValueError(f"counts {row.correct} do not fit {row.n_matches} matches")
+        except (TypeError, ValueError) as exc:
+            raise XresError(f"{self.db_path} is damaged: row ({r[0]}, {r[1]}): {exc}; "
+                            f"restore the file from a copy or delete that row") from None
+        return row
+
+    # -- content of the dataset's files --------------------------------------------------
+    def check_files(self, root: str | Path, files: Iterable[str | Path],
+                    readonly: bool = False) -> None:
+        """Refuse (XresError, naming them) files whose content changed since the run
+        recorded them; record the new ones. A file is re-read only when its size or mtime
+        differs from the recorded one."""
+        root = Path(root)
+        try:
+            self.conn.executescript(_FILES_SCHEMA)
+            known = {p: (size, mtime, digest) for p, size, mtime, digest in self.conn.execute(
+                f"SELECT path, size, mtime_ns, digest FROM {FILES_TABLE}")}
+        except sqlite3.Error as exc:
+            raise XresError(explain_sqlite_error(exc, self.db_path)) from None
+        changed, updates = [], []
+        for f in sorted({Path(f) for f in files}):
+            try:
+                stat = f.stat()
+            except OSError:
+                continue  # a missing file fails its pairs (and changes the fingerprint)
+            rel = f.relative_to(root).as_posix() if f.is_relative_to(root) else str(f)
+            old = known.get(rel)
+            if old is not None and old[:2] == (stat.st_size, stat.st_mtime_ns):
+                continue
+            digest = file_digest(f)
+            if old is not None and old[2] != digest:
+                changed.append(rel)
+            else:
+                updates.append((rel, stat.st_size, stat.st_mtime_ns, digest))
+        if changed:
+            shown = ", ".join(changed[:5]) + (f", ... {len(changed) - 5} more"
+                                              if len(changed) > 5 else "")
+            raise XresError(f"run {self.folder} was computed on other content: {len(changed)} "
+                            f"file(s) of {root} changed since ({shown}); restore them, or "
+                            f"start a new run with --run NEWNAME (nothing stored was changed)")
+        if updates:
+            try:
+                with self.conn:
+                    self.conn.executemany(f"INSERT OR REPLACE INTO {FILES_TABLE} VALUES "
+                                          f"(?, ?, ?, ?)", updates)
+            except sqlite3.Error as exc:
+                raise XresError(explain_sqlite_error(exc, self.db_path)) from None
 
     def resolutions(self) -> list[int]:
         return [int(r[0]) for r in self.conn.execute(
             "SELECT DISTINCT resolution FROM pair_rows ORDER BY resolution")]
+
+
+def _acquire_lock(folder: Path):
+    """The open ``<folder>/.lock`` with an exclusive ``flock`` on it, this pid written in."""
+    import fcntl
+
+    path = folder / LOCK_NAME
+    try:
+        handle = open(path, "a+")  # noqa: SIM115 - held open for the lock's life
+    except OSError as exc:
+        raise XresError(f"cannot write the lock file {path}: {exc}; the run folder must be "
+                        f"writable to sweep into it") from None
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.seek(0)
+        holder = handle.read(32).strip() or "?"
+        handle.close()
+        raise XresError(f"run {folder} is being written by another xres process (pid "
+                        f"{holder}); wait for it to finish, or stop it, then rerun the same "
+                        f"command to continue") from None
+    handle.truncate(0)
+    handle.write(str(os.getpid()))
+    handle.flush()
+    return handle
+
+
+def file_digest(path: Path) -> str:
+    """blake2b (16 bytes) of a file's content, hex."""
+    digest = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _tables(conn: sqlite3.Connection) -> set[str]:
+    return {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
 
 
 def _connect(db: Path) -> sqlite3.Connection:
@@ -251,6 +499,23 @@ def _connect(db: Path) -> sqlite3.Connection:
     conn.execute("PRAGMA journal_mode=WAL")
     conn.execute("PRAGMA synchronous=NORMAL")
     return conn
+
+
+def _connect_readonly(db: Path) -> sqlite3.Connection:
+    """``mode=ro``: no write, no journal-mode change. A WAL store in a folder the user
+    cannot write (no ``-shm`` to create) is read as ``immutable``."""
+    from urllib.parse import quote
+
+    uri = f"file:{quote(str(db.resolve()))}?mode=ro"
+    conn = sqlite3.connect(uri, uri=True, timeout=30)
+    try:
+        _tables(conn)
+        return conn
+    except sqlite3.OperationalError:
+        conn.close()
+        if os.access(db.parent, os.W_OK):
+            raise
+    return sqlite3.connect(uri + "&immutable=1", uri=True, timeout=30)
 
 
 def _canon(value) -> str:

@@ -8,6 +8,7 @@ line on stderr and exit code 2.
 from __future__ import annotations
 
 import importlib
+import sys
 
 import click
 
@@ -26,8 +27,37 @@ VERBS = {
 }
 
 
+INTERRUPTED = ("interrupted; everything already stored is kept; rerun the same command to "
+               "continue")
+
+
 class LazyGroup(click.Group):
-    """Imports a verb's module only when that verb runs (or its help is asked)."""
+    """Imports a verb's module only when that verb runs (or its help is asked).
+
+    Its ``main`` makes every ending the user can cause one line: click's usage errors
+    (``error: ...``, exit 2) and Ctrl-C anywhere, start-up and final summary included
+    (``error: interrupted ...``, exit 130).
+    """
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True,
+             **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        from xres.cli._errors import UsageLine, one_line
+
+        try:
+            super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except (click.exceptions.Abort, KeyboardInterrupt):
+            one_line(INTERRUPTED, 130)
+        except UsageLine as exc:
+            exc.show()
+            sys.exit(exc.exit_code)
+        except click.UsageError as exc:
+            hint = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
+            one_line(exc.format_message() + hint, exc.exit_code)
+        except click.ClickException as exc:
+            one_line(exc.format_message(), exc.exit_code)
+        sys.exit(0)
 
     def list_commands(self, ctx):
         return [v for v in VERBS if importlib.util.find_spec(f"xres.cli.{VERBS[v]}")]

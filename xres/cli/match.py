@@ -45,7 +45,14 @@ def command(image_a, image_b, checkpoint, config, resolution, top, selection, de
     from xres.methods.xrcnet import XRCNetMethod
     from xres.model.resize import resized_shape
 
+    from xres.errors import XresError
+    from xres.eval.sweep import is_oom
+
     dev = parse_device(device)
+    check_output_path(out, "--out")
+    if plot is not None:
+        check_output_path(plot, "--plot")
+        check_plot_format(plot)
     img_a, img_b = read_image(image_a), read_image(image_b)
     for img in (img_a, img_b):  # a too-small resolution fails here, before the model loads
         resized_shape(img.shape[0], img.shape[1], resolution)
@@ -54,7 +61,13 @@ def command(image_a, image_b, checkpoint, config, resolution, top, selection, de
     method = XRCNetMethod(checkpoint, dev, config, selection, devices=devices,
                           memory_budget=budget, path="dense" if reference else "fast")
     start = time.perf_counter()
-    matches = method.match(img_a, img_b, resolution, top)
+    try:
+        matches = method.match(img_a, img_b, resolution, top)
+    except Exception as exc:
+        if not is_oom(exc):
+            raise
+        raise XresError(f"out of memory matching at {resolution} px; try a smaller "
+                        f"--resolution or --memory-budget") from None
     seconds = time.perf_counter() - start
     out.parent.mkdir(parents=True, exist_ok=True)
     matches.save_npz(out)
@@ -67,6 +80,32 @@ def command(image_a, image_b, checkpoint, config, resolution, top, selection, de
         draw_matches(img_a, img_b, matches.keypoints_A, matches.keypoints_B, plot,
                      title=f"{image_a.name} - {image_b.name}: {len(matches)} matches at {resolution} px")
         note(f"plot -> {plot}")
+
+
+def check_output_path(path: Path, option: str) -> None:
+    """Refuse, before any work, an output whose folder cannot exist (a file on the way) or
+    that is a folder."""
+    from xres.errors import XresError
+
+    if path.is_dir():
+        raise XresError(f"{option} {path} is a folder; give a file name")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise XresError(f"{option} {path}: {parent} is a file, not a folder; choose "
+                                f"another path")
+            break
+
+
+def check_plot_format(path: Path) -> None:
+    """The figure's format comes from its suffix: one matplotlib can write."""
+    from xres.errors import XresError
+    from xres.plot.style import FORMATS
+
+    suffix = path.suffix.lower().lstrip(".")
+    if suffix not in FORMATS:
+        raise XresError(f"--plot {path}: unknown figure format {suffix or '(none)'!r}; end "
+                        f"the name with one of {', '.join('.' + f for f in FORMATS)}")
 
 
 def _default_checkpoint() -> Path:

@@ -71,7 +71,7 @@ def command(runs, out_dir, formats, write_csv, figures, resolutions, baselines,
     # 1. read every run (HPatches rows or InLoc rows)
     hp_runs, inloc_runs = [], []
     for path in runs:
-        with RunStore.open(path) as store:
+        with RunStore.open(path, readonly=True) as store:
             if not store.rows() and D.has_inloc_rows(store):
                 inloc_runs.append(D.inloc_from_store(store, inloc_gt))
             else:

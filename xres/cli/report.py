@@ -19,7 +19,7 @@ def command(run, json_path):
     from xres.report import print_table, run_summary, write_json
     from xres.store import RunStore
 
-    with RunStore.open(run) as store:
+    with RunStore.open(run, readonly=True) as store:
         if store.manifest.get("dataset") == "inloc":
             _report_inloc(store, json_path)
             return

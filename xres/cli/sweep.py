@@ -184,7 +184,20 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
     # 3. the store: new, resumed, or refused
     store = _open_store(setup, manifest)
 
-    # 4. the sweep
+    # 4. the sweep (the store, and with it the run's lock, closed on every way out)
+    try:
+        _sweep(store, setup, pairs, matcher)
+    finally:
+        store.close()
+
+
+def _sweep(store, setup: dict, pairs, matcher) -> None:
+    """Run the sweep into the open ``store``, then print the summary."""
+    from xres import console
+    from xres.eval import sweep as engine
+
+    params, res_list, dev = setup["params"], setup["res_list"], setup["dev"]
+    save_matches, json_path = setup["save_matches"], setup["json_path"]
     try:
         if params["dataset"] == "inloc":
             result = engine.run_inloc(store=store, method=matcher, resolutions=res_list,
@@ -192,7 +205,6 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
                                       gt=params["gt"], top=params["top"],
                                       progress=console.progress)
             engine.print_inloc_result(result, console.out, store)
-            store.close()
             return
         total = len(res_list) * len(pairs)
         with console.progress(total, "sweep") as advance:
@@ -210,7 +222,6 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
     _print_summary(store, json_path)
     if params["dataset"] == "synthetic":
         console.note(HPATCHES_HINT)
-    store.close()
 
 
 HPATCHES_HINT = (
@@ -237,6 +248,7 @@ def _dataset_and_method(setup: dict, first=None):
                 console.note(message)
             pairs = ds.pairs()
             fingerprint, ds_info, ds_name = ds.fingerprint(), ds.info(), ds.name
+            setup["content"] = ds.content_files()
         else:
             fingerprint, ds_info, ds_name = engine.inloc_fingerprint(params["root"],
                                                                      params["shortlist"])
@@ -268,17 +280,27 @@ def _open_store(setup: dict, manifest: dict):
     resumed, options = setup["resumed"], manifest["options"]
     if resumed is not None:
         store = resumed
+        try:
+            store.lock()
+        except BaseException:
+            store.close()
+            raise
     else:
         name = setup["run_name"] or engine.default_run_name(manifest)
         folder = setup["runs_dir"] / name
-        store = RunStore.open(folder) if RunStore.exists(folder) else None
-        if store is None:
-            store = RunStore.create(folder, manifest)
+        store, created = RunStore.open_for_writing(folder, manifest)
+        if created:
             console.note(f"run: {folder} (new)")
-    store.check_compatible(manifest)
-    if store.manifest.get("options") != options:
-        store.set_manifest("options", options)
-    merged = distributed.merge_shards(store)
+    try:
+        store.check_compatible(manifest)
+        if setup.get("content") is not None:
+            store.check_files(*setup["content"])
+        if store.manifest.get("options") != options:
+            store.set_manifest("options", options)
+        merged = distributed.merge_shards(store)
+    except BaseException:
+        store.close()
+        raise
     if merged:
         console.note(f"run: merged {merged} row(s) from the shards of an interrupted "
                      f"torchrun sweep")

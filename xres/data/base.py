@@ -8,7 +8,8 @@ ground-truth homography each.
   FileNotFoundError / XresError, which the sweep records as a failed pair with the reason.
 - :class:`Dataset`: ``name``, ``pairs()``, ``fingerprint()`` (a hash that changes when the
   selected files change: stored in the run manifest so a resume on other data is refused),
-  ``info()`` (JSON-able description for the manifest) and ``notes`` (messages for the user).
+  ``info()`` (JSON-able description for the manifest), ``notes`` (messages for the user) and
+  ``content_files()`` (the files whose content the run fingerprints).
 
 A new dataset is one module with a ``Dataset`` subclass, plus one line in ``DATASETS``.
 """
@@ -92,6 +93,11 @@ class Dataset(ABC):
 
     def info(self) -> dict:
         return {"name": self.name}
+
+    def content_files(self) -> tuple[Path, list[Path]] | None:
+        """(root, files) whose content a run records so a resume on changed files is
+        refused (:meth:`xres.store.RunStore.check_files`); None: not tracked."""
+        return None
 
 
 def fingerprint_files(root: Path, files: Iterable[Path], extra: str = "") -> str:

@@ -140,6 +140,9 @@ class HPatches(Dataset):
     def fingerprint(self) -> str:
         return fingerprint_files(self.root, self._files(), extra=self.name)
 
+    def content_files(self) -> tuple[Path, list[Path]]:
+        return self.root, self._files()
+
     def info(self) -> dict:
         return {"name": self.name, "root": str(self.root), "selection": self.selection,
                 "sequences": self.sequences, "n_pairs": len(self.sequences) * (N_IMAGES - 1)}

@@ -24,10 +24,23 @@ def read_image(path: str | Path) -> np.ndarray:
     if path.is_dir():
         raise XresError(f"expected an image file, got a folder: {path}")
     data = np.fromfile(str(path), dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    try:
+        image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    except cv2.error as exc:  # e.g. a header claiming more than CV_IO_MAX_IMAGE_PIXELS
+        if "insufficient memory" in str(exc).lower():
+            raise MemoryError(f"out of memory decoding {path}") from None
+        why = "its header claims more pixels than OpenCV's limit CV_IO_MAX_IMAGE_PIXELS" \
+            if "CV_IO_MAX_IMAGE_PIXELS" in str(exc) else _cv_reason(exc)
+        raise XresError(f"not a readable image: {path} ({why})") from None
     if image is None:
         raise XresError(f"not a readable image: {path} (expected PNG, JPEG, PPM, ...)")
     return to_rgb(image, source=str(path))
+
+
+def _cv_reason(exc: BaseException) -> str:
+    """The useful part of an OpenCV error: its ``error: (-N:...) ...`` text, one line."""
+    text = " ".join(str(exc).split())
+    return text.split(" error: ", 1)[-1][:200]
 
 
 def to_rgb(image: np.ndarray, source: str = "image") -> np.ndarray:

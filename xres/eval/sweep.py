@@ -6,10 +6,11 @@ image loading), counts correct matches at 1..10 px (:mod:`xres.eval.metrics`), o
 writes the matches as npz, and commits the row before the next pair. Hence a sweep killed at
 any moment resumes with the same call and ends with exactly one row per key.
 
-- A pair whose image or homography is missing/corrupt, or that the method rejects
-  (XresError / ValueError), is stored as ``failed`` with the reason; the sweep goes on.
+- A pair whose image or homography is missing/corrupt, or whose loading or matching raises
+  any other error (OpenCV's included), is stored as ``failed`` with the reason; the sweep
+  goes on, and a resume does not retry it.
 - Out of memory (MemoryError, torch.cuda.OutOfMemoryError, a RuntimeError saying "out of
-  memory" / "can't allocate memory") stores that pair and the remaining pairs of that
+  memory" / "can't allocate memory", OpenCV's "Insufficient memory") stores that pair and the remaining pairs of that
   resolution as ``oom`` (without trying them) and goes on with the next resolution.
 - Peak memory per pair (``peak_mem_bytes``): on CUDA, ``torch.cuda.max_memory_allocated``
   during the pair (absolute: it includes the model's weights); on CPU, the growth of the
@@ -160,6 +161,8 @@ def is_oom(exc: BaseException) -> bool:
     except (ImportError, AttributeError):
         pass
     text = str(exc).lower()
+    if type(exc).__name__ == "error" and "insufficient memory" in text:  # cv2.error
+        return True
     return isinstance(exc, RuntimeError) and ("out of memory" in text
                                               or "can't allocate memory" in text)
 
@@ -189,14 +192,18 @@ def evaluate_pair(method, pair: Pair, resolution: int, top: int, device: str,
     base = {"resolution": resolution, "pair": pair.name, "split": pair.split}
     try:
         image_A, image_B, H = pair.load()
-    except (XresError, ValueError, OSError) as exc:
+    except Exception as exc:  # noqa: BLE001 - any error of one pair is that pair's row
+        if is_oom(exc):
+            raise
         return PairRow(**base, status="failed", reason=_reason(exc))
     try:
         with measure_peak(device) as peak:
             start = time.perf_counter()
             matches = method.match(image_A, image_B, resolution, top)
             seconds = time.perf_counter() - start
-    except (XresError, ValueError) as exc:
+    except Exception as exc:  # noqa: BLE001 - any error of one pair is that pair's row
+        if is_oom(exc):
+            raise
         return PairRow(**base, status="failed", reason=_reason(exc))
     kA = np.asarray(matches.keypoints_A, dtype=np.float64).reshape(-1, 2)[:top]
     kB = np.asarray(matches.keypoints_B, dtype=np.float64).reshape(-1, 2)[:top]

@@ -38,9 +38,11 @@ class Matches:
         return int(self.scores.shape[0])
 
     def save_npz(self, path) -> None:
-        """Write the export format of the official scripts."""
-        np.savez(path, keypoints_A=self.keypoints_A, keypoints_B=self.keypoints_B,
-                 scores=self.scores)
+        """Write the export format of the official scripts, to exactly ``path`` (numpy
+        would add ``.npz`` to a name without it)."""
+        with open(path, "wb") as f:
+            np.savez(f, keypoints_A=self.keypoints_A, keypoints_B=self.keypoints_B,
+                     scores=self.scores)
 
 
 class Method(Protocol):

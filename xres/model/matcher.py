@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from xres.errors import XresError
 from xres.methods.base import Matches
 from xres.model import extract, fast, reweight
 from xres.model.correlation import correlation_4d
@@ -81,6 +82,11 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
 
     def features(x):
         fine, coarse = model.features(x)
+        if not (bool(torch.isfinite(coarse).all()) and bool(torch.isfinite(fine).all())):
+            # NaN/inf would make every later argmax meaningless (or an IndexError)
+            raise XresError(f"the network gave non-finite (NaN or infinite) features at "
+                            f"{resolution} px; the checkpoint's weights are damaged or do "
+                            f"not fit this input")
         if path == "fast":  # laid out cell by cell now, so the raw map is freed at once
             fine = fast.FineGrid(fine, cfg.fine_coarse_ratio)
         return fine, coarse

@@ -127,7 +127,7 @@ def run_from_store(store: RunStore) -> RunData:
 
 def load_run(path: str | Path) -> RunData:
     """Read a run (folder or results.sqlite) for the HPatches figures."""
-    with RunStore.open(path) as store:
+    with RunStore.open(path, readonly=True) as store:
         return run_from_store(store)
 
 
@@ -195,7 +195,7 @@ def inloc_from_store(store: RunStore, gt: str | Path | None) -> InLocRunData:
 
 
 def load_inloc_run(path: str | Path, gt: str | Path | None = None) -> InLocRunData:
-    with RunStore.open(path) as store:
+    with RunStore.open(path, readonly=True) as store:
         return inloc_from_store(store, gt)
 
 
