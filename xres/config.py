@@ -76,28 +76,28 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
         return cls(backbone=d["backbone"], nc_learned=bool(d["nc_learned"]),
-                   nc_kernel_sizes=_int_tuple(d["nc_kernel_sizes"], "nc_kernel_sizes"),
-                   nc_channels=_int_tuple(d["nc_channels"], "nc_channels"),
-                   im_fe_ratio=_int(d.get("im_fe_ratio", 16), "im_fe_ratio"),
-                   fine_coarse_ratio=_int(d.get("fine_coarse_ratio", 4), "fine_coarse_ratio"))
+                   nc_kernel_sizes=as_int_tuple(d["nc_kernel_sizes"], "nc_kernel_sizes"),
+                   nc_channels=as_int_tuple(d["nc_channels"], "nc_channels"),
+                   im_fe_ratio=as_int(d.get("im_fe_ratio", 16), "im_fe_ratio"),
+                   fine_coarse_ratio=as_int(d.get("fine_coarse_ratio", 4), "fine_coarse_ratio"))
 
 
 def _is_int(value) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
-def _int(value, name: str) -> int:
+def as_int(value, name: str) -> int:
     if _is_int(value) or (isinstance(value, float) and value.is_integer()):
         return int(value)
     raise ValueError(f"{name} must be an integer, got {value!r}")
 
 
-def _int_tuple(value, name: str) -> tuple[int, ...]:
+def as_int_tuple(value, name: str) -> tuple[int, ...]:
     if _is_int(value):  # ``5`` for ``[5]``: an easy slip, refused rather than guessed
         raise ValueError(f"{name} must be a list of integers like [3, 3], got {value!r}")
     if not isinstance(value, (list, tuple)):
         raise ValueError(f"{name} must be a list of integers like [3, 3], got {value!r}")
-    return tuple(_int(v, name) for v in value)
+    return tuple(as_int(v, name) for v in value)
 
 
 def from_official_json(config: dict, source: str = "config") -> ModelConfig:
@@ -117,10 +117,10 @@ def from_official_json(config: dict, source: str = "config") -> ModelConfig:
         model = ModelConfig(
             backbone=config.get("backbone", "resnet101fpn_3_1024_4"),
             nc_learned=bool(nc.get("learned", True)),
-            nc_kernel_sizes=_int_tuple(nc.get("kernel_sizes", (3, 3)), "NCNet.kernel_sizes"),
-            nc_channels=_int_tuple(nc.get("channels", (16, 1)), "NCNet.channels"),
-            im_fe_ratio=_int(config.get("im_fe_ratio", 16), "im_fe_ratio"),
-            fine_coarse_ratio=_int(config.get("fine_coarse_ratio", 4), "fine_coarse_ratio"),
+            nc_kernel_sizes=as_int_tuple(nc.get("kernel_sizes", (3, 3)), "NCNet.kernel_sizes"),
+            nc_channels=as_int_tuple(nc.get("channels", (16, 1)), "NCNet.channels"),
+            im_fe_ratio=as_int(config.get("im_fe_ratio", 16), "im_fe_ratio"),
+            fine_coarse_ratio=as_int(config.get("fine_coarse_ratio", 4), "fine_coarse_ratio"),
             extra={"training": config.get("training", {})},
         )
     except ValueError as exc:

@@ -432,12 +432,16 @@ def merge_shards(store, remove: bool = True) -> int:
     main = store.manifest
     added = 0
     for path in shard_paths(store.folder):
-        with sqlite3.connect(str(path), timeout=30) as probe:  # rolls back a torn commit
-            tables = {r[0] for r in probe.execute(
-                "SELECT name FROM sqlite_master WHERE type='table'")}
-            stored = {k: json.loads(v) for k, v in probe.execute(
-                "SELECT key, value FROM manifest")} if "manifest" in tables else {}
-        probe.close()
+        try:
+            with sqlite3.connect(str(path), timeout=30) as probe:  # rolls back a torn commit
+                tables = {r[0] for r in probe.execute(
+                    "SELECT name FROM sqlite_master WHERE type='table'")}
+                stored = {k: json.loads(v) for k, v in probe.execute(
+                    "SELECT key, value FROM manifest")} if "manifest" in tables else {}
+            probe.close()
+        except (sqlite3.Error, ValueError) as exc:
+            raise XresError(f"shard {path} is damaged ({' '.join(str(exc).split())}); move "
+                            f"it away and rerun (the run's own rows are kept)") from None
         if not stored:  # killed while it was being created: no manifest, hence no rows
             if remove:
                 shutil.rmtree(path.parent, ignore_errors=True)

@@ -252,6 +252,9 @@ def _dataset_and_method(setup: dict, first=None):
         else:
             fingerprint, ds_info, ds_name = engine.inloc_fingerprint(params["root"],
                                                                      params["shortlist"])
+            from xres.data.inloc import read_shortlist
+
+            read_shortlist(params["shortlist"])  # a bad one is refused before a run is made
             pairs = []
     extra = {"devices": setup["rank_devs"]} if setup["rank_devs"] else {}
     try:

@@ -218,22 +218,35 @@ def make_synthetic(out: str | Path, sequences: int = 8, seed: int = 0,
     if size < 64:
         raise XresError(f"--size must be at least 64 px, got {size}")
     out = Path(out).expanduser()
-    if out.exists() and any(out.iterdir()):
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise XresError(f"{out} exists and is not empty; choose a new folder")
+    # written beside ``out`` and renamed into place when complete: a kill or a full disk
+    # leaves only the partial folder, which the next call replaces
+    partial = out.with_name(f".{out.name}.partial")
     try:
-        out.mkdir(parents=True, exist_ok=True)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.mkdir()
     except OSError as exc:
         raise XresError(f"cannot create {out}: {exc}") from None
-    photos = {}
-    for j, (name, photo_name) in enumerate(sequence_plan(sequences, tuple(images))):
-        if photo_name not in photos:
-            photos[photo_name] = load_photo(photo_name)
-        make_sequence(out / name, name[0], photos[photo_name],
-                      np.random.default_rng([seed, j]), size=size)
-        if progress:
-            progress()
-    params = synth_params(sequences, seed, size, images)
-    (out / "synth.json").write_text(json.dumps(params, indent=1))
+    try:
+        photos = {}
+        for j, (name, photo_name) in enumerate(sequence_plan(sequences, tuple(images))):
+            if photo_name not in photos:
+                photos[photo_name] = load_photo(photo_name)
+            make_sequence(partial / name, name[0], photos[photo_name],
+                          np.random.default_rng([seed, j]), size=size)
+            if progress:
+                progress()
+        params = synth_params(sequences, seed, size, images)
+        (partial / "synth.json").write_text(json.dumps(params, indent=1))
+        if out.exists():
+            out.rmdir()  # empty (checked above)
+        os.replace(partial, out)
+    except OSError as exc:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise XresError(f"cannot write the synthetic set {out}: {exc}; free some space or "
+                        f"choose another folder") from None
     return out
 
 
@@ -252,8 +265,9 @@ class SyntheticSet(HPatches):
         try:
             self.params = json.loads((root / "synth.json").read_text())
         except (OSError, ValueError):
-            raise XresError(f"{root} is not a synthetic set (no readable synth.json); make "
-                            f"one with 'xres synth {root}'") from None
+            raise XresError(f"{root} is not a synthetic set (no readable synth.json): give "
+                            f"a new or empty folder to make one there, or one made by 'xres "
+                            f"synth'") from None
         super().__init__(root, sequences=["[iv]_*"])
 
     def fingerprint(self) -> str:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from xres.data.inloc import GroundTruthPose, ImgListEntry, read_ground_truth, read_imglist
+from xres.errors import XresError
 from xres.eval.pose import camera_centre
 
 THRESHOLDS_M = (0.25, 0.5, 1.0)
@@ -162,9 +163,19 @@ def score_entries(entries: Iterable[ImgListEntry], gt: Mapping[str, GroundTruthP
 def score_file(result: str | Path, gt: str | Path | Mapping[str, GroundTruthPose],
                thresholds: Sequence[float] = THRESHOLDS_M,
                max_angle_deg: float = MAX_ANGLE_DEG) -> InLocScore:
-    """Score an ``ImgList`` .mat file against a ground-truth file (or loaded mapping)."""
+    """Score an ``ImgList`` .mat file against a ground-truth file (or loaded mapping).
+
+    Raises:
+        XresError: no query of the file is in the ground truth (0% would say nothing).
+    """
     gt_map = read_ground_truth(gt) if isinstance(gt, (str, Path)) else gt
-    return score_entries(read_imglist(result), gt_map, thresholds, max_angle_deg)
+    entries = list(read_imglist(result))
+    if not any(e.queryname in gt_map for e in entries):
+        example = f" (e.g. {entries[0].queryname!r}; the ground truth has " \
+                  f"{next(iter(gt_map), 'none')!r})" if entries else ""
+        raise XresError(f"{result}: none of its {len(entries)} queries is in the ground "
+                        f"truth{example}; give the ground truth of the same query set")
+    return score_entries(entries, gt_map, thresholds, max_angle_deg)
 
 
 def bands_by_resolution(scores: Mapping[int, InLocScore], floor: str = ALL_FLOORS

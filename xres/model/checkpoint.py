@@ -25,7 +25,8 @@ from pathlib import Path
 
 import torch
 
-from xres.config import ModelConfig, from_official_json, known_config, read_config_file
+from xres.config import (ModelConfig, as_int, as_int_tuple, from_official_json, known_config,
+                         read_config_file)
 from xres.errors import XresError
 from xres.model.backbone import BACKBONES
 from xres.model.xrcnet import XRCNet
@@ -147,10 +148,12 @@ def _official_config(args, path: Path) -> tuple[ModelConfig, str]:
         try:
             config = ModelConfig(
                 backbone=args.backbone, nc_learned=True,
-                nc_kernel_sizes=tuple(getattr(args, "ncons_kernel_sizes", (3, 3))),
-                nc_channels=tuple(getattr(args, "ncons_channels", (16, 1))),
-                fine_coarse_ratio=int(getattr(args, "fine_coarse_ratio", 4))).validate(
-                str(path))
+                nc_kernel_sizes=as_int_tuple(getattr(args, "ncons_kernel_sizes", (3, 3)),
+                                             "args.ncons_kernel_sizes"),
+                nc_channels=as_int_tuple(getattr(args, "ncons_channels", (16, 1)),
+                                         "args.ncons_channels"),
+                fine_coarse_ratio=as_int(getattr(args, "fine_coarse_ratio", 4),
+                                         "args.fine_coarse_ratio")).validate(str(path))
         except (TypeError, ValueError) as exc:
             raise XresError(f"{path}: its args do not describe a model ({exc}); pass "
                             f"--config FILE") from None

@@ -13,6 +13,7 @@ Every error is an :class:`XresError` whose message lists what is available.
 from __future__ import annotations
 
 import sqlite3
+import zipfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -330,7 +331,7 @@ def load_matches(run: RunData, row: PairRow) -> tuple[np.ndarray, np.ndarray]:
         with np.load(path, allow_pickle=False) as data:
             kA = np.asarray(data["keypoints_A"], float).reshape(-1, 2)
             kB = np.asarray(data["keypoints_B"], float).reshape(-1, 2)
-    except (OSError, ValueError, KeyError, EOFError) as exc:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
         raise XresError(f"saved matches {path} are damaged ({type(exc).__name__}); rerun the "
                         f"sweep with --save-matches into a new run") from None
     if len(kA) != len(kB) or not (np.isfinite(kA).all() and np.isfinite(kB).all()):
