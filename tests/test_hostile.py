@@ -586,6 +586,15 @@ def test_interrupted_creation_is_made_again(tmp_path, fake, leave):
     assert len(stored(runs / "r")) == 10
 
 
+@pytest.mark.parametrize("leave", [_zero_bytes, _no_tables, _tables_no_rows],
+                         ids=["zero-bytes", "no-tables", "no-rows"])
+def test_resume_of_a_blank_run_says_what_to_do(tmp_path, leave):
+    (tmp_path / "r").mkdir()
+    leave(tmp_path / "r" / "results.sqlite")
+    one_error_line(invoke("sweep", "--resume", tmp_path / "r"), "creation was interrupted",
+                   "rerun the sweep command")
+
+
 def test_creation_interrupted_leaves_no_store(tmp_path, fake, monkeypatch):
     """A full disk (or a kill) while the store is written: no results.sqlite appears, and
     the same command then works."""

@@ -132,6 +132,10 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
         path = Path(resume)
         if not path.exists() and (runs_dir / resume).exists():
             path = runs_dir / resume
+        if RunStore.is_blank(path):
+            raise XresError(f"run {path} holds no settings yet (its creation was "
+                            f"interrupted); rerun the sweep command that made it (not "
+                            f"--resume): it makes the run again")
         resumed = RunStore.open(path)
         stored = resumed.manifest.get("options", {})
         for key in RESUMABLE:
