@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import pickle
 import shutil
 import sqlite3
 import struct
@@ -26,7 +25,7 @@ from click.testing import CliRunner
 from xres.cli import cli
 from xres.methods import registry
 from xres.methods.base import Matches
-from xres.store import PairRow, RunStore
+from xres.store import RunStore
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_hpatches import make_tree
@@ -135,8 +134,8 @@ def test_official_npy_caches_read_as_numpy_reads_them(reference_dir):
     assert len(files) == 13
     for path in files:
         i_err, v_err, stats = np.load(path, allow_pickle=True)  # trusted official file
-        n_i, n_v = list(stats[0]).count("i") or N_PAIRS["i"], list(stats[0]).count("v") \
-            or N_PAIRS["v"]
+        splits = [str(s) for s in stats[0]]
+        n_i, n_v = splits.count("i") or N_PAIRS["i"], splits.count("v") or N_PAIRS["v"]
         got = read_baseline(path)
         np.testing.assert_array_equal(got["i"], [i_err[t] / n_i for t in range(1, 11)])
         np.testing.assert_array_equal(got["v"], [v_err[t] / n_v for t in range(1, 11)])
@@ -387,12 +386,11 @@ def test_huge_header_is_a_failed_row_and_resume_finishes(tmp_path, fake):
     runs = tmp_path / "runs"
     result = invoke(*sweep_args(tree, runs))
     assert result.exit_code == 0, result.output
-    rows = {p: s for _, p, s in stored(runs / "r")}
-    assert len(rows) == 10 and rows["v_tiny/1-3"] == "failed"
-    assert sum(s == "ok" for s in rows.values()) == 9
     with RunStore.open(runs / "r") as store:
-        assert "CV_IO_MAX_IMAGE_PIXELS" in store.rows()[-4].reason or any(
-            "CV_IO_MAX_IMAGE_PIXELS" in (r.reason or "") for r in store.rows())
+        rows = {r.pair: r for r in store.rows()}
+    assert len(rows) == 10 and rows["v_tiny/1-3"].status == "failed"
+    assert "CV_IO_MAX_IMAGE_PIXELS" in rows["v_tiny/1-3"].reason
+    assert sum(r.status == "ok" for r in rows.values()) == 9
     again = invoke(*sweep_args(tree, runs))
     assert again.exit_code == 0 and len(stored(runs / "r")) == 10
 
@@ -502,18 +500,19 @@ def _read_only(monkeypatch, db):
     return None
 
 
-@pytest.mark.parametrize("break_it, needle", [
-    (_locked, "locked"), (_disk_full, "full"), (_read_only, "cannot be written"),
+@pytest.mark.parametrize("break_it, needles", [
+    (_locked, ("locked", "rerun")), (_disk_full, ("full", "free some space", "rerun")),
+    (_read_only, ("cannot be written", "writable")),
 ], ids=["locked", "disk-full", "read-only"])
 def test_sqlite_errors_are_one_line_and_keep_rows(tmp_path, fake, monkeypatch, break_it,
-                                                  needle):
+                                                  needles):
     tree, runs = _interrupted_run(tmp_path, fake)
     before = stored(runs / "r")
     extra = [f"{i}" for i in range(200)]  # a long reason: pages must grow
     fake["method"] = Fake(ValueError(" ".join(extra)))
     blocker = break_it(monkeypatch, runs / "r" / "results.sqlite")
     try:
-        one_error_line(invoke(*sweep_args(tree, runs)), needle, "rerun" if needle != "cannot be written" else "writable")
+        one_error_line(invoke(*sweep_args(tree, runs)), *needles)
     finally:
         if blocker is not None:
             blocker.close()
@@ -558,8 +557,6 @@ def _zero_bytes(db: Path) -> None:
 
 
 def _no_tables(db: Path) -> None:
-    sqlite3.connect(str(db)).close()
-    db.write_bytes(b"")
     conn = sqlite3.connect(str(db))
     conn.execute("PRAGMA user_version = 1")
     conn.close()

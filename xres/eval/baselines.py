@@ -83,6 +83,7 @@ def _read_npy(path: Path) -> dict[str, np.ndarray]:
         n_v = seq_type.count("v") or N_PAIRS["v"]
         i_sum = np.array([float(i_err[t]) for t in range(1, 11)])
         v_sum = np.array([float(v_err[t]) for t in range(1, 11)])
-    except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:  # any malformed content: one clear message
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:
+        # any malformed content: one clear message
         raise _bad(path, f"cannot read it as a D2-Net cache ({type(exc).__name__})") from None
     return {"i": i_sum / n_i, "v": v_sum / n_v, "overall": (i_sum + v_sum) / (n_i + n_v)}

@@ -10,8 +10,9 @@ any moment resumes with the same call and ends with exactly one row per key.
   any other error (OpenCV's included), is stored as ``failed`` with the reason; the sweep
   goes on, and a resume does not retry it.
 - Out of memory (MemoryError, torch.cuda.OutOfMemoryError, a RuntimeError saying "out of
-  memory" / "can't allocate memory", OpenCV's "Insufficient memory") stores that pair and the remaining pairs of that
-  resolution as ``oom`` (without trying them) and goes on with the next resolution.
+  memory" / "can't allocate memory", OpenCV's "Insufficient memory") stores that pair and
+  the remaining pairs of that resolution as ``oom`` (without trying them) and goes on with
+  the next resolution.
 - Peak memory per pair (``peak_mem_bytes``): on CUDA, ``torch.cuda.max_memory_allocated``
   during the pair (absolute: it includes the model's weights); on CPU, the growth of the
   process resident set (RSS sampled every 2 ms from ``/proc/self/statm``) over its value
