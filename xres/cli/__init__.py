@@ -45,8 +45,8 @@ class LazyGroup(click.Group):
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         from xres.cli._errors import UsageLine, one_line
 
-        try:
-            super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:  # without standalone mode click returns ctx.exit's code (0 for --help)
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except (click.exceptions.Abort, KeyboardInterrupt):
             one_line(INTERRUPTED, 130)
         except UsageLine as exc:
@@ -57,7 +57,7 @@ class LazyGroup(click.Group):
             one_line(exc.format_message() + hint, exc.exit_code)
         except click.ClickException as exc:
             one_line(exc.format_message(), exc.exit_code)
-        sys.exit(0)
+        sys.exit(code if isinstance(code, int) else 0)
 
     def list_commands(self, ctx):
         return [v for v in VERBS if importlib.util.find_spec(f"xres.cli.{VERBS[v]}")]
