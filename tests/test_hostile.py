@@ -246,7 +246,10 @@ def test_train_resume_of_bad_state(tmp_path, damage):
 def test_train_config_file_wrong_types(tmp_path, config, needle):
     path = tmp_path / "c.json"
     path.write_text(json.dumps(config))
-    one_error_line(invoke("train", "--out", tmp_path / "t", "--config-file", path), needle)
+    tiny = ["--epochs", 1, "--iterations", 1, "--val-count", 1, "--image-size", 64,
+            "--batch-size", 1, "--num-key", 8]
+    one_error_line(invoke("train", "--out", tmp_path / "t", "--config-file", path, *tiny),
+                   needle)
     assert not (tmp_path / "t").exists()
 
 
