@@ -726,9 +726,14 @@ def _bad_counts(conn):
     conn.execute("UPDATE pair_rows SET n_matches = -3 WHERE pair = 'i_tiny/1-2'")
 
 
+def _bad_resolution(conn):
+    conn.execute("UPDATE pair_rows SET resolution = 'big' WHERE pair = 'i_tiny/1-2'")
+
+
 @pytest.mark.parametrize("damage", [_bad_manifest, _bad_correct_json, _bad_correct_length,
-                                    _bad_status, _bad_counts],
-                         ids=["manifest-json", "row-json", "row-length", "status", "counts"])
+                                    _bad_status, _bad_counts, _bad_resolution],
+                         ids=["manifest-json", "row-json", "row-length", "status", "counts",
+                              "resolution"])
 @pytest.mark.parametrize("verb", ["report", "plot"])
 def test_damaged_content_is_named(tmp_path, sweep_run, damage, verb):
     db = sweep_run / "results.sqlite"

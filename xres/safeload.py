@@ -57,7 +57,7 @@ class RestrictedUnpickler(pickle.Unpickler):
             raise pickle.UnpicklingError(f"refused global {module}.{name}") from None
 
 
-def load_npy(path: str | Path):
+def load_npy(path: str | Path) -> np.ndarray:
     """The content of a ``.npy`` file: an array, or the objects of an object array.
 
     Raises:
@@ -93,7 +93,8 @@ def load_npy(path: str | Path):
     return array
 
 
-def torch_load(path: str | Path, what: str, allowed: tuple = (), map_location="cpu"):
+def torch_load(path: str | Path, what: str, allowed: tuple = (),
+               map_location: str | object = "cpu") -> object:
     """``torch.load(path, weights_only=True)`` with ``allowed`` globals; bad files raise an
     XresError naming ``what`` the file should be. Nothing in the file is executed."""
     import torch

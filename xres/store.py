@@ -361,8 +361,12 @@ class RunStore:
 
     # -- rows ----------------------------------------------------------------------------
     def done_keys(self) -> set[tuple[int, str]]:
-        return {(int(r), p) for r, p in self.conn.execute(
-            "SELECT resolution, pair FROM pair_rows")}
+        try:
+            return {(int(r), str(p)) for r, p in self.conn.execute(
+                "SELECT resolution, pair FROM pair_rows")}
+        except (TypeError, ValueError):
+            raise XresError(f"{self.db_path} is damaged: a row's resolution is not an "
+                            f"integer; restore the file from a copy or delete that row") from None
 
     def add_row(self, row: PairRow) -> None:
         """Insert (or replace) one row and commit it.
@@ -452,8 +456,7 @@ class RunStore:
                 raise XresError(explain_sqlite_error(exc, self.db_path)) from None
 
     def resolutions(self) -> list[int]:
-        return [int(r[0]) for r in self.conn.execute(
-            "SELECT DISTINCT resolution FROM pair_rows ORDER BY resolution")]
+        return sorted({r for r, _ in self.done_keys()})
 
 
 def _acquire_lock(folder: Path):
