@@ -34,7 +34,7 @@ def command(run, json_path, common_pairs, bootstrap, bootstrap_seed):
     from xres.store import RunStore
 
     bootstrap = check_resamples(bootstrap)
-    with RunStore.open(run) as store:
+    with RunStore.open(run, readonly=True) as store:
         if store.manifest.get("dataset") == "inloc":
             _report_inloc(store, json_path)
             return

@@ -201,6 +201,10 @@ def _sweep(ctx: click.Context, group) -> None:
 
         def open_resumed():
             nonlocal resumed
+            if RunStore.is_blank(path):
+                raise XresError(f"run {path} holds no settings yet (its creation was "
+                                f"interrupted); rerun the sweep command that made it (not "
+                                f"--resume): it makes the run again")
             resumed = RunStore.open(path)
             return resumed.manifest
 
@@ -265,7 +269,6 @@ def _sweep(ctx: click.Context, group) -> None:
     if group is not None:
         _run_distributed(group, setup)
         return
-    save_matches, json_path = o["save_matches"], o["json_path"]
 
     # 2. dataset and method
     pairs, matcher, manifest = _dataset_and_method(setup)
@@ -273,7 +276,20 @@ def _sweep(ctx: click.Context, group) -> None:
     # 3. the store: new, resumed, or refused
     store = _open_store(setup, manifest)
 
-    # 4. the sweep
+    # 4. the sweep (the store, and with it the run's lock, closed on every way out)
+    try:
+        _sweep_into(store, setup, pairs, matcher)
+    finally:
+        store.close()
+
+
+def _sweep_into(store, setup: dict, pairs, matcher) -> None:
+    """Run the sweep into the open ``store``, then print the summary."""
+    from xres import console
+    from xres.eval import sweep as engine
+
+    params, res_list = setup["params"], setup["res_list"]
+    save_matches, json_path = setup["save_matches"], setup["json_path"]
     try:
         if params["dataset"] == "inloc":
             pipe = _inloc_pipeline(params)
@@ -286,7 +302,6 @@ def _sweep(ctx: click.Context, group) -> None:
                                       progress=console.progress, pipeline=pipe,
                                       scan_cache_gb=setup["scan_cache_gb"])
             engine.print_inloc_result(result, console.out, store)
-            store.close()
             return
         total = len(res_list) * len(pairs)
         with console.progress(total, "sweep") as advance:
@@ -307,7 +322,6 @@ def _sweep(ctx: click.Context, group) -> None:
     _print_summary(store, json_path, setup["table"])
     if params["dataset"] == "synthetic":
         console.note(HPATCHES_HINT)
-    store.close()
 
 
 HPATCHES_HINT = (
@@ -334,9 +348,13 @@ def _dataset_and_method(setup: dict, first=None):
                 console.note(message)
             pairs = ds.pairs()
             fingerprint, ds_info, ds_name = ds.fingerprint(), ds.info(), ds.name
+            setup["content"] = ds.content_files()
         else:
             fingerprint, ds_info, ds_name = engine.inloc_fingerprint(params["root"],
                                                                      params["shortlist"])
+            from xres.data.inloc import read_shortlist
+
+            read_shortlist(params["shortlist"])  # a bad one is refused before a run is made
             engine._inloc_module().check_scan_folder(params["root"], _inloc_pipeline(params))
             pairs = []
     extra = {"devices": setup["rank_devs"]} if setup["rank_devs"] else {}
@@ -377,24 +395,34 @@ def _open_store(setup: dict, manifest: dict):
     resumed, options = setup["resumed"], manifest["options"]
     if resumed is not None:
         store = resumed
+        try:
+            store.lock()
+        except BaseException:
+            store.close()
+            raise
     else:
         name = setup["run_name"] or engine.default_run_name(manifest)
         folder = setup["runs_dir"] / name
-        store = RunStore.open(folder) if RunStore.exists(folder) else None
-        if store is None:
-            store = RunStore.create(folder, manifest)
+        store, created = RunStore.open_for_writing(folder, manifest)
+        if created:
             console.note(f"run: {folder} (new)")
     legacy = engine.legacy_identity(manifest["dataset"])
-    store.check_compatible(manifest, legacy=legacy)
-    stored = store.manifest
-    for key in legacy:  # a run of an older xres: record what it was made with
-        if key not in stored:
-            store.set_manifest(key, legacy[key])
-    if stored.get("options") != options:
-        store.set_manifest("options", options)
-    if manifest.get("pairs") and not store.manifest.get("pairs"):
-        store.set_manifest("pairs", manifest["pairs"])  # a run made before pairs were stored
-    merged = distributed.merge_shards(store)
+    try:
+        store.check_compatible(manifest, legacy=legacy)
+        if setup.get("content") is not None:
+            store.check_files(*setup["content"])
+        stored = store.manifest
+        for key in legacy:  # a run of an older xres: record what it was made with
+            if key not in stored:
+                store.set_manifest(key, legacy[key])
+        if stored.get("options") != options:
+            store.set_manifest("options", options)
+        if manifest.get("pairs") and not store.manifest.get("pairs"):
+            store.set_manifest("pairs", manifest["pairs"])  # a run made before pairs were stored
+        merged = distributed.merge_shards(store)
+    except BaseException:
+        store.close()
+        raise
     if merged:
         console.note(f"run: merged {merged} row(s) from the shards of an interrupted "
                      f"torchrun sweep")

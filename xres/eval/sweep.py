@@ -6,11 +6,13 @@ image loading), counts correct matches at 1..10 px (:mod:`xres.eval.metrics`), o
 writes the matches as npz, and commits the row before the next pair. Hence a sweep killed at
 any moment resumes with the same call and ends with exactly one row per key.
 
-- A pair whose image or homography is missing/corrupt, or that the method rejects
-  (XresError / ValueError), is stored as ``failed`` with the reason; the sweep goes on.
+- A pair whose image or homography is missing/corrupt, or whose loading or matching raises
+  any other error (OpenCV's included), is stored as ``failed`` with the reason; the sweep
+  goes on, and a resume does not retry it.
 - Out of memory (MemoryError, torch.cuda.OutOfMemoryError, a RuntimeError saying "out of
-  memory" / "can't allocate memory") stores that pair and the remaining pairs of that
-  resolution as ``oom`` (without trying them) and goes on with the next resolution.
+  memory" / "can't allocate memory", OpenCV's "Insufficient memory") stores that pair and
+  the remaining pairs of that resolution as ``oom`` (without trying them) and goes on with
+  the next resolution.
 - The matches are scaled by the run's ``protocol`` (:mod:`xres.eval.protocol`) before they
   are scored and saved; each ok row also gets the corner error of the RANSAC homography
   estimated from them (``h_error``, :mod:`xres.eval.homography`).
@@ -198,6 +200,8 @@ def is_oom(exc: BaseException) -> bool:
     except (ImportError, AttributeError):
         pass
     text = str(exc).lower()
+    if type(exc).__name__ == "error" and "insufficient memory" in text:  # cv2.error
+        return True
     return isinstance(exc, RuntimeError) and ("out of memory" in text
                                               or "can't allocate memory" in text)
 
@@ -227,14 +231,18 @@ def evaluate_pair(method, pair: Pair, resolution: int, top: int, device: str,
     base = {"resolution": resolution, "pair": pair.name, "split": pair.split}
     try:
         image_A, image_B, H = pair.load()
-    except (XresError, ValueError, OSError) as exc:
+    except Exception as exc:  # noqa: BLE001 - any error of one pair is that pair's row
+        if is_oom(exc):
+            raise
         return PairRow(**base, status="failed", reason=_reason(exc))
     try:
         with measure_peak(device) as peak:
             start = time.perf_counter()
             matches = method.match(image_A, image_B, resolution, top)
             seconds = time.perf_counter() - start
-    except (XresError, ValueError) as exc:
+    except Exception as exc:  # noqa: BLE001 - any error of one pair is that pair's row
+        if is_oom(exc):
+            raise
         return PairRow(**base, status="failed", reason=_reason(exc))
     kA = np.asarray(matches.keypoints_A, dtype=np.float64).reshape(-1, 2)[:top]
     kB = np.asarray(matches.keypoints_B, dtype=np.float64).reshape(-1, 2)[:top]
@@ -258,13 +266,22 @@ def _reason(exc: BaseException) -> str:
     return " ".join(f"{type(exc).__name__}: {exc}".split())[:500]
 
 
-def warm_up(method) -> None:
+def warm_up(method, note: Callable[[str], None] | None = None) -> None:
     """One untimed match of the method's own small pair (``method.warm_up()``, where it has
     one), so that no stored time includes the process's start-up on a device (CUDA context,
-    cuBLAS/cuDNN handles, first-use kernel choice); once per process and method."""
+    cuBLAS/cuDNN handles, first-use kernel choice); once per process and method.
+
+    A warm-up that fails (damaged weights, out of memory) stops nothing: the pairs then fail
+    and are recorded with their own reason, as without a warm-up."""
     if getattr(method, "_xres_warmed", False) or not hasattr(method, "warm_up"):
         return
-    method.warm_up()
+    try:
+        method.warm_up()
+    except Exception as exc:  # noqa: BLE001 - the pairs record the error as theirs
+        if note is not None:
+            note(f"the untimed warm-up match failed ({_reason(exc)}); the first pair's time "
+                 f"includes the start-up")
+        return
     try:
         method._xres_warmed = True
     except AttributeError:  # a method that takes no attributes warms up again next call
@@ -304,7 +321,7 @@ def run_sweep(store: RunStore, method, pairs: Sequence[Pair], resolutions: Seque
         advance(skipped, f"resuming: {skipped} stored")
     folder = (Path(matches_folder or store.folder)) if save_matches else None
     if any((r, p.name) not in done for r in resolutions for p in wanted[r]):
-        warm_up(method)
+        warm_up(method, note)
     for resolution in resolutions:
         todo = [p for p in wanted[resolution] if (resolution, p.name) not in done]
         for index, pair in enumerate(todo):

@@ -14,6 +14,7 @@ Every error is an :class:`XresError` whose message lists what is available.
 from __future__ import annotations
 
 import sqlite3
+import zipfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -155,7 +156,7 @@ def run_from_store(store: RunStore, common_pairs: bool = False,
 def load_run(path: str | Path, common_pairs: bool = False,
              bootstrap: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> RunData:
     """Read a run (folder or results.sqlite) for the HPatches figures."""
-    with RunStore.open(path) as store:
+    with RunStore.open(path, readonly=True) as store:
         return run_from_store(store, common_pairs, bootstrap, seed)
 
 
@@ -225,7 +226,7 @@ def inloc_from_store(store: RunStore, gt: str | Path | None) -> InLocRunData:
 
 
 def load_inloc_run(path: str | Path, gt: str | Path | None = None) -> InLocRunData:
-    with RunStore.open(path) as store:
+    with RunStore.open(path, readonly=True) as store:
         return inloc_from_store(store, gt)
 
 
@@ -261,7 +262,11 @@ def baseline_files(specs: Iterable[str], dirs: Iterable[str | Path] = (),
         if not d.is_dir():
             raise NotADirectoryError(f"baseline folder not found: {d}")
         files = sorted(p for p in d.iterdir() if p.is_file() and not p.name.startswith("."))
-        chosen += [(p, p.stem) for p in files if p.suffix in suffixes]
+        found = [(p, p.stem) for p in files if p.suffix in suffixes]
+        if not found:
+            raise XresError(f"baseline folder {d} has no {' or '.join(suffixes)} file; give "
+                            f"the cache-top folder of the official release")
+        chosen += found
         skipped += [p for p in files if p.suffix not in suffixes]
     labels = [label for _, label in chosen]
     twice = sorted({lb for lb in labels if labels.count(lb) > 1})
@@ -352,5 +357,14 @@ def load_matches(run: RunData, row: PairRow) -> tuple[np.ndarray, np.ndarray]:
     path = resolve_run(run.folder) / row.matches_path
     if not path.is_file():
         raise FileNotFoundError(f"saved matches not found: {path}")
-    with np.load(path) as data:
-        return np.asarray(data["keypoints_A"], float), np.asarray(data["keypoints_B"], float)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            kA = np.asarray(data["keypoints_A"], float).reshape(-1, 2)
+            kB = np.asarray(data["keypoints_B"], float).reshape(-1, 2)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        raise XresError(f"saved matches {path} are damaged ({type(exc).__name__}); rerun the "
+                        f"sweep with --save-matches into a new run") from None
+    if len(kA) != len(kB) or not (np.isfinite(kA).all() and np.isfinite(kB).all()):
+        raise XresError(f"saved matches {path} are damaged (unequal lengths or non-finite "
+                        f"coordinates)")
+    return kA, kB
