@@ -17,6 +17,7 @@ VERBS = {
     "info": "info",
     "sweep": "sweep",
     "report": "report",
+    "runs": "runs",
     "export": "export",
     "synth": "synth",
     "plot": "plot",

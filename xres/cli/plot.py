@@ -7,7 +7,8 @@ bootstrap intervals (``area``), how often each resolution is X over the bootstra
 when the sweep saved them). InLoc runs (``inloc_rows``): localised vs distance and the
 accuracy bands against resolution (``inloc``), scored with ``--inloc-gt`` or the ground truth
 the sweep was given, published ``.mat`` results overlaid with ``--baseline-mat``.
-Several RUNs share each figure, labelled by run name.
+Several RUNs share each figure, labelled by run name. Without RUN: the most recently changed
+run under ``--runs-dir`` (:func:`xres.runs.latest_run`), named on stderr.
 """
 
 from __future__ import annotations
@@ -17,12 +18,15 @@ from pathlib import Path
 import click
 
 from xres.cli._errors import one_line_errors
+from xres.runs import DEFAULT_RUNS_DIR
 
 FIGURES = ("mma", "area", "cost", "baselines", "matches", "inloc", "xdist")
 
 
 @click.command("plot")
-@click.argument("runs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.argument("runs", nargs=-1, type=click.Path(path_type=Path))
+@click.option("--runs-dir", type=click.Path(path_type=Path), default=DEFAULT_RUNS_DIR,
+              show_default=True, help="Without RUN: the most recent run in this folder.")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
               help="Folder for the figures [default: figures/ in the first RUN].")
 @click.option("--format", "formats", default="png", show_default=True,
@@ -57,10 +61,11 @@ FIGURES = ("mma", "area", "cost", "baselines", "matches", "inloc", "xdist")
 @click.option("--bootstrap-seed", type=int, default=0, show_default=True,
               help="Seed of the bootstrap resamples.")
 @one_line_errors
-def command(runs, out_dir, formats, write_csv, figures, resolutions, baselines,
+def command(runs, runs_dir, out_dir, formats, write_csv, figures, resolutions, baselines,
             baseline_dirs, pairs, inloc_gt, baseline_mats, common_pairs, bootstrap,
             bootstrap_seed):
-    """Figures of RUN(s) (run folders or their results.sqlite) as PNG / PDF."""
+    """Figures of RUN(s) (run folders or their results.sqlite; default: the most recent run
+    under --runs-dir) as PNG / PDF."""
     from xres import console
     from xres.errors import XresError
     from xres.plot import data as D
@@ -70,6 +75,10 @@ def command(runs, out_dir, formats, write_csv, figures, resolutions, baselines,
     from xres.eval.bootstrap import check_resamples
 
     fmts = parse_formats(formats)
+    if not runs:
+        from xres.cli.runs import most_recent
+
+        runs = (most_recent(runs_dir),)
     bootstrap = check_resamples(bootstrap)
     wanted = None
     if figures is not None:

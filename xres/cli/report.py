@@ -1,4 +1,5 @@
-"""``xres report RUN``: reprint a sweep's table (and optimal X) from its store."""
+"""``xres report [RUN]``: reprint a sweep's table (and optimal X) from its store; without RUN
+the most recently changed run under ``--runs-dir`` (:func:`xres.runs.latest_run`)."""
 
 from __future__ import annotations
 
@@ -7,10 +8,13 @@ from pathlib import Path
 import click
 
 from xres.cli._errors import one_line_errors
+from xres.runs import DEFAULT_RUNS_DIR
 
 
 @click.command("report")
-@click.argument("run", type=click.Path(path_type=Path))
+@click.argument("run", required=False, type=click.Path(path_type=Path))
+@click.option("--runs-dir", type=click.Path(path_type=Path), default=DEFAULT_RUNS_DIR,
+              show_default=True, help="Without RUN: the most recent run in this folder.")
 @click.option("--json", "json_path", type=click.Path(path_type=Path), default=None,
               help="Write the summary as JSON to this file ('-' for stdout, no table).")
 @click.option("--common-pairs", is_flag=True,
@@ -23,17 +27,21 @@ from xres.cli._errors import one_line_errors
 @click.option("--bootstrap-seed", type=int, default=0, show_default=True,
               help="Seed of the bootstrap resamples.")
 @one_line_errors
-def command(run, json_path, common_pairs, bootstrap, bootstrap_seed):
-    """Print the results of RUN (a run folder or its results.sqlite).
+def command(run, runs_dir, json_path, common_pairs, bootstrap, bootstrap_seed):
+    """Print the results of RUN (a run folder or its results.sqlite; default: the most
+    recent run under --runs-dir, named on stderr).
 
     X and the best per split come only from complete resolutions (every selected pair ok);
     with --common-pairs from the pairs every resolution has ok.
     """
     from xres.eval.bootstrap import check_resamples
+    from xres.cli.runs import most_recent
     from xres.report import print_table, run_summary, write_json
     from xres.store import RunStore
 
     bootstrap = check_resamples(bootstrap)
+    if run is None:
+        run = most_recent(runs_dir)
     with RunStore.open(run) as store:
         if store.manifest.get("dataset") == "inloc":
             _report_inloc(store, json_path)
