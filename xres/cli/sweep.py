@@ -18,6 +18,8 @@ from pathlib import Path
 import click
 
 from xres.cli._errors import one_line_errors
+from xres.presets import PRESETS
+from xres.presets import help_text as preset_help
 
 DATASETS = ("synthetic", "hpatches", "inloc")
 # options restored from the manifest by --resume when not given on the command line
@@ -31,6 +33,10 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
 
 
 @click.command("sweep")
+@click.option("--preset", "preset_name", type=click.Choice(list(PRESETS)), default=None,
+              is_eager=True, callback=lambda ctx, _, value: _apply_preset(ctx, value),
+              help=f"Named settings; options given beside it override them (a resolution "
+                   f"option replaces its range). {preset_help()}.")
 @click.option("--dataset", type=click.Choice(DATASETS), default="synthetic", show_default=True,
               help="synthetic: made from scikit-image photographs and cached (no download).")
 @click.option("--root", type=click.Path(path_type=Path), default=None,
@@ -138,7 +144,7 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
                    "resumes the run) [default: torchrun's, 0].")
 @click.pass_context
 @one_line_errors
-def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, synth_size,
+def command(ctx, preset_name, dataset, root, sequences, image_list, synth_sequences, seed, synth_size,
             shortlist, gt, inloc_lifting, inloc_pnp, inloc_rank, dsift, scan_cache_gb, method,
             checkpoint, config, minimum, maximum, step, resolutions, top, protocol, device,
             run_name, runs_dir, resume, retry, common_pairs, bootstrap, bootstrap_seed,
@@ -169,6 +175,13 @@ def command(ctx, dataset, root, sequences, image_list, synth_sequences, seed, sy
               "checkpoint": checkpoint, "config": config, "top": top, "device": device,
               "inloc_lifting": inloc_lifting, "inloc_pnp": inloc_pnp, "inloc_rank": inloc_rank,
               "dsift": dsift, "protocol": protocol}
+    if preset_name is not None:
+        params["preset"] = _preset_used(ctx, preset_name)
+        if params["preset"]["range_replaced"]:  # the preset's range gives way to the user's
+            minimum, maximum, step, resolutions = (
+                v if _source(ctx, k) != click.core.ParameterSource.DEFAULT_MAP else None
+                for k, v in (("minimum", minimum), ("maximum", maximum), ("step", step),
+                             ("resolutions", resolutions)))
     given = {k for k in params if _given(ctx, k)}
     range_given = any(_given(ctx, k) for k in ("minimum", "maximum", "step", "resolutions"))
 
@@ -530,5 +543,44 @@ def _torchrun_line(ctx: click.Context, device, nproc_per_node, nnodes, rdzv_endp
 
 
 def _given(ctx: click.Context, name: str) -> bool:
+    """Given on the command line, in the environment or by --preset (not click's default)."""
     source = ctx.get_parameter_source(name)
     return source not in (None, click.core.ParameterSource.DEFAULT)
+
+
+def _source(ctx: click.Context, name: str):
+    return ctx.get_parameter_source(name)
+
+
+def _apply_preset(ctx: click.Context, name: str | None) -> str | None:
+    """--preset (eager): its settings become the defaults of the options parsed after it."""
+    if name is not None:
+        from xres.presets import preset
+
+        ctx.default_map = {**(ctx.default_map or {}), **preset(name)}
+    return name
+
+
+def _preset_used(ctx: click.Context, name: str) -> dict:
+    """What the preset set and what the command line overrode, stated on stderr and kept in
+    the run's options (``preset``)."""
+    from xres import console
+    from xres.presets import RANGE_KEYS, expand, flag, preset
+
+    settings = preset(name)
+    from_map = click.core.ParameterSource.DEFAULT_MAP
+    overridden = [k for k in settings if _source(ctx, k) != from_map]
+    # --resolutions beside a --min/--max/--step preset (or the reverse) replaces its range;
+    # --max beside a --min/--max/--step preset changes only the maximum
+    family = {"resolutions"} if "resolutions" in settings else {"minimum", "maximum", "step"}
+    user_range = [k for k in RANGE_KEYS if k not in settings and _given(ctx, k)
+                  and _source(ctx, k) != from_map]
+    range_replaced = any(k not in family for k in user_range)
+    used = {k: v for k, v in settings.items() if k not in overridden
+            and not (range_replaced and k in RANGE_KEYS)}
+    beside = [flag(k) for k in overridden + user_range]
+    extra = f"; given beside it: {', '.join(beside)}" if beside else ""
+    console.err.print(f"preset {name}: {expand(used)}{extra}", markup=False, highlight=False,
+                      soft_wrap=True)
+    return {"name": name, "settings": used, "overridden": beside,
+            "range_replaced": range_replaced}
