@@ -289,3 +289,126 @@ def _bootstrap_table(summary: dict, Table, box):
                       _fmt(s["p_best"]), f"{'yes' if vs['as_good'] else 'no'} "
                                          f"({vs['p_not_below']:.3f})")
     return table
+
+
+# -- the summary as files a paper or a spreadsheet reads (xres report --format) ------------
+FORMATS = ("table", "csv", "json", "markdown", "latex")
+CSV_COLUMNS = ("resolution", "split", "complete", "optimal", "best", "n_ok", "n_failed",
+               "n_oom", "n_expected", *(f"mma_{t}" for t in range(1, 11)), "area", "area_lo",
+               "area_hi", "p_best", "seconds_per_pair", "peak_mem_bytes")
+
+
+def summary_records(summary: dict) -> list[dict]:
+    """One flat record per (resolution, split), columns :data:`CSV_COLUMNS`; ``optimal``:
+    this resolution is X (overall line only), ``best``: the best of its split; ``area_lo``,
+    ``area_hi``: the 95% bootstrap interval (None without the bootstrap)."""
+    optimal = summary["optimal"]
+    records = []
+    for s in summary["resolutions"]:
+        for split in ("i", "v", "overall"):
+            ci = (s.get("area_ci") or {}).get(split) or (None, None)
+            mma = list(s["mma"][split]) + [None] * (10 - len(s["mma"][split]))
+            records.append({
+                "resolution": s["resolution"], "split": split,
+                "complete": bool(s.get("complete", True)),
+                "optimal": split == "overall" and optimal.get("overall") == s["resolution"],
+                "best": optimal.get(split) == s["resolution"],
+                "n_ok": s["n_ok"], "n_failed": s["n_failed"], "n_oom": s["n_oom"],
+                "n_expected": s.get("n_expected"),
+                **{f"mma_{t}": mma[t - 1] for t in range(1, 11)},
+                "area": s["area"][split], "area_lo": ci[0], "area_hi": ci[1],
+                "p_best": s.get("p_best") if split == "overall" else None,
+                "seconds_per_pair": s.get("seconds_per_pair"),
+                "peak_mem_bytes": s.get("peak_mem_bytes")})
+    return records
+
+
+def to_csv(summary: dict) -> str:
+    """:func:`summary_records` as CSV (header line, empty cells for None)."""
+    import csv
+    import io
+
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=CSV_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for record in summary_records(summary):
+        writer.writerow({k: "" if v is None else v for k, v in record.items()})
+    return buffer.getvalue()
+
+
+def _paper_rows(summary: dict) -> tuple[list[str], list[list[tuple[str, bool]]], list[str]]:
+    """(header, rows of (cell, bold), notes) of the table a paper pastes: per resolution the
+    area of each split (with its 95% interval when bootstrapped) and the overall MMA at
+    1/3/5/10 px; the best of each column of areas (X for the overall one) in bold."""
+    optimal = summary["optimal"]
+    header = ["px", "illum area", "view area", "overall area", *(f"MMA@{t}" for t in MMA_AT)]
+    rows, notes = [], []
+    for s in summary["resolutions"]:
+        res = s["resolution"]
+        mark = " (X)" if optimal.get("overall") == res else ""
+        mark += "" if s.get("complete", True) else " !"
+        row = [(f"{res}{mark}", False)]
+        for split in ("i", "v", "overall"):
+            ci = (s.get("area_ci") or {}).get(split)
+            cell = _fmt(s["area"][split]) + (f" {_interval(ci)}" if ci and ci[0] is not None
+                                              else "")
+            row.append((cell, optimal.get(split) == res))
+        row += [(_fmt(s["mma"]["overall"][t - 1]), False) for t in MMA_AT]
+        rows.append(row)
+    manifest = summary.get("manifest", {})
+    notes.append(f"{manifest.get('method', '?')} on {manifest.get('dataset', '?')}, top "
+                 f"{manifest.get('top', '?')}, protocol {run_protocol(manifest)}. Area under "
+                 f"the MMA curve over 1..6 px (max 5)"
+                 + ("; in brackets the 95% paired bootstrap interval" if summary.get("bootstrap")
+                    else "") + "; bold: best per split, X: optimal resolution.")
+    if any(not s.get("complete", True) for s in summary["resolutions"]):
+        notes.append("!: incomplete resolution (not every selected pair ok), never X or a best.")
+    return header, rows, notes
+
+
+def to_markdown(summary: dict) -> str:
+    """The paper table (:func:`_paper_rows`) as a GitHub Markdown table and its caption."""
+    header, rows, notes = _paper_rows(summary)
+    lines = ["| " + " | ".join(header) + " |",
+             "|" + "|".join("---:" for _ in header) + "|"]
+    for row in rows:
+        lines.append("| " + " | ".join(f"**{c}**" if bold else c for c, bold in row) + " |")
+    return "\n".join(lines) + "\n\n" + " ".join(notes) + "\n"
+
+
+LATEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
+                 "_": r"\_", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}",
+                 "^": r"\textasciicircum{}"}
+
+
+def latex_escape(text: str) -> str:
+    """``text`` with LaTeX's special characters escaped."""
+    return "".join(LATEX_SPECIAL.get(c, c) for c in str(text))
+
+
+def to_latex(summary: dict) -> str:
+    """The paper table (:func:`_paper_rows`) as a LaTeX ``table`` with a ``tabular`` (plain
+    ``\\hline`` rules: no package needed), the caption from the run's settings."""
+    header, rows, notes = _paper_rows(summary)
+    spec = "r" * len(header)
+    body = [" & ".join(latex_escape(h) for h in header) + r" \\", r"\hline"]
+    for row in rows:
+        body.append(" & ".join(rf"\textbf{{{latex_escape(c)}}}" if bold else latex_escape(c)
+                               for c, bold in row) + r" \\")
+    return "\n".join([r"\begin{table}", r"\centering",
+                      rf"\caption{{{latex_escape(' '.join(notes))}}}",
+                      rf"\begin{{tabular}}{{{spec}}}", r"\hline", *body, r"\hline",
+                      r"\end{tabular}", r"\end{table}"]) + "\n"
+
+
+def render(summary: dict, fmt: str) -> str:
+    """The summary as ``csv``, ``json``, ``markdown`` or ``latex`` text."""
+    if fmt == "csv":
+        return to_csv(summary)
+    if fmt == "json":
+        return json.dumps(summary, indent=1) + "\n"
+    if fmt == "markdown":
+        return to_markdown(summary)
+    if fmt == "latex":
+        return to_latex(summary)
+    raise ValueError(f"unknown format {fmt!r}; expected one of {', '.join(FORMATS[1:])}")

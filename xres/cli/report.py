@@ -10,6 +10,9 @@ import click
 from xres.cli._errors import one_line_errors
 from xres.runs import DEFAULT_RUNS_DIR
 
+# xres.report.FORMATS (not imported here: numpy would load for --help)
+FORMATS = ("table", "csv", "json", "markdown", "latex")
+
 
 @click.command("report")
 @click.argument("run", required=False, type=click.Path(path_type=Path))
@@ -17,6 +20,10 @@ from xres.runs import DEFAULT_RUNS_DIR
               show_default=True, help="Without RUN: the most recent run in this folder.")
 @click.option("--json", "json_path", type=click.Path(path_type=Path), default=None,
               help="Write the summary as JSON to this file ('-' for stdout, no table).")
+@click.option("--format", "fmt", type=click.Choice(FORMATS), default="table", show_default=True,
+              help="stdout: table (rich), csv (one line per resolution and split), json "
+                   "(the summary), markdown or latex (areas with their 95% intervals and "
+                   "MMA, a table a paper pastes).")
 @click.option("--common-pairs", is_flag=True,
               help="Areas over the pairs that are ok at every resolution (says how many), so "
                    "resolutions with failures compare on equal terms.")
@@ -27,7 +34,7 @@ from xres.runs import DEFAULT_RUNS_DIR
 @click.option("--bootstrap-seed", type=int, default=0, show_default=True,
               help="Seed of the bootstrap resamples.")
 @one_line_errors
-def command(run, runs_dir, json_path, common_pairs, bootstrap, bootstrap_seed):
+def command(run, runs_dir, json_path, fmt, common_pairs, bootstrap, bootstrap_seed):
     """Print the results of RUN (a run folder or its results.sqlite; default: the most
     recent run under --runs-dir, named on stderr).
 
@@ -36,7 +43,8 @@ def command(run, runs_dir, json_path, common_pairs, bootstrap, bootstrap_seed):
     """
     from xres.eval.bootstrap import check_resamples
     from xres.cli.runs import most_recent
-    from xres.report import print_table, run_summary, write_json
+    from xres.errors import XresError
+    from xres.report import print_table, render, run_summary, write_json
     from xres.store import RunStore
 
     bootstrap = check_resamples(bootstrap)
@@ -44,10 +52,15 @@ def command(run, runs_dir, json_path, common_pairs, bootstrap, bootstrap_seed):
         run = most_recent(runs_dir)
     with RunStore.open(run) as store:
         if store.manifest.get("dataset") == "inloc":
-            _report_inloc(store, json_path)
+            if fmt not in ("table", "json"):
+                raise XresError(f"--format {fmt} is for HPatches runs; {store.folder} is an "
+                                f"InLoc run (use --format table or json)")
+            _report_inloc(store, "-" if fmt == "json" else json_path)
             return
         summary = run_summary(store, common_pairs, bootstrap, bootstrap_seed)
-    if str(json_path) != "-":
+    if fmt != "table":
+        print(render(summary, fmt), end="")
+    elif str(json_path) != "-":
         print_table(summary)
     if json_path is not None:
         write_json(summary, json_path)
