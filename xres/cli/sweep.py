@@ -76,7 +76,8 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
               help="InLoc DensePV: memory for the scans kept once read (the least recently "
                    "used go first; the numbers do not depend on it).")
 @click.option("--method", default="xrcnet", show_default=True,
-              help="Matcher: xrcnet or sift (SIFT + mutual nearest neighbours, no checkpoint).")
+              help="Matcher: xrcnet, sift (SIFT + mutual nearest neighbours, no checkpoint), a "
+                   "plugin of entry point group xres.methods, or module:Class.")
 @click.option("--checkpoint", "-c", type=click.Path(path_type=Path), default=None,
               help="xrcnet checkpoint [default: the shipped demo model].")
 @click.option("--config", type=click.Path(path_type=Path), default=None,
@@ -224,11 +225,9 @@ def command(ctx, preset_name, dataset, root, sequences, image_list, synth_sequen
     res_list, notes = engine.parse_resolutions(minimum, maximum, step, resolutions, device=dev)
     for message in notes:
         console.note(f"note: {message}")
-    from xres.methods.registry import FACTORIES, NEEDS_CHECKPOINT, default_checkpoint
+    from xres.methods.registry import NEEDS_CHECKPOINT, check_method_name, default_checkpoint
 
-    if params["method"] not in FACTORIES:
-        raise XresError(f"unknown method {params['method']!r}; expected one of "
-                        f"{', '.join(FACTORIES)}")
+    check_method_name(params["method"])
     if params["method"] in NEEDS_CHECKPOINT:
         ckpt = params["checkpoint"]
         if ckpt is None:
