@@ -1,6 +1,7 @@
-"""``xres export RUN --format official-txt|d2net-npy --out DIR``: a sweep's MMA curves in the
-formats of the official XRCNet script and of the D2-Net benchmark (one file per resolution),
-so existing plotting scripts, and ``xres plot --baseline``, read them unchanged."""
+"""``xres export RUN --format official-txt|d2net-npy|hloc-h5 --out DIR``: a sweep's MMA curves
+in the formats of the official XRCNet script and of the D2-Net benchmark (one file per
+resolution), so existing plotting scripts, and ``xres plot --baseline``, read them unchanged;
+or its saved matches as one hloc-style ``<prefix>_matches.h5`` (:mod:`xres.eval.hloc_export`)."""
 
 from __future__ import annotations
 
@@ -13,11 +14,13 @@ from xres.cli._errors import one_line_errors
 
 @click.command("export")
 @click.argument("run", type=click.Path(path_type=Path))
-@click.option("--format", "fmt", type=click.Choice(["official-txt", "d2net-npy"]),
+@click.option("--format", "fmt", type=click.Choice(["official-txt", "d2net-npy", "hloc-h5"]),
               required=True,
               help="official-txt: lines MMA_i / MMA_v / MMA (1..10 px), as the official "
                    "XRCNet script; d2net-npy: the D2-Net benchmark cache (a pickle, as the "
-                   "official caches).")
+                   "official caches); hloc-h5: the matches of a run swept with "
+                   "--save-matches, one <prefix>_matches.h5 (a group per resolution, "
+                   "pair -> keypoints0, keypoints1, scores; needs xres[h5]).")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True,
               help="Folder for the files <prefix>_<resolution>_<top>.txt|.npy (made if "
                    "missing; files of the same name are replaced).")
@@ -47,8 +50,16 @@ def command(run, fmt, out_dir, prefix, resolutions):
         raise XresError(f"run {name} has no rows to export; run or resume it with "
                         f"'xres sweep --resume {run}'")
     try:
-        paths, notes = export_rows(rows, fmt, out_dir, prefix or name,
-                                   int(manifest.get("top", 0)), run_protocol(manifest), wanted)
+        if fmt == "hloc-h5":
+            from xres.eval.hloc_export import write_hloc_h5
+
+            path, notes = write_hloc_h5(store.folder, rows, Path(out_dir) /
+                                        f"{prefix or name}_matches.h5", manifest, wanted)
+            paths = [path]
+        else:
+            paths, notes = export_rows(rows, fmt, out_dir, prefix or name,
+                                       int(manifest.get("top", 0)), run_protocol(manifest),
+                                       wanted)
     except ValueError as exc:
         raise XresError(str(exc)) from None
     for message in notes:
