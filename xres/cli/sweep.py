@@ -76,10 +76,12 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
               help="InLoc DensePV: memory for the scans kept once read (the least recently "
                    "used go first; the numbers do not depend on it).")
 @click.option("--method", default="xrcnet", show_default=True,
-              help="Matcher: xrcnet, sift (SIFT + mutual nearest neighbours, no checkpoint), a "
-                   "plugin of entry point group xres.methods, or module:Class.")
-@click.option("--checkpoint", "-c", type=click.Path(path_type=Path), default=None,
-              help="xrcnet checkpoint [default: the shipped demo model].")
+              help="Matcher: xrcnet, sift (SIFT + mutual nearest neighbours, no checkpoint), "
+                   "loftr or disk-lightglue (kornia: pip install 'xres[kornia]'; --weights "
+                   "FILE), a plugin of entry point group xres.methods, or module:Class.")
+@click.option("--checkpoint", "--weights", "-c", type=click.Path(path_type=Path), default=None,
+              help="xrcnet checkpoint [default: the shipped demo model]; for loftr and "
+                   "disk-lightglue the weights file (--weights) [default: random weights].")
 @click.option("--config", type=click.Path(path_type=Path), default=None,
               help="Official-layout JSON config overriding the one the checkpoint names.")
 @click.option("--min", "--min-resolution", "minimum", type=int, default=None,

@@ -43,8 +43,22 @@ def _xrcnet(checkpoint=None, device="cpu", config=None, **kw):
     return XRCNetMethod(ckpt, device=device, config=config, **kw)
 
 
+def _loftr(checkpoint=None, device="cpu", config=None, **kw):
+    from xres.methods.loftr import LoFTRMethod
+
+    return LoFTRMethod(checkpoint, device=device, **kw)
+
+
+def _disk_lightglue(checkpoint=None, device="cpu", config=None, **kw):
+    from xres.methods.disk_lightglue import DiskLightGlueMethod
+
+    return DiskLightGlueMethod(checkpoint, device=device, **kw)
+
+
 # name -> factory(checkpoint=None, device="cpu", config=None, **kw) -> method
-FACTORIES: dict[str, Callable] = {"xrcnet": _xrcnet, "sift": _sift}
+# (loftr, disk-lightglue: kornia, pip install 'xres[kornia]'; checkpoint = --weights FILE)
+FACTORIES: dict[str, Callable] = {"xrcnet": _xrcnet, "sift": _sift, "loftr": _loftr,
+                                  "disk-lightglue": _disk_lightglue}
 NEEDS_CHECKPOINT = {"xrcnet"}
 
 
