@@ -106,7 +106,9 @@ def test_disk_lightglue_weights_with_released_names(tmp_path):
             for i in range(ref.glue.conf.n_layers):
                 key = key.replace(f"transformers.{i}.{kind}.", f"{kind}.{i}.")
         released[key] = value
-    assert lightglue_names(released, ref.glue.conf.n_layers).keys() == glue.keys()
+    del released["confidence_thresholds"]   # a derived buffer the released file lacks
+    assert lightglue_names(released, ref.glue.conf.n_layers).keys() == (
+        glue.keys() - {"confidence_thresholds"})
     path = tmp_path / "w.pt"
     torch.save({"disk": {"extractor": ref.disk.state_dict()}, "lightglue": released}, path)
     method = DiskLightGlueMethod(path, filter_threshold=0.0)

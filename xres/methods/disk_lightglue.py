@@ -76,8 +76,12 @@ class DiskLightGlueMethod:
                                 f"README, kornia methods); it has {', '.join(map(str, obj))}")
             disk = obj["disk"].get("extractor", obj["disk"])
             fit(self.disk, disk, path, "kornia's DISK ('disk')")
-            fit(self.glue, lightglue_names(obj["lightglue"], self.glue.conf.n_layers), path,
-                "kornia's LightGlue ('lightglue')")
+            glue = lightglue_names(obj["lightglue"], self.glue.conf.n_layers)
+            # buffers derived from the config (confidence_thresholds) may be absent from the
+            # released file: the model's own are the same numbers
+            for key, buffer in self.glue.named_buffers():
+                glue.setdefault(key, buffer)
+            fit(self.glue, glue, path, "kornia's LightGlue ('lightglue')")
         dev = torch.device(self.device)
         self.disk.eval().to(dev)
         self.glue.eval().to(dev)
