@@ -818,8 +818,8 @@ def test_inloc_score_with_no_common_query(tmp_path):
     (["sweep", "--no-such-option"], "No such option"),
     (["nosuchverb"], "No such command"),
     (["sweep", "--top", "0"], "--top"),
-    (["report"], "Missing argument"),
-], ids=["missing-argument", "unknown-option", "unknown-verb", "bad-value", "report-no-run"])
+    (["compare"], "Missing argument"),
+], ids=["missing-argument", "unknown-option", "unknown-verb", "bad-value", "compare-no-run"])
 def test_usage_errors_are_one_line(args, needle):
     one_error_line(invoke(*args), needle, "--help")
 

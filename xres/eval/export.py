@@ -73,13 +73,13 @@ def _pair_order(pair: str) -> tuple[str, int]:
         return pair, 0
 
 
-def export_rows(rows: list[PairRow], fmt: str, out_dir: str | Path, prefix: str, top: int,
-                protocol: str = "xres",
-                resolutions: list[int] | None = None) -> tuple[list[Path], list[str]]:
-    """Write one file per resolution, ``<prefix>_<resolution>_<top><suffix>`` (the official
-    naming, e.g. ``xrcnet_3000_2000.txt``). Returns (paths, notes)."""
-    if fmt not in FORMATS:
-        raise ValueError(f"unknown export format {fmt!r}; expected one of {', '.join(FORMATS)}")
+def rows_by_resolution(rows: list[PairRow], resolutions: list[int] | None = None
+                       ) -> tuple[dict[int, list[PairRow]], list[int]]:
+    """(rows per resolution, the resolutions asked for: all the run has by default).
+
+    Raises:
+        ValueError: a resolution asked for is not in the run.
+    """
     by_res: dict[int, list[PairRow]] = {}
     for r in rows:
         by_res.setdefault(int(r.resolution), []).append(r)
@@ -88,6 +88,17 @@ def export_rows(rows: list[PairRow], fmt: str, out_dir: str | Path, prefix: str,
     if missing:
         raise ValueError(f"resolution(s) {', '.join(map(str, missing))} not in the run; it "
                          f"has {', '.join(map(str, sorted(by_res))) or 'no rows'}")
+    return by_res, wanted
+
+
+def export_rows(rows: list[PairRow], fmt: str, out_dir: str | Path, prefix: str, top: int,
+                protocol: str = "xres",
+                resolutions: list[int] | None = None) -> tuple[list[Path], list[str]]:
+    """Write one file per resolution, ``<prefix>_<resolution>_<top><suffix>`` (the official
+    naming, e.g. ``xrcnet_3000_2000.txt``). Returns (paths, notes)."""
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown export format {fmt!r}; expected one of {', '.join(FORMATS)}")
+    by_res, wanted = rows_by_resolution(rows, resolutions)
     out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)

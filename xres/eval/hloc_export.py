@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from xres.errors import XresError
+from xres.eval.export import rows_by_resolution
 from xres.store import PairRow
 
 
@@ -53,14 +54,7 @@ def write_hloc_h5(folder: Path, rows: list[PairRow], path: Path, manifest: dict,
         import h5py
     except ImportError:
         raise XresError("--format hloc-h5 needs h5py: pip install 'xres[h5]'") from None
-    by_res: dict[int, list[PairRow]] = {}
-    for r in rows:
-        by_res.setdefault(int(r.resolution), []).append(r)
-    wanted = sorted(by_res) if resolutions is None else [int(r) for r in resolutions]
-    missing = [r for r in wanted if r not in by_res]
-    if missing:
-        raise ValueError(f"resolution(s) {', '.join(map(str, missing))} not in the run; it "
-                         f"has {', '.join(map(str, sorted(by_res))) or 'no rows'}")
+    by_res, wanted = rows_by_resolution(rows, resolutions)
     saved = {res: [r for r in by_res[res] if r.status == "ok" and r.matches_path
                    and (folder / r.matches_path).is_file()] for res in wanted}
     if not any(saved.values()):
