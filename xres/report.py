@@ -110,7 +110,7 @@ def _homography_table(summary: dict, Table, box):
     if not rows:
         return None
     optimal_h = summary.get("optimal_homography") or {}
-    table = Table(title="homography accuracy (RANSAC H from the matches, corner error)",
+    table = Table(title="homography accuracy (RANSAC H, corner error)",
                   box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1))
     for name, justify in (("px", "right"), ("split", "left"), ("<=1/3/5 px", "right"),
                           ("AUC@1/3/5", "left"), ("no H", "right")):
