@@ -153,3 +153,13 @@ def test_curves_array_from_rows():
     np.testing.assert_array_equal(out[0, 0], 1.0)
     np.testing.assert_array_equal(out[1, 0], [0.25] * 5 + [1.0] * 5)
     assert (curves_array(rows, ["i_a/1-2"], [480]) == 0).all()   # no match: MMA 0
+
+
+def test_cli_defaults_are_the_bootstrap_defaults():
+    """The CLI states the defaults without importing numpy (instant --help): they must be
+    the engine's."""
+    from xres.cli import _options
+    from xres.eval import bootstrap
+
+    assert _options.BOOTSTRAP_RESAMPLES == bootstrap.DEFAULT_RESAMPLES
+    assert _options.BOOTSTRAP_SEED == bootstrap.DEFAULT_SEED

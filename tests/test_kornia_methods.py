@@ -18,8 +18,9 @@ import torch
 from xres.errors import XresError
 from xres.methods import registry
 from xres.methods.disk_lightglue import DiskLightGlueMethod, lightglue_names
-from xres.methods.kornia_common import resized_shape, to_native
+from xres.methods.kornia_common import to_native
 from xres.methods.loftr import LoFTRMethod
+from xres.model.resize import resized_shape
 from xres.store import RunStore
 
 sys.path.insert(0, str(Path(__file__).parent))

@@ -9,7 +9,8 @@ import pytest
 from xres.errors import XresError
 from xres.eval.metrics import correct_counts
 from xres.methods.registry import build_method
-from xres.methods.sift import SiftMethod, resized_shape
+from xres.methods.sift import SiftMethod
+from xres.model.resize import resized_shape
 
 
 @pytest.fixture(scope="module")

@@ -18,6 +18,7 @@ from pathlib import Path
 import click
 
 from xres.cli._errors import one_line_errors
+from xres.cli._options import results_options
 from xres.runs import DEFAULT_RUNS_DIR
 
 FIGURES = ("mma", "area", "cost", "baselines", "matches", "inloc", "xdist")
@@ -52,14 +53,10 @@ FIGURES = ("mma", "area", "cost", "baselines", "matches", "inloc", "xdist")
               help="InLoc ground truth .mat [default: the one the sweep was given].")
 @click.option("--baseline-mat", "baseline_mats", multiple=True, metavar="FILE[:LABEL]",
               help="Published InLoc ImgList .mat to overlay (repeatable).")
-@click.option("--common-pairs", is_flag=True,
-              help="Areas over the pairs that are ok at every resolution of a run.")
-@click.option("--bootstrap", "bootstrap", type=int, default=1000,
-              show_default=True,
-              help="Paired bootstrap resamples for the error bars and the xdist figure "
-                   "(0: none).")
-@click.option("--bootstrap-seed", type=int, default=0, show_default=True,
-              help="Seed of the bootstrap resamples.")
+@results_options(
+    common_pairs_help=("Areas over the pairs that are ok at every resolution of a run."),
+    bootstrap_help=("Paired bootstrap resamples for the error bars and the xdist figure "
+                    "(0: none)."))
 @one_line_errors
 def command(runs, runs_dir, out_dir, formats, write_csv, figures, resolutions, baselines,
             baseline_dirs, pairs, inloc_gt, baseline_mats, common_pairs, bootstrap,

@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from xres.cli._errors import one_line_errors
+from xres.cli._options import results_options
 from xres.runs import DEFAULT_RUNS_DIR
 
 # xres.report.FORMATS (not imported here: numpy would load for --help)
@@ -24,15 +25,11 @@ FORMATS = ("table", "csv", "json", "markdown", "latex")
               help="stdout: table (rich), csv (one line per resolution and split), json "
                    "(the summary), markdown or latex (areas with their 95% intervals and "
                    "MMA, a table a paper pastes).")
-@click.option("--common-pairs", is_flag=True,
-              help="Areas over the pairs that are ok at every resolution (says how many), so "
-                   "resolutions with failures compare on equal terms.")
-@click.option("--bootstrap", "bootstrap", type=int, default=1000,
-              show_default=True,
-              help="Paired bootstrap resamples of the pairs for the 95% intervals, X's "
-                   "distribution and the cheapest resolution as good as X (0: none).")
-@click.option("--bootstrap-seed", type=int, default=0, show_default=True,
-              help="Seed of the bootstrap resamples.")
+@results_options(
+    common_pairs_help=("Areas over the pairs that are ok at every resolution (says how many), so "
+                       "resolutions with failures compare on equal terms."),
+    bootstrap_help=("Paired bootstrap resamples of the pairs for the 95% intervals, X's "
+                    "distribution and the cheapest resolution as good as X (0: none)."))
 @one_line_errors
 def command(run, runs_dir, json_path, fmt, common_pairs, bootstrap, bootstrap_seed):
     """Print the results of RUN (a run folder or its results.sqlite; default: the most

@@ -18,6 +18,7 @@ from pathlib import Path
 import click
 
 from xres.cli._errors import one_line_errors
+from xres.cli._options import results_options
 from xres.presets import PRESETS
 from xres.presets import help_text as preset_help
 
@@ -114,15 +115,11 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
 @click.option("--retry", "retry", default=None, metavar="oom,failed",
               help="With a run that exists: delete its rows of these statuses first, so they "
                    "are computed again (e.g. after freeing memory); a plain resume keeps them.")
-@click.option("--common-pairs", is_flag=True,
-              help="Table: areas over the pairs that are ok at every resolution (says how "
-                   "many), so resolutions with failures compare on equal terms.")
-@click.option("--bootstrap", "bootstrap", type=int, default=1000,
-              show_default=True,
-              help="Table: paired bootstrap resamples of the pairs for the 95% intervals, "
-                   "X's distribution and the cheapest resolution as good as X (0: none).")
-@click.option("--bootstrap-seed", type=int, default=0, show_default=True,
-              help="Seed of the bootstrap resamples.")
+@results_options(
+    common_pairs_help=("Table: areas over the pairs that are ok at every resolution (says how "
+                       "many), so resolutions with failures compare on equal terms."),
+    bootstrap_help=("Table: paired bootstrap resamples of the pairs for the 95% intervals, "
+                    "X's distribution and the cheapest resolution as good as X (0: none)."))
 @click.option("--save-matches", is_flag=True, help="Write each pair's matches as npz.")
 @click.option("--json", "json_path", type=click.Path(path_type=Path), default=None,
               help="Also write the summary as JSON to this file ('-' for stdout).")
@@ -148,11 +145,11 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
 @click.pass_context
 @one_line_errors
 def command(ctx, preset_name, dataset, root, sequences, image_list, synth_sequences, seed,
-            synth_size, shortlist, gt, inloc_lifting, inloc_pnp, inloc_rank, dsift, scan_cache_gb, method,
-            checkpoint, config, minimum, maximum, step, resolutions, top, protocol, device,
-            run_name, runs_dir, resume, retry, common_pairs, bootstrap, bootstrap_seed,
-            save_matches, json_path, devices, launcher, nproc_per_node, nnodes, rdzv_endpoint,
-            max_restarts):
+            synth_size, shortlist, gt, inloc_lifting, inloc_pnp, inloc_rank, dsift,
+            scan_cache_gb, method, checkpoint, config, minimum, maximum, step, resolutions, top,
+            protocol, device, run_name, runs_dir, resume, retry, common_pairs, bootstrap,
+            bootstrap_seed, save_matches, json_path, devices, launcher, nproc_per_node, nnodes,
+            rdzv_endpoint, max_restarts):
     """Evaluate a matcher at several test resolutions; print MMA, areas and the optimal X."""
     from xres import console, distributed
     from xres.errors import XresError

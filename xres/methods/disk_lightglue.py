@@ -24,8 +24,16 @@ import numpy as np
 
 from xres.errors import XresError
 from xres.methods.base import Matches
-from xres.methods.kornia_common import (RANDOM_SEED, fit, import_kornia, load_weights,
-                                        resized_shape, seeded, to_native, to_tensor)
+from xres.methods.kornia_common import (
+    RANDOM_SEED,
+    fit,
+    import_kornia,
+    load_weights,
+    seeded,
+    to_native,
+    to_tensor,
+)
+from xres.model.resize import resized_shape
 
 MULTIPLE = 16
 MAX_KEYPOINTS = 2048

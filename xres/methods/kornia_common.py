@@ -29,18 +29,6 @@ def import_kornia():
     return kornia
 
 
-def resized_shape(height: int, width: int, resolution: int, multiple: int) -> tuple[int, int]:
-    """(h, w) with the longer side ``resolution``, each side floored to a multiple of
-    ``multiple``; XresError when a side would vanish."""
-    scale = resolution / max(height, width)
-    h = int(np.floor(height * scale / multiple)) * multiple
-    w = int(np.floor(width * scale / multiple)) * multiple
-    if h < multiple or w < multiple:
-        raise XresError(f"resolution {resolution} is too small for a {width}x{height} image "
-                        f"(each side must reach {multiple} px)")
-    return h, w
-
-
 def to_tensor(image: np.ndarray, shape: tuple[int, int], device: str, grey: bool):
     """uint8 RGB (H, W, 3) -> float (1, C, h, w) in [0, 1], bilinear to ``shape``."""
     import torch

@@ -20,8 +20,16 @@ from pathlib import Path
 import numpy as np
 
 from xres.methods.base import Matches
-from xres.methods.kornia_common import (RANDOM_SEED, fit, import_kornia, load_weights,
-                                        resized_shape, seeded, to_native, to_tensor)
+from xres.methods.kornia_common import (
+    RANDOM_SEED,
+    fit,
+    import_kornia,
+    load_weights,
+    seeded,
+    to_native,
+    to_tensor,
+)
+from xres.model.resize import resized_shape
 
 MULTIPLE = 8
 THRESHOLD = 0.2  # kornia's default coarse threshold (the pretrained models' config)

@@ -11,21 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from xres.errors import XresError
 from xres.methods.base import Matches
-
-STRIDE = 16
-
-
-def resized_shape(height: int, width: int, resolution: int) -> tuple[int, int]:
-    """(h, w) with the longer side ``resolution``, each side floored to a multiple of 16."""
-    scale = resolution / max(height, width)
-    h = int(np.floor(height * scale / STRIDE)) * STRIDE
-    w = int(np.floor(width * scale / STRIDE)) * STRIDE
-    if h < STRIDE or w < STRIDE:
-        raise XresError(f"resolution {resolution} is too small for a {width}x{height} image "
-                        f"(each side must reach {STRIDE} px)")
-    return h, w
+from xres.model.resize import resized_shape
 
 
 class SiftMethod:

@@ -17,21 +17,25 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-def resized_shape(height: int, width: int, resolution: int) -> tuple[int, int]:
-    """(height, width) after resizing the longer side to ``resolution``, floored to x16."""
+def resized_shape(height: int, width: int, resolution: int,
+                  multiple: int = STRIDE) -> tuple[int, int]:
+    """(height, width) after resizing the longer side to ``resolution``, each side floored to
+    a multiple of ``multiple`` (16, the coarse stride, for XRCNet and SIFT; other matchers
+    have their own)."""
     scale = resolution / max(height, width)
-    h = int(np.floor(height * scale / STRIDE)) * STRIDE
-    w = int(np.floor(width * scale / STRIDE)) * STRIDE
-    if h < STRIDE or w < STRIDE:
+    h = int(np.floor(height * scale / multiple)) * multiple
+    w = int(np.floor(width * scale / multiple)) * multiple
+    if h < multiple or w < multiple:
         raise XresError(
             f"resolution {resolution} is too small for a {width}x{height} image: each side "
-            f"must reach at least {STRIDE} px after resizing (try {min_resolution(height, width)} or more)")
+            f"must reach at least {multiple} px after resizing (try "
+            f"{min_resolution(height, width, multiple)} or more)")
     return h, w
 
 
-def min_resolution(height: int, width: int) -> int:
-    """The smallest resolution whose resized image has both sides >= 16 px."""
-    return int(np.ceil(STRIDE * max(height, width) / min(height, width)))
+def min_resolution(height: int, width: int, multiple: int = STRIDE) -> int:
+    """The smallest resolution whose resized image has both sides >= ``multiple`` px."""
+    return int(np.ceil(multiple * max(height, width) / min(height, width)))
 
 
 def round_resolution(resolution: int) -> int:
