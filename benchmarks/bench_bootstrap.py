@@ -24,8 +24,9 @@ from xres.eval.metrics import THRESHOLDS
 TARGET_S = 2.0
 
 
-def synthetic_curves(n_pairs: int, n_resolutions: int, seed: int = 0
-                     ) -> tuple[np.ndarray, list[str]]:
+def synthetic_curves(
+    n_pairs: int, n_resolutions: int, seed: int = 0
+) -> tuple[np.ndarray, list[str]]:
     """(pairs, resolutions, 10) curves in [0, 1] and the split of each pair (i first)."""
     rng = np.random.default_rng(seed)
     n_i = round(n_pairs * 260 / 540)
@@ -55,15 +56,21 @@ def main(argv=None) -> int:
         times.append(time.perf_counter() - start)
         if first is None:
             first = boot
-        elif not (np.array_equal(first.interval["overall"], boot.interval["overall"])
-                  and np.array_equal(first.p_best, boot.p_best)):
+        elif not (
+            np.array_equal(first.interval["overall"], boot.interval["overall"])
+            and np.array_equal(first.p_best, boot.p_best)
+        ):
             raise SystemExit("error: the same seed gave other numbers")
     best = min(times)
-    print(f"paired bootstrap: {args.pairs} pairs x {args.resolutions} resolutions x "
-          f"{args.resamples} resamples: {best:.3f} s (fastest of {len(times)}; "
-          f"{', '.join(f'{t:.3f}' for t in times)})")
-    print(f"X = {first.x} px, P(X) = {first.p_best[first.at(first.x)]:.3f}, cheapest as good "
-          f"as X = {first.cheapest} px")
+    print(
+        f"paired bootstrap: {args.pairs} pairs x {args.resolutions} resolutions x "
+        f"{args.resamples} resamples: {best:.3f} s (fastest of {len(times)}; "
+        f"{', '.join(f'{t:.3f}' for t in times)})"
+    )
+    print(
+        f"X = {first.x} px, P(X) = {first.p_best[first.at(first.x)]:.3f}, cheapest as good "
+        f"as X = {first.cheapest} px"
+    )
     print(f"under {TARGET_S:g} s: {'yes' if best < TARGET_S else 'no'}")
     return 0
 

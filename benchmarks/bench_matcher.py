@@ -91,19 +91,44 @@ def child(args) -> None:
         # keeps, is not taken off the measured match's peak
         match_pair(model, a, b, WARM_UP, path=args.path, device=args.device)
         start = time.perf_counter()
-        result = match_pair(model, a, b, args.resolution, path=args.path, device=args.device,
-                            timings=timings)
+        result = match_pair(
+            model, a, b, args.resolution, path=args.path, device=args.device, timings=timings
+        )
         total = time.perf_counter() - start
     np.savez(args.out, matches=result.matches_resized, scores=result.scores)
-    print(json.dumps({"timings": timings, "total": total, "peak": peak[0],
-                      "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
-                      "n": len(result.scores)}))
+    print(
+        json.dumps(
+            {
+                "timings": timings,
+                "total": total,
+                "peak": peak[0],
+                "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+                "n": len(result.scores),
+            }
+        )
+    )
 
 
 def run_child(args, path: str, resolution: int, out: Path) -> dict | None:
-    cmd = [sys.executable, __file__, "--child", "--path", path, "--resolution", str(resolution),
-           "--checkpoint", str(args.checkpoint), "--image-a", str(args.image_a),
-           "--image-b", str(args.image_b), "--device", args.device, "--out", str(out)]
+    cmd = [
+        sys.executable,
+        __file__,
+        "--child",
+        "--path",
+        path,
+        "--resolution",
+        str(resolution),
+        "--checkpoint",
+        str(args.checkpoint),
+        "--image-a",
+        str(args.image_a),
+        "--image-b",
+        str(args.image_b),
+        "--device",
+        args.device,
+        "--out",
+        str(out),
+    ]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
     p = subprocess.run(cmd, capture_output=True, text=True)
@@ -132,17 +157,23 @@ def summarise(runs: list[dict]) -> dict:
     median = statistics.median
     shares = [r["timings"].get("fine", 0) / max(r["total"], 1e-9) for r in runs]
     peaks = [r["peak"] for r in runs if r["peak"] is not None]
-    return {"timings": {k: median([r["timings"][k] for r in runs]) for k in runs[0]["timings"]},
-            "total": median([r["total"] for r in runs]), "peak": max(peaks) if peaks else None,
-            "maxrss": max(r["maxrss"] for r in runs), "n": runs[0]["n"], "shares": shares}
+    return {
+        "timings": {k: median([r["timings"][k] for r in runs]) for k in runs[0]["timings"]},
+        "total": median([r["total"] for r in runs]),
+        "peak": max(peaks) if peaks else None,
+        "maxrss": max(r["maxrss"] for r in runs),
+        "n": runs[0]["n"],
+        "shares": shares,
+    }
 
 
 def same_matches(f: Path, d: Path) -> bool:
     a, b = np.load(f), np.load(d)
     ka = {tuple(m): s for m, s in zip(a["matches"].tolist(), a["scores"].tolist())}
     kb = {tuple(m): s for m, s in zip(b["matches"].tolist(), b["scores"].tolist())}
-    return ka.keys() == kb.keys() and all(abs(ka[k] - kb[k]) <= 1e-5 * abs(kb[k]) + 1e-12
-                                          for k in ka)
+    return ka.keys() == kb.keys() and all(
+        abs(ka[k] - kb[k]) <= 1e-5 * abs(kb[k]) + 1e-12 for k in ka
+    )
 
 
 def main() -> None:
@@ -150,12 +181,19 @@ def main() -> None:
     parser.add_argument("--resolutions", default=None, help="comma-separated px")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--checkpoint", type=Path, default=None)
-    parser.add_argument("--reference-max", type=int, default=1600,
-                        help="run the dense reference up to this resolution (0: never)")
+    parser.add_argument(
+        "--reference-max",
+        type=int,
+        default=1600,
+        help="run the dense reference up to this resolution (0: never)",
+    )
     parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--repeat", type=int, default=1,
-                        help="runs of each (resolution, path), each in a fresh process; "
-                             "medians are printed")
+    parser.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="runs of each (resolution, path), each in a fresh process; medians are printed",
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
     # child mode
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -176,40 +214,80 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="xres-bench-"))
     args.image_a, args.image_b = make_pair(tmp)
     args.checkpoint = args.checkpoint or default_checkpoint(tmp)
-    print(f"pair 1024x768, checkpoint {args.checkpoint.name}, device {args.device}"
-          + (f", medians of {args.repeat} runs" if args.repeat > 1 else ""))
-    header = ("res", "path", "backbone", "coarse", "fine", "total s", "peak MB", "RSS MB",
-              "speed x", "memory x", "identical", "fine %")
-    print(("{:>6} {:>6} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7}").format(*header))
+    print(
+        f"pair 1024x768, checkpoint {args.checkpoint.name}, device {args.device}"
+        + (f", medians of {args.repeat} runs" if args.repeat > 1 else "")
+    )
+    header = (
+        "res",
+        "path",
+        "backbone",
+        "coarse",
+        "fine",
+        "total s",
+        "peak MB",
+        "RSS MB",
+        "speed x",
+        "memory x",
+        "identical",
+        "fine %",
+    )
+    print(
+        ("{:>6} {:>6} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7}").format(*header)
+    )
     rows = []
     for res in resolutions:
         fast_runs = run_repeated(args, "fast", res, tmp / f"fast_{res}.npz")
-        dense_runs = run_repeated(args, "dense", res, tmp / f"dense_{res}.npz") \
-            if res <= args.reference_max else None
+        dense_runs = (
+            run_repeated(args, "dense", res, tmp / f"dense_{res}.npz")
+            if res <= args.reference_max
+            else None
+        )
         fast = summarise(fast_runs) if fast_runs else None
         dense = summarise(dense_runs) if dense_runs else None
         for path, r in (("fast", fast), ("dense", dense)):
             if r is None:
                 continue
             t = r["timings"]
-            row = {"resolution": res, "path": path, **{k: round(v, 3) for k, v in t.items()},
-                   "total": round(r["total"], 3), "peak_mb": (r["peak"] or 0) / 2**20,
-                   "rss_mb": r["maxrss"] / 2**20, "matches": r["n"], "runs": args.repeat}
+            row = {
+                "resolution": res,
+                "path": path,
+                **{k: round(v, 3) for k, v in t.items()},
+                "total": round(r["total"], 3),
+                "peak_mb": (r["peak"] or 0) / 2**20,
+                "rss_mb": r["maxrss"] / 2**20,
+                "matches": r["n"],
+                "runs": args.repeat,
+            }
             if path == "fast" and dense is not None:
                 row["speed_ratio"] = dense["total"] / r["total"]
                 row["memory_ratio"] = (dense["peak"] or 0) / max(r["peak"] or 1, 1)
                 # every fast run against the first reference run
-                row["identical"] = all(same_matches(f["out"], dense_runs[0]["out"])
-                                       for f in fast_runs)
+                row["identical"] = all(
+                    same_matches(f["out"], dense_runs[0]["out"]) for f in fast_runs
+                )
             row["fine_share"] = statistics.median(r["shares"])
             row["fine_share_range"] = [min(r["shares"]), max(r["shares"])]
             rows.append(row)
-            print(("{:>6} {:>6} {:>9.2f} {:>8.2f} {:>8.2f} {:>8.2f} {:>8.0f} {:>8.0f} {:>8} {:>9} {:>9} {:>6.0f}%").format(
-                res, path, t.get("backbone", 0), t.get("coarse", 0), t.get("fine", 0), r["total"],
-                row["peak_mb"], row["rss_mb"],
-                f"{row['speed_ratio']:.1f}" if "speed_ratio" in row else "-",
-                f"{1 / row['memory_ratio']:.2f}" if row.get("memory_ratio") else "-",
-                str(row.get("identical", "-")), 100 * row["fine_share"]), flush=True)
+            print(
+                (
+                    "{:>6} {:>6} {:>9.2f} {:>8.2f} {:>8.2f} {:>8.2f} {:>8.0f} {:>8.0f} {:>8} {:>9} {:>9} {:>6.0f}%"
+                ).format(
+                    res,
+                    path,
+                    t.get("backbone", 0),
+                    t.get("coarse", 0),
+                    t.get("fine", 0),
+                    r["total"],
+                    row["peak_mb"],
+                    row["rss_mb"],
+                    f"{row['speed_ratio']:.1f}" if "speed_ratio" in row else "-",
+                    f"{1 / row['memory_ratio']:.2f}" if row.get("memory_ratio") else "-",
+                    str(row.get("identical", "-")),
+                    100 * row["fine_share"],
+                ),
+                flush=True,
+            )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
 

@@ -36,8 +36,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--resolutions", default="320,480,640")
     parser.add_argument("--sequences", type=int, default=6)
-    parser.add_argument("--seed", type=int, default=None,
-                        help="seed of the random initialisation [default: the demo's --seed]")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed of the random initialisation [default: the demo's --seed]",
+    )
     args = parser.parse_args()
     demo = demo_checkpoint()
     meta = json.loads((demo.parent / "xres_demo.json").read_text())
@@ -45,14 +49,26 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="xres-demo-table-"))
     torch.manual_seed(seed)  # what `xres train --seed` starts from
     random_init = tmp / "random_init.pt"
-    save_xres_checkpoint(random_init, XRCNet(ModelConfig.from_dict(
-        load_checkpoint(demo).config.to_dict())).eval())
-    common = ["sweep", "--dataset", "synthetic", "--synth-sequences", str(args.sequences),
-              "--resolutions", args.resolutions, "--runs-dir", str(tmp / "runs")]
+    save_xres_checkpoint(
+        random_init, XRCNet(ModelConfig.from_dict(load_checkpoint(demo).config.to_dict())).eval()
+    )
+    common = [
+        "sweep",
+        "--dataset",
+        "synthetic",
+        "--synth-sequences",
+        str(args.sequences),
+        "--resolutions",
+        args.resolutions,
+        "--runs-dir",
+        str(tmp / "runs"),
+    ]
     rows = {}
-    for label, extra in (("demo model", ["--checkpoint", str(demo)]),
-                         (f"random init (seed {seed})", ["--checkpoint", str(random_init)]),
-                         ("SIFT", ["--method", "sift"])):
+    for label, extra in (
+        ("demo model", ["--checkpoint", str(demo)]),
+        (f"random init (seed {seed})", ["--checkpoint", str(random_init)]),
+        ("SIFT", ["--method", "sift"]),
+    ):
         out = tmp / f"{len(rows)}.json"
         sweep(common + extra + ["--json", str(out)])
         rows[label] = json.loads(out.read_text())

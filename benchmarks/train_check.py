@@ -53,8 +53,12 @@ def main() -> None:
     models = []
     if args.random_seed is not None:
         torch.manual_seed(args.random_seed)
-        models.append((f"random init (seed {args.random_seed})",
-                       XRCNet(ModelConfig(backbone=args.backbone)).eval()))
+        models.append(
+            (
+                f"random init (seed {args.random_seed})",
+                XRCNet(ModelConfig(backbone=args.backbone)).eval(),
+            )
+        )
     for path in args.checkpoints:
         models.append((path, load_checkpoint(path).model))
     for name, model in models:

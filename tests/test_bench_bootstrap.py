@@ -19,8 +19,10 @@ def load():
 
 def test_small_run_prints_the_lines(capsys):
     bench = load()
-    assert bench.main(["--pairs", "27", "--resolutions", "3", "--resamples", "50",
-                       "--repeat", "2"]) == 0
+    assert (
+        bench.main(["--pairs", "27", "--resolutions", "3", "--resamples", "50", "--repeat", "2"])
+        == 0
+    )
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("paired bootstrap: 27 pairs x 3 resolutions x 50 resamples: ")
     assert out[1].startswith("X = ") and out[2] in ("under 2 s: yes", "under 2 s: no")
@@ -30,4 +32,4 @@ def test_synthetic_curves_shape_and_splits():
     curves, splits = load().synthetic_curves(540, 17)
     assert curves.shape == (540, 17, 10) and splits.count("i") == 260
     assert (curves >= 0).all() and (curves <= 1).all()
-    assert (np.diff(curves, axis=2) >= 0).all()                  # MMA rises with threshold
+    assert (np.diff(curves, axis=2) >= 0).all()  # MMA rises with threshold

@@ -12,9 +12,23 @@ BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_matcher.py"
 
 def test_bench_matcher_repeats_and_compares(tmp_path):
     out = tmp_path / "rows.json"
-    p = subprocess.run([sys.executable, str(BENCH), "--resolutions", "160", "--reference-max",
-                        "160", "--repeat", "2", "--json", str(out)],
-                       capture_output=True, text=True, timeout=600)
+    p = subprocess.run(
+        [
+            sys.executable,
+            str(BENCH),
+            "--resolutions",
+            "160",
+            "--reference-max",
+            "160",
+            "--repeat",
+            "2",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert p.returncode == 0, p.stderr
     assert "medians of 2 runs" in p.stdout
     fast, dense = json.loads(out.read_text())
@@ -25,10 +39,13 @@ def test_bench_matcher_repeats_and_compares(tmp_path):
     assert 0 < low <= fast["fine_share"] <= high < 1
     # the rows' totals are rounded to 1 ms; the ratio comes from the unrounded ones
     ratio = dense["total"] / fast["total"]
-    assert abs(fast["speed_ratio"] - ratio) <= ratio * (1e-3 / dense["total"] + 1e-3 / fast["total"])
+    assert abs(fast["speed_ratio"] - ratio) <= ratio * (
+        1e-3 / dense["total"] + 1e-3 / fast["total"]
+    )
 
 
 def test_bench_matcher_rejects_a_repeat_below_one():
-    p = subprocess.run([sys.executable, str(BENCH), "--repeat", "0"], capture_output=True,
-                       text=True, timeout=120)
+    p = subprocess.run(
+        [sys.executable, str(BENCH), "--repeat", "0"], capture_output=True, text=True, timeout=120
+    )
     assert p.returncode == 2 and "--repeat must be at least 1" in p.stderr

@@ -40,10 +40,13 @@ def test_identical_pairs_give_zero_width():
     splits = ["i"] * 6 + ["v"] * 4
     levels = np.array([[0.3, 0.6, 0.5]] * 6 + [[0.7, 0.6, 0.9]] * 4)
     boot = paired_bootstrap(flat_curves(levels), splits, [320, 480, 640], resamples=200)
-    for split, expected in (("i", [1.5, 3.0, 2.5]), ("v", [3.5, 3.0, 4.5]),
-                            ("overall", [2.3, 3.0, 3.3])):
+    for split, expected in (
+        ("i", [1.5, 3.0, 2.5]),
+        ("v", [3.5, 3.0, 4.5]),
+        ("overall", [2.3, 3.0, 3.3]),
+    ):
         lo, hi = boot.interval[split].T
-        np.testing.assert_array_equal(hi - lo, 0.0)            # exactly no spread
+        np.testing.assert_array_equal(hi - lo, 0.0)  # exactly no spread
         np.testing.assert_allclose(lo, expected)
     assert list(boot.p_best) == [0.0, 0.0, 1.0] and boot.x == 640
     assert list(boot.as_good) == [False, False, True] and boot.cheapest == 640
@@ -56,7 +59,7 @@ def test_one_resolution_better_on_every_pair_has_probability_one():
     splits = ["i", "v"] * 15
     boot = paired_bootstrap(flat_curves(levels), splits, [400, 800, 1200], resamples=500)
     assert list(boot.p_best) == [0.0, 1.0, 0.0] and boot.x == 800
-    assert list(boot.p_not_below) == [0.0, 1.0, 0.0]           # always strictly below X
+    assert list(boot.p_not_below) == [0.0, 1.0, 0.0]  # always strictly below X
     assert boot.cheapest == 800
 
 
@@ -119,7 +122,7 @@ def test_coverage_of_the_95_interval_is_close_to_95():
         curves = (u[:, None] * c)[:, None, :]
         lo, hi = paired_bootstrap(curves, splits, [640], 1000, seed=k).interval["overall"][0]
         hits += lo <= truth <= hi
-    assert 0.90 <= hits / datasets <= 0.99        # 0.93 with these seeds
+    assert 0.90 <= hits / datasets <= 0.99  # 0.93 with these seeds
 
 
 def test_split_without_pairs_gives_nan_interval():
@@ -128,13 +131,16 @@ def test_split_without_pairs_gives_nan_interval():
     np.testing.assert_allclose(boot.interval["overall"][0], [2.0, 2.0])
 
 
-@pytest.mark.parametrize("curves, splits, resolutions, resamples, fragment", [
-    (np.zeros((2, 2)), ["i", "v"], [1, 2], 10, "(pairs, resolutions, thresholds)"),
-    (np.zeros((2, 2, T)), ["i"], [1, 2], 10, "(pairs, resolutions, thresholds)"),
-    (np.zeros((2, 2, T)), ["i", "v"], [2, 1], 10, "increasing"),
-    (np.zeros((2, 1, T)), ["i", "v"], [1], 0, "at least 1"),
-    (np.zeros((2, 1, T)), ["i", "x"], [1], 10, "'i' or 'v'"),
-])
+@pytest.mark.parametrize(
+    "curves, splits, resolutions, resamples, fragment",
+    [
+        (np.zeros((2, 2)), ["i", "v"], [1, 2], 10, "(pairs, resolutions, thresholds)"),
+        (np.zeros((2, 2, T)), ["i"], [1, 2], 10, "(pairs, resolutions, thresholds)"),
+        (np.zeros((2, 2, T)), ["i", "v"], [2, 1], 10, "increasing"),
+        (np.zeros((2, 1, T)), ["i", "v"], [1], 0, "at least 1"),
+        (np.zeros((2, 1, T)), ["i", "x"], [1], 10, "'i' or 'v'"),
+    ],
+)
 def test_bad_input(curves, splits, resolutions, resamples, fragment):
     with pytest.raises(ValueError) as info:
         paired_bootstrap(curves, splits, resolutions, resamples)
@@ -142,17 +148,19 @@ def test_bad_input(curves, splits, resolutions, resamples, fragment):
 
 
 def test_curves_array_from_rows():
-    rows = [PairRow(320, "i_a/1-2", "i", n_matches=4, correct=[1] * 5 + [4] * 5),
-            PairRow(480, "i_a/1-2", "i", n_matches=0),
-            PairRow(320, "v_b/1-2", "v", n_matches=2, correct=[2] * 10),
-            PairRow(480, "v_b/1-2", "v", status="oom")]
+    rows = [
+        PairRow(320, "i_a/1-2", "i", n_matches=4, correct=[1] * 5 + [4] * 5),
+        PairRow(480, "i_a/1-2", "i", n_matches=0),
+        PairRow(320, "v_b/1-2", "v", n_matches=2, correct=[2] * 10),
+        PairRow(480, "v_b/1-2", "v", status="oom"),
+    ]
     with pytest.raises(ValueError, match="v_b/1-2 has no ok row at 480"):
         curves_array(rows, ["i_a/1-2", "v_b/1-2"], [320, 480])
     out = curves_array(rows, ["v_b/1-2", "i_a/1-2"], [320])
     assert out.shape == (2, 1, T)
     np.testing.assert_array_equal(out[0, 0], 1.0)
     np.testing.assert_array_equal(out[1, 0], [0.25] * 5 + [1.0] * 5)
-    assert (curves_array(rows, ["i_a/1-2"], [480]) == 0).all()   # no match: MMA 0
+    assert (curves_array(rows, ["i_a/1-2"], [480]) == 0).all()  # no match: MMA 0
 
 
 def test_cli_defaults_are_the_bootstrap_defaults():

@@ -46,8 +46,10 @@ def test_prefix_free_official_file_loads(tmp_path):
     sd = {k: v for k, v in model.state_dict().items() if "num_batches" not in k}
     path = _official_like(tmp_path, sd, argparse.Namespace(config="configs/xrcnet.json"))
     ck = load_checkpoint(path)
-    assert torch.equal(ck.model.state_dict()["FeatureExtraction.fine_layer_block.weight"],
-                       sd["FeatureExtraction.fine_layer_block.weight"])
+    assert torch.equal(
+        ck.model.state_dict()["FeatureExtraction.fine_layer_block.weight"],
+        sd["FeatureExtraction.fine_layer_block.weight"],
+    )
 
 
 def test_missing_and_unexpected_weights_are_named(tmp_path):
@@ -81,8 +83,14 @@ def test_config_override(tmp_path):
     with pytest.raises(XresError, match="unexpected 4 weights .NeighConsensus.conv.0.weight"):
         load_checkpoint(path)  # xrcnet.json says NC not learned: the NC weights are unexpected
     cfg = tmp_path / "nc.json"
-    cfg.write_text(json.dumps({"backbone": "resnet18fpn_3_256_4",
-                               "NCNet": {"kernel_sizes": [3, 3], "channels": [16, 1]}}))
+    cfg.write_text(
+        json.dumps(
+            {
+                "backbone": "resnet18fpn_3_256_4",
+                "NCNet": {"kernel_sizes": [3, 3], "channels": [16, 1]},
+            }
+        )
+    )
     assert load_checkpoint(path, cfg).config.nc_learned
 
 

@@ -18,14 +18,27 @@ def ckpt(official_dir):
 
 def test_match_writes_official_export_and_plot(tmp_path, official_dir, ckpt):
     out, png = tmp_path / "m.npz", tmp_path / "m.png"
-    r = run("match", official_dir / "coffee_1.png", official_dir / "coffee_2.png", "--checkpoint",
-            ckpt, "--resolution", 400, "--out", out, "--plot", png)
+    r = run(
+        "match",
+        official_dir / "coffee_1.png",
+        official_dir / "coffee_2.png",
+        "--checkpoint",
+        ckpt,
+        "--resolution",
+        400,
+        "--out",
+        out,
+        "--plot",
+        png,
+    )
     assert r.exit_code == 0, r.output
     data = np.load(out)
     assert sorted(data.files) == ["keypoints_A", "keypoints_B", "scores"]
     golden = np.load(official_dir / "golden_coffee_400.npz")
     assert data["scores"].shape == golden["scores"].shape
-    assert np.allclose(np.sort(data["keypoints_A"][:, 0]), np.sort(golden["keypoints_A"][:, 0]), atol=0.01)
+    assert np.allclose(
+        np.sort(data["keypoints_A"][:, 0]), np.sort(golden["keypoints_A"][:, 0]), atol=0.01
+    )
     assert png.stat().st_size > 1000
 
 
@@ -33,8 +46,17 @@ def test_grayscale_and_rgba_images_are_converted(tmp_path, official_dir, ckpt):
     img = cv2.imread(str(official_dir / "coffee_1.png"))
     cv2.imwrite(str(tmp_path / "g.png"), cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
     cv2.imwrite(str(tmp_path / "a.png"), cv2.cvtColor(img, cv2.COLOR_BGR2BGRA))
-    r = run("match", tmp_path / "g.png", tmp_path / "a.png", "-c", ckpt, "-r", 128,
-            "-o", tmp_path / "m.npz")
+    r = run(
+        "match",
+        tmp_path / "g.png",
+        tmp_path / "a.png",
+        "-c",
+        ckpt,
+        "-r",
+        128,
+        "-o",
+        tmp_path / "m.npz",
+    )
     assert r.exit_code == 0, r.output
     assert np.load(tmp_path / "m.npz")["scores"].size > 0
 
@@ -59,8 +81,11 @@ def test_bad_inputs(tmp_path, official_dir, ckpt):
 
 
 def test_console_script_one_line_error_no_traceback(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "xres", "info", str(tmp_path / "missing.pth")],
-                       capture_output=True, text=True)
+    p = subprocess.run(
+        [sys.executable, "-m", "xres", "info", str(tmp_path / "missing.pth")],
+        capture_output=True,
+        text=True,
+    )
     assert p.returncode == 2
     assert p.stderr.strip().startswith("error:") and len(p.stderr.strip().splitlines()) == 1
 
@@ -76,10 +101,22 @@ def test_checkpoint_that_does_not_fit_is_one_line(tmp_path, official_dir):
     sd = dict(XRCNet().state_dict())
     sd.pop("FeatureExtraction.fine_layer_block.weight")
     missing = tmp_path / "missing.pth"
-    torch.save({"state_dict": sd, "args": argparse.Namespace(config="configs/xrcnet.json")}, missing)
-    one_line_error(run("match", a, b, "-c", missing), "missing 1 weights",
-                   "FeatureExtraction.fine_layer_block.weight")
+    torch.save(
+        {"state_dict": sd, "args": argparse.Namespace(config="configs/xrcnet.json")}, missing
+    )
+    one_line_error(
+        run("match", a, b, "-c", missing),
+        "missing 1 weights",
+        "FeatureExtraction.fine_layer_block.weight",
+    )
     unknown = tmp_path / "unknown.pth"
-    torch.save({"state_dict": {}, "args": argparse.Namespace(
-        backbone="vgg16", ncons_channels=[16, 1], ncons_kernel_sizes=[3, 3])}, unknown)
+    torch.save(
+        {
+            "state_dict": {},
+            "args": argparse.Namespace(
+                backbone="vgg16", ncons_channels=[16, 1], ncons_kernel_sizes=[3, 3]
+            ),
+        },
+        unknown,
+    )
     one_line_error(run("info", unknown), "unknown backbone 'vgg16'")

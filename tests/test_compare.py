@@ -13,15 +13,33 @@ from xres.eval.compare import compare_ratios, correct_ratios, tau_minus_values
 from xres.plot.compare import comparison_figure
 from xres.store import PairRow, RunStore
 
-A = {"v_a/1-2": 1.0, "v_a/1-3": 0.9, "v_a/1-4": 0.8, "v_a/1-5": 0.96, "v_a/1-6": 0.5,
-     "i_b/1-2": 0.0}
-B = {"v_a/1-2": 0.0, "v_a/1-3": 0.55, "v_a/1-4": 0.8, "v_a/1-5": 0.3, "v_a/1-6": 0.99,
-     "i_b/1-2": 0.2}
+A = {
+    "v_a/1-2": 1.0,
+    "v_a/1-3": 0.9,
+    "v_a/1-4": 0.8,
+    "v_a/1-5": 0.96,
+    "v_a/1-6": 0.5,
+    "i_b/1-2": 0.0,
+}
+B = {
+    "v_a/1-2": 0.0,
+    "v_a/1-3": 0.55,
+    "v_a/1-4": 0.8,
+    "v_a/1-5": 0.3,
+    "v_a/1-6": 0.99,
+    "i_b/1-2": 0.2,
+}
 # worked out by hand (tau- = 0, 0.1, ...; strict inequalities)
-A_OVER_B = {0.75: [0, 1, 1, 1, 2, 2, 3, 3], 0.85: [0, 1, 1, 1, 2, 2, 3, 3, 3],
-            0.95: [0, 1, 1, 1, 2, 2, 2, 2, 2, 2]}
-B_OVER_A = {0.75: [0, 0, 0, 0, 0, 0, 1, 1], 0.85: [0, 0, 0, 0, 0, 0, 1, 1, 1],
-            0.95: [0, 0, 0, 0, 0, 0, 1, 1, 1, 1]}
+A_OVER_B = {
+    0.75: [0, 1, 1, 1, 2, 2, 3, 3],
+    0.85: [0, 1, 1, 1, 2, 2, 3, 3, 3],
+    0.95: [0, 1, 1, 1, 2, 2, 2, 2, 2, 2],
+}
+B_OVER_A = {
+    0.75: [0, 0, 0, 0, 0, 0, 1, 1],
+    0.85: [0, 0, 0, 0, 0, 0, 1, 1, 1],
+    0.95: [0, 0, 0, 0, 0, 0, 1, 1, 1, 1],
+}
 MOST = ["v_a/1-2", "v_a/1-5", "v_a/1-6", "v_a/1-3", "i_b/1-2", "v_a/1-4"]
 
 
@@ -55,9 +73,11 @@ def test_criterion_counts():
 
 
 def test_ratios_from_rows_skip_unfinished():
-    rows = [PairRow(480, "v_a/1-2", "v", n_matches=4, correct=[0, 1, 3] + [4] * 7),
-            PairRow(480, "v_a/1-3", "v", n_matches=0),
-            PairRow(480, "v_a/1-4", "v", status="oom")]
+    rows = [
+        PairRow(480, "v_a/1-2", "v", n_matches=4, correct=[0, 1, 3] + [4] * 7),
+        PairRow(480, "v_a/1-3", "v", n_matches=0),
+        PairRow(480, "v_a/1-4", "v", status="oom"),
+    ]
     assert correct_ratios(rows) == {"v_a/1-2": 0.75, "v_a/1-3": 0.0}
 
 
@@ -76,17 +96,33 @@ def test_figure_shows_the_counts():
 def test_cli(tmp_path):
     extra = [PairRow(480, "v_c/1-2", "v", n_matches=10, correct=[10] * 10)]
     run_a = make_store(tmp_path / "runA", A, extra=extra)
-    run_b = make_store(tmp_path / "runB", B,
-                       extra=[PairRow(480, "v_c/1-2", "v", status="failed", reason="bad")])
+    run_b = make_store(
+        tmp_path / "runB", B, extra=[PairRow(480, "v_c/1-2", "v", status="failed", reason="bad")]
+    )
     out = tmp_path / "figs"
-    result = CliRunner().invoke(cli, ["compare", str(run_a), str(run_b), "--resolution", "480",
-                                      "--out", str(out), "--csv", "--top-pairs", "3"])
+    result = CliRunner().invoke(
+        cli,
+        [
+            "compare",
+            str(run_a),
+            str(run_b),
+            "--resolution",
+            "480",
+            "--out",
+            str(out),
+            "--csv",
+            "--top-pairs",
+            "3",
+        ],
+    )
     assert result.exit_code == 0, result.output
     text = result.stdout
     assert "(6 pairs)" in text
     row_095 = next(line for line in text.splitlines() if line.strip().startswith("0.95"))
     assert row_095.split()[1:] == [f"{a}/{b}" for a, b in zip(A_OVER_B[0.95], B_OVER_A[0.95])]
-    listed = [line.split()[0] for line in text.splitlines() if line.strip().startswith(("v_", "i_"))]
+    listed = [
+        line.split()[0] for line in text.splitlines() if line.strip().startswith(("v_", "i_"))
+    ]
     assert listed == MOST[:3]
     assert "v_c/1-2" in result.stderr  # finished in A only: left out, said so
     csv = (out / "compare_runA_480_vs_runB_480.csv").read_text().splitlines()

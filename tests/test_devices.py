@@ -28,11 +28,19 @@ def mock_gpus(monkeypatch, count=2, free=(10 << 30), reserved=(3 << 30), allocat
 
 
 # -- the device a run records (an identity key) ----------------------------------------------
-@pytest.mark.parametrize("spec,kind", [
-    ("cpu", "cpu"), ("cuda", "cuda"), ("cuda:0", "cuda"), ("cuda:3", "cuda"),
-    ("cuda:0,cuda:1", "cuda"), ("cuda:1,cpu", "cpu+cuda"), ("cpu#0,cpu#1", "cpu"),
-    (["cuda:0", "cuda:1"], "cuda"),
-])
+@pytest.mark.parametrize(
+    "spec,kind",
+    [
+        ("cpu", "cpu"),
+        ("cuda", "cuda"),
+        ("cuda:0", "cuda"),
+        ("cuda:3", "cuda"),
+        ("cuda:0,cuda:1", "cuda"),
+        ("cuda:1,cpu", "cpu+cuda"),
+        ("cpu#0,cpu#1", "cpu"),
+        (["cuda:0", "cuda:1"], "cuda"),
+    ],
+)
 def test_recorded_device_is_the_kind(spec, kind):
     assert engine.recorded_device(spec) == kind
 
@@ -41,17 +49,21 @@ class Reached(Exception):
     """Raised where the sweep would open the dataset: the set-up is what the test checks."""
 
 
-@pytest.mark.parametrize("args,env,recorded", [
-    (["--device", "auto"], {}, "cuda"),
-    (["--device", "cuda"], {}, "cuda"),
-    (["--device", "cuda:0"], {}, "cuda"),
-    (["--devices", "cuda:0"], {}, "cuda"),
-    (["--devices", "cuda:0,cuda:1"], {}, "cuda"),
-    (["--devices", "cpu,cuda:0"], {}, "cpu+cuda"),
-    (["--device", "cpu"], {}, "cpu"),
-    (["--device", "cuda"], {"WORLD_SIZE": "2", "RANK": "0", "LOCAL_RANK": "0"}, "cuda"),
-    (["--device", "auto"], {"WORLD_SIZE": "2", "RANK": "0", "LOCAL_RANK": "0"}, "cuda"),
-], ids=lambda v: str(v))
+@pytest.mark.parametrize(
+    "args,env,recorded",
+    [
+        (["--device", "auto"], {}, "cuda"),
+        (["--device", "cuda"], {}, "cuda"),
+        (["--device", "cuda:0"], {}, "cuda"),
+        (["--devices", "cuda:0"], {}, "cuda"),
+        (["--devices", "cuda:0,cuda:1"], {}, "cuda"),
+        (["--devices", "cpu,cuda:0"], {}, "cpu+cuda"),
+        (["--device", "cpu"], {}, "cpu"),
+        (["--device", "cuda"], {"WORLD_SIZE": "2", "RANK": "0", "LOCAL_RANK": "0"}, "cuda"),
+        (["--device", "auto"], {"WORLD_SIZE": "2", "RANK": "0", "LOCAL_RANK": "0"}, "cuda"),
+    ],
+    ids=lambda v: str(v),
+)
 def test_every_spelling_of_one_gpu_records_the_same_device(monkeypatch, args, env, recorded):
     """``auto``, ``cuda``, ``cuda:0``, ``--devices`` and torchrun are one run (resumable)."""
     from xres.cli import sweep as sweep_cli
@@ -86,10 +98,17 @@ def test_every_spelling_of_one_gpu_records_the_same_device(monkeypatch, args, en
 
 
 # -- one precision rule, recorded; no TF32 -----------------------------------------------------
-@pytest.mark.parametrize("spec,half", [
-    ("cpu", False), ("cuda:0", True), ("cuda:0,cuda:1", True), ("cpu,cuda:0", False),
-    ("cuda:0,cpu", False), ("cpu,cpu", False),
-])
+@pytest.mark.parametrize(
+    "spec,half",
+    [
+        ("cpu", False),
+        ("cuda:0", True),
+        ("cuda:0,cuda:1", True),
+        ("cpu,cuda:0", False),
+        ("cuda:0,cpu", False),
+        ("cpu,cpu", False),
+    ],
+)
 def test_fp16_correlation_only_when_every_device_is_cuda(monkeypatch, spec, half):
     mock_gpus(monkeypatch)
     assert devices.half_correlation(spec.split(",")) is half
@@ -105,10 +124,14 @@ def test_a_split_with_a_cpu_runs_and_records_fp32(monkeypatch):
     method = xrcnet.XRCNetMethod(demo_checkpoint(), devices="cpu,cuda:0")
     assert method.describe()["precision"] == "fp32" and method.half is False
     method.match(np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64, 3), np.uint8), 64, 10)
-    assert calls[0]["half"] is False                   # whatever stage lands on the GPU
+    assert calls[0]["half"] is False  # whatever stage lands on the GPU
     manifest = engine.build_manifest(method, "d", "f", {}, [64], 10, "cpu+cuda", {})
-    assert manifest["precision"] == {"coarse_correlation": "fp32", "other_stages": "fp32",
-                                     "tf32_matmul": False, "tf32_cudnn": False}
+    assert manifest["precision"] == {
+        "coarse_correlation": "fp32",
+        "other_stages": "fp32",
+        "tf32_matmul": False,
+        "tf32_cudnn": False,
+    }
 
 
 class _NoMatches:
@@ -132,14 +155,14 @@ def test_matching_runs_without_tf32_and_restores_the_settings(monkeypatch):
     monkeypatch.setattr(model, "features", spy)
     matmul, cudnn = torch.backends.cuda.matmul, torch.backends.cudnn
     saved = (matmul.allow_tf32, cudnn.allow_tf32)
-    matmul.allow_tf32 = cudnn.allow_tf32 = True        # what Ampere's defaults may give
+    matmul.allow_tf32 = cudnn.allow_tf32 = True  # what Ampere's defaults may give
     try:
         image = np.random.default_rng(0).integers(0, 256, (64, 80, 3), dtype=np.uint8)
         match_pair(model, image, image, 64, top=5)
         after = (matmul.allow_tf32, cudnn.allow_tf32)
     finally:
         matmul.allow_tf32, cudnn.allow_tf32 = saved
-    assert inside == [(False, False), (False, False)]   # both images' backbone passes
+    assert inside == [(False, False), (False, False)]  # both images' backbone passes
     assert after == (True, True)
 
 
@@ -221,11 +244,11 @@ def test_warm_up_once_per_process_before_the_first_timed_pair(tmp_path, monkeypa
     with RunStore.create(tmp_path / "one", {"method": "warming"}) as store:
         engine.run_sweep(store, method, pairs, [32, 48], 10)
         assert method.events == ["warm up", "match 32", "match 32", "match 48", "match 48"]
-        assert timed == [1, 2, 3, 4]                    # the warm-up is outside every timing
-        engine.run_sweep(store, method, pairs, [32, 48], 10)     # nothing to do
+        assert timed == [1, 2, 3, 4]  # the warm-up is outside every timing
+        engine.run_sweep(store, method, pairs, [32, 48], 10)  # nothing to do
     with RunStore.create(tmp_path / "two", {"method": "warming"}) as store:
         store.add_row(PairRow(resolution=32, pair="a/1-2", split="i"))
-        engine.run_sweep(store, method, pairs, [32], 10)         # the same process: warm
+        engine.run_sweep(store, method, pairs, [32], 10)  # the same process: warm
     assert method.events.count("warm up") == 1
 
 
@@ -243,10 +266,9 @@ def test_partial_selection_breaks_ties_by_cell_order():
     # fp16 coarse maxima tie a lot (221 distinct values over 1040 cells at 640 px)
     g = torch.Generator().manual_seed(0)
     coarse_max = (torch.randint(0, 221, (1040,), generator=g).float() / 221).half()
-    queries = extract.select_queries(None, (4 * 26, 4 * 40), 4, "partial",
-                                     coarse_max=coarse_max)
+    queries = extract.select_queries(None, (4 * 26, 4 * 40), 4, "partial", coarse_max=coarse_max)
     values = coarse_max.float().tolist()
-    expected = sorted(range(1040), key=lambda i: -values[i])[:520]   # Python sorts stably
+    expected = sorted(range(1040), key=lambda i: -values[i])[:520]  # Python sorts stably
     cells = (queries[:520, 1] // 4) * 40 + queries[:520, 0] // 4
     assert cells.tolist() == expected
 
@@ -277,8 +299,15 @@ def test_first_backbone_call_after_the_warm_up_equals_later_calls(official_dir):
     import subprocess
     import sys
 
-    outs = [subprocess.run([sys.executable, "-c", FIRST_CALL, str(official_dir)],
-                           capture_output=True, text=True, timeout=300, check=True).stdout
-            for _ in range(3)]
+    outs = [
+        subprocess.run(
+            [sys.executable, "-c", FIRST_CALL, str(official_dir)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            check=True,
+        ).stdout
+        for _ in range(3)
+    ]
     assert [o.split()[1] for o in outs] == ["True"] * 3
     assert len({o.split()[0] for o in outs}) == 1

@@ -22,13 +22,28 @@ N_ROWS = 30  # 3 resolutions x 2 sequences x 5 pairs
 
 def key_rows(folder):
     with RunStore.open(folder) as store:
-        return [(r.resolution, r.pair, r.split, r.status, r.n_matches, tuple(r.correct))
-                for r in store.rows()]
+        return [
+            (r.resolution, r.pair, r.split, r.status, r.n_matches, tuple(r.correct))
+            for r in store.rows()
+        ]
 
 
 def sweep_args(data, runs, name, name_flag="--run"):
-    return ["sweep", "--dataset", "synthetic", "--root", str(data), "--method", "sift",
-            "--resolutions", RES, "--runs-dir", str(runs), name_flag, name]
+    return [
+        "sweep",
+        "--dataset",
+        "synthetic",
+        "--root",
+        str(data),
+        "--method",
+        "sift",
+        "--resolutions",
+        RES,
+        "--runs-dir",
+        str(runs),
+        name_flag,
+        name,
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -47,13 +62,31 @@ def data(tmp_path_factory):
 
 def torchrun(nproc, args, cwd, **env):
     """``torchrun --standalone --nproc-per-node N -m xres ARGS`` on CPU; its CompletedProcess."""
-    clean = {k: v for k, v in os.environ.items()
-             if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")}
+    clean = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
+    }
     clean.update(OMP_NUM_THREADS="1", **env)
-    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
-                           "--nproc-per-node", str(nproc), "-m", "xres", *args],
-                          cwd=cwd, env=clean, capture_output=True, text=True, timeout=180,
-                          check=False)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc-per-node",
+            str(nproc),
+            "-m",
+            "xres",
+            *args,
+        ],
+        cwd=cwd,
+        env=clean,
+        capture_output=True,
+        text=True,
+        timeout=180,
+        check=False,
+    )
 
 
 # -- the plan -------------------------------------------------------------------------------
@@ -63,11 +96,11 @@ def test_assign_jobs_covers_once_and_balances():
     flat = [k for share in shares for k in share]
     assert sorted(flat) == sorted(jobs) and len(flat) == len(set(flat))
     assert all(share == sorted(share) for share in shares)
-    assert distributed.assign_jobs(list(reversed(jobs)), 3) == shares     # deterministic
-    loads = [sum(r ** 4 for r, _ in share) for share in shares]
-    assert max(loads) - min(loads) <= 960 ** 4                            # within one job
+    assert distributed.assign_jobs(list(reversed(jobs)), 3) == shares  # deterministic
+    loads = [sum(r**4 for r, _ in share) for share in shares]
+    assert max(loads) - min(loads) <= 960**4  # within one job
     # a contiguous split would give one rank all the 960 px jobs: 3x the balanced load
-    assert max(loads) < 0.5 * sum(960 ** 4 for _ in range(12))
+    assert max(loads) < 0.5 * sum(960**4 for _ in range(12))
     assert distributed.assign_jobs(jobs, 1) == [sorted(jobs)]
     assert distributed.assign_jobs([], 2) == [[], []]
 
@@ -76,16 +109,17 @@ def test_expected_costs_from_measurements():
     assert distributed.expected_costs([100, 200]) == {100: 1e8, 200: 16e8}
     fitted = distributed.expected_costs([100, 200, 400], {100: 1.0, 200: 4.0})
     assert fitted[100] == 1.0 and fitted[200] == 4.0
-    assert fitted[400] == pytest.approx(16.0)                            # fitted r^2
+    assert fitted[400] == pytest.approx(16.0)  # fitted r^2
     one = distributed.expected_costs([100, 200], {100: 2.0})
-    assert one[200] == pytest.approx(32.0)                               # r^4 through it
+    assert one[200] == pytest.approx(32.0)  # r^4 through it
 
 
 def test_env_info():
     assert distributed.env_info({}) is None
     assert distributed.env_info({"WORLD_SIZE": "1", "RANK": "0"}) is None
-    info = distributed.env_info({"WORLD_SIZE": "4", "RANK": "3", "LOCAL_RANK": "1",
-                                 "LOCAL_WORLD_SIZE": "2"})
+    info = distributed.env_info(
+        {"WORLD_SIZE": "4", "RANK": "3", "LOCAL_RANK": "1", "LOCAL_WORLD_SIZE": "2"}
+    )
     assert (info.rank, info.world_size, info.local_rank, info.local_world_size) == (3, 4, 1, 2)
     assert not info.is_main
     with pytest.raises(XresError, match="RANK must be in 0..WORLD_SIZE-1"):
@@ -126,18 +160,19 @@ def mock_gpus(monkeypatch, count):
 # (--device, --devices, GPUs each rank sees, ranks per node, nodes)
 RANK_CONFIGS = [
     ("cpu", None, 0, 3, 1),
-    ("cuda", None, 2, 2, 1),                              # a GPU each: cuda:LOCAL_RANK
-    ("cuda:0", None, 2, 2, 1),                            # two ranks on one GPU
-    ("cuda", None, 1, 2, 2),                              # Slurm's per-task binding
-    ("cuda", "cuda:0,cuda:1", 2, 2, 1),                   # one --devices group for every rank
-    ("cuda", "cuda:0,cuda:1;cuda:2,cuda:3", 4, 2, 1),     # the documented per-rank groups
+    ("cuda", None, 2, 2, 1),  # a GPU each: cuda:LOCAL_RANK
+    ("cuda:0", None, 2, 2, 1),  # two ranks on one GPU
+    ("cuda", None, 1, 2, 2),  # Slurm's per-task binding
+    ("cuda", "cuda:0,cuda:1", 2, 2, 1),  # one --devices group for every rank
+    ("cuda", "cuda:0,cuda:1;cuda:2,cuda:3", 4, 2, 1),  # the documented per-rank groups
     ("cuda", "cuda:0,cuda:1;cuda:2,cuda:3", 4, 2, 2),
 ]
 
 
 @pytest.mark.parametrize("spec,devices,gpus,per_node,nodes", RANK_CONFIGS)
-def test_every_rank_of_a_group_chooses_the_same_backend(monkeypatch, spec, devices, gpus,
-                                                        per_node, nodes):
+def test_every_rank_of_a_group_chooses_the_same_backend(
+    monkeypatch, spec, devices, gpus, per_node, nodes
+):
     import torch.distributed
 
     mock_gpus(monkeypatch, gpus)
@@ -166,8 +201,16 @@ def free_port():
 
 def rank_env(rank, world, port, **extra):
     env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK")}
-    env.update(WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK="0", LOCAL_WORLD_SIZE="1",
-               MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), OMP_NUM_THREADS="1", **extra)
+    env.update(
+        WORLD_SIZE=str(world),
+        RANK=str(rank),
+        LOCAL_RANK="0",
+        LOCAL_WORLD_SIZE="1",
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+        OMP_NUM_THREADS="1",
+        **extra,
+    )
     return env
 
 
@@ -180,18 +223,24 @@ def test_a_group_that_never_forms_fails_fast_with_one_line(tmp_path, data):
         shard = distributed.open_shard(store.folder, 1, store.manifest)
         shard.add_row(row(64, "a/1-2", 1))
         shard.close()
-    proc = subprocess.run([sys.executable, "-m", "xres", *sweep_args(base / "syn", tmp_path /
-                                                                      "runs", "r")],
-                          cwd=tmp_path, env=rank_env(0, 2, free_port(),
-                                                     XRES_DIST_INIT_TIMEOUT_S="2"),
-                          capture_output=True, text=True, timeout=120, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-m", "xres", *sweep_args(base / "syn", tmp_path / "runs", "r")],
+        cwd=tmp_path,
+        env=rank_env(0, 2, free_port(), XRES_DIST_INIT_TIMEOUT_S="2"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert proc.returncode == 2, proc.stderr[-2000:]
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: rank 0: the group of 2 ranks did "
-                                                   "not form within 2 s"), proc.stderr
+    assert len(lines) == 1 and lines[0].startswith(
+        "error: rank 0: the group of 2 ranks did not form within 2 s"
+    ), proc.stderr
     assert "the next run merges them" in lines[0]
-    assert distributed.shard_paths(folder) == [distributed.shard_folder(folder, 1) /
-                                               "results.sqlite"]
+    assert distributed.shard_paths(folder) == [
+        distributed.shard_folder(folder, 1) / "results.sqlite"
+    ]
 
 
 def test_bad_timeouts_are_one_line_errors(monkeypatch):
@@ -212,11 +261,16 @@ def test_nodes_with_private_run_folders_are_refused_before_any_work(tmp_path, da
     for rank, cwd in enumerate(nodes):
         cwd.mkdir()
         args = sweep_args(base / "syn", "runs", "p", "--run-name")
-        procs.append(subprocess.Popen([sys.executable, "-m", "xres", *args], cwd=cwd,
-                                      env=rank_env(rank, 2, port,
-                                                   XRES_DIST_SHARED_WAIT_S="0.5"),
-                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                      text=True))
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, "-m", "xres", *args],
+                cwd=cwd,
+                env=rank_env(rank, 2, port, XRES_DIST_SHARED_WAIT_S="0.5"),
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+        )
     outs = [p.communicate(timeout=180) for p in procs]
     for proc, (stdout, stderr) in zip(procs, outs):
         assert proc.returncode == 2, stderr[-2000:]
@@ -226,7 +280,7 @@ def test_nodes_with_private_run_folders_are_refused_before_any_work(tmp_path, da
     with RunStore.open(nodes[0] / "runs" / "p") as store:
         assert store.rows() == []
     assert not (nodes[0] / "runs" / "p" / distributed.SHARDS_DIR).exists()
-    assert not (nodes[1] / "runs").exists()             # rank 1 wrote nothing anywhere
+    assert not (nodes[1] / "runs").exists()  # rank 1 wrote nothing anywhere
     assert not list((nodes[0] / "runs" / "p").glob(distributed.MARKER_PREFIX + "*"))
 
 
@@ -253,12 +307,12 @@ def test_stored_row_count_leaves_out_rows_found_in_the_shard(tmp_path):
     manifest = {"method": "m", "top": 5}
     folder = tmp_path / "run"
     shard = distributed.open_shard(folder, 0, manifest)
-    shard.add_row(row(64, "a/1-2", 1))                     # an earlier attempt's row
+    shard.add_row(row(64, "a/1-2", 1))  # an earlier attempt's row
     shard.close()
     share = [(64, "a/1-2"), (64, "a/1-3")]
 
     def run(shard, only, advance):
-        advance(1, "resuming: 1 stored")                  # what run_sweep does for a skip
+        advance(1, "resuming: 1 stored")  # what run_sweep does for a skip
         shard.add_row(row(64, "a/1-3", 2))
         advance(1, "64 px a/1-3")
 
@@ -302,7 +356,7 @@ def test_only_rank_0_opens_the_main_store_on_resume(tmp_path, data, monkeypatch)
     from xres import console
     from xres.cli import sweep as sweep_cli
 
-    monkeypatch.setattr(console.err, "_file", None)     # back to sys.stderr afterwards
+    monkeypatch.setattr(console.err, "_file", None)  # back to sys.stderr afterwards
     base, _ = data
     opened = []
     real_open = RunStore.open.__func__
@@ -319,7 +373,7 @@ def test_only_rank_0_opens_the_main_store_on_resume(tmp_path, data, monkeypatch)
         is_main, rank = False, 1
 
         def from_main(self, step):
-            return manifest                                 # rank 0's answer
+            return manifest  # rank 0's answer
 
         def agree(self, step):
             return step()
@@ -342,7 +396,7 @@ def test_only_rank_0_opens_the_main_store_on_resume(tmp_path, data, monkeypatch)
     result = CliRunner().invoke(cli, ["sweep", "--resume", str(base / "runs" / "single")])
     distributed.release_messages()
     assert isinstance(result.exception, Reached), result.output
-    assert str(result.exception) == "sift"                  # the stored settings arrived
+    assert str(result.exception) == "sift"  # the stored settings arrived
     assert opened == []
 
 
@@ -358,15 +412,18 @@ def test_merge_shards_keeps_each_row_once(tmp_path):
     shard0 = distributed.open_shard(store.folder, 0, manifest)
     shard0.add_row(row(64, "a/1-3", 2))
     shard1 = distributed.open_shard(store.folder, 1, manifest)
-    shard1.add_row(row(64, "a/1-2", 99))                     # already in the store: store wins
+    shard1.add_row(row(64, "a/1-2", 99))  # already in the store: store wins
     shard1.add_row(row(96, "a/1-2", 3))
     shard0.close(), shard1.close()
     assert distributed.merge_shards(store) == 2
     assert [(r.resolution, r.pair, r.n_matches) for r in store.rows()] == [
-        (64, "a/1-2", 1), (64, "a/1-3", 2), (96, "a/1-2", 3)]
+        (64, "a/1-2", 1),
+        (64, "a/1-3", 2),
+        (96, "a/1-2", 3),
+    ]
     assert not (store.folder / distributed.SHARDS_DIR).exists()
     assert distributed.merge_shards(store) == 0
-    empty = distributed.shard_folder(store.folder, 3)           # killed while being created
+    empty = distributed.shard_folder(store.folder, 3)  # killed while being created
     empty.mkdir(parents=True)
     (empty / "results.sqlite").write_bytes(b"")
     assert distributed.merge_shards(store) == 0 and not empty.exists()
@@ -384,10 +441,12 @@ def test_single_process_sweep_merges_leftover_shards(tmp_path, data):
     base, reference = data
     runs = tmp_path / "runs"
     (runs / "r").mkdir(parents=True)
-    with sqlite3.connect(base / "runs" / "single" / "results.sqlite") as src, \
-            sqlite3.connect(runs / "r" / "results.sqlite") as dst:
+    with (
+        sqlite3.connect(base / "runs" / "single" / "results.sqlite") as src,
+        sqlite3.connect(runs / "r" / "results.sqlite") as dst,
+    ):
         src.backup(dst)
-    with RunStore.open(runs / "r") as store:                # 64 px: in a shard; 96 px: lost
+    with RunStore.open(runs / "r") as store:  # 64 px: in a shard; 96 px: lost
         shard = distributed.open_shard(store.folder, 1, store.manifest)
         for r in store.rows(64):
             shard.add_row(r)
@@ -405,28 +464,67 @@ def test_single_process_sweep_merges_leftover_shards(tmp_path, data):
 # -- the launcher line ----------------------------------------------------------------------
 def test_launcher_prints_the_torchrun_command(tmp_path):
     invoke = CliRunner().invoke
-    one = invoke(cli, ["sweep", "--launcher", "torchrun", "--nproc-per-node", "4",
-                       "--method", "sift", "--run", "big", "--max", "640", "--sequences",
-                       "i_*", "--sequences", "v_*", "--save-matches", "--max-restarts", "3"])
+    one = invoke(
+        cli,
+        [
+            "sweep",
+            "--launcher",
+            "torchrun",
+            "--nproc-per-node",
+            "4",
+            "--method",
+            "sift",
+            "--run",
+            "big",
+            "--max",
+            "640",
+            "--sequences",
+            "i_*",
+            "--sequences",
+            "v_*",
+            "--save-matches",
+            "--max-restarts",
+            "3",
+        ],
+    )
     assert one.exit_code == 0, one.output
     assert one.stdout.strip() == (
         "torchrun --standalone --nproc-per-node 4 --max-restarts 3 -m xres sweep "
         "--sequences 'i_*' --sequences 'v_*' --method sift --max-resolution 640 "
-        "--run-name big --save-matches")
+        "--run-name big --save-matches"
+    )
     many = invoke(cli, ["sweep", "--launcher", "torchrun", "--nnodes", "2", "--device", "cuda"])
     assert many.exit_code == 0, many.output
     assert many.stdout.strip() == (
-        'torchrun --nnodes 2 --nproc-per-node gpu --rdzv-backend c10d --rdzv-endpoint '
-        '"$MASTER_ADDR:29500" --rdzv-id xres-sweep -m xres sweep --device cuda')
-    for args, fragment in [(["--launcher", "torchrun"], "needs --nproc-per-node"),
-                           (["--launcher", "torchrun", "--nproc-per-node", "0"],
-                            "expected a number >= 1"),
-                           (["--nproc-per-node", "2"], "only go with --launcher torchrun"),
-                           (["--method", "sift", "--devices", "cpu", "--resolutions", "64",
-                             "--dataset", "synthetic", "--root", str(tmp_path / "s"),
-                             "--synth-size", "64", "--synth-sequences", "1",
-                             "--runs-dir", str(tmp_path / "runs")],
-                            "does not take several devices")]:
+        "torchrun --nnodes 2 --nproc-per-node gpu --rdzv-backend c10d --rdzv-endpoint "
+        '"$MASTER_ADDR:29500" --rdzv-id xres-sweep -m xres sweep --device cuda'
+    )
+    for args, fragment in [
+        (["--launcher", "torchrun"], "needs --nproc-per-node"),
+        (["--launcher", "torchrun", "--nproc-per-node", "0"], "expected a number >= 1"),
+        (["--nproc-per-node", "2"], "only go with --launcher torchrun"),
+        (
+            [
+                "--method",
+                "sift",
+                "--devices",
+                "cpu",
+                "--resolutions",
+                "64",
+                "--dataset",
+                "synthetic",
+                "--root",
+                str(tmp_path / "s"),
+                "--synth-size",
+                "64",
+                "--synth-sequences",
+                "1",
+                "--runs-dir",
+                str(tmp_path / "runs"),
+            ],
+            "does not take several devices",
+        ),
+    ]:
         result = invoke(cli, ["sweep", *args])
         assert result.exit_code == 2, result.output
         assert fragment in result.stderr, result.stderr
@@ -435,7 +533,7 @@ def test_launcher_prints_the_torchrun_command(tmp_path):
 # -- real groups of CPU processes -------------------------------------------------------------
 def check_group_run(proc, folder, reference, nproc):
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert proc.stdout.count("optimal X =") == 1            # the summary, from rank 0 alone
+    assert proc.stdout.count("optimal X =") == 1  # the summary, from rank 0 alone
     assert f"sweep ({nproc} ranks): {N_ROWS}/{N_ROWS}" in proc.stderr
     rows = key_rows(folder)
     assert len({(r[0], r[1]) for r in rows}) == len(rows) == N_ROWS
@@ -448,8 +546,9 @@ def check_group_run(proc, folder, reference, nproc):
 @pytest.mark.parametrize("nproc", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_group_sweep_equals_single_process(tmp_path, data, nproc):
     base, reference = data
-    proc = torchrun(nproc, sweep_args(base / "syn", tmp_path / "runs", "g", "--run-name"),
-                    cwd=tmp_path)
+    proc = torchrun(
+        nproc, sweep_args(base / "syn", tmp_path / "runs", "g", "--run-name"), cwd=tmp_path
+    )
     check_group_run(proc, tmp_path / "runs" / "g", reference, nproc)
 
 
@@ -458,11 +557,11 @@ def test_killed_rank_then_rerun_completes(tmp_path, data):
     base, reference = data
     args = sweep_args(base / "syn", tmp_path / "runs", "k", "--run-name")
     folder = tmp_path / "runs" / "k"
-    crashed = torchrun(2, args, cwd=tmp_path, XRES_TEST_CRASH="1:2")   # rank 1, 2nd job
+    crashed = torchrun(2, args, cwd=tmp_path, XRES_TEST_CRASH="1:2")  # rank 1, 2nd job
     assert crashed.returncode != 0
     assert "exitcode  : 3" in crashed.stderr
     with RunStore.open(folder) as store:
-        assert store.rows() == []                         # nothing merged yet: all in shards
+        assert store.rows() == []  # nothing merged yet: all in shards
     shards = distributed.shard_paths(folder)
     assert [p.parent.name for p in shards] == ["rank-00000", "rank-00001"]
     kept = []
@@ -471,7 +570,7 @@ def test_killed_rank_then_rerun_completes(tmp_path, data):
             kept += [(r.resolution, r.pair) for r in shard.rows()]
     assert len(kept) == len(set(kept)) < N_ROWS
     with RunStore.open(shards[1]) as shard:
-        assert len(shard.rows()) == 1                     # rank 1 stored its 1st job only
+        assert len(shard.rows()) == 1  # rank 1 stored its 1st job only
     again = torchrun(2, args, cwd=tmp_path)
     assert f"merged {len(kept)} row(s) from the shards" in again.stderr
     assert f"resuming: {len(kept)} row(s) stored" in again.stderr
@@ -484,11 +583,34 @@ def test_group_inloc_sweep_equals_single_process(tmp_path):
     from xres.data.inloc_synth import make_inloc_scene
     from xres.eval import inloc_sweep
 
-    scene = make_inloc_scene(tmp_path / "scene", seed=1, size=(160, 120), yaw_step=90,
-                             queries_per_floor=2, shortlist_size=4, distractors=1)
-    args = ["sweep", "--dataset", "inloc", "--root", str(scene.root), "--shortlist",
-            str(scene.shortlist), "--gt", str(scene.gt), "--method", "sift", "--top", "500",
-            "--resolutions", "128,160", "--runs-dir", str(tmp_path / "runs")]
+    scene = make_inloc_scene(
+        tmp_path / "scene",
+        seed=1,
+        size=(160, 120),
+        yaw_step=90,
+        queries_per_floor=2,
+        shortlist_size=4,
+        distractors=1,
+    )
+    args = [
+        "sweep",
+        "--dataset",
+        "inloc",
+        "--root",
+        str(scene.root),
+        "--shortlist",
+        str(scene.shortlist),
+        "--gt",
+        str(scene.gt),
+        "--method",
+        "sift",
+        "--top",
+        "500",
+        "--resolutions",
+        "128,160",
+        "--runs-dir",
+        str(tmp_path / "runs"),
+    ]
     single = CliRunner().invoke(cli, [*args, "--run", "one"])
     assert single.exit_code == 0, single.output
     group = torchrun(2, [*args, "--run-name", "two"], cwd=tmp_path)
@@ -497,11 +619,19 @@ def test_group_inloc_sweep_equals_single_process(tmp_path):
 
     def rows(name):
         with RunStore.open(tmp_path / "runs" / name) as store:
-            return [(r.resolution, r.query, r.status, r.top1,
-                     [(c.name, c.n_matches, c.n_lifted) for c in r.cutouts])
-                    for r in inloc_sweep.read_rows(store)]
+            return [
+                (
+                    r.resolution,
+                    r.query,
+                    r.status,
+                    r.top1,
+                    [(c.name, c.n_matches, c.n_lifted) for c in r.cutouts],
+                )
+                for r in inloc_sweep.read_rows(store)
+            ]
 
     assert rows("two") == rows("one") and len(rows("two")) == 8
     table = [line for line in group.stdout.splitlines() if line.strip().startswith("1")]
-    assert table == [line for line in single.stdout.splitlines()
-                     if line.strip().startswith("1")]              # same scores per X
+    assert table == [
+        line for line in single.stdout.splitlines() if line.strip().startswith("1")
+    ]  # same scores per X

@@ -56,9 +56,10 @@ def test_txt_is_the_official_layout(reference_dir):
     assert [len(line.split()) for line in text.split("\n")] == [11, 11, 11]
     assert text.count("\n") == official.count("\n") == 2 and not text.endswith("\n")
     value = text.split()[1]
-    assert float(value) == pytest.approx(np.mean([p.correct[0] / p.n_matches
-                                                  for p in made_rows()[3:10]]))
-    assert value == str(float(value))                # as Python prints floats
+    assert float(value) == pytest.approx(
+        np.mean([p.correct[0] / p.n_matches for p in made_rows()[3:10]])
+    )
+    assert value == str(float(value))  # as Python prints floats
 
 
 def test_npy_has_the_d2net_structure(tmp_path, reference_dir):
@@ -69,14 +70,14 @@ def test_npy_has_the_d2net_structure(tmp_path, reference_dir):
     assert ours.dtype == ref.dtype == object and ours.shape == ref.shape == (3,)
     for k in (0, 1):
         assert type(ours[k]) is type(ref[k]) is dict
-        assert sorted(ours[k]) == list(range(1, 11))      # the store counts up to 10 px
+        assert sorted(ours[k]) == list(range(1, 11))  # the store counts up to 10 px
         assert {type(key) for key in ours[k]} == {type(key) for key in ref[k]}
         assert {type(v) for v in ours[k].values()} == {type(v) for v in ref[k].values()}
     assert type(ours[2]) is type(ref[2]) is list
     assert [a.dtype for a in ours[2]] == [a.dtype for a in ref[2]]
     seq_type, n_feats, n_matches = ours[2]
     assert list(seq_type) == ["i"] * 10 + ["v"] * 15 and len(n_matches) == 25
-    assert len(n_feats) == 5 * 6                        # 6 images per sequence
+    assert len(n_feats) == 5 * 6  # 6 images per sequence
     assert list(n_feats[:6]) == [17, 13, 14, 15, 16, 17]
     assert ours[0][1] == pytest.approx(sum(r.correct[0] / r.n_matches for r in rows[:10]))
 
@@ -90,12 +91,31 @@ def test_export_command_then_plot_baseline(tmp_path, monkeypatch):
     monkeypatch.setitem(registry.FACTORIES, "fake", lambda **kw: Fake())
     tree = make_tree(tmp_path / "hp")
     runs = tmp_path / "runs"
-    assert sweep("--dataset", "hpatches", "--root", tree, "--sequences", "*", "--method",
-                 "fake", "--resolutions", "64,96", "--runs-dir", runs, "--run", "r",
-                 "--top", 7).exit_code == 0
+    assert (
+        sweep(
+            "--dataset",
+            "hpatches",
+            "--root",
+            tree,
+            "--sequences",
+            "*",
+            "--method",
+            "fake",
+            "--resolutions",
+            "64,96",
+            "--runs-dir",
+            runs,
+            "--run",
+            "r",
+            "--top",
+            7,
+        ).exit_code
+        == 0
+    )
     for fmt in ("official-txt", "d2net-npy"):
-        result = run("export", runs / "r", "--format", fmt, "--out", tmp_path / "ex",
-                     "--resolutions", "96")
+        result = run(
+            "export", runs / "r", "--format", fmt, "--out", tmp_path / "ex", "--resolutions", "96"
+        )
         assert result.exit_code == 0, result.output
     files = sorted((tmp_path / "ex").iterdir())
     assert [f.name for f in files] == ["r_96_7.npy", "r_96_7.txt"]
@@ -104,32 +124,47 @@ def test_export_command_then_plot_baseline(tmp_path, monkeypatch):
     baselines, _ = load_baselines([f"{f}:{f.suffix}" for f in files])
     for baseline in baselines:
         assert np.allclose(baseline.data["overall"], curves["overall"], rtol=1e-12)
-    result = run("plot", runs / "r", "--baseline", files[1], "--out", tmp_path / "fig",
-                 "--format", "png")
+    result = run(
+        "plot", runs / "r", "--baseline", files[1], "--out", tmp_path / "fig", "--format", "png"
+    )
     assert result.exit_code == 0, result.output
 
 
-@pytest.mark.parametrize("args, fragment", [
-    (["MISSING", "--format", "official-txt", "--out", "OUT"], "no xres run"),
-    (["RUN", "--format", "official-txt", "--out", "OUT", "--resolutions", "999"],
-     "resolution(s) 999 not in the run"),
-    (["RUN", "--format", "official-txt", "--out", "OUT", "--resolutions", "a"],
-     "--resolutions"),
-    (["EMPTY", "--format", "d2net-npy", "--out", "OUT"], "no rows to export"),
-    (["RUN", "--format", "d2net-npy", "--out", "FILE"], "cannot write"),
-])
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["MISSING", "--format", "official-txt", "--out", "OUT"], "no xres run"),
+        (
+            ["RUN", "--format", "official-txt", "--out", "OUT", "--resolutions", "999"],
+            "resolution(s) 999 not in the run",
+        ),
+        (
+            ["RUN", "--format", "official-txt", "--out", "OUT", "--resolutions", "a"],
+            "--resolutions",
+        ),
+        (["EMPTY", "--format", "d2net-npy", "--out", "OUT"], "no rows to export"),
+        (["RUN", "--format", "d2net-npy", "--out", "FILE"], "cannot write"),
+    ],
+)
 def test_bad_inputs_one_line(tmp_path, args, fragment):
     store = RunStore.create(tmp_path / "run", {"method": "m", "dataset": "hpatches", "top": 5})
     store.add_row(PairRow(64, "i_a/1-2", "i", n_matches=2, correct=[1] * 10))
     store.close()
     RunStore.create(tmp_path / "empty", {"method": "m", "dataset": "hpatches"}).close()
     (tmp_path / "file").write_text("x")
-    names = {"MISSING": tmp_path / "missing", "RUN": tmp_path / "run",
-             "EMPTY": tmp_path / "empty", "OUT": tmp_path / "out", "FILE": tmp_path / "file"}
+    names = {
+        "MISSING": tmp_path / "missing",
+        "RUN": tmp_path / "run",
+        "EMPTY": tmp_path / "empty",
+        "OUT": tmp_path / "out",
+        "FILE": tmp_path / "file",
+    }
     one_line_error(run("export", *[names.get(a, a) for a in args]), fragment)
 
 
 def test_inloc_run_is_refused(tmp_path):
     RunStore.create(tmp_path / "run", {"method": "m", "dataset": "inloc"}).close()
-    one_line_error(run("export", tmp_path / "run", "--format", "official-txt", "--out",
-                       tmp_path / "o"), "InLoc run")
+    one_line_error(
+        run("export", tmp_path / "run", "--format", "official-txt", "--out", tmp_path / "o"),
+        "InLoc run",
+    )

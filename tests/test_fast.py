@@ -30,8 +30,9 @@ def test_fast_equals_dense_on_random_inputs(seed, budget, device, dtype):
     corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
     stats = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=4 * 7 * 4 * 8 * 3)
     assert stats.info["mode"].startswith("tiled" if budget == 0 else "whole")
-    assert torch.allclose(stats.max2_row, corr.flatten(1, 3)[0].flatten(1).max(1).values.float(),
-                          rtol=1e-5)
+    assert torch.allclose(
+        stats.max2_row, corr.flatten(1, 3)[0].flatten(1).max(1).values.float(), rtol=1e-5
+    )
     for source_is_A, (s, t) in ((True, (fine_A, fine_B)), (False, (fine_B, fine_A))):
         h, w = s.shape[-2:]
         q = torch.stack([torch.arange(w).repeat_interleave(h), torch.arange(h).repeat(w)], 1)
@@ -85,8 +86,13 @@ def test_ties_go_to_the_lowest_flat_index(monkeypatch, step):
     assert counters["full"] == 2  # a tie is never beaten: both reach the full search
 
 
-@pytest.mark.parametrize("name,ckpt", [("golden_coffee_640.npz", "xrcnet_random.pth.tar"),
-                                       ("golden_nc_coffee_400.npz", "xrcnet_nc_random.pth.tar")])
+@pytest.mark.parametrize(
+    "name,ckpt",
+    [
+        ("golden_coffee_640.npz", "xrcnet_random.pth.tar"),
+        ("golden_nc_coffee_400.npz", "xrcnet_nc_random.pth.tar"),
+    ],
+)
 @pytest.mark.parametrize("budget", [None, 64 << 10], ids=["default", "tiled"])
 @pytest.mark.parametrize("top", [2000, 50])
 def test_fast_path_identical_to_dense_on_fixtures(official_dir, name, ckpt, budget, top):
@@ -126,7 +132,7 @@ def test_strip_maxima(monkeypatch, strip, budget):
         n, m = values.shape
         assert strips.shape == (n, -(-m // strip))
         for j in range(strips.shape[1]):
-            expected = values[:, j * strip:(j + 1) * strip].amax(dim=1)
+            expected = values[:, j * strip : (j + 1) * strip].amax(dim=1)
             assert torch.allclose(strips[:, j], expected, rtol=1e-6, atol=0)
 
 
@@ -232,10 +238,10 @@ def test_products_of_gemm_rows_rows_have_the_bits_of_large_products():
     targets = l2_normalise(torch.randn(1, 256, 20, 20, generator=g))[0].flatten(1).t()
     large = queries @ targets.t()
     for start in (0, 7, 500):
-        rows = queries[start:start + fast.GEMM_ROWS]
-        assert torch.equal(rows @ targets.t(), large[start:start + fast.GEMM_ROWS])
+        rows = queries[start : start + fast.GEMM_ROWS]
+        assert torch.equal(rows @ targets.t(), large[start : start + fast.GEMM_ROWS])
         batched = torch.bmm(rows.unsqueeze(0), targets[:48].t().unsqueeze(0))[0]
-        assert torch.equal(batched, large[start:start + fast.GEMM_ROWS, :48])
+        assert torch.equal(batched, large[start : start + fast.GEMM_ROWS, :48])
 
 
 def test_bound_margin_covers_the_rounding_of_cosines():
@@ -246,9 +252,9 @@ def test_bound_margin_covers_the_rounding_of_cosines():
     features = l2_normalise(torch.randn(1, 256, 64, 64, generator=g))[0].flatten(1).t()
     excess = 0.0
     for start in range(0, features.shape[0], 512):
-        panel = features[start:start + 512]
+        panel = features[start : start + 512]
         for r in range(0, panel.shape[0], fast.GEMM_ROWS):
-            products = panel[r:r + fast.GEMM_ROWS] @ panel.t()
+            products = panel[r : r + fast.GEMM_ROWS] @ panel.t()
             excess = max(excess, float(products.diagonal(offset=r).max()) - 1.0)
     assert 0.0 < excess < fast.BOUND_MARGIN / 4
 
@@ -279,6 +285,7 @@ def test_pair_bounds_bound_every_mutual_pair(budget, seed):
 def _pair_bound(stats, grid):
     def bound(queries, to_B, score_AB):
         return fast.pair_bounds(stats, queries, to_B, score_AB, 4, grid)
+
     return bound
 
 
@@ -317,7 +324,7 @@ def test_equal_scores_keep_query_order():
     def best(queries, source_is_A):
         return queries, values[queries[:, 0]]
 
-    bound = (lambda queries, to_B, score_AB: score_AB + 2.0)
+    bound = lambda queries, to_B, score_AB: score_AB + 2.0
     for backward in (None, bound):
         matches, scores = extract.mutual_matches(best, q, 150, 4, backward)
         x = (matches[:, 0] / 4 - 0.5).long()
@@ -375,8 +382,13 @@ def test_staged_forward_search_gives_the_same_matches(monkeypatch, top):
     counters = {}
     whole = extract.mutual_matches(best, q, top, 4)
     staged = extract.mutual_matches(
-        best, q, top, 4, _pair_bound(stats, grids[0]),
-        lambda queries: fast.StagedSearch(stats, *grids, queries, 4, True, counters))
+        best,
+        q,
+        top,
+        4,
+        _pair_bound(stats, grids[0]),
+        lambda queries: fast.StagedSearch(stats, *grids, queries, 4, True, counters),
+    )
     assert torch.equal(staged[0], whole[0]) and torch.equal(staged[1], whole[1])
     assert counters["full"] > 0
     # a threshold exists only with more mutual pairs than top
@@ -402,14 +414,17 @@ class _Operand:
         self.dtype, self.is_cuda = dtype, is_cuda
 
 
-@pytest.mark.parametrize("operands,tf32,margin", [
-    ([_Operand(torch.float32)], False, fast.BOUND_MARGIN),             # the CPU: unchanged
-    ([_Operand(torch.float32), _Operand(torch.float64)], True, fast.BOUND_MARGIN),
-    ([_Operand(torch.float16), _Operand(torch.float32)], False, 16 * 2.0 ** -11),
-    ([_Operand(torch.bfloat16)], False, 16 * 2.0 ** -8),
-    ([_Operand(torch.float32, is_cuda=True)], False, fast.BOUND_MARGIN),
-    ([_Operand(torch.float32, is_cuda=True)], True, 16 * 2.0 ** -11),  # TF32 products
-])
+@pytest.mark.parametrize(
+    "operands,tf32,margin",
+    [
+        ([_Operand(torch.float32)], False, fast.BOUND_MARGIN),  # the CPU: unchanged
+        ([_Operand(torch.float32), _Operand(torch.float64)], True, fast.BOUND_MARGIN),
+        ([_Operand(torch.float16), _Operand(torch.float32)], False, 16 * 2.0**-11),
+        ([_Operand(torch.bfloat16)], False, 16 * 2.0**-8),
+        ([_Operand(torch.float32, is_cuda=True)], False, fast.BOUND_MARGIN),
+        ([_Operand(torch.float32, is_cuda=True)], True, 16 * 2.0**-11),  # TF32 products
+    ],
+)
 def test_bound_margin_follows_the_active_precision(operands, tf32, margin):
     matmul = torch.backends.cuda.matmul
     saved = matmul.allow_tf32
@@ -433,7 +448,7 @@ def test_tf32_margin_covers_the_cosines_of_emulated_tf32_products():
     features = l2_normalise(torch.randn(1, 256, 32, 32, generator=g))[0].flatten(1).t()
     rounded = _tf32(features)
     excess = float((rounded * rounded).sum(dim=1).max()) - 1.0
-    assert excess > fast.BOUND_MARGIN                                   # the old margin fails
+    assert excess > fast.BOUND_MARGIN  # the old margin fails
     assert excess < 16 * fast.TF32_UNIT / 4
 
 
@@ -444,8 +459,10 @@ def test_fp16_correlation_gives_the_dense_matches(budget):
     the map in fp16, the fast path in fp32 from the same fp16 entries)."""
     for seed in range(6):
         g = torch.Generator().manual_seed(seed)
-        unit = [l2_normalise(torch.randn(1, 64, h, w, generator=g))
-                for h, w in ((6, 7), (5, 8), (24, 28), (20, 32))]
+        unit = [
+            l2_normalise(torch.randn(1, 64, h, w, generator=g))
+            for h, w in ((6, 7), (5, 8), (24, 28), (20, 32))
+        ]
         coarse_A, coarse_B, fine_A, fine_B = unit[0].half(), unit[1].half(), unit[2], unit[3]
         corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
         stats = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=4 * 8 * 2 * 64)
@@ -457,7 +474,7 @@ def test_fp16_correlation_gives_the_dense_matches(budget):
         weights, cells = reweight.bilinear_corners(q, 4, 6, 7)
         raw = (corr.reshape(42, -1)[cells].float() * weights.unsqueeze(2)).sum(1)
         cond = raw.abs().sum(1) / raw.sum(1).abs().clamp(min=1e-30)
-        tol = 8 * 2.0 ** -11 * s_dense.abs().float() * cond.clamp(min=1) + 1e-6
+        tol = 8 * 2.0**-11 * s_dense.abs().float() * cond.clamp(min=1) + 1e-6
         assert torch.all((s_fast.float() - s_dense.float()).abs() <= tol)
 
 

@@ -63,15 +63,18 @@ def test_cells_and_native_pixels():
     assert query_cell((199.9, 99.9), (100, 200), (48, 96), (12, 24), 4) == (23, 11)
     assert query_cell((25.0, 10.0), (100, 200), (48, 96), (12, 24), 4) == (3, 1)
     assert cell_centre_native((3, 1), (100, 200), (48, 96), 4) == pytest.approx(
-        (14 * 200 / 96, 6 * 100 / 48))
+        (14 * 200 / 96, 6 * 100 / 48)
+    )
 
 
 def test_figure_contents():
     rng = np.random.default_rng(0)
     image_A = rng.integers(0, 255, (40, 60, 3), dtype=np.uint8)
     image_B = rng.integers(0, 255, (40, 60, 3), dtype=np.uint8)
-    maps = [QueryMap(r, rng.random((r // 8, r // 6)), (1, 2), (3, 4), (14.0, 18.0), 0.9)
-            for r in (48, 96)]
+    maps = [
+        QueryMap(r, rng.random((r // 8, r // 6)), (1, 2), (3, 4), (14.0, 18.0), 0.9)
+        for r in (48, 96)
+    ]
     plotted = heatmap_figure(image_A, image_B, (10, 12), maps, gt_point=(15.0, 20.0))
     axes = plotted.figure.axes
     assert len([ax for ax in axes if ax.get_visible() and ax.images]) == 3
@@ -80,12 +83,12 @@ def test_figure_contents():
     for ax, m in zip(axes[1:], maps):
         (overlay,) = [im for im in ax.images if im.get_gid() == f"heatmap:{m.resolution}"]
         np.testing.assert_array_equal(overlay.get_array(), m.map)
-        assert overlay.get_extent() == [0, 60, 40, 0]            # the whole native image B
+        assert overlay.get_extent() == [0, 60, 40, 0]  # the whole native image B
         gids = {ln.get_gid(): ln for ln in ax.get_lines()}
         gt = gids[f"gt:{m.resolution}"]
         assert (gt.get_xdata()[0], gt.get_ydata()[0]) == (15.0, 20.0)
         assert f"{m.resolution} px" in ax.get_title()
-        assert "2.2 px from ground truth" in ax.get_title()       # hypot(1, 2)
+        assert "2.2 px from ground truth" in ax.get_title()  # hypot(1, 2)
     assert plotted.table.rows[0][-1] == pytest.approx(np.hypot(1.0, 2.0))
 
 
@@ -119,23 +122,45 @@ def test_maps_of_the_model_equal_the_dense_forward(tiny_checkpoint, tmp_path):
     assert read_homography(root / "v_tiny" / "H_1_3").shape == (3, 3)
 
     out = tmp_path / "figs"
-    args = ["heatmap", str(root / "v_tiny" / "1.ppm"), str(root / "v_tiny" / "3.ppm"), "-c",
-            str(tiny_checkpoint), "--point", "40,30", "--resolutions", "64,96", "-H",
-            str(root / "v_tiny" / "H_1_3"), "--out", str(out), "--csv", "--format", "png,pdf"]
+    args = [
+        "heatmap",
+        str(root / "v_tiny" / "1.ppm"),
+        str(root / "v_tiny" / "3.ppm"),
+        "-c",
+        str(tiny_checkpoint),
+        "--point",
+        "40,30",
+        "--resolutions",
+        "64,96",
+        "-H",
+        str(root / "v_tiny" / "H_1_3"),
+        "--out",
+        str(out),
+        "--csv",
+        "--format",
+        "png,pdf",
+    ]
     result = CliRunner().invoke(cli, args)
     assert result.exit_code == 0, result.output
     stem = out / "heatmap_1_3_40_30"
     assert stem.with_suffix(".png").is_file() and stem.with_suffix(".pdf").is_file()
     rows = stem.with_suffix(".csv").read_text().splitlines()
     assert len(rows) == 3 and rows[0].startswith("resolution,")
-    assert rows[2].split(",")[6:8] == ["43", "31.5"]   # ground truth: shifted by (3, 1.5)
+    assert rows[2].split(",")[6:8] == ["43", "31.5"]  # ground truth: shifted by (3, 1.5)
     assert rows[2].split(",")[3] == f"{m.peak_native[0]:.6g}"
 
 
 def test_bad_input(tiny_checkpoint, tmp_path):
     root = make_tree(tmp_path / "hp", sequences=("v_tiny",))
-    base = ["heatmap", str(root / "v_tiny" / "1.ppm"), str(root / "v_tiny" / "2.ppm"), "-c",
-            str(tiny_checkpoint), "--out", str(tmp_path)]
+    base = [
+        "heatmap",
+        str(root / "v_tiny" / "1.ppm"),
+        str(root / "v_tiny" / "2.ppm"),
+        "-c",
+        str(tiny_checkpoint),
+        "--out",
+        str(tmp_path),
+    ]
     result = CliRunner().invoke(cli, [*base, "--point", "200,10"])
     assert result.exit_code == 2 and "outside image A (96x72 px" in result.stderr
     result = CliRunner().invoke(cli, [*base, "--point", "a,b"])

@@ -26,9 +26,23 @@ def tree(tmp_path):
 
 
 def _sweep(tree, tmp_path, name, *extra):
-    result = sweep("--dataset", "hpatches", "--root", tree, "--method", "fake",
-                   "--resolutions", "64,96", "--runs-dir", tmp_path / "runs", "--run", name,
-                   "--bootstrap", 0, *extra)
+    result = sweep(
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--method",
+        "fake",
+        "--resolutions",
+        "64,96",
+        "--runs-dir",
+        tmp_path / "runs",
+        "--run",
+        name,
+        "--bootstrap",
+        0,
+        *extra,
+    )
     assert result.exit_code == 0, result.output
     return tmp_path / "runs" / name
 
@@ -49,18 +63,32 @@ def test_written_and_read_back(tree, tmp_path, fake):
             pair = f[str(row.resolution)][pair_key(row.pair)]
             assert pair.attrs["pair"] == row.pair
             with np.load(folder / row.matches_path) as npz:
-                for h5_name, npz_name in (("keypoints0", "keypoints_A"),
-                                          ("keypoints1", "keypoints_B"), ("scores", "scores")):
+                for h5_name, npz_name in (
+                    ("keypoints0", "keypoints_A"),
+                    ("keypoints1", "keypoints_B"),
+                    ("scores", "scores"),
+                ):
                     assert pair[h5_name].dtype == np.float32
-                    np.testing.assert_array_equal(pair[h5_name][()],
-                                                  npz[npz_name].astype(np.float32))
+                    np.testing.assert_array_equal(
+                        pair[h5_name][()], npz[npz_name].astype(np.float32)
+                    )
             assert pair["keypoints0"].shape == (row.n_matches, 2)
 
 
 def test_one_resolution(tree, tmp_path, fake):
     folder = _sweep(tree, tmp_path, "m", "--save-matches")
-    result = run("export", folder, "--format", "hloc-h5", "--out", tmp_path / "o",
-                 "--resolutions", "96", "--prefix", "fake")
+    result = run(
+        "export",
+        folder,
+        "--format",
+        "hloc-h5",
+        "--out",
+        tmp_path / "o",
+        "--resolutions",
+        "96",
+        "--prefix",
+        "fake",
+    )
     assert result.exit_code == 0, result.output
     with h5py.File(tmp_path / "o" / "fake_matches.h5", "r") as f:
         assert list(f.keys()) == ["96"]
@@ -68,21 +96,29 @@ def test_one_resolution(tree, tmp_path, fake):
 
 def test_run_without_saved_matches_is_one_line(tree, tmp_path, fake):
     folder = _sweep(tree, tmp_path, "plain")
-    assert_one_line_error(run("export", folder, "--format", "hloc-h5", "--out", tmp_path / "o"),
-                          "has no saved matches", "--save-matches")
+    assert_one_line_error(
+        run("export", folder, "--format", "hloc-h5", "--out", tmp_path / "o"),
+        "has no saved matches",
+        "--save-matches",
+    )
     assert not (tmp_path / "o" / "plain_matches.h5").exists()
 
 
 def test_without_h5py_is_one_line(tree, tmp_path, fake, monkeypatch):
     folder = _sweep(tree, tmp_path, "m", "--save-matches")
-    monkeypatch.setitem(sys.modules, "h5py", None)   # as if not installed
-    assert_one_line_error(run("export", folder, "--format", "hloc-h5", "--out", tmp_path / "o"),
-                          "pip install 'xres[h5]'")
+    monkeypatch.setitem(sys.modules, "h5py", None)  # as if not installed
+    assert_one_line_error(
+        run("export", folder, "--format", "hloc-h5", "--out", tmp_path / "o"),
+        "pip install 'xres[h5]'",
+    )
 
 
-@pytest.mark.parametrize("pair, names, key", [
-    ("v_wall/1-2", ("v_wall/1", "v_wall/2"), "v_wall-1/v_wall-2"),
-    ("i_dome/1-6", ("i_dome/1", "i_dome/6"), "i_dome-1/i_dome-6"),
-])
+@pytest.mark.parametrize(
+    "pair, names, key",
+    [
+        ("v_wall/1-2", ("v_wall/1", "v_wall/2"), "v_wall-1/v_wall-2"),
+        ("i_dome/1-6", ("i_dome/1", "i_dome/6"), "i_dome-1/i_dome-6"),
+    ],
+)
 def test_pair_names(pair, names, key):
     assert image_names(pair) == names and pair_key(pair) == key

@@ -6,8 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from xres.eval.homography import (corner_error, error_auc, estimate_homography,
-                                  fraction_within, homography_error)
+from xres.eval.homography import (
+    corner_error,
+    error_auc,
+    estimate_homography,
+    fraction_within,
+    homography_error,
+)
 from xres.eval.metrics import optimal_homography, project, summarise
 from xres.store import PairRow, RunStore
 
@@ -23,25 +28,28 @@ def grid(n=10):
 def test_noise_free_matches_give_zero_error():
     kA = grid()
     kB = project(kA, H_GT)
-    assert homography_error(kA, kB, H_GT, W, H) < 1e-4   # ~0 (OpenCV's float precision)
+    assert homography_error(kA, kB, H_GT, W, H) < 1e-4  # ~0 (OpenCV's float precision)
 
 
 def test_outliers_are_rejected_by_ransac():
     rng = np.random.default_rng(0)
     kA = grid()
     kB = project(kA, H_GT)
-    kB[:30] = rng.uniform(0, W, (30, 2))                  # 30% wrong matches
-    assert homography_error(kA, kB, H_GT, W, H) < 1e-4   # ~0 (OpenCV's float precision)
+    kB[:30] = rng.uniform(0, W, (30, 2))  # 30% wrong matches
+    assert homography_error(kA, kB, H_GT, W, H) < 1e-4  # ~0 (OpenCV's float precision)
     # the same input gives the same estimate (OpenCV's RANSAC is seeded)
     assert np.array_equal(estimate_homography(kA, kB), estimate_homography(kA, kB))
 
 
-@pytest.mark.parametrize("kA, kB, why", [
-    (grid()[:3], project(grid()[:3], H_GT), "3 matches"),
-    (np.zeros((0, 2)), np.zeros((0, 2)), "no match"),
-    (np.ones((10, 2)), np.ones((10, 2)), "all points equal"),
-    (np.full((6, 2), np.nan), np.full((6, 2), np.nan), "not finite"),
-])
+@pytest.mark.parametrize(
+    "kA, kB, why",
+    [
+        (grid()[:3], project(grid()[:3], H_GT), "3 matches"),
+        (np.zeros((0, 2)), np.zeros((0, 2)), "no match"),
+        (np.ones((10, 2)), np.ones((10, 2)), "all points equal"),
+        (np.full((6, 2), np.nan), np.full((6, 2), np.nan), "not finite"),
+    ],
+)
 def test_failures_are_infinite(kA, kB, why):
     assert homography_error(kA, kB, H_GT, W, H) == float("inf"), why
 
@@ -71,8 +79,12 @@ def _row(res, pair, err):
 
 
 def test_summary_and_its_own_x():
-    rows = [_row(320, "i_a/1-2", 0.5), _row(320, "v_a/1-2", float("inf")),
-            _row(640, "i_a/1-2", 2.0), _row(640, "v_a/1-2", 2.0)]
+    rows = [
+        _row(320, "i_a/1-2", 0.5),
+        _row(320, "v_a/1-2", float("inf")),
+        _row(640, "i_a/1-2", 2.0),
+        _row(640, "v_a/1-2", 2.0),
+    ]
     summary = summarise(rows)
     h320, h640 = summary[0]["homography"], summary[1]["homography"]
     assert h320["within"]["overall"] == [0.5, 0.5, 0.5] and h320["n_failed"] == 1
@@ -103,5 +115,5 @@ def test_h_error_round_trips_through_the_store(tmp_path):
 def test_an_incomplete_resolution_is_never_the_homography_x():
     summary = summarise([_row(320, "i_a/1-2", 0.5), _row(640, "i_a/1-2", 2.0)])
     assert optimal_homography(summary)["overall"] == 320
-    summary[0]["comparable"] = False        # what the completeness check marks
+    summary[0]["comparable"] = False  # what the completeness check marks
     assert optimal_homography(summary)["overall"] == 640

@@ -41,8 +41,9 @@ def invoke(*args):
 def one_error_line(result, *needles, code=2):
     """Exit ``code``; stderr ends with its one ``error: ...`` line (after progress lines, for
     a sweep), holding every needle; no traceback anywhere; no exception escaped click."""
-    assert result.exception is None or isinstance(result.exception, SystemExit), \
-        repr(result.exception)
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(
+        result.exception
+    )
     assert result.exit_code == code, result.output
     lines = [line for line in result.stderr.strip().splitlines() if line.strip()]
     errors = [line for line in lines if line.startswith("error")]
@@ -110,8 +111,24 @@ def fake(monkeypatch):
 
 
 def sweep_args(tree, runs, *extra):
-    return ["sweep", "--dataset", "hpatches", "--root", tree, "--sequences", "*", "--method",
-            "fake", "--resolutions", "64", "--runs-dir", runs, "--run", "r", *extra]
+    return [
+        "sweep",
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--sequences",
+        "*",
+        "--method",
+        "fake",
+        "--resolutions",
+        "64",
+        "--runs-dir",
+        runs,
+        "--run",
+        "r",
+        *extra,
+    ]
 
 
 def stored(folder) -> list[tuple]:
@@ -142,8 +159,7 @@ def test_official_npy_caches_read_as_numpy_reads_them(reference_dir):
 
 
 def _evil_npy(path: Path, marker: Path) -> Path:
-    np.save(path, np.array([Evil(marker), {1: 0.5}, [["i"]]], dtype=object),
-            allow_pickle=True)
+    np.save(path, np.array([Evil(marker), {1: 0.5}, [["i"]]], dtype=object), allow_pickle=True)
     return path
 
 
@@ -167,8 +183,9 @@ def test_pickled_npy_baseline_never_runs(tmp_path, sweep_run, make, how):
     path = make(folder / "evil.npy", marker)
     target = path if how == "--baseline" else folder
     before = stored(sweep_run)
-    line = one_error_line(invoke("plot", sweep_run, how, target, "--out", tmp_path / "f"),
-                          "evil.npy", "never runs it")
+    line = one_error_line(
+        invoke("plot", sweep_run, how, target, "--out", tmp_path / "f"), "evil.npy", "never runs it"
+    )
     assert not marker.exists() and "weights_only" not in line
     assert stored(sweep_run) == before
 
@@ -195,17 +212,49 @@ def test_no_message_advises_weights_only_false(tmp_path):
     marker = tmp_path / "ran"
     weights = tmp_path / "resnet.pth"
     torch.save({"conv1.weight": Evil(marker)}, weights)
-    line = one_error_line(invoke("train", "--out", tmp_path / "t", "--backbone-weights",
-                                 weights, "--epochs", 1, "--iterations", 1, "--val-count", 1,
-                                 "--image-size", 64, "--batch-size", 1), "resnet.pth")
+    line = one_error_line(
+        invoke(
+            "train",
+            "--out",
+            tmp_path / "t",
+            "--backbone-weights",
+            weights,
+            "--epochs",
+            1,
+            "--iterations",
+            1,
+            "--val-count",
+            1,
+            "--image-size",
+            64,
+            "--batch-size",
+            1,
+        ),
+        "resnet.pth",
+    )
     assert "weights_only" not in line and not marker.exists()
 
 
 # -- train -------------------------------------------------------------------------------
 def _train_run(tmp_path) -> Path:
     out = tmp_path / "train"
-    result = invoke("train", "--out", out, "--epochs", 1, "--iterations", 1, "--val-count", 1,
-                    "--image-size", 64, "--batch-size", 1, "--num-key", 8)
+    result = invoke(
+        "train",
+        "--out",
+        out,
+        "--epochs",
+        1,
+        "--iterations",
+        1,
+        "--val-count",
+        1,
+        "--image-size",
+        64,
+        "--batch-size",
+        1,
+        "--num-key",
+        8,
+    )
     assert result.exit_code == 0, result.output
     return out
 
@@ -223,8 +272,9 @@ def _foreign(path: Path, marker: Path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("damage", [_truncate, _craft, _foreign],
-                         ids=["truncated", "crafted", "foreign"])
+@pytest.mark.parametrize(
+    "damage", [_truncate, _craft, _foreign], ids=["truncated", "crafted", "foreign"]
+)
 def test_train_resume_of_bad_state(tmp_path, damage):
     out = _train_run(tmp_path)
     marker = tmp_path / "ran"
@@ -233,23 +283,45 @@ def test_train_resume_of_bad_state(tmp_path, damage):
     assert not marker.exists() and "weights_only" not in line
 
 
-@pytest.mark.parametrize("config, needle", [
-    ({"lr": "fast"}, "lr must be a number"),
-    ({"epochs": 2.5}, "epochs must be an integer"),
-    ({"train_backbone": "yes"}, "train_backbone must be true or false"),
-    ({"milestones": 5}, "milestones must be a list"),
-    ({"training": {"num_epochs": "ten"}, "NCNet": {"learned": False}}, "epochs must be"),
-    ({"training": [1], "NCNet": {"learned": False}}, "training must be a JSON object"),
-    ({"optimizer": {"lr": [1]}, "NCNet": {"learned": False}}, "lr must be a number"),
-], ids=["lr-text", "epochs-float", "bool-text", "milestones-int", "official-epochs",
-        "training-list", "official-lr-list"])
+@pytest.mark.parametrize(
+    "config, needle",
+    [
+        ({"lr": "fast"}, "lr must be a number"),
+        ({"epochs": 2.5}, "epochs must be an integer"),
+        ({"train_backbone": "yes"}, "train_backbone must be true or false"),
+        ({"milestones": 5}, "milestones must be a list"),
+        ({"training": {"num_epochs": "ten"}, "NCNet": {"learned": False}}, "epochs must be"),
+        ({"training": [1], "NCNet": {"learned": False}}, "training must be a JSON object"),
+        ({"optimizer": {"lr": [1]}, "NCNet": {"learned": False}}, "lr must be a number"),
+    ],
+    ids=[
+        "lr-text",
+        "epochs-float",
+        "bool-text",
+        "milestones-int",
+        "official-epochs",
+        "training-list",
+        "official-lr-list",
+    ],
+)
 def test_train_config_file_wrong_types(tmp_path, config, needle):
     path = tmp_path / "c.json"
     path.write_text(json.dumps(config))
-    tiny = ["--epochs", 1, "--iterations", 1, "--val-count", 1, "--image-size", 64,
-            "--batch-size", 1, "--num-key", 8]
-    one_error_line(invoke("train", "--out", tmp_path / "t", "--config-file", path, *tiny),
-                   needle)
+    tiny = [
+        "--epochs",
+        1,
+        "--iterations",
+        1,
+        "--val-count",
+        1,
+        "--image-size",
+        64,
+        "--batch-size",
+        1,
+        "--num-key",
+        8,
+    ]
+    one_error_line(invoke("train", "--out", tmp_path / "t", "--config-file", path, *tiny), needle)
     assert not (tmp_path / "t").exists()
 
 
@@ -285,37 +357,74 @@ def _xres_config(value):
         else:
             obj["config"] = value
         return _ckpt(tmp_path, obj), "config"
+
     return make
 
 
 def _ncons_int(tmp_path):
-    args = argparse.Namespace(backbone="resnet101fpn_3_1024_4", ncons_kernel_sizes=5,
-                              ncons_channels=[16, 1])
+    args = argparse.Namespace(
+        backbone="resnet101fpn_3_1024_4", ncons_kernel_sizes=5, ncons_channels=[16, 1]
+    )
     return _ckpt(tmp_path, {"state_dict": {}, "args": args}), "must be a list"
 
 
-@pytest.mark.parametrize("make", [
-    _nan_weights, _state_dict_list, _int_key, _xres_config(None), _xres_config("xrcnet"),
-    _xres_config({"backbone": "resnet18fpn_3_256_4"}),
-    _xres_config({"backbone": "resnet18fpn_3_256_4", "nc_learned": False,
-                  "nc_kernel_sizes": [3, 3], "nc_channels": [16, 1], "im_fe_ratio": 0}),
-    _ncons_int,
-], ids=["nan-weights", "state-dict-list", "int-key", "xres-no-config", "xres-config-str",
-        "xres-config-incomplete", "xres-config-ratio-0", "ncons-kernel-sizes-5"])
+@pytest.mark.parametrize(
+    "make",
+    [
+        _nan_weights,
+        _state_dict_list,
+        _int_key,
+        _xres_config(None),
+        _xres_config("xrcnet"),
+        _xres_config({"backbone": "resnet18fpn_3_256_4"}),
+        _xres_config(
+            {
+                "backbone": "resnet18fpn_3_256_4",
+                "nc_learned": False,
+                "nc_kernel_sizes": [3, 3],
+                "nc_channels": [16, 1],
+                "im_fe_ratio": 0,
+            }
+        ),
+        _ncons_int,
+    ],
+    ids=[
+        "nan-weights",
+        "state-dict-list",
+        "int-key",
+        "xres-no-config",
+        "xres-config-str",
+        "xres-config-incomplete",
+        "xres-config-ratio-0",
+        "ncons-kernel-sizes-5",
+    ],
+)
 def test_bad_checkpoint(tmp_path, make):
     path, needle = make(tmp_path)
     one_error_line(invoke("info", path), str(path), needle)
 
 
-@pytest.mark.parametrize("config, needle", [
-    ([1, 2], "expected a JSON object"),
-    ({"backbone": "resnet18fpn_3_256_4", "fine_coarse_ratio": 0}, "fine_coarse_ratio must be 4"),
-    ({"backbone": "resnet18fpn_3_256_4", "im_fe_ratio": 0}, "im_fe_ratio must be 16"),
-    ({"backbone": "resnet18fpn_3_256_4", "NCNet": {"kernel_sizes": 5}}, "kernel_sizes"),
-    ({"backbone": "resnet18fpn_3_256_4", "NCNet": {"kernel_sizes": [3, 3],
-                                                  "channels": [16]}}, "same length"),
-    ({"backbone": "resnet18fpn_3_256_4", "NCNet": "learned"}, "NCNet must be an object"),
-], ids=["list", "fine-coarse-0", "im-fe-0", "kernel-int", "lengths", "ncnet-str"])
+@pytest.mark.parametrize(
+    "config, needle",
+    [
+        ([1, 2], "expected a JSON object"),
+        (
+            {"backbone": "resnet18fpn_3_256_4", "fine_coarse_ratio": 0},
+            "fine_coarse_ratio must be 4",
+        ),
+        ({"backbone": "resnet18fpn_3_256_4", "im_fe_ratio": 0}, "im_fe_ratio must be 16"),
+        ({"backbone": "resnet18fpn_3_256_4", "NCNet": {"kernel_sizes": 5}}, "kernel_sizes"),
+        (
+            {
+                "backbone": "resnet18fpn_3_256_4",
+                "NCNet": {"kernel_sizes": [3, 3], "channels": [16]},
+            },
+            "same length",
+        ),
+        ({"backbone": "resnet18fpn_3_256_4", "NCNet": "learned"}, "NCNet must be an object"),
+    ],
+    ids=["list", "fine-coarse-0", "im-fe-0", "kernel-int", "lengths", "ncnet-str"],
+)
 def test_bad_config_file(tmp_path, config, needle):
     from xres.assets import demo_checkpoint
 
@@ -332,15 +441,17 @@ def images(tmp_path):
 
 def test_match_plot_format_refused_before_work(tmp_path, images):
     out = tmp_path / "m.npz"
-    one_error_line(invoke("match", *images, "-r", 64, "-o", out, "--plot", tmp_path / "m.xyz"),
-                   "m.xyz", ".png")
+    one_error_line(
+        invoke("match", *images, "-r", 64, "-o", out, "--plot", tmp_path / "m.xyz"), "m.xyz", ".png"
+    )
     assert not out.exists()
 
 
 def test_match_out_under_a_file(tmp_path, images):
     (tmp_path / "file").write_text("x")
-    one_error_line(invoke("match", *images, "-r", 64, "-o", tmp_path / "file" / "m.npz"),
-                   "is a file")
+    one_error_line(
+        invoke("match", *images, "-r", 64, "-o", tmp_path / "file" / "m.npz"), "is a file"
+    )
 
 
 def test_match_writes_exactly_the_named_file(tmp_path, images):
@@ -359,16 +470,22 @@ def test_match_out_of_memory(tmp_path, images, monkeypatch):
         raise RuntimeError("CUDA out of memory. Tried to allocate 9.00 GiB")
 
     monkeypatch.setattr(XRCNetMethod, "match", oom)
-    one_error_line(invoke("match", *images, "-r", 64, "-o", tmp_path / "m.npz"),
-                   "out of memory", "--resolution")
+    one_error_line(
+        invoke("match", *images, "-r", 64, "-o", tmp_path / "m.npz"),
+        "out of memory",
+        "--resolution",
+    )
 
 
 @pytest.mark.parametrize("verb", ["match", "heatmap"])
 def test_huge_header_image(tmp_path, images, verb):
     big = huge_png(tmp_path / "big.png")
     extra = ["--point", "1,1", "--resolutions", 64] if verb == "heatmap" else ["-r", 64]
-    one_error_line(invoke(verb, images[0], big, *extra, "-o" if verb == "match" else "--out",
-                          tmp_path / "o"), "big.png", "CV_IO_MAX_IMAGE_PIXELS")
+    one_error_line(
+        invoke(verb, images[0], big, *extra, "-o" if verb == "match" else "--out", tmp_path / "o"),
+        "big.png",
+        "CV_IO_MAX_IMAGE_PIXELS",
+    )
 
 
 # -- sweep: one pair's failure is its row --------------------------------------------------
@@ -398,13 +515,26 @@ def test_huge_header_is_a_failed_row_and_resume_finishes(tmp_path, fake):
     assert again.exit_code == 0 and len(stored(runs / "r")) == 10
 
 
-@pytest.mark.parametrize("error, status", [
-    (cv2.error("OpenCV(5.1.0) sift.dispatch.cpp:512: error: (-4:Insufficient memory) "
-               "Failed to allocate 123456789 bytes"), "oom"),
-    (IndexError("index 0 is out of bounds for axis 0 with size 0"), "failed"),
-    (cv2.error("OpenCV(5.1.0) resize.cpp:4208: error: (-215:Assertion failed) !ssize.empty()"),
-     "failed"),
-], ids=["sift-insufficient-memory", "index-error", "opencv-assertion"])
+@pytest.mark.parametrize(
+    "error, status",
+    [
+        (
+            cv2.error(
+                "OpenCV(5.1.0) sift.dispatch.cpp:512: error: (-4:Insufficient memory) "
+                "Failed to allocate 123456789 bytes"
+            ),
+            "oom",
+        ),
+        (IndexError("index 0 is out of bounds for axis 0 with size 0"), "failed"),
+        (
+            cv2.error(
+                "OpenCV(5.1.0) resize.cpp:4208: error: (-215:Assertion failed) !ssize.empty()"
+            ),
+            "failed",
+        ),
+    ],
+    ids=["sift-insufficient-memory", "index-error", "opencv-assertion"],
+)
 def test_method_errors_are_rows(tmp_path, fake, error, status):
     fake["method"] = Fake(error, at=2)
     tree = make_tree(tmp_path / "hp")
@@ -429,23 +559,50 @@ def test_nan_features_at_run_time_fail_the_pair(tmp_path, monkeypatch):
     monkeypatch.setattr(XRCNet, "features", nan_features)
     tree = make_tree(tmp_path / "hp", sequences=("i_tiny",))
     runs = tmp_path / "runs"
-    result = invoke("sweep", "--dataset", "hpatches", "--root", tree, "--sequences", "*",
-                    "--resolutions", 64,
-                    "--runs-dir", runs, "--run", "r", "--device", "cpu")
+    result = invoke(
+        "sweep",
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--sequences",
+        "*",
+        "--resolutions",
+        64,
+        "--runs-dir",
+        runs,
+        "--run",
+        "r",
+        "--device",
+        "cpu",
+    )
     assert result.exit_code == 0, result.output
     with RunStore.open(runs / "r") as store:
         rows = store.rows()
-    assert len(rows) == 5 and all(r.status == "failed" and "non-finite" in r.reason
-                                  for r in rows)
+    assert len(rows) == 5 and all(r.status == "failed" and "non-finite" in r.reason for r in rows)
 
 
 def test_nan_weights_refused_by_sweep(tmp_path, fake):
     path, _ = _nan_weights(tmp_path)
     tree = make_tree(tmp_path / "hp")
-    one_error_line(invoke("sweep", "--dataset", "hpatches", "--root", tree, "--sequences", "*",
-                          "--checkpoint",
-                          path, "--resolutions", 64, "--runs-dir", tmp_path / "runs"),
-                   "NaN or infinite")
+    one_error_line(
+        invoke(
+            "sweep",
+            "--dataset",
+            "hpatches",
+            "--root",
+            tree,
+            "--sequences",
+            "*",
+            "--checkpoint",
+            path,
+            "--resolutions",
+            64,
+            "--runs-dir",
+            tmp_path / "runs",
+        ),
+        "NaN or infinite",
+    )
 
 
 # -- sweep: SQLite errors, locks, interrupted creation, changed content ---------------------
@@ -499,17 +656,22 @@ def _disk_full(monkeypatch, db):
 def _read_only(monkeypatch, db):
     from xres import store as store_module
 
-    monkeypatch.setattr(store_module, "_connect",
-                        lambda db, journal="wal": store_module._connect_readonly(db))
+    monkeypatch.setattr(
+        store_module, "_connect", lambda db, journal="wal": store_module._connect_readonly(db)
+    )
     return None
 
 
-@pytest.mark.parametrize("break_it, needles", [
-    (_locked, ("locked", "rerun")), (_disk_full, ("full", "free some space", "rerun")),
-    (_read_only, ("cannot be written", "writable")),
-], ids=["locked", "disk-full", "read-only"])
-def test_sqlite_errors_are_one_line_and_keep_rows(tmp_path, fake, monkeypatch, break_it,
-                                                  needles):
+@pytest.mark.parametrize(
+    "break_it, needles",
+    [
+        (_locked, ("locked", "rerun")),
+        (_disk_full, ("full", "free some space", "rerun")),
+        (_read_only, ("cannot be written", "writable")),
+    ],
+    ids=["locked", "disk-full", "read-only"],
+)
+def test_sqlite_errors_are_one_line_and_keep_rows(tmp_path, fake, monkeypatch, break_it, needles):
     tree, runs = _interrupted_run(tmp_path, fake)
     before = stored(runs / "r")
     extra = [f"{i}" for i in range(200)]  # a long reason: pages must grow
@@ -530,8 +692,9 @@ def test_second_sweep_on_a_run_is_refused(tmp_path, fake):
     holder = RunStore.open(runs / "r")
     holder.lock()
     try:
-        one_error_line(invoke(*sweep_args(tree, runs)), "being written by another",
-                       str(os.getpid()))
+        one_error_line(
+            invoke(*sweep_args(tree, runs)), "being written by another", str(os.getpid())
+        )
     finally:
         holder.close()
     assert len(stored(runs / "r")) == 1
@@ -541,10 +704,13 @@ def test_second_sweep_on_a_run_is_refused(tmp_path, fake):
 
 def test_lock_of_a_killed_process_is_not_left_behind(tmp_path, fake):
     tree, runs = _interrupted_run(tmp_path, fake)
-    code = ("import sys, time; from xres.store import RunStore; s = RunStore.open(sys.argv[1]);"
-            " s.lock(); print('locked', flush=True); time.sleep(60)")
-    proc = subprocess.Popen([sys.executable, "-c", code, str(runs / "r")],
-                            stdout=subprocess.PIPE, text=True)
+    code = (
+        "import sys, time; from xres.store import RunStore; s = RunStore.open(sys.argv[1]);"
+        " s.lock(); print('locked', flush=True); time.sleep(60)"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, str(runs / "r")], stdout=subprocess.PIPE, text=True
+    )
     try:
         assert proc.stdout.readline().strip() == "locked"
         one_error_line(invoke(*sweep_args(tree, runs)), "another xres process")
@@ -574,8 +740,9 @@ def _tables_no_rows(db: Path) -> None:
     conn.close()
 
 
-@pytest.mark.parametrize("leave", [_zero_bytes, _no_tables, _tables_no_rows],
-                         ids=["zero-bytes", "no-tables", "no-rows"])
+@pytest.mark.parametrize(
+    "leave", [_zero_bytes, _no_tables, _tables_no_rows], ids=["zero-bytes", "no-tables", "no-rows"]
+)
 def test_interrupted_creation_is_made_again(tmp_path, fake, leave):
     tree = make_tree(tmp_path / "hp")
     runs = tmp_path / "runs"
@@ -587,13 +754,17 @@ def test_interrupted_creation_is_made_again(tmp_path, fake, leave):
     assert len(stored(runs / "r")) == 10
 
 
-@pytest.mark.parametrize("leave", [_zero_bytes, _no_tables, _tables_no_rows],
-                         ids=["zero-bytes", "no-tables", "no-rows"])
+@pytest.mark.parametrize(
+    "leave", [_zero_bytes, _no_tables, _tables_no_rows], ids=["zero-bytes", "no-tables", "no-rows"]
+)
 def test_resume_of_a_blank_run_says_what_to_do(tmp_path, leave):
     (tmp_path / "r").mkdir()
     leave(tmp_path / "r" / "results.sqlite")
-    one_error_line(invoke("sweep", "--resume", tmp_path / "r"), "creation was interrupted",
-                   "rerun the sweep command")
+    one_error_line(
+        invoke("sweep", "--resume", tmp_path / "r"),
+        "creation was interrupted",
+        "rerun the sweep command",
+    )
 
 
 def test_creation_interrupted_leaves_no_store(tmp_path, fake, monkeypatch):
@@ -646,9 +817,23 @@ def test_synthetic_root_partial_generation_resumes(tmp_path, monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(synthetic, "make_sequence", killed_at_second)
-    args = ["sweep", "--dataset", "synthetic", "--root", root, "--synth-sequences", 2,
-            "--synth-size", 96, "--method", "sift", "--resolutions", 64, "--runs-dir",
-            tmp_path / "runs"]
+    args = [
+        "sweep",
+        "--dataset",
+        "synthetic",
+        "--root",
+        root,
+        "--synth-sequences",
+        2,
+        "--synth-size",
+        96,
+        "--method",
+        "sift",
+        "--resolutions",
+        64,
+        "--runs-dir",
+        tmp_path / "runs",
+    ]
     one_error_line(invoke(*args), "interrupted", code=130)
     assert not root.exists()  # only the partial folder beside it
     monkeypatch.undo()
@@ -660,9 +845,21 @@ def test_synthetic_root_partial_generation_resumes(tmp_path, monkeypatch):
 def test_synthetic_root_of_an_older_partial_generation(tmp_path):
     root = tmp_path / "synth"
     (root / "i_coffee").mkdir(parents=True)
-    one_error_line(invoke("sweep", "--dataset", "synthetic", "--root", root, "--method",
-                          "sift", "--runs-dir", tmp_path / "runs"), "no readable synth.json",
-                   "new or empty folder")
+    one_error_line(
+        invoke(
+            "sweep",
+            "--dataset",
+            "synthetic",
+            "--root",
+            root,
+            "--method",
+            "sift",
+            "--runs-dir",
+            tmp_path / "runs",
+        ),
+        "no readable synth.json",
+        "new or empty folder",
+    )
 
 
 def test_bad_shortlist_leaves_no_run(tmp_path):
@@ -672,9 +869,24 @@ def test_bad_shortlist_leaves_no_run(tmp_path):
     shortlist = tmp_path / "list.mat"
     shortlist.write_text("not a mat file")
     runs = tmp_path / "runs"
-    one_error_line(invoke("sweep", "--dataset", "inloc", "--root", root, "--shortlist",
-                          shortlist, "--method", "sift", "--resolutions", 64, "--runs-dir",
-                          runs), "list.mat")
+    one_error_line(
+        invoke(
+            "sweep",
+            "--dataset",
+            "inloc",
+            "--root",
+            root,
+            "--shortlist",
+            shortlist,
+            "--method",
+            "sift",
+            "--resolutions",
+            64,
+            "--runs-dir",
+            runs,
+        ),
+        "list.mat",
+    )
     assert not runs.exists() or not any(runs.iterdir())
 
 
@@ -731,10 +943,18 @@ def _bad_resolution(conn):
     conn.execute("UPDATE pair_rows SET resolution = 'big' WHERE pair = 'i_tiny/1-2'")
 
 
-@pytest.mark.parametrize("damage", [_bad_manifest, _bad_correct_json, _bad_correct_length,
-                                    _bad_status, _bad_counts, _bad_resolution],
-                         ids=["manifest-json", "row-json", "row-length", "status", "counts",
-                              "resolution"])
+@pytest.mark.parametrize(
+    "damage",
+    [
+        _bad_manifest,
+        _bad_correct_json,
+        _bad_correct_length,
+        _bad_status,
+        _bad_counts,
+        _bad_resolution,
+    ],
+    ids=["manifest-json", "row-json", "row-length", "status", "counts", "resolution"],
+)
 @pytest.mark.parametrize("verb", ["report", "plot"])
 def test_damaged_content_is_named(tmp_path, sweep_run, damage, verb):
     db = sweep_run / "results.sqlite"
@@ -746,8 +966,9 @@ def test_damaged_content_is_named(tmp_path, sweep_run, damage, verb):
     one_error_line(invoke(verb, sweep_run, *extra), str(db), "damaged")
 
 
-@pytest.mark.parametrize("content", [b"garbage, not sqlite" * 100, b""],
-                         ids=["not-sqlite", "zero-bytes"])
+@pytest.mark.parametrize(
+    "content", [b"garbage, not sqlite" * 100, b""], ids=["not-sqlite", "zero-bytes"]
+)
 def test_report_of_a_broken_store(sweep_run, content):
     (sweep_run / "results.sqlite").write_bytes(content)
     for suffix in ("-wal", "-shm"):
@@ -758,8 +979,20 @@ def test_report_of_a_broken_store(sweep_run, content):
 def test_corrupt_saved_matches(tmp_path, sweep_run):
     path = sweep_run / "matches" / "64" / "i_tiny" / "1-2.npz"
     path.write_bytes(b"PK\x03\x04 torn")
-    one_error_line(invoke("plot", sweep_run, "--pairs", "i_tiny/1-2", "--resolutions", 64,
-                          "--out", tmp_path / "fig"), "1-2.npz", "damaged")
+    one_error_line(
+        invoke(
+            "plot",
+            sweep_run,
+            "--pairs",
+            "i_tiny/1-2",
+            "--resolutions",
+            64,
+            "--out",
+            tmp_path / "fig",
+        ),
+        "1-2.npz",
+        "damaged",
+    )
 
 
 def test_corrupt_shard_is_named(tmp_path, fake):
@@ -777,25 +1010,37 @@ def _baseline_txt(values):
         line = " ".join(str(v) for v in values)
         path.write_text(f"MMA_i {line}\nMMA_v {line}\nMMA {line}\n")
         return path
+
     return make
 
 
-@pytest.mark.parametrize("make, needle", [
-    (_baseline_txt(["nan"] + [0.5] * 9), "nan"),
-    (_baseline_txt(["inf"] + [0.5] * 9), "inf"),
-    (_baseline_txt([1.5] + [0.5] * 9), "1.5"),
-    (_baseline_txt([-0.1] + [0.5] * 9), "-0.1"),
-], ids=["nan", "inf", "above-1", "negative"])
+@pytest.mark.parametrize(
+    "make, needle",
+    [
+        (_baseline_txt(["nan"] + [0.5] * 9), "nan"),
+        (_baseline_txt(["inf"] + [0.5] * 9), "inf"),
+        (_baseline_txt([1.5] + [0.5] * 9), "1.5"),
+        (_baseline_txt([-0.1] + [0.5] * 9), "-0.1"),
+    ],
+    ids=["nan", "inf", "above-1", "negative"],
+)
 def test_baseline_values_outside_0_1(tmp_path, sweep_run, make, needle):
     path = make(tmp_path)
-    one_error_line(invoke("plot", sweep_run, "--baseline", path, "--out", tmp_path / "f"),
-                   "b.txt", needle, "outside [0, 1]")
+    one_error_line(
+        invoke("plot", sweep_run, "--baseline", path, "--out", tmp_path / "f"),
+        "b.txt",
+        needle,
+        "outside [0, 1]",
+    )
 
 
 def test_empty_baseline_dir(tmp_path, sweep_run):
     (tmp_path / "empty").mkdir()
-    one_error_line(invoke("plot", sweep_run, "--baseline-dir", tmp_path / "empty", "--out",
-                          tmp_path / "f"), "empty", "no .txt or .npy")
+    one_error_line(
+        invoke("plot", sweep_run, "--baseline-dir", tmp_path / "empty", "--out", tmp_path / "f"),
+        "empty",
+        "no .txt or .npy",
+    )
 
 
 # -- inloc-score -------------------------------------------------------------------------
@@ -806,20 +1051,25 @@ def test_inloc_score_with_no_common_query(tmp_path):
 
     gt, res = handmade()
     gt_path = write_ground_truth(tmp_path / "gt.mat", list(gt.values()))
-    others = [ImgListEntry(f"OTHER_{i}.JPG", e.topNname, e.topNscore, e.P)
-              for i, e in enumerate(res)]
+    others = [
+        ImgListEntry(f"OTHER_{i}.JPG", e.topNname, e.topNscore, e.P) for i, e in enumerate(res)
+    ]
     r_path = write_imglist(tmp_path / "r.mat", others)
     one_error_line(invoke("inloc-score", r_path, "--gt", gt_path), "r.mat", "ground truth")
 
 
 # -- click usage errors and Ctrl-C ---------------------------------------------------------
-@pytest.mark.parametrize("args, needle", [
-    (["match"], "Missing argument"),
-    (["sweep", "--no-such-option"], "No such option"),
-    (["nosuchverb"], "No such command"),
-    (["sweep", "--top", "0"], "--top"),
-    (["compare"], "Missing argument"),
-], ids=["missing-argument", "unknown-option", "unknown-verb", "bad-value", "compare-no-run"])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["match"], "Missing argument"),
+        (["sweep", "--no-such-option"], "No such option"),
+        (["nosuchverb"], "No such command"),
+        (["sweep", "--top", "0"], "--top"),
+        (["compare"], "Missing argument"),
+    ],
+    ids=["missing-argument", "unknown-option", "unknown-verb", "bad-value", "compare-no-run"],
+)
 def test_usage_errors_are_one_line(args, needle):
     one_error_line(invoke(*args), needle, "--help")
 

@@ -23,10 +23,16 @@ def make_tree(root: Path, sequences=("i_tiny", "v_tiny"), size=(72, 96)) -> Path
         folder.mkdir(parents=True)
         cv2.imwrite(str(folder / "1.ppm"), base)
         for k in range(2, 7):
-            H = np.eye(3) if seq.startswith("i_") else np.array([[1, 0, k], [0, 1, k / 2],
-                                                                 [0, 0, 1.0]])
-            image = (cv2.warpPerspective(base, H, (w, h), borderMode=cv2.BORDER_REFLECT)
-                     if seq.startswith("v_") else cv2.convertScaleAbs(base, alpha=1 - k / 20))
+            H = (
+                np.eye(3)
+                if seq.startswith("i_")
+                else np.array([[1, 0, k], [0, 1, k / 2], [0, 0, 1.0]])
+            )
+            image = (
+                cv2.warpPerspective(base, H, (w, h), borderMode=cv2.BORDER_REFLECT)
+                if seq.startswith("v_")
+                else cv2.convertScaleAbs(base, alpha=1 - k / 20)
+            )
             cv2.imwrite(str(folder / f"{k}.ppm"), image)
             np.savetxt(folder / f"H_1_{k}", H)
     return root
@@ -44,8 +50,9 @@ def test_default_list_matches_reference(reference_dir):
     assert sorted({Path(line).parent.name for line in lines}) == sorted(default_sequences())
 
 
-@pytest.mark.parametrize("nesting", ["", "hpatches-sequences-release",
-                                     "hpatches_sequences/hpatches-sequences-release"])
+@pytest.mark.parametrize(
+    "nesting", ["", "hpatches-sequences-release", "hpatches_sequences/hpatches-sequences-release"]
+)
 def test_root_nesting_and_pairs(tmp_path, nesting):
     make_tree(tmp_path / nesting if nesting else tmp_path)
     ds = HPatches(tmp_path, sequences=["*"])
@@ -60,7 +67,7 @@ def test_root_nesting_and_pairs(tmp_path, nesting):
 def test_default_selection_reports_missing(tmp_path):
     make_tree(tmp_path, sequences=("i_ajuntament", "v_vitro", "v_talent"))
     ds = open_dataset("hpatches", root=tmp_path)
-    assert ds.sequences == ["i_ajuntament", "v_vitro"]   # v_talent is one of the 8 excluded
+    assert ds.sequences == ["i_ajuntament", "v_vitro"]  # v_talent is one of the 8 excluded
     text = " ".join(ds.notes)
     assert "8 oversized" in text and "106 of the 108" in text
 
@@ -70,8 +77,9 @@ def test_globs_image_list_and_errors(tmp_path):
     assert HPatches(tmp_path, sequences=["i_*"]).sequences == ["i_a", "i_b"]
     assert HPatches(tmp_path, sequences=["v_a", "i_a"]).sequences == ["i_a", "v_a"]
     listing = tmp_path / "list.txt"
-    listing.write_text("hpatches_sequences/hpatches-sequences-release/v_a/1.ppm\n"
-                       "x/v_a/2.ppm\ni_b\nv_gone\n")
+    listing.write_text(
+        "hpatches_sequences/hpatches-sequences-release/v_a/1.ppm\nx/v_a/2.ppm\ni_b\nv_gone\n"
+    )
     ds = HPatches(tmp_path, image_list=listing)
     assert ds.sequences == ["i_b", "v_a"] and "v_gone" in ds.notes[0]
     with pytest.raises(XresError, match="no sequence matches 'q_\\*'"):

@@ -29,7 +29,8 @@ def test_cutout_paths(tmp_path):
     assert inloc.cutout_path(tmp_path, NAME) == tmp_path / "database/cutouts" / NAME
     assert inloc.xyz_path(tmp_path, NAME).name == "DUC_cutout_024_330_0.jpg.mat"
     assert inloc.alignment_path(tmp_path, NAME) == (
-        tmp_path / "database/alignments/DUC1/transformations/DUC_trans_024.txt")
+        tmp_path / "database/alignments/DUC1/transformations/DUC_trans_024.txt"
+    )
     with pytest.raises(XresError, match="cutout name"):
         inloc.parse_cutout_name("DUC_cutout_024_330_0.jpg")
 
@@ -55,11 +56,14 @@ def test_alignment_reads_p_after_not_p_before(tmp_path):
     np.testing.assert_allclose(inloc.read_alignment(path), after, atol=1e-11)
 
 
-@pytest.mark.parametrize("text, match", [
-    ("a\n" * 7 + "1 0 0 0\n0 1 0 0\n0 0 1 0\n", "line 11"),          # 3 rows
-    ("a\n" * 7 + "1 0 0\n0 1 0\n0 0 1\n0 0 0\n", "line 8"),           # 3 columns
-    ("a\n" * 7 + "1 0 0 0\n0 1 0 0\n0 0 1 0\n1 1 1 1\n", "last row"),  # not rigid
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("a\n" * 7 + "1 0 0 0\n0 1 0 0\n0 0 1 0\n", "line 11"),  # 3 rows
+        ("a\n" * 7 + "1 0 0\n0 1 0\n0 0 1\n0 0 0\n", "line 8"),  # 3 columns
+        ("a\n" * 7 + "1 0 0 0\n0 1 0 0\n0 0 1 0\n1 1 1 1\n", "last row"),  # not rigid
+    ],
+)
 def test_alignment_wrong_shape(tmp_path, text, match):
     path = tmp_path / "t.txt"
     path.write_text(text)
@@ -91,17 +95,31 @@ def test_xyzcut(tmp_path):
 
 def entries() -> list[ImgListEntry]:
     P = np.hstack([np.eye(3), [[1.0], [2.0], [3.0]]])
-    return [ImgListEntry("IMG_0001.JPG", [NAME, "DUC2/027/DUC_cutout_027_0_0.jpg"],
-                         np.array([50.0, 3.0]), [P, np.full((3, 4), np.nan)]),
-            ImgListEntry("IMG_0002.JPG", ["DUC2/027/DUC_cutout_027_30_0.jpg"],
-                         np.array([0.0]), [np.full((3, 4), np.nan)])]
+    return [
+        ImgListEntry(
+            "IMG_0001.JPG",
+            [NAME, "DUC2/027/DUC_cutout_027_0_0.jpg"],
+            np.array([50.0, 3.0]),
+            [P, np.full((3, 4), np.nan)],
+        ),
+        ImgListEntry(
+            "IMG_0002.JPG",
+            ["DUC2/027/DUC_cutout_027_30_0.jpg"],
+            np.array([0.0]),
+            [np.full((3, 4), np.nan)],
+        ),
+    ]
 
 
 def test_imglist_roundtrip_and_format(tmp_path):
     path = inloc.write_imglist(tmp_path / "r.mat", entries())
     raw = scipy.io.loadmat(path)["ImgList"]
-    assert raw.shape == (1, 2) and set(raw.dtype.names) == {"queryname", "topNname",
-                                                            "topNscore", "P"}
+    assert raw.shape == (1, 2) and set(raw.dtype.names) == {
+        "queryname",
+        "topNname",
+        "topNscore",
+        "P",
+    }
     assert raw[0, 0]["topNname"].shape == (1, 2) and raw[0, 0]["P"][0, 0].shape == (3, 4)
     back = inloc.read_imglist(path)
     assert [e.queryname for e in back] == ["IMG_0001.JPG", "IMG_0002.JPG"]
@@ -150,8 +168,7 @@ def test_benchmark_txt(tmp_path):
     assert len(lines) == 1  # the NaN pose is left out
     name, *values = lines[0].split()
     assert name == "IMG_0001.JPG" and len(values) == 7 and float(values[0]) >= 0
-    np.testing.assert_allclose(inloc.read_benchmark_txt(path)["IMG_0001.JPG"], e[0].P[0],
-                               atol=1e-9)
+    np.testing.assert_allclose(inloc.read_benchmark_txt(path)["IMG_0001.JPG"], e[0].P[0], atol=1e-9)
     q = inloc.rotation_to_quaternion(R)
     q_ref = Rotation.from_matrix(R).as_quat()[[3, 0, 1, 2]]
     np.testing.assert_allclose(q, q_ref * np.sign(q_ref[0]), atol=1e-12)
@@ -159,16 +176,24 @@ def test_benchmark_txt(tmp_path):
 
 def test_ground_truth(tmp_path):
     P = np.hstack([np.eye(3), np.zeros((3, 1))])
-    path = inloc.write_ground_truth(tmp_path / "gt.mat", [
-        GroundTruthPose("IMG_0001.JPG", "DUC1", P, "DUC1/DUC_scan_024.ptx"),
-        GroundTruthPose("IMG_0002.JPG", "DUC2", P)])
+    path = inloc.write_ground_truth(
+        tmp_path / "gt.mat",
+        [
+            GroundTruthPose("IMG_0001.JPG", "DUC1", P, "DUC1/DUC_scan_024.ptx"),
+            GroundTruthPose("IMG_0002.JPG", "DUC2", P),
+        ],
+    )
     raw = scipy.io.loadmat(path)
     assert {"DUC1_RefList", "DUC2_RefList"} <= set(raw)
-    assert set(raw["DUC1_RefList"].dtype.names) == {"queryname", "reldbname", "P", "label",
-                                                    "med_reproj_err"}
+    assert set(raw["DUC1_RefList"].dtype.names) == {
+        "queryname",
+        "reldbname",
+        "P",
+        "label",
+        "med_reproj_err",
+    }
     gt = inloc.read_ground_truth(path)
-    assert {q: g.floor for q, g in gt.items()} == {"IMG_0001.JPG": "DUC1",
-                                                   "IMG_0002.JPG": "DUC2"}
+    assert {q: g.floor for q, g in gt.items()} == {"IMG_0001.JPG": "DUC1", "IMG_0002.JPG": "DUC2"}
     assert gt["IMG_0001.JPG"].reldbname == "DUC1/DUC_scan_024.ptx"
     scipy.io.savemat(tmp_path / "bad.mat", {"ImgList": np.zeros(3)})
     with pytest.raises(XresError, match="RefList"):

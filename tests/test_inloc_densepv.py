@@ -11,8 +11,9 @@ from xres.errors import XresError
 from xres.eval import densepv as D
 from xres.eval import dsift
 
-needs_vlfeat = pytest.mark.skipif(dsift.vlfeat_version() is None,
-                                  reason="libvlfeat1 (VLFeat 0.9.21) not installed")
+needs_vlfeat = pytest.mark.skipif(
+    dsift.vlfeat_version() is None, reason="libvlfeat1 (VLFeat 0.9.21) not installed"
+)
 
 
 # -- the query at 1/8 ----------------------------------------------------------------------
@@ -29,14 +30,21 @@ def test_imresize_size_constant_and_linear_interior():
     np.testing.assert_allclose(out[2:6, 4, 1], (8 * u[:8] - 3.5)[2:6], atol=1e-9)
 
 
-@pytest.mark.parametrize("rgb, grey", [
-    ([255, 255, 255], 255), ([255, 0, 0], 76), ([0, 255, 0], 150), ([0, 0, 255], 29),
-    ([10, 20, 30], 18),   # 2.989 + 11.741 + 3.421 = 18.15
-])
+@pytest.mark.parametrize(
+    "rgb, grey",
+    [
+        ([255, 255, 255], 255),
+        ([255, 0, 0], 76),
+        ([0, 255, 0], 150),
+        ([0, 0, 255], 29),
+        ([10, 20, 30], 18),  # 2.989 + 11.741 + 3.421 = 18.15
+    ],
+)
 def test_rgb2gray_like_matlab(rgb, grey):
     assert D.rgb2gray(np.array([[rgb]], np.uint8)).item() == grey
     assert D.rgb2gray(np.array([rgb], float)).item() == pytest.approx(
-        float(np.dot(rgb, D.RGB2GRAY)))
+        float(np.dot(rgb, D.RGB2GRAY))
+    )
 
 
 def test_small_query_camera():
@@ -49,20 +57,25 @@ def test_small_query_camera():
 def test_render_z_buffer_and_bounds():
     K = np.array([[1.0, 0, 2.0], [0, 1.0, 1.5], [0, 0, 1]])  # 4 x 3 image
     P = np.hstack([np.eye(3), np.zeros((3, 1))])
-    pts = np.array([
-        [0.0, 0.0, 1.0],     # u, v = 2, 1.5 -> pixel (1, 2)
-        [0.0, 0.0, 2.0],     # same pixel, farther: hidden
-        [0.2, 0.2, 0.5],     # u, v = 2.4, 1.9 -> pixel (1, 2) nearer still: wins
-        [-2.0, -1.5, 1.0],   # u, v = 0, 0 -> pixel (0, 0): 0 is inside
-        [2.0, 0.0, 1.0],     # u = 4: outside (u < W)
-        [0.0, 0.0, -1.0],    # behind the camera
-        [1.99, 1.49, 1.0],   # u, v = 3.99, 2.99 -> pixel (2, 3)
-        [np.nan, 0, 1],      # no point
-    ])
+    pts = np.array(
+        [
+            [0.0, 0.0, 1.0],  # u, v = 2, 1.5 -> pixel (1, 2)
+            [0.0, 0.0, 2.0],  # same pixel, farther: hidden
+            [0.2, 0.2, 0.5],  # u, v = 2.4, 1.9 -> pixel (1, 2) nearer still: wins
+            [-2.0, -1.5, 1.0],  # u, v = 0, 0 -> pixel (0, 0): 0 is inside
+            [2.0, 0.0, 1.0],  # u = 4: outside (u < W)
+            [0.0, 0.0, -1.0],  # behind the camera
+            [1.99, 1.49, 1.0],  # u, v = 3.99, 2.99 -> pixel (2, 3)
+            [np.nan, 0, 1],  # no point
+        ]
+    )
     vals = np.array([10.0, 20, 30, 40, 50, 60, 70, 80])
     image, valid = D.render_points(pts, vals, P, K, 4, 3)
-    assert valid.tolist() == [[True, False, False, False], [False, False, True, False],
-                              [False, False, False, True]]
+    assert valid.tolist() == [
+        [True, False, False, False],
+        [False, False, True, False],
+        [False, False, False, True],
+    ]
     assert image[1, 2] == 30 and image[0, 0] == 40 and image[2, 3] == 70
     assert np.isnan(image[~valid]).all()
     # the pose moves the points first: x + 1 takes (0, 0, 1) to u = 3 -> pixel (1, 3)
@@ -97,25 +110,25 @@ def test_score_rules(backend):
         pytest.skip("libvlfeat1 not installed")
     q = textured()
     full = np.ones(q.shape, bool)
-    assert D.densepv_score(q, q, full, backend) == np.inf          # distance 0
+    assert D.densepv_score(q, q, full, backend) == np.inf  # distance 0
     # an affine change of the intensities disappears in the normalisation
     assert D.densepv_score(q, 3 * q - 7, full, backend) == np.inf
-    same = D.densepv_score(q, q + np.random.default_rng(1).normal(0, 2, q.shape), full,
-                           backend)
+    same = D.densepv_score(q, q + np.random.default_rng(1).normal(0, 2, q.shape), full, backend)
     other = D.densepv_score(q, textured(seed=5), full, backend)
     assert same > other > 0
-    assert D.densepv_score(q, q, np.zeros(q.shape, bool), backend) == 0   # no valid pixel
-    tiny = np.ones((20, 30), bool)                                # no 25-px descriptor fits
+    assert D.densepv_score(q, q, np.zeros(q.shape, bool), backend) == 0  # no valid pixel
+    tiny = np.ones((20, 30), bool)  # no 25-px descriptor fits
     assert D.densepv_score(q[:20, :30], q[:20, :30], tiny, backend) == 0
     mask = full.copy()
     mask[:, 40:] = False  # descriptors count only where the synthetic image is valid
     broken = q.copy()
     broken[:, 40:] = textured(seed=9)[:, 40:]
-    assert D.densepv_score(q, broken, mask, backend) > D.densepv_score(q, broken, full,
-                                                                       backend)
+    assert D.densepv_score(q, broken, mask, backend) > D.densepv_score(q, broken, full, backend)
     assert D.pose_score(q, np.eye(3), np.zeros((1, 3)), np.zeros(1), None, backend) == 0
-    assert D.pose_score(q, np.eye(3), np.zeros((1, 3)), np.zeros(1),
-                        np.full((3, 4), np.nan), backend) == 0
+    assert (
+        D.pose_score(q, np.eye(3), np.zeros((1, 3)), np.zeros(1), np.full((3, 4), np.nan), backend)
+        == 0
+    )
 
 
 def test_score_needs_one_shape():
@@ -133,10 +146,13 @@ def test_grid_and_rootsift():
     np.testing.assert_allclose(r, [[0.5, np.sqrt(0.75), 0], [0, 0, 0]])
 
 
-@pytest.mark.parametrize("backend, error", [
-    ("sift", "must be one of auto, vlfeat, opencv"),
-    ("VLFeat", "must be one of"),
-])
+@pytest.mark.parametrize(
+    "backend, error",
+    [
+        ("sift", "must be one of auto, vlfeat, opencv"),
+        ("VLFeat", "must be one of"),
+    ],
+)
 def test_backend_names(backend, error):
     with pytest.raises(ValueError, match=error):
         dsift.resolve_backend(backend)
@@ -156,9 +172,9 @@ def test_vlfeat_frames_and_descriptors():
     frames, desc = dsift.dense_sift(img, backend="vlfeat")
     np.testing.assert_array_equal(frames, dsift.grid_centres(80, 60))
     assert desc.shape == (frames.shape[0], 128)
-    assert desc.max() <= 255 and np.array_equal(desc, np.floor(desc))   # uint8 levels
+    assert desc.max() <= 255 and np.array_equal(desc, np.floor(desc))  # uint8 levels
     assert (desc.sum(axis=1) > 0).all()
-    flat = np.zeros((60, 80))   # no gradient: below the contrast threshold, all zero
+    flat = np.zeros((60, 80))  # no gradient: below the contrast threshold, all zero
     assert (dsift.dense_sift(flat, backend="vlfeat")[1] == 0).all()
 
 
@@ -201,18 +217,22 @@ def test_scan_round_trip_and_path(tmp_path):
     keep = np.isfinite(xyz).all(axis=2)
     assert sorted(map(tuple, scan.xyz)) == sorted(map(tuple, xyz[keep]))
     assert sorted(map(tuple, scan.rgb)) == sorted(map(tuple, rgb[keep]))
-    assert inloc.scan_path("/r", "DUC2/105/DUC_cutout_105_0_0.jpg") == \
-        __import__("pathlib").Path("/r/database/scans/DUC2/DUC_scan_105.ptx.mat")
+    assert inloc.scan_path("/r", "DUC2/105/DUC_cutout_105_0_0.jpg") == __import__("pathlib").Path(
+        "/r/database/scans/DUC2/DUC_scan_105.ptx.mat"
+    )
 
 
-@pytest.mark.parametrize("content, error", [
-    (None, "scan file not found: .*missing.ptx.mat"),
-    ("junk", "not a readable .mat"),
-    ({"B": np.zeros(3)}, r"has no A \(variables: \['B'\]\)"),
-    ({"A": np.zeros((3, 3))}, "expected a cell of 7 equally sized arrays"),
-    ({"A": "cell5"}, "expected a cell of 7"),
-    ({"A": "uneven"}, "element sizes"),
-])
+@pytest.mark.parametrize(
+    "content, error",
+    [
+        (None, "scan file not found: .*missing.ptx.mat"),
+        ("junk", "not a readable .mat"),
+        ({"B": np.zeros(3)}, r"has no A \(variables: \['B'\]\)"),
+        ({"A": np.zeros((3, 3))}, "expected a cell of 7 equally sized arrays"),
+        ({"A": "cell5"}, "expected a cell of 7"),
+        ({"A": "uneven"}, "element sizes"),
+    ],
+)
 def test_bad_scan_files(tmp_path, content, error):
     import scipy.io
 

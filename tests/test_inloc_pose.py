@@ -29,12 +29,14 @@ def test_bilinear_exact_and_nan_dropping():
     got, valid = pose.bilinear_xyz(xyz, pts)
     assert valid.tolist() == [True, True, True, True, True, False, False]
     c = np.clip(pts[:5], [0, 0], [7, 5])
-    expect = np.stack([0.1 * c[:, 0] + 1, 0.2 * c[:, 1] - 2,
-                       0.05 * c[:, 0] + 0.03 * c[:, 1] + 4], axis=1)
+    expect = np.stack(
+        [0.1 * c[:, 0] + 1, 0.2 * c[:, 1] - 2, 0.05 * c[:, 0] + 0.03 * c[:, 1] + 4], axis=1
+    )
     np.testing.assert_allclose(got[:5], expect, atol=1e-12)
     xyz[2, 3] = np.nan
-    got, valid = pose.bilinear_xyz(xyz, np.array([[3, 2], [3.5, 2.5], [2.5, 1.5], [4, 2],
-                                                  [2, 2], [2.0, 1.5]]))
+    got, valid = pose.bilinear_xyz(
+        xyz, np.array([[3, 2], [3.5, 2.5], [2.5, 1.5], [4, 2], [2, 2], [2.0, 1.5]])
+    )
     # any neighbour with weight and no depth drops the point; weight 0 does not count
     assert valid.tolist() == [False, False, False, True, True, True]
     assert np.isnan(got[0]).all()
@@ -93,19 +95,22 @@ def test_pnp_too_few():
 
 
 # -- the official rules ------------------------------------------------------------------
-@pytest.mark.parametrize("x, y, image_size, row, col", [
-    (0.0, 0.0, None, 0, 0),        # floor(0) = 0 -> set to 1 -> the first pixel
-    (1.0, 1.0, None, 0, 0),        # floor(1) = 1, 1-based -> pixel 0
-    (2.0, 3.0, None, 2, 1),        # 1-based 2 and 3
-    (1.49, 2.51, None, 1, 0),      # floor: no rounding, no interpolation
-    (4.0, 3.0, None, 2, 3),
-    (4.6, 3.6, None, 2, 3),
-    (5.0, 4.0, None, 3, 4),        # x = W, y = H (x_norm = 1): the last pixel
-    (-0.7, -0.7, None, 0, 0),      # floor(-0.7) = -1: clamped to the first pixel
-    (9.0, 7.0, None, 3, 4),        # past the map: clamped to the last pixel
-    (3.0, 3.0, (10, 8), 0, 0),     # image twice XYZcut: floor(5 * 3 / 10) = floor(4 * 3 / 8) = 1
-    (8.0, 6.0, (10, 8), 2, 3),     # floor(5 * 8 / 10) = 4, floor(4 * 6 / 8) = 3
-])
+@pytest.mark.parametrize(
+    "x, y, image_size, row, col",
+    [
+        (0.0, 0.0, None, 0, 0),  # floor(0) = 0 -> set to 1 -> the first pixel
+        (1.0, 1.0, None, 0, 0),  # floor(1) = 1, 1-based -> pixel 0
+        (2.0, 3.0, None, 2, 1),  # 1-based 2 and 3
+        (1.49, 2.51, None, 1, 0),  # floor: no rounding, no interpolation
+        (4.0, 3.0, None, 2, 3),
+        (4.6, 3.6, None, 2, 3),
+        (5.0, 4.0, None, 3, 4),  # x = W, y = H (x_norm = 1): the last pixel
+        (-0.7, -0.7, None, 0, 0),  # floor(-0.7) = -1: clamped to the first pixel
+        (9.0, 7.0, None, 3, 4),  # past the map: clamped to the last pixel
+        (3.0, 3.0, (10, 8), 0, 0),  # image twice XYZcut: floor(5 * 3 / 10) = floor(4 * 3 / 8) = 1
+        (8.0, 6.0, (10, 8), 2, 3),  # floor(5 * 8 / 10) = 4, floor(4 * 6 / 8) = 3
+    ],
+)
 def test_official_lifting_index(x, y, image_size, row, col):
     xyz = np.zeros((4, 5, 3))
     xyz[..., 0], xyz[..., 1] = np.mgrid[0:4, 0:5]  # the point tells its (row, col)
@@ -126,11 +131,14 @@ def test_official_lifting_drops_nan_and_applies_p_after():
     np.testing.assert_allclose(world, xyz[[3, 0], [4, 0]] @ P_after[:3, :3].T + [10, 20, 30])
 
 
-@pytest.mark.parametrize("width, height, expect", [
-    (4032, 3024, 3136 * np.tan(np.radians(0.2))),   # 10.9467 px at full size
-    (3024, 4032, 3136 * np.tan(np.radians(0.2))),   # portrait: the longer side sets f
-    (640, 480, 640 * 28 / 36 * np.tan(np.radians(0.2))),
-])
+@pytest.mark.parametrize(
+    "width, height, expect",
+    [
+        (4032, 3024, 3136 * np.tan(np.radians(0.2))),  # 10.9467 px at full size
+        (3024, 4032, 3136 * np.tan(np.radians(0.2))),  # portrait: the longer side sets f
+        (640, 480, 640 * 28 / 36 * np.tan(np.radians(0.2))),
+    ],
+)
 def test_official_threshold_is_the_angle_on_the_image_plane(width, height, expect):
     assert pose.OFFICIAL_PNP.threshold(width, height) == pytest.approx(expect, rel=1e-12)
     assert pose.OFFICIAL_PNP.threshold(4032, 3024) == pytest.approx(10.9467, abs=1e-4)
@@ -144,8 +152,12 @@ def test_official_query_intrinsics():
 
 def test_official_settings():
     o = pose.OFFICIAL_PNP
-    assert (o.max_iterations, o.min_iterations, o.success_prob, o.trials_mult) == \
-        (10000, 0, 0.95, 1.0)
+    assert (o.max_iterations, o.min_iterations, o.success_prob, o.trials_mult) == (
+        10000,
+        0,
+        0.95,
+        1.0,
+    )
     assert (o.min_matches, o.min_inliers, o.loss) == (3, 1, "TRIVIAL")
     assert o.describe()["angle_deg"] == 0.2
 

@@ -11,8 +11,13 @@ from click.testing import CliRunner
 
 from conftest import require_shared
 from xres.cli import cli
-from xres.data.inloc import (GroundTruthPose, ImgListEntry, read_imglist, write_ground_truth,
-                             write_imglist)
+from xres.data.inloc import (
+    GroundTruthPose,
+    ImgListEntry,
+    read_imglist,
+    write_ground_truth,
+    write_imglist,
+)
 from xres.eval import inloc_score as score
 from xres.eval.pose import camera_centre
 
@@ -39,16 +44,22 @@ NAN = np.full((3, 4), np.nan)
 
 def handmade():
     """8 GT queries (4 per floor); expected: DUC1 25/50/75, DUC2 25/25/25, both 25/37.5/50."""
-    gt = {f"IMG_{i}.JPG": GroundTruthPose(f"IMG_{i}.JPG", "DUC1" if i < 5 else "DUC2", BASE)
-          for i in range(1, 9)}
+    gt = {
+        f"IMG_{i}.JPG": GroundTruthPose(f"IMG_{i}.JPG", "DUC1" if i < 5 else "DUC2", BASE)
+        for i in range(1, 9)
+    }
     res = [
-        ImgListEntry("IMG_1.JPG", [C1, C2], np.ones(2), [BASE, NAN]),              # exact
-        ImgListEntry("IMG_2.JPG", [C1], np.ones(1), [moved(BASE, 0.3)]),           # 0.5, 1
-        ImgListEntry("IMG_3.JPG", [C1], np.ones(1), [moved(BASE, 0.7)]),           # 1
-        ImgListEntry("IMG_4.JPG", [C1], np.ones(1),                                # 15 deg off
-                     [pose(rot_z(45), camera_centre(BASE))]),
-        ImgListEntry("IMG_5.JPG", [C2, C1], np.ones(2), [NAN, BASE]),              # NaN P{1}
-        ImgListEntry("IMG_6.JPG", [C1, C2], np.ones(2), [BASE, BASE]),             # wrong floor
+        ImgListEntry("IMG_1.JPG", [C1, C2], np.ones(2), [BASE, NAN]),  # exact
+        ImgListEntry("IMG_2.JPG", [C1], np.ones(1), [moved(BASE, 0.3)]),  # 0.5, 1
+        ImgListEntry("IMG_3.JPG", [C1], np.ones(1), [moved(BASE, 0.7)]),  # 1
+        ImgListEntry(
+            "IMG_4.JPG",
+            [C1],
+            np.ones(1),  # 15 deg off
+            [pose(rot_z(45), camera_centre(BASE))],
+        ),
+        ImgListEntry("IMG_5.JPG", [C2, C1], np.ones(2), [NAN, BASE]),  # NaN P{1}
+        ImgListEntry("IMG_6.JPG", [C1, C2], np.ones(2), [BASE, BASE]),  # wrong floor
         ImgListEntry("IMG_7.JPG", [C2], np.ones(1), [pose(rot_z(39), camera_centre(BASE))]),
         # IMG_8 missing from the result; IMG_9 not in the ground truth
         ImgListEntry("IMG_9.JPG", [C1], np.ones(1), [BASE]),
@@ -72,14 +83,23 @@ def test_known_percentages():
     np.testing.assert_allclose(s.percent["DUC2"], [25, 25, 25])  # 9 deg: still localised
     np.testing.assert_allclose(s.percent["both"], [25, 37.5, 50])
     status = {e.queryname: e.status for e in s.errors}
-    assert status == {"IMG_1.JPG": "ok", "IMG_2.JPG": "ok", "IMG_3.JPG": "ok",
-                      "IMG_4.JPG": "ok", "IMG_5.JPG": "no pose", "IMG_6.JPG": "wrong floor",
-                      "IMG_7.JPG": "ok", "IMG_8.JPG": "missing"}
+    assert status == {
+        "IMG_1.JPG": "ok",
+        "IMG_2.JPG": "ok",
+        "IMG_3.JPG": "ok",
+        "IMG_4.JPG": "ok",
+        "IMG_5.JPG": "no pose",
+        "IMG_6.JPG": "wrong floor",
+        "IMG_7.JPG": "ok",
+        "IMG_8.JPG": "missing",
+    }
     # a tighter angle fails IMG_7 (9 deg); a looser one admits IMG_4 (15 deg)
-    np.testing.assert_allclose(score.score_entries(res, gt, max_angle_deg=5).percent["DUC2"],
-                               [0, 0, 0])
-    np.testing.assert_allclose(score.score_entries(res, gt, max_angle_deg=20).percent["DUC1"],
-                               [50, 75, 100])
+    np.testing.assert_allclose(
+        score.score_entries(res, gt, max_angle_deg=5).percent["DUC2"], [0, 0, 0]
+    )
+    np.testing.assert_allclose(
+        score.score_entries(res, gt, max_angle_deg=20).percent["DUC1"], [50, 75, 100]
+    )
 
 
 def test_curve_and_bands():
@@ -107,8 +127,7 @@ def test_cli_handmade(tmp_path):
     run = CliRunner().invoke(cli, ["inloc-score", str(r_path), "--gt", str(gt_path), "--json"])
     assert run.exit_code == 0, run.output
     got = json.loads(run.output)[str(r_path)]
-    assert got["percent"] == {"DUC1": [25, 50, 75], "DUC2": [25, 25, 25],
-                              "both": [25, 37.5, 50]}
+    assert got["percent"] == {"DUC1": [25, 50, 75], "DUC2": [25, 25, 25], "both": [25, 37.5, 50]}
     run = CliRunner().invoke(cli, ["inloc-score", str(r_path), "--gt", str(gt_path)])
     assert run.exit_code == 0 and "37.5" in run.output and "both (8)" in run.output
 
@@ -119,8 +138,7 @@ def test_cli_errors(tmp_path):
     run = CliRunner().invoke(cli, ["inloc-score", str(r_path), "--gt", str(tmp_path / "no")])
     assert run.exit_code == 2 and "error: ground-truth file not found" in run.output
     (tmp_path / "bad.mat").write_text("not a mat")
-    run = CliRunner().invoke(cli, ["inloc-score", str(r_path), "--gt",
-                                   str(tmp_path / "bad.mat")])
+    run = CliRunner().invoke(cli, ["inloc-score", str(r_path), "--gt", str(tmp_path / "bad.mat")])
     assert run.exit_code == 2 and "not a readable .mat" in run.output
     assert len(run.output.strip().splitlines()) == 1
 
@@ -132,9 +150,11 @@ def test_published_results_scored_against_handmade_gt(tmp_path):
     entries = read_imglist(ref / "xrcnet_shortlist_4k.mat")
     duc1 = [e for e in entries if e.floor == "DUC1"]
     duc2 = [e for e in entries if e.floor == "DUC2"]
-    gt = ([GroundTruthPose(e.queryname, "DUC1", e.P1) for e in duc1[:10]]
-          + [GroundTruthPose(e.queryname, "DUC2", moved(e.P1, 0.4)) for e in duc2[:5]]
-          + [GroundTruthPose(e.queryname, "DUC2", e.P1) for e in duc1[10:13]])
+    gt = (
+        [GroundTruthPose(e.queryname, "DUC1", e.P1) for e in duc1[:10]]
+        + [GroundTruthPose(e.queryname, "DUC2", moved(e.P1, 0.4)) for e in duc2[:5]]
+        + [GroundTruthPose(e.queryname, "DUC2", e.P1) for e in duc1[10:13]]
+    )
     gt_path = write_ground_truth(tmp_path / "gt.mat", gt)
     s = score.score_file(ref / "xrcnet_shortlist_4k.mat", gt_path)
     assert s.counts == {"DUC1": 10, "DUC2": 8, "both": 18}
@@ -142,8 +162,7 @@ def test_published_results_scored_against_handmade_gt(tmp_path):
     np.testing.assert_allclose(s.percent["DUC2"], [0, 62.5, 62.5])
     np.testing.assert_allclose(s.percent["both"], [1000 / 18, 1500 / 18, 1500 / 18])
     files = sorted(ref.glob("*.mat"))
-    run = CliRunner().invoke(cli, ["inloc-score", *map(str, files), "--gt", str(gt_path),
-                                   "--json"])
+    run = CliRunner().invoke(cli, ["inloc-score", *map(str, files), "--gt", str(gt_path), "--json"])
     assert run.exit_code == 0, run.output
     got = json.loads(run.output)
     assert len(got) == 7

@@ -28,15 +28,22 @@ XRES = sweep.XRES_PIPELINE  # xres's own pipeline: exact on exact matches
 def scene(tmp_path_factory):
     """2 floors x 2 scans x 6 cutouts (320 x 240), 2 queries per floor, top-10 shortlists
     whose first cutout is on the other floor."""
-    return make_inloc_scene(tmp_path_factory.mktemp("inloc") / "scene", seed=0,
-                            size=(320, 240), queries_per_floor=2)
+    return make_inloc_scene(
+        tmp_path_factory.mktemp("inloc") / "scene", seed=0, size=(320, 240), queries_per_floor=2
+    )
 
 
 @pytest.fixture(scope="module")
 def tiny_scene(tmp_path_factory):
-    return make_inloc_scene(tmp_path_factory.mktemp("inloc") / "tiny", seed=1,
-                            size=(160, 120), yaw_step=90, queries_per_floor=2,
-                            shortlist_size=6, distractors=1)
+    return make_inloc_scene(
+        tmp_path_factory.mktemp("inloc") / "tiny",
+        seed=1,
+        size=(160, 120),
+        yaw_step=90,
+        queries_per_floor=2,
+        shortlist_size=6,
+        distractors=1,
+    )
 
 
 @pytest.fixture
@@ -44,8 +51,12 @@ def tiny(tiny_scene, tmp_path):
     """A copy of a smaller scene, to damage: 160 x 120, 4 cutouts per scan, 6 per query."""
     root = tmp_path / "tiny"
     shutil.copytree(tiny_scene.root, root)
-    return dataclasses.replace(tiny_scene, root=root, shortlist=root / tiny_scene.shortlist.name,
-                               gt=root / tiny_scene.gt.name)
+    return dataclasses.replace(
+        tiny_scene,
+        root=root,
+        shortlist=root / tiny_scene.shortlist.name,
+        gt=root / tiny_scene.gt.name,
+    )
 
 
 def new_store(path):
@@ -104,14 +115,17 @@ class Sift:
         pb, db = self._features(b, resolution)
         if da is None or db is None or len(da) < 2 or len(db) < 2:
             return Empty().match(a, b, resolution, top)
-        pairs = [(m.queryIdx, m.trainIdx, 1 - m.distance / n.distance)
-                 for m, n in cv2.BFMatcher().knnMatch(da, db, k=2)
-                 if m.distance < 0.8 * n.distance]
+        pairs = [
+            (m.queryIdx, m.trainIdx, 1 - m.distance / n.distance)
+            for m, n in cv2.BFMatcher().knnMatch(da, db, k=2)
+            if m.distance < 0.8 * n.distance
+        ]
         pairs = sorted(pairs, key=lambda p: -p[2])[:top]
         ia = np.array([p[0] for p in pairs], dtype=int)
         ib = np.array([p[1] for p in pairs], dtype=int)
-        return Matches(pa[ia].reshape(-1, 2), pb[ib].reshape(-1, 2),
-                       np.array([p[2] for p in pairs]))
+        return Matches(
+            pa[ia].reshape(-1, 2), pb[ib].reshape(-1, 2), np.array([p[2] for p in pairs])
+        )
 
 
 def check_localised(result, scene, resolution, max_m, max_deg, n_cutouts=10):
@@ -152,8 +166,16 @@ def test_scene_layout(scene):
 
 def test_exact_matches_localise_exactly(scene, tmp_path):
     store = new_store(tmp_path / "run")
-    result = sweep.run_inloc_sweep(store, SceneMatcher(scene.root), [RES], scene.root,
-                                   scene.shortlist, gt=scene.gt, top=2000, pipeline=XRES)
+    result = sweep.run_inloc_sweep(
+        store,
+        SceneMatcher(scene.root),
+        [RES],
+        scene.root,
+        scene.shortlist,
+        gt=scene.gt,
+        top=2000,
+        pipeline=XRES,
+    )
     check_localised(result, scene, RES, max_m=1e-4, max_deg=0.01)
     assert result.computed == 4 and result.note is None
     s = result.scores[RES]
@@ -164,37 +186,46 @@ def test_exact_matches_localise_exactly(scene, tmp_path):
 def test_resume_and_exports(scene, tmp_path):
     store = new_store(tmp_path / "run")
     method = Counting(SceneMatcher(scene.root))
-    first = sweep.run_inloc_sweep(store, method, [RES], scene.root, scene.shortlist,
-                                  pipeline=XRES)
+    first = sweep.run_inloc_sweep(store, method, [RES], scene.root, scene.shortlist, pipeline=XRES)
     assert first.scores is None and "scoring skipped" in first.note
     assert method.calls == 40
     store.close()
     store = RunStore.open(tmp_path / "run")
-    again = sweep.run_inloc_sweep(store, method, [RES, 200], scene.root, scene.shortlist,
-                                  gt=scene.gt, pipeline=XRES)
+    again = sweep.run_inloc_sweep(
+        store, method, [RES, 200], scene.root, scene.shortlist, gt=scene.gt, pipeline=XRES
+    )
     assert method.calls == 80 and again.computed == 4 and again.skipped == 4
     assert sorted(again.scores) == [200, RES]
     assert sweep.stored_resolutions(store) == [200, RES]
     paths = sweep.export_results(store, tmp_path / "out")
-    assert sorted(p.name for p in paths) == ["inloc_200.mat", "inloc_200.txt",
-                                             "inloc_320.mat", "inloc_320.txt"]
+    assert sorted(p.name for p in paths) == [
+        "inloc_200.mat",
+        "inloc_200.txt",
+        "inloc_320.mat",
+        "inloc_320.txt",
+    ]
     assert len((tmp_path / "out/inloc_320.txt").read_text().splitlines()) == 4
     txt = inloc.read_benchmark_txt(tmp_path / "out/inloc_320.txt")
     for q, P in txt.items():
         assert pose_error(P, scene.poses[q])[0] < 1e-4
-    run = CliRunner().invoke(cli, ["inloc-score", str(tmp_path / "out/inloc_320.mat"),
-                                   "--gt", str(scene.gt), "--json"])
+    run = CliRunner().invoke(
+        cli, ["inloc-score", str(tmp_path / "out/inloc_320.mat"), "--gt", str(scene.gt), "--json"]
+    )
     assert run.exit_code == 0, run.output
     assert json.loads(run.output)[str(tmp_path / "out/inloc_320.mat")]["percent"] == {
-        f: [100, 100, 100] for f in ("DUC1", "DUC2", "both")}
-    assert all(s.percent["both"].tolist() == [100, 100, 100]
-               for s in sweep.score_store(store, scene.gt).values())
+        f: [100, 100, 100] for f in ("DUC1", "DUC2", "both")
+    }
+    assert all(
+        s.percent["both"].tolist() == [100, 100, 100]
+        for s in sweep.score_store(store, scene.gt).values()
+    )
 
 
 def test_sift_localises(scene, tmp_path):
     store = new_store(tmp_path / "run")
-    result = sweep.run_inloc_sweep(store, Sift(), [RES], scene.root, scene.shortlist,
-                                   gt=scene.gt, n_cutouts=4, pipeline=XRES)
+    result = sweep.run_inloc_sweep(
+        store, Sift(), [RES], scene.root, scene.shortlist, gt=scene.gt, n_cutouts=4, pipeline=XRES
+    )
     check_localised(result, scene, RES, max_m=0.02, max_deg=0.5, n_cutouts=4)
     assert result.scores[RES].percent["both"].tolist() == [100, 100, 100]
 
@@ -222,9 +253,9 @@ def test_bad_input_recorded_per_query(tiny, tmp_path):
         add(scan, 15, jpg=False): "image not found",
         add(scan, 25, mat=False): "XYZcut file not found",
         add(scan, 35, data=b"not a jpeg"): "not a readable image",
-        add("777", 0): "line 11",                        # alignment with 3 rows
+        add("777", 0): "line 11",  # alignment with 3 rows
         add("888", 0): "alignment file not found",
-        f"{floor}/999/DUC_cutout_999_0_0.jpg": "image not found",   # nothing at all
+        f"{floor}/999/DUC_cutout_999_0_0.jpg": "image not found",  # nothing at all
     }
     (tmp_path / "x.mat").write_text("junk")
     shutil.copy(tmp_path / "x.mat", inloc.xyz_path(root, add(scan, 45, mat=False)))
@@ -239,8 +270,16 @@ def test_bad_input_recorded_per_query(tiny, tmp_path):
     shortlist = inloc.write_imglist(tmp_path / "short.mat", entries)
 
     store = new_store(tmp_path / "run")
-    result = sweep.run_inloc_sweep(store, SceneMatcher(root), [160], root, shortlist,
-                                   gt=tiny.gt, n_cutouts=len(broken) + 6, pipeline=XRES)
+    result = sweep.run_inloc_sweep(
+        store,
+        SceneMatcher(root),
+        [160],
+        root,
+        shortlist,
+        gt=tiny.gt,
+        n_cutouts=len(broken) + 6,
+        pipeline=XRES,
+    )
     rows = {r.query: r for r in result.rows[160]}
     for q in tiny.queries:  # every real query is still localised from its other cutouts
         reasons = {c.name: c.reason for c in rows[q].cutouts}
@@ -255,8 +294,7 @@ def test_bad_input_recorded_per_query(tiny, tmp_path):
 
 def test_no_usable_matches(tiny, tmp_path):
     store = new_store(tmp_path / "run")
-    result = sweep.run_inloc_sweep(store, Empty(), [160], tiny.root, tiny.shortlist,
-                                   gt=tiny.gt)
+    result = sweep.run_inloc_sweep(store, Empty(), [160], tiny.root, tiny.shortlist, gt=tiny.gt)
     for row in result.rows[160]:
         assert row.status == "failed" and row.P is None
         assert row.reason.startswith("no usable matches") and "no matches" in row.reason
@@ -283,8 +321,7 @@ def test_out_of_memory_recorded(tiny, tmp_path):
     method = Counting(SceneMatcher(tiny.root))
     # xres's pipeline: at 160 px DensePV scores every cutout 0 and the official rule then
     # keeps the shortlist's first (wrong-floor) cutout, a failed query, not an oom
-    again = sweep.run_inloc_sweep(store, method, [160], tiny.root, tiny.shortlist,
-                                  pipeline=XRES)
+    again = sweep.run_inloc_sweep(store, method, [160], tiny.root, tiny.shortlist, pipeline=XRES)
     assert {r.status for r in again.rows[160]} == {"ok"} and method.calls > 0
 
 
@@ -300,8 +337,9 @@ def test_structural_errors(tiny, tmp_path):
         sweep.run_inloc_sweep(store, Never(), [160], empty_root, tiny.shortlist)
     (tmp_path / "gt.mat").write_text("garbage")
     with pytest.raises(XresError, match="not a readable"):
-        sweep.run_inloc_sweep(store, Never(), [160], tiny.root, tiny.shortlist,
-                              gt=tmp_path / "gt.mat")
+        sweep.run_inloc_sweep(
+            store, Never(), [160], tiny.root, tiny.shortlist, gt=tmp_path / "gt.mat"
+        )
     inloc.write_imglist(tmp_path / "none.mat", [])
     with pytest.raises(XresError, match="lists no query"):
         sweep.run_inloc_sweep(store, Never(), [160], tiny.root, tmp_path / "none.mat")
@@ -324,8 +362,9 @@ def check_densepv_entry(row):
 
 def test_official_pipeline_localises(scene, tmp_path):
     store = new_store(tmp_path / "run")
-    result = sweep.run_inloc_sweep(store, SceneMatcher(scene.root), [RES], scene.root,
-                                   scene.shortlist, gt=scene.gt)
+    result = sweep.run_inloc_sweep(
+        store, SceneMatcher(scene.root), [RES], scene.root, scene.shortlist, gt=scene.gt
+    )
     for row in result.rows[RES]:
         assert row.status == "ok", row.reason
         assert inloc.cutout_floor(row.top1) == scene.floors[row.query]
@@ -336,8 +375,9 @@ def test_official_pipeline_localises(scene, tmp_path):
         entry = check_densepv_entry(row)
         assert entry.topNscore[0] > 1 and scene.shortlists[row.query][0] != row.top1
     stored = sweep.read_rows(store, RES)  # the scores survive the store
-    assert [[c.score for c in r.cutouts] for r in stored] == \
-        [[c.score for c in r.cutouts] for r in result.rows[RES]]
+    assert [[c.score for c in r.cutouts] for r in stored] == [
+        [c.score for c in r.cutouts] for r in result.rows[RES]
+    ]
     assert result.scores[RES].percent["both"].tolist() == [100, 100, 100]
 
 
@@ -380,18 +420,27 @@ def test_densepv_picks_the_right_cutout_over_more_inliers(scene, tmp_path):
     assert all(inloc.cutout_floor(wrong[q]) != scene.floors[q] for q in scene.queries)
     method = Planted(scene, wrong)
     by = {}
-    for name, pipe in (("densepv", sweep.OFFICIAL_PIPELINE),
-                       ("inliers", dataclasses.replace(sweep.OFFICIAL_PIPELINE,
-                                                       rank="inliers"))):
-        result = sweep.run_inloc_sweep(new_store(tmp_path / name), method, [RES], scene.root,
-                                       scene.shortlist, gt=scene.gt, pipeline=pipe)
+    for name, pipe in (
+        ("densepv", sweep.OFFICIAL_PIPELINE),
+        ("inliers", dataclasses.replace(sweep.OFFICIAL_PIPELINE, rank="inliers")),
+    ):
+        result = sweep.run_inloc_sweep(
+            new_store(tmp_path / name),
+            method,
+            [RES],
+            scene.root,
+            scene.shortlist,
+            gt=scene.gt,
+            pipeline=pipe,
+        )
         by[name] = {r.query: r for r in result.rows[RES]}
     for q in scene.queries:
         planted = next(c for c in by["densepv"][q].cutouts if c.name == wrong[q])
-        right = [c for c in by["densepv"][q].cutouts
-                 if inloc.cutout_floor(c.name) == scene.floors[q]]
+        right = [
+            c for c in by["densepv"][q].cutouts if inloc.cutout_floor(c.name) == scene.floors[q]
+        ]
         assert planted.n_inliers > 1000 > max(c.n_inliers for c in right)
-        assert by["inliers"][q].top1 == wrong[q]                  # fooled by the inliers
+        assert by["inliers"][q].top1 == wrong[q]  # fooled by the inliers
         row = by["densepv"][q]
         assert row.top1 != wrong[q] and row.top1 in {c.name for c in right}
         assert planted.score < max(c.score for c in right)
@@ -401,21 +450,33 @@ def test_densepv_picks_the_right_cutout_over_more_inliers(scene, tmp_path):
 
 def test_densepv_needs_the_scans(tiny, tmp_path):
     q = tiny.queries[0]
-    scan = inloc.scan_path(tiny.root, next(n for n in tiny.shortlists[q]
-                                           if inloc.cutout_floor(n) == tiny.floors[q]))
+    scan = inloc.scan_path(
+        tiny.root, next(n for n in tiny.shortlists[q] if inloc.cutout_floor(n) == tiny.floors[q])
+    )
     scan.unlink()  # one scan missing: its cutouts score 0, the reason names the file
-    result = sweep.run_inloc_sweep(new_store(tmp_path / "a"), SceneMatcher(tiny.root), [160],
-                                   tiny.root, tiny.shortlist)
+    result = sweep.run_inloc_sweep(
+        new_store(tmp_path / "a"), SceneMatcher(tiny.root), [160], tiny.root, tiny.shortlist
+    )
     reasons = [c.reason for r in result.rows[160] for c in r.cutouts if c.reason]
     assert any(f"DensePV: scan file not found: {scan}" in why for why in reasons)
     shutil.rmtree(tiny.root / inloc.SCAN_DIR)  # no scan folder: nothing starts
-    with pytest.raises(XresError, match=r"scan folder not found: .*database/scans.*"
-                                        r"--inloc-rank inliers"):
-        sweep.run_inloc_sweep(new_store(tmp_path / "b"), SceneMatcher(tiny.root), [160],
-                              tiny.root, tiny.shortlist)
+    with pytest.raises(
+        XresError,
+        match=r"scan folder not found: .*database/scans.*"
+        r"--inloc-rank inliers",
+    ):
+        sweep.run_inloc_sweep(
+            new_store(tmp_path / "b"), SceneMatcher(tiny.root), [160], tiny.root, tiny.shortlist
+        )
     # ranked by inliers, no scan is needed
-    result = sweep.run_inloc_sweep(new_store(tmp_path / "c"), SceneMatcher(tiny.root), [160],
-                                   tiny.root, tiny.shortlist, pipeline=XRES)
+    result = sweep.run_inloc_sweep(
+        new_store(tmp_path / "c"),
+        SceneMatcher(tiny.root),
+        [160],
+        tiny.root,
+        tiny.shortlist,
+        pipeline=XRES,
+    )
     assert {r.status for r in result.rows[160]} == {"ok"}
 
 
@@ -437,15 +498,31 @@ def test_densepv_reads_each_scan_once_and_keeps_renders(scene, tiny):
     q = tiny.queries[0]
     small = sweep._DensePV(tiny.root, "auto")
     name = next(n for n in tiny.shortlists[q] if inloc.cutout_floor(n) == tiny.floors[q])
-    assert small.score(q, read_image(inloc.query_path(tiny.root, q)), name,
-                       tiny.poses[q]) == 0
+    assert small.score(q, read_image(inloc.query_path(tiny.root, q)), name, tiny.poses[q]) == 0
 
 
 # -- the command line --------------------------------------------------------------------
 def sweep_args(scene, runs, *extra):
-    return ["sweep", "--dataset", "inloc", "--root", str(scene.root), "--shortlist",
-            str(scene.shortlist), "--gt", str(scene.gt), "--method", "sift", "--top", "300",
-            "--resolutions", str(RES), "--runs-dir", str(runs), *extra]
+    return [
+        "sweep",
+        "--dataset",
+        "inloc",
+        "--root",
+        str(scene.root),
+        "--shortlist",
+        str(scene.shortlist),
+        "--gt",
+        str(scene.gt),
+        "--method",
+        "sift",
+        "--top",
+        "300",
+        "--resolutions",
+        str(RES),
+        "--runs-dir",
+        str(runs),
+        *extra,
+    ]
 
 
 @pytest.mark.slow
@@ -462,23 +539,42 @@ def test_cli_runs_the_official_pipeline_and_keeps_it_in_the_identity(scene, tmp_
         rows = sweep.read_rows(store)
     pipe = manifest["method_config"]["inloc_pipeline"]
     assert {k: pipe[k] for k in ("lifting", "pnp", "rank")} == {
-        "lifting": "official", "pnp": "official", "rank": "densepv"}
+        "lifting": "official",
+        "pnp": "official",
+        "rank": "densepv",
+    }
     assert pipe["dsift"] == dsift.resolve_backend("auto")
     assert pipe["pnp_settings"]["angle_deg"] == 0.2
     assert manifest["options"]["inloc_rank"] == "densepv"
     assert len(rows) == 4 and all(r.ranked_by_densepv for r in rows)
-    assert "InLoc pipeline: official (lifting official, PnP official, ranked by densepv" \
-        in run.stderr
+    assert (
+        "InLoc pipeline: official (lifting official, PnP official, ranked by densepv" in run.stderr
+    )
     # another pipeline is another run: the same run name is refused, nothing is touched
-    for extra in (["--inloc-rank", "inliers"], ["--inloc-lifting", "bilinear"],
-                  ["--inloc-pnp", "xres"], ["--dsift", "opencv"]):
+    for extra in (
+        ["--inloc-rank", "inliers"],
+        ["--inloc-lifting", "bilinear"],
+        ["--inloc-pnp", "xres"],
+        ["--dsift", "opencv"],
+    ):
         if extra == ["--dsift", "opencv"] and pipe["dsift"] == "opencv":
             continue
         again = runner.invoke(cli, sweep_args(scene, tmp_path, "--run", "a", *extra))
         one_line_error(again, "method_config")
     # the default names differ per pipeline
-    xres = runner.invoke(cli, sweep_args(scene, tmp_path, "--inloc-rank", "inliers",
-                                         "--inloc-lifting", "bilinear", "--inloc-pnp", "xres"))
+    xres = runner.invoke(
+        cli,
+        sweep_args(
+            scene,
+            tmp_path,
+            "--inloc-rank",
+            "inliers",
+            "--inloc-lifting",
+            "bilinear",
+            "--inloc-pnp",
+            "xres",
+        ),
+    )
     assert xres.exit_code == 0, xres.output
     named = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("inloc-"))
     assert len(named) == 1
@@ -487,10 +583,13 @@ def test_cli_runs_the_official_pipeline_and_keeps_it_in_the_identity(scene, tmp_
         assert not any(r.ranked_by_densepv for r in sweep.read_rows(store))
 
 
-@pytest.mark.parametrize("extra, error", [
-    (["--dsift", "vlfeat"], "needs VLFeat's library"),
-    (["--dsift", "vlfeat", "--inloc-rank", "inliers", "--run", "b"], None),  # moot: no DensePV
-])
+@pytest.mark.parametrize(
+    "extra, error",
+    [
+        (["--dsift", "vlfeat"], "needs VLFeat's library"),
+        (["--dsift", "vlfeat", "--inloc-rank", "inliers", "--run", "b"], None),  # moot: no DensePV
+    ],
+)
 def test_cli_bad_pipeline_options(scene, tmp_path, monkeypatch, extra, error):
     from cli_helpers import one_line_error
 
@@ -529,7 +628,6 @@ def test_scan_cache_budget(scene):
     none = sweep._DensePV(scene.root, "auto", scan_cache_gb=0)
     for _ in range(2):
         for n in names:
-            assert big.score(q, image, n, scene.poses[q]) == \
-                none.score(q, image, n, scene.poses[q])
+            assert big.score(q, image, n, scene.poses[q]) == none.score(q, image, n, scene.poses[q])
     assert big.scan_reads == 4 and len(big.scans) == 4
     assert none.scan_reads == 8 and len(none.scans) == 1

@@ -39,7 +39,7 @@ def _check_matches(m, top, shape):
     assert 0 < n <= top
     assert m.keypoints_A.shape == m.keypoints_B.shape == (n, 2) and m.scores.shape == (n,)
     assert m.keypoints_A.dtype == m.keypoints_B.dtype == m.scores.dtype == np.float64
-    assert np.all(np.diff(m.scores) <= 0)                           # best first
+    assert np.all(np.diff(m.scores) <= 0)  # best first
     for kp in (m.keypoints_A, m.keypoints_B):
         assert np.all(kp >= -0.5) and np.all(kp[:, 0] <= shape[1] - 0.5)
         assert np.all(kp[:, 1] <= shape[0] - 0.5)
@@ -74,23 +74,29 @@ def test_random_weights_are_reproducible_and_leave_torch_rng_alone():
     np.testing.assert_array_equal(a.keypoints_B, b.keypoints_B)
 
 
-@pytest.mark.parametrize("native, resolution, multiple, shape", [
-    ((256, 320), 160, 8, (128, 160)), ((72, 96), 64, 8, (48, 64)), ((100, 130), 100, 8, (72, 96)),
-    ((72, 96), 64, 16, (48, 64)), ((240, 320), 160, 16, (112, 160)),
-    ((100, 130), 100, 16, (64, 96))])
+@pytest.mark.parametrize(
+    "native, resolution, multiple, shape",
+    [
+        ((256, 320), 160, 8, (128, 160)),
+        ((72, 96), 64, 8, (48, 64)),
+        ((100, 130), 100, 8, (72, 96)),
+        ((72, 96), 64, 16, (48, 64)),
+        ((240, 320), 160, 16, (112, 160)),
+        ((100, 130), 100, 16, (64, 96)),
+    ],
+)
 def test_resolution_rules(native, resolution, multiple, shape):
     assert resized_shape(*native, resolution, multiple) == shape
 
 
 def test_to_native_is_exact():
     xy = np.array([[0.0, 0.0], [1.0, 2.0]])
-    np.testing.assert_array_equal(to_native(xy, (256, 320), (128, 160)),
-                                  [[0.5, 0.5], [2.5, 4.5]])
+    np.testing.assert_array_equal(to_native(xy, (256, 320), (128, 160)), [[0.5, 0.5], [2.5, 4.5]])
 
 
 def test_loftr_weights_file_and_hash(tmp_path):
     path = tmp_path / "loftr.ckpt"
-    torch.save({"state_dict": LoFTRMethod().model.state_dict()}, path)   # kornia's layout
+    torch.save({"state_dict": LoFTRMethod().model.state_dict()}, path)  # kornia's layout
     method = registry.build_method("loftr", checkpoint=path)
     described = method.describe()
     assert described["weights_sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
@@ -102,30 +108,38 @@ def test_disk_lightglue_weights_with_released_names(tmp_path):
     ref = DiskLightGlueMethod()
     glue = ref.glue.state_dict()
     released = {}
-    for key, value in glue.items():   # LightGlue's release names: self_attn.N.*, cross_attn.N.*
+    for key, value in glue.items():  # LightGlue's release names: self_attn.N.*, cross_attn.N.*
         for kind in ("self_attn", "cross_attn"):
             for i in range(ref.glue.conf.n_layers):
                 key = key.replace(f"transformers.{i}.{kind}.", f"{kind}.{i}.")
         released[key] = value
-    del released["confidence_thresholds"]   # a derived buffer the released file lacks
+    del released["confidence_thresholds"]  # a derived buffer the released file lacks
     assert lightglue_names(released, ref.glue.conf.n_layers).keys() == (
-        glue.keys() - {"confidence_thresholds"})
+        glue.keys() - {"confidence_thresholds"}
+    )
     path = tmp_path / "w.pt"
     torch.save({"disk": {"extractor": ref.disk.state_dict()}, "lightglue": released}, path)
     method = DiskLightGlueMethod(path, filter_threshold=0.0)
     assert method.describe()["weights_sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
     a = method.match(_image(), _image(seed=1), 160, 20)
     b = DiskLightGlueMethod(filter_threshold=0.0).match(_image(), _image(seed=1), 160, 20)
-    np.testing.assert_array_equal(a.keypoints_B, b.keypoints_B)   # the same weights
+    np.testing.assert_array_equal(a.keypoints_B, b.keypoints_B)  # the same weights
 
 
-@pytest.mark.parametrize("method, content, fragment", [
-    ("loftr", {"state_dict": {"nope": torch.zeros(1)}}, "does not fit kornia's LoFTR"),
-    ("loftr", b"not a torch file", "is not a torch weights file"),
-    ("loftr", [1, 2], "not a dict of weights"),
-    ("disk-lightglue", {"disk": {}}, "must hold {'disk': ..., 'lightglue': ...}"),
-    ("disk-lightglue", {"disk": {"x": torch.zeros(1)}, "lightglue": {}}, "does not fit kornia's DISK"),
-])
+@pytest.mark.parametrize(
+    "method, content, fragment",
+    [
+        ("loftr", {"state_dict": {"nope": torch.zeros(1)}}, "does not fit kornia's LoFTR"),
+        ("loftr", b"not a torch file", "is not a torch weights file"),
+        ("loftr", [1, 2], "not a dict of weights"),
+        ("disk-lightglue", {"disk": {}}, "must hold {'disk': ..., 'lightglue': ...}"),
+        (
+            "disk-lightglue",
+            {"disk": {"x": torch.zeros(1)}, "lightglue": {}},
+            "does not fit kornia's DISK",
+        ),
+    ],
+)
 def test_bad_weights(tmp_path, method, content, fragment):
     path = tmp_path / "w.pt"
     if isinstance(content, bytes):
@@ -139,8 +153,10 @@ def test_bad_weights(tmp_path, method, content, fragment):
 
 def _bump(state: dict) -> dict:
     """``state`` with every float tensor + 1 (nested dicts followed)."""
-    return {k: _bump(v) if isinstance(v, dict) else (v + 1 if v.is_floating_point() else v)
-            for k, v in state.items()}
+    return {
+        k: _bump(v) if isinstance(v, dict) else (v + 1 if v.is_floating_point() else v)
+        for k, v in state.items()
+    }
 
 
 @pytest.fixture
@@ -149,8 +165,9 @@ def tree(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, kw", [("loftr", {"threshold": 0.0}),
-                                      ("disk-lightglue", {"filter_threshold": 0.0})])
+@pytest.mark.parametrize(
+    "name, kw", [("loftr", {"threshold": 0.0}), ("disk-lightglue", {"filter_threshold": 0.0})]
+)
 def test_sweep_resume_plot_like_any_method(tmp_path, tree, monkeypatch, name, kw):
     # the released thresholds with random weights find no match; 0 lets matches through, so
     # that the metrics see them (the class is the real one)
@@ -158,12 +175,34 @@ def test_sweep_resume_plot_like_any_method(tmp_path, tree, monkeypatch, name, kw
     monkeypatch.setitem(registry.FACTORIES, name, lambda **a: factory(**a, **kw))
     weights = tmp_path / "w.pt"
     built = factory(**kw)
-    state = ({"state_dict": built.model.state_dict()} if name == "loftr" else
-             {"disk": built.disk.state_dict(), "lightglue": built.glue.state_dict()})
+    state = (
+        {"state_dict": built.model.state_dict()}
+        if name == "loftr"
+        else {"disk": built.disk.state_dict(), "lightglue": built.glue.state_dict()}
+    )
     torch.save(state, weights)
-    args = ["--dataset", "hpatches", "--root", tree, "--method", name, "--weights", weights,
-            "--resolutions", "64,96", "--runs-dir", tmp_path / "runs", "--run", "k",
-            "--top", 50, "--bootstrap", 20, "--device", "cpu"]
+    args = [
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--method",
+        name,
+        "--weights",
+        weights,
+        "--resolutions",
+        "64,96",
+        "--runs-dir",
+        tmp_path / "runs",
+        "--run",
+        "k",
+        "--top",
+        50,
+        "--bootstrap",
+        20,
+        "--device",
+        "cpu",
+    ]
     first = sweep(*args)
     assert first.exit_code == 0, first.output
     assert "optimal X =" in first.stdout
@@ -177,7 +216,7 @@ def test_sweep_resume_plot_like_any_method(tmp_path, tree, monkeypatch, name, kw
     again = sweep(*args)
     assert again.exit_code == 0 and "resuming: 20 row(s) stored" in again.stderr
     assert key_rows(folder) == rows
-    other = tmp_path / "other.pt"   # other weights, same keys: another run
+    other = tmp_path / "other.pt"  # other weights, same keys: another run
     torch.save(_bump(state), other)
     refused = sweep(*args[:7], other, *args[8:])
     # the dataset's notes come first; the refusal is the one error line, the last
@@ -185,17 +224,33 @@ def test_sweep_resume_plot_like_any_method(tmp_path, tree, monkeypatch, name, kw
     errors = [line for line in refused.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and refused.stderr.strip().splitlines()[-1] == errors[0]
     assert "was made with other settings" in errors[0] and "method_config" in errors[0]
-    plot = run("plot", folder, "--figures", "mma,area", "--out", tmp_path / "fig",
-               "--bootstrap", 20)
+    plot = run(
+        "plot", folder, "--figures", "mma,area", "--out", tmp_path / "fig", "--bootstrap", 20
+    )
     assert plot.exit_code == 0, plot.output
     assert (tmp_path / "fig" / "area.png").is_file()
 
 
 def test_default_thresholds_sweep_end_to_end(tmp_path, tree):
     # the released thresholds: random weights may find nothing; the rows are still ok
-    result = sweep("--dataset", "hpatches", "--root", tree, "--method", "loftr",
-                   "--resolutions", "64", "--runs-dir", tmp_path / "runs", "--run", "d",
-                   "--bootstrap", 0, "--device", "cpu")
+    result = sweep(
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--method",
+        "loftr",
+        "--resolutions",
+        "64",
+        "--runs-dir",
+        tmp_path / "runs",
+        "--run",
+        "d",
+        "--bootstrap",
+        0,
+        "--device",
+        "cpu",
+    )
     assert result.exit_code == 0, result.output
     assert {r[3] for r in key_rows(tmp_path / "runs" / "d")} == {"ok"}
     with RunStore.open(tmp_path / "runs" / "d") as store:

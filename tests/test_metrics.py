@@ -7,8 +7,15 @@ import pytest
 
 from xres.errors import XresError
 from xres.eval.baselines import read_baseline
-from xres.eval.metrics import (area, correct_counts, mma_curves, optimal_resolution, pair_mma,
-                               project, summarise)
+from xres.eval.metrics import (
+    area,
+    correct_counts,
+    mma_curves,
+    optimal_resolution,
+    pair_mma,
+    project,
+    summarise,
+)
 from xres.store import PairRow
 
 H_SHIFT = np.array([[1.0, 0, 10], [0, 1, -5], [0, 0, 1]])
@@ -44,7 +51,7 @@ def test_pair_mma_and_empty_pair():
 def test_mma_curves_mean_over_pairs_per_split():
     pairs = [("i", [10] * 10, 10), ("i", [0] * 10, 0), ("v", [5] * 10, 10)]
     curves = mma_curves(pairs)
-    np.testing.assert_allclose(curves["i"], 0.5)       # (1 + 0) / 2: empty pair counts 0
+    np.testing.assert_allclose(curves["i"], 0.5)  # (1 + 0) / 2: empty pair counts 0
     np.testing.assert_allclose(curves["v"], 0.5)
     np.testing.assert_allclose(curves["overall"], 0.5)  # (1 + 0 + 0.5) / 3
     assert np.isnan(mma_curves([("i", [1] * 10, 1)])["v"]).all()
@@ -57,8 +64,16 @@ def test_area_trapezoid_unit_spacing_over_1_to_6():
 
 
 def _row(res, pair, split, correct, n, status="ok", seconds=1.0, mem=None):
-    return PairRow(resolution=res, pair=pair, split=split, status=status, n_matches=n,
-                   correct=correct, seconds=seconds, peak_mem_bytes=mem)
+    return PairRow(
+        resolution=res,
+        pair=pair,
+        split=split,
+        status=status,
+        n_matches=n,
+        correct=correct,
+        seconds=seconds,
+        peak_mem_bytes=mem,
+    )
 
 
 def test_summarise_and_optimal():
@@ -74,8 +89,8 @@ def test_summarise_and_optimal():
     assert [x["resolution"] for x in s] == [320, 640]
     a, b = s
     assert (a["n_ok"], a["n_failed"], a["n_oom"], b["n_oom"]) == (2, 1, 0, 1)
-    assert a["area"]["i"] == 5.0 and a["area"]["v"] == 0.5   # v: 0,0,0,0,0,1 -> 0.5
-    assert a["area"]["overall"] == pytest.approx(2.75)       # mean curve 0.5.. then 1
+    assert a["area"]["i"] == 5.0 and a["area"]["v"] == 0.5  # v: 0,0,0,0,0,1 -> 0.5
+    assert a["area"]["overall"] == pytest.approx(2.75)  # mean curve 0.5.. then 1
     assert b["area"]["i"] == 2.5 and b["area"]["v"] == 5.0
     assert b["area"]["overall"] == pytest.approx(3.75)
     assert a["seconds_per_pair"] == 2.0 and a["peak_mem_bytes"] == 300
@@ -90,22 +105,31 @@ def test_summarise_and_optimal():
 
 
 def test_optimal_ties_go_to_smaller_and_nan_ignored():
-    s = [{"resolution": r, "area": {"i": a, "v": float("nan"), "overall": a}}
-         for r, a in ((800, 3.0), (400, 3.0), (1200, 2.0))]
+    s = [
+        {"resolution": r, "area": {"i": a, "v": float("nan"), "overall": a}}
+        for r, a in ((800, 3.0), (400, 3.0), (1200, 2.0))
+    ]
     assert optimal_resolution(s) == {"i": 400, "v": None, "overall": 400}
 
 
-@pytest.mark.parametrize("name, overall", [
-    ("xrcnet_3000_2000.txt", 4.068), ("xrcnet_1600_2000.txt", 3.835),
-    ("dualrc-net_1600_2000.txt", 3.946), ("sp_sg_ImgSize1600_MaxNum2000_SGThres0_NMS2.txt", 3.753),
-    ("d2-net.npy", 2.399)])
+@pytest.mark.parametrize(
+    "name, overall",
+    [
+        ("xrcnet_3000_2000.txt", 4.068),
+        ("xrcnet_1600_2000.txt", 3.835),
+        ("dualrc-net_1600_2000.txt", 3.946),
+        ("sp_sg_ImgSize1600_MaxNum2000_SGThres0_NMS2.txt", 3.753),
+        ("d2-net.npy", 2.399),
+    ],
+)
 def test_cache_top_areas(reference_dir, name, overall):
     curves = read_baseline(reference_dir / "cache-top" / name)
     assert set(curves) == {"i", "v", "overall"} and all(len(v) == 10 for v in curves.values())
     assert area(curves["overall"]) == pytest.approx(overall, abs=5e-4)
     # overall = pair-weighted mean of the splits (260 i + 280 v pairs)
-    np.testing.assert_allclose(curves["overall"], (260 * curves["i"] + 280 * curves["v"]) / 540,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        curves["overall"], (260 * curves["i"] + 280 * curves["v"]) / 540, atol=1e-6
+    )
 
 
 def test_baseline_bad_format(tmp_path):
@@ -131,6 +155,7 @@ def test_trapezoid_falls_back_to_trapz_before_numpy_2(monkeypatch):
 
     calls = []
     monkeypatch.delattr(np, "trapezoid", raising=False)
-    monkeypatch.setattr(np, "trapz", lambda y, x=None, dx=1.0: calls.append(dx) or 7.0,
-                        raising=False)
+    monkeypatch.setattr(
+        np, "trapz", lambda y, x=None, dx=1.0: calls.append(dx) or 7.0, raising=False
+    )
     assert metrics.area([1.0] * 10) == 7.0 and calls == [1.0]

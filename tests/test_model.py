@@ -31,7 +31,9 @@ def test_correlation_is_every_dot_product(device, dtype):
     b = torch.randn(1, 4, 3, 2, device=device, dtype=dtype)
     c = correlation_4d(a, b)
     assert c.shape == (1, 1, 2, 3, 3, 2)
-    assert torch.allclose(c[0, 0, 1, 2, 0, 1], (a[0, :, 1, 2] * b[0, :, 0, 1]).sum(), atol=tol(dtype))
+    assert torch.allclose(
+        c[0, 0, 1, 2, 0, 1], (a[0, :, 1, 2] * b[0, :, 0, 1]).sum(), atol=tol(dtype)
+    )
 
 
 def test_mutual_matching_exact_values(device, dtype):
@@ -61,7 +63,7 @@ def test_conv4d_matches_a_naive_loop(dtype):
         for j in range(4):
             for m in range(3):
                 for n in range(4):
-                    patch = xp[0, :, i:i + k, j:j + k, m:m + k, n:n + k]
+                    patch = xp[0, :, i : i + k, j : j + k, m : m + k, n : n + k]
                     naive[0, :, i, j, m, n] = (w * patch).flatten(1).sum(1) + conv.bias
     assert torch.allclose(y, naive, atol=100 * tol(dtype))
 
@@ -73,8 +75,9 @@ def test_consensus_is_symmetric_in_A_and_B():
     assert torch.allclose(nc(swap_ab(x)), swap_ab(nc(x)), atol=1e-6)
 
 
-@pytest.mark.parametrize("backbone,channels", [("resnet18fpn_3_256_4", 256),
-                                               ("resnet101fpn_3_1024_4", 1024)])
+@pytest.mark.parametrize(
+    "backbone,channels", [("resnet18fpn_3_256_4", 256), ("resnet101fpn_3_1024_4", 1024)]
+)
 def test_backbone_strides(backbone, channels):
     fe = FeatureExtraction(backbone).eval()
     with torch.no_grad():
@@ -100,8 +103,9 @@ def test_merge_in_place_by_channels_gives_the_same_numbers(monkeypatch):
     torch.manual_seed(0)
     for size, small in (((30, 22), (15, 11)), ((75, 90), (38, 45))):
         lateral, upper = torch.randn(1, 200, *size), torch.randn(1, 200, *small)
-        expected = lateral + torch.nn.functional.interpolate(upper, size=size, mode="bilinear",
-                                                             align_corners=True)
+        expected = lateral + torch.nn.functional.interpolate(
+            upper, size=size, mode="bilinear", align_corners=True
+        )
         monkeypatch.setattr(backbone, "BAND_BYTES", size[0] * size[1] * 4 * 70)  # 64 at a time
         with torch.no_grad():
             assert torch.equal(_merge(lateral.clone(), upper), expected)
@@ -112,8 +116,15 @@ def test_unknown_backbone_is_an_error_listing_the_known():
         FeatureExtraction("vgg16")
 
 
-@pytest.mark.parametrize("h,w,r,expected", [(400, 600, 400, (256, 400)), (400, 600, 640, (416, 640)),
-                                            (512, 512, 512, (512, 512)), (1200, 1600, 1000, (736, 992))])
+@pytest.mark.parametrize(
+    "h,w,r,expected",
+    [
+        (400, 600, 400, (256, 400)),
+        (400, 600, 640, (416, 640)),
+        (512, 512, 512, (512, 512)),
+        (1200, 1600, 1000, (736, 992)),
+    ],
+)
 def test_resized_shape(h, w, r, expected):
     assert resized_shape(h, w, r) == expected
 
@@ -180,4 +191,6 @@ def test_forward_shapes_half_and_nc():
     model = XRCNet(ModelConfig(nc_learned=True, nc_channels=(2, 1))).eval()
     with torch.no_grad():
         corr, fa, fb = model(torch.randn(1, 3, 64, 64), torch.randn(1, 3, 48, 64))
-    assert corr.shape == (1, 1, 4, 4, 3, 4) and fa.shape[-2:] == (16, 16) and fb.shape[-2:] == (12, 16)
+    assert (
+        corr.shape == (1, 1, 4, 4, 3, 4) and fa.shape[-2:] == (16, 16) and fb.shape[-2:] == (12, 16)
+    )

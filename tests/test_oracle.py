@@ -10,9 +10,13 @@ from xres.model.checkpoint import load_checkpoint
 from xres.model.matcher import match_pair
 
 GOLDENS = [
-    "golden_coffee_400.npz", "golden_coffee_640.npz", "golden_coffee_800.npz",
-    "golden_coffee_400_full.npz", "golden_astronaut_512.npz",
-    "golden_nc_coffee_400.npz", "golden_nc_astronaut_512.npz",
+    "golden_coffee_400.npz",
+    "golden_coffee_640.npz",
+    "golden_coffee_800.npz",
+    "golden_coffee_400_full.npz",
+    "golden_astronaut_512.npz",
+    "golden_nc_coffee_400.npz",
+    "golden_nc_astronaut_512.npz",
     pytest.param("golden_coffee_1200.npz", marks=pytest.mark.slow),
 ]
 
@@ -44,13 +48,30 @@ def test_golden_matches(official_dir, name):
     model = load_checkpoint(official_dir / ckpt).model
     image_A = read_image(official_dir / f"{pair}_1.png")
     image_B = read_image(official_dir / f"{pair}_2.png")
-    result = match_pair(model, image_A, image_B, int(golden["resolution"]), int(golden["top"]),
-                        str(golden["selection"]))
+    result = match_pair(
+        model,
+        image_A,
+        image_B,
+        int(golden["resolution"]),
+        int(golden["top"]),
+        str(golden["selection"]),
+    )
     assert result.resized_A == tuple(golden["resized_A"])
     assert result.resized_B == tuple(golden["resized_B"])
     assert len(result.scores) == len(golden["scores"])
-    assert agreement(golden["matches_resized"], golden["scores"], result.matches_resized,
-                     result.scores) >= 0.99
+    assert (
+        agreement(
+            golden["matches_resized"], golden["scores"], result.matches_resized, result.scores
+        )
+        >= 0.99
+    )
     native = result.to_native()
-    assert agreement(np.hstack([golden["keypoints_A"], golden["keypoints_B"]]), golden["scores"],
-                     np.hstack([native.keypoints_A, native.keypoints_B]), native.scores) >= 0.99
+    assert (
+        agreement(
+            np.hstack([golden["keypoints_A"], golden["keypoints_B"]]),
+            golden["scores"],
+            np.hstack([native.keypoints_A, native.keypoints_B]),
+            native.scores,
+        )
+        >= 0.99
+    )

@@ -58,13 +58,20 @@ def test_split_stages_give_the_same_matches_and_record_the_moves():
     a = rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)
     b = np.ascontiguousarray(a[:, ::-1])
     single = match_pair(model, a, b, 128)
-    placement = plan_placement(slots("s0", "s1", "s2"), {"backbone": 1, "coarse": 3, "fine": 2},
-                               {"s0": 30, "s1": 20, "s2": 10})
+    placement = plan_placement(
+        slots("s0", "s1", "s2"),
+        {"backbone": 1, "coarse": 3, "fine": 2},
+        {"s0": 30, "s1": 20, "s2": 10},
+    )
     split = match_pair(model, a, b, 128, placement=placement)
     assert np.array_equal(split.matches_resized, single.matches_resized)
     assert np.allclose(split.scores, single.scores)
     moved = [(name, src, dst) for name, _, src, dst in placement.moves]
-    assert moved == [("coarse features A", "s2", "s0"), ("coarse features B", "s2", "s0"),
-                     ("fine features A", "s2", "s1"), ("fine features B", "s2", "s1"),
-                     ("coarse statistics", "s0", "s1")]
+    assert moved == [
+        ("coarse features A", "s2", "s0"),
+        ("coarse features B", "s2", "s0"),
+        ("fine features A", "s2", "s1"),
+        ("fine features B", "s2", "s1"),
+        ("coarse statistics", "s0", "s1"),
+    ]
     assert all(nbytes > 0 for _, nbytes, _, _ in placement.moves)

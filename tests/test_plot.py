@@ -23,20 +23,36 @@ from xres.store import PairRow, RunStore
 # areas (1..6 px): i 4.95 / 4.80 / 4.35, v 2.55 / 3.95 / 4.35 -> overall 3.75 / 4.375 / 4.35:
 # X = 480, best illumination 320; 640 px has a failed pair, so it is incomplete and never a
 # best: best viewpoint 480 (640's 4.35 is larger but not comparable)
-COUNTS = {("i", 320): [9, 10, 10, 10, 10, 10], ("i", 480): [8, 9, 10, 10, 10, 10],
-          ("i", 640): [5, 7, 9, 10, 10, 10], ("v", 320): [1, 3, 5, 6, 7, 8],
-          ("v", 480): [4, 7, 8, 9, 9, 9], ("v", 640): [5, 8, 9, 9, 10, 10]}
+COUNTS = {
+    ("i", 320): [9, 10, 10, 10, 10, 10],
+    ("i", 480): [8, 9, 10, 10, 10, 10],
+    ("i", 640): [5, 7, 9, 10, 10, 10],
+    ("v", 320): [1, 3, 5, 6, 7, 8],
+    ("v", 480): [4, 7, 8, 9, 9, 9],
+    ("v", 640): [5, 8, 9, 9, 10, 10],
+}
 AREAS = {320: 3.75, 480: 4.375, 640: 4.35}
 PAIRS = [f"{s}_tiny/1-{k}" for s in "iv" for k in range(2, 7)]
 MATCHED = "v_tiny/1-3"  # has saved matches at 480 px: 8 of 10 correct at 3 px
 
 
-def manifest(root: Path | None = None, checkpoint: str | None = "/models/my_xrcnet.pth",
-             dataset: str = "hpatches") -> dict:
-    return {"method": "xrcnet", "method_config": {"k": 1}, "dataset": dataset,
-            "dataset_fingerprint": "f", "dataset_info": {"root": str(root) if root else None},
-            "resolutions": [320, 480, 640], "top": 10, "device": "cpu",
-            "peak_memory": "RSS growth", "options": {"checkpoint": checkpoint}}
+def manifest(
+    root: Path | None = None,
+    checkpoint: str | None = "/models/my_xrcnet.pth",
+    dataset: str = "hpatches",
+) -> dict:
+    return {
+        "method": "xrcnet",
+        "method_config": {"k": 1},
+        "dataset": dataset,
+        "dataset_fingerprint": "f",
+        "dataset_info": {"root": str(root) if root else None},
+        "resolutions": [320, 480, 640],
+        "top": 10,
+        "device": "cpu",
+        "peak_memory": "RSS growth",
+        "options": {"checkpoint": checkpoint},
+    }
 
 
 def make_run(folder: Path, root: Path | None = None, rows=None, **kw) -> Path:
@@ -49,17 +65,39 @@ def make_run(folder: Path, root: Path | None = None, rows=None, **kw) -> Path:
                     continue
                 counts = COUNTS[(pair[0], res)] + [10] * 4
                 path = f"matches/{res}/{pair}.npz" if (res, pair) == (480, MATCHED) else None
-                store.add_row(PairRow(res, pair, pair[0], n_matches=10, correct=counts,
-                                      seconds=res / 1000, peak_mem_bytes=res * 2**20,
-                                      matches_path=path))
+                store.add_row(
+                    PairRow(
+                        res,
+                        pair,
+                        pair[0],
+                        n_matches=10,
+                        correct=counts,
+                        seconds=res / 1000,
+                        peak_mem_bytes=res * 2**20,
+                        matches_path=path,
+                    )
+                )
         for row in rows or ():
             store.add_row(row)
-    kA = np.array([[10, 10], [20, 15], [30, 40], [40, 22], [50, 50], [60, 30], [70, 12],
-                   [80, 60], [15, 55], [25, 33]], dtype=float)
-    kB = kA + [3, 1.5]                    # H_1_3 of v_tiny: shift (3, 1.5)
-    kB[7] += [0, 3.0]                     # error exactly 3 px: still correct
-    kB[8] += [5, 0]                       # wrong
-    kB[9] += [0, -4]                      # wrong
+    kA = np.array(
+        [
+            [10, 10],
+            [20, 15],
+            [30, 40],
+            [40, 22],
+            [50, 50],
+            [60, 30],
+            [70, 12],
+            [80, 60],
+            [15, 55],
+            [25, 33],
+        ],
+        dtype=float,
+    )
+    kB = kA + [3, 1.5]  # H_1_3 of v_tiny: shift (3, 1.5)
+    kB[7] += [0, 3.0]  # error exactly 3 px: still correct
+    kB[8] += [5, 0]  # wrong
+    kB[9] += [0, -4]  # wrong
     out = folder / "matches" / "480" / "v_tiny"
     out.mkdir(parents=True)
     np.savez(out / "1-3.npz", keypoints_A=kA, keypoints_B=kB, scores=np.ones(10))
@@ -114,13 +152,14 @@ def test_mma_figure(run):
     by_res = {s["resolution"]: s for s in summarise(RunStore.open(run.folder).rows())}
     for ax, split in zip(axes, SPLITS):
         curves = lines(ax, "mma:")
-        assert len(curves) == 3                                   # one per resolution
+        assert len(curves) == 3  # one per resolution
         for line in curves:
             res = int(line.get_gid().split(":")[2])
             np.testing.assert_array_equal(line.get_xdata(), THRESHOLDS)
             np.testing.assert_allclose(line.get_ydata(), by_res[res]["mma"][split])
-    np.testing.assert_allclose(lines(axes[0], "mma:runA:320")[0].get_ydata()[:6],
-                               np.array(COUNTS[("i", 320)]) / 10)
+    np.testing.assert_allclose(
+        lines(axes[0], "mma:runA:320")[0].get_ydata()[:6], np.array(COUNTS[("i", 320)]) / 10
+    )
     legend = [t.get_text() for t in axes[2].get_legend().get_texts()]
     assert legend == ["320 px", "480 px (X)", "640 px (incomplete)"]
     assert len(plotted.table.rows) == 3 * 3 * 10
@@ -130,8 +169,11 @@ def test_area_figure_marks_x_at_its_bar(run):
     plotted = F.area_figure([run])
     axes = plotted.figure.axes
     for ax, split in zip(axes, SPLITS):
-        bars = {int(p.get_gid().split(":")[2]): p for p in ax.patches
-                if (p.get_gid() or "").startswith("bar:")}
+        bars = {
+            int(p.get_gid().split(":")[2]): p
+            for p in ax.patches
+            if (p.get_gid() or "").startswith("bar:")
+        }
         assert sorted(bars) == [320, 480, 640]
         for res, bar in bars.items():
             assert bar.get_height() == pytest.approx(run.at(res)["area"][split])
@@ -161,12 +203,18 @@ def test_baseline_figure_curves_are_the_files_numbers(run, reference_dir):
     plotted = F.baseline_figure([run], {"runA": [320, 480]}, baselines)
     axes = plotted.figure.axes[:3]
     # the .txt read directly: lines MMA_i / MMA_v / MMA, thresholds 1..10
-    text = {ln.split()[0]: [float(v) for v in ln.split()[1:]]
-            for ln in txt.read_text().splitlines() if ln.strip()}
+    text = {
+        ln.split()[0]: [float(v) for v in ln.split()[1:]]
+        for ln in txt.read_text().splitlines()
+        if ln.strip()
+    }
     i_err, v_err, stats = np.load(npy, allow_pickle=True)
     assert list(stats[0]).count("i") == 260
-    d2 = {"i": [i_err[t] / 260 for t in range(1, 7)], "v": [v_err[t] / 280 for t in range(1, 7)],
-          "overall": [(i_err[t] + v_err[t]) / 540 for t in range(1, 7)]}
+    d2 = {
+        "i": [i_err[t] / 260 for t in range(1, 7)],
+        "v": [v_err[t] / 280 for t in range(1, 7)],
+        "overall": [(i_err[t] + v_err[t]) / 540 for t in range(1, 7)],
+    }
     for ax, split, key in zip(axes, SPLITS, ("MMA_i", "MMA_v", "MMA")):
         assert len(lines(ax, "baseline:")) == 2 and len(lines(ax, "run:")) == 2
         (xr,) = lines(ax, "baseline:XRCNet 3000:")
@@ -190,7 +238,7 @@ def test_cost_figure(run):
     (mem,) = lines(ax_m, "cost:runA:memory")
     np.testing.assert_array_equal(secs.get_xdata(), [320, 480, 640])
     np.testing.assert_allclose(secs.get_ydata(), [0.32, 0.48, 0.64])
-    np.testing.assert_allclose(mem.get_ydata(), [320, 480, 640])          # MiB
+    np.testing.assert_allclose(mem.get_ydata(), [320, 480, 640])  # MiB
     assert "seconds per pair" in ax_t.get_ylabel() and "MiB" in ax_m.get_ylabel()
 
 
@@ -226,9 +274,19 @@ def test_matches_figure(run_dir):
 
 def test_cli_writes_every_figure(run_dir, reference_dir, tmp_path):
     out = tmp_path / "figs"
-    result = invoke("plot", run_dir, "--out", out, "--format", "png,pdf", "--csv",
-                    "--baseline", reference_dir / "cache-top" / "xrcnet_1600_2000.txt",
-                    "--pairs", MATCHED)
+    result = invoke(
+        "plot",
+        run_dir,
+        "--out",
+        out,
+        "--format",
+        "png,pdf",
+        "--csv",
+        "--baseline",
+        reference_dir / "cache-top" / "xrcnet_1600_2000.txt",
+        "--pairs",
+        MATCHED,
+    )
     assert result.exit_code == 0, result.output
     for stem in ("mma", "area", "cost", "baselines", "matches_480_v_tiny_1-3"):
         for ext in ("png", "pdf", "csv"):
@@ -246,22 +304,43 @@ def test_cli_bad_input(run_dir, tmp_path):
     empty = tmp_path / "empty"
     with RunStore.create(empty, manifest()) as store:
         store.add_row(PairRow(320, "v_a/1-2", "v", status="oom", reason="out of memory"))
-    assert_one_line_error(invoke("plot", empty), "no finished pair", "1 out of memory",
-                          "a plain resume keeps these rows",
-                          f"'xres sweep --resume {empty} --retry oom'")
+    assert_one_line_error(
+        invoke("plot", empty),
+        "no finished pair",
+        "1 out of memory",
+        "a plain resume keeps these rows",
+        f"'xres sweep --resume {empty} --retry oom'",
+    )
     junk = tmp_path / "junk.txt"
     junk.write_text("hello world\n")
-    assert_one_line_error(invoke("plot", run_dir, "--out", tmp_path, "--baseline", junk),
-                          "junk.txt", "MMA_i", "D2-Net .npy")
+    assert_one_line_error(
+        invoke("plot", run_dir, "--out", tmp_path, "--baseline", junk),
+        "junk.txt",
+        "MMA_i",
+        "D2-Net .npy",
+    )
     np.save(tmp_path / "bad.npy", np.arange(3))
-    assert_one_line_error(invoke("plot", run_dir, "--out", tmp_path, "--baseline",
-                                 tmp_path / "bad.npy"), "bad.npy", "D2-Net")
-    assert_one_line_error(invoke("plot", run_dir, "--out", tmp_path, "--pairs", "v_nope/1-2"),
-                          "v_nope/1-2", "v_tiny/1-3", "i_tiny/1-2")
-    assert_one_line_error(invoke("plot", run_dir, "--out", tmp_path, "--pairs", MATCHED,
-                                 "--resolutions", "999"), "999", "320, 480, 640")
-    assert_one_line_error(invoke("plot", run_dir, "--out", tmp_path, "--pairs", "i_tiny/1-2"),
-                          "no saved matches", "--save-matches")
+    assert_one_line_error(
+        invoke("plot", run_dir, "--out", tmp_path, "--baseline", tmp_path / "bad.npy"),
+        "bad.npy",
+        "D2-Net",
+    )
+    assert_one_line_error(
+        invoke("plot", run_dir, "--out", tmp_path, "--pairs", "v_nope/1-2"),
+        "v_nope/1-2",
+        "v_tiny/1-3",
+        "i_tiny/1-2",
+    )
+    assert_one_line_error(
+        invoke("plot", run_dir, "--out", tmp_path, "--pairs", MATCHED, "--resolutions", "999"),
+        "999",
+        "320, 480, 640",
+    )
+    assert_one_line_error(
+        invoke("plot", run_dir, "--out", tmp_path, "--pairs", "i_tiny/1-2"),
+        "no saved matches",
+        "--save-matches",
+    )
     assert_one_line_error(invoke("plot", run_dir, "--format", "gif"), "gif", "png, pdf")
     assert not list(tmp_path.glob("*.png"))  # nothing drawn before the input was checked
 
@@ -277,12 +356,28 @@ def test_cli_baseline_dir_and_two_runs(run_dir, reference_dir, tmp_path):
         (tmp_path / "pub" / name).write_bytes((reference_dir / "cache-top" / name).read_bytes())
     (tmp_path / "pub" / "README.md").write_text("not a baseline")
     out = tmp_path / "figs"
-    result = invoke("plot", run_dir, other, "--out", out, "--csv", "--figures",
-                    "mma,baselines", "--baseline-dir", tmp_path / "pub", "--resolutions", "640")
+    result = invoke(
+        "plot",
+        run_dir,
+        other,
+        "--out",
+        out,
+        "--csv",
+        "--figures",
+        "mma,baselines",
+        "--baseline-dir",
+        tmp_path / "pub",
+        "--resolutions",
+        "640",
+    )
     assert result.exit_code == 0, result.output
     assert "README.md left out" in result.stderr
-    assert sorted(p.name for p in out.iterdir()) == ["baselines.csv", "baselines.png",
-                                                     "mma.csv", "mma.png"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "baselines.csv",
+        "baselines.png",
+        "mma.csv",
+        "mma.png",
+    ]
     curves = {line.split(",")[0] for line in (out / "baselines.csv").read_text().splitlines()[1:]}
     assert curves == {"xrcnet_3000_2000", "d2-net", "runA 640 px", "runB 640 px"}
     assert len((out / "mma.csv").read_text().splitlines()) == 1 + 2 * 90
@@ -292,7 +387,7 @@ def test_cli_baseline_dir_and_two_runs(run_dir, reference_dir, tmp_path):
 
 def test_palette():
     palette = Palette([320, 640, 3000], ["d2-net", "my run", "xrcnet_3000_2000", "xrcnet 1600"])
-    assert palette.method("xrcnet 1600") == "tab:red"           # first of the family by name
+    assert palette.method("xrcnet 1600") == "tab:red"  # first of the family by name
     assert palette.method("xrcnet_3000_2000") not in ("tab:red", palette.method("d2-net"))
     assert palette.method("d2-net") == "tab:orange"
     assert len({palette.method(lb) for lb in ("d2-net", "my run", "xrcnet 1600")}) == 3
@@ -309,9 +404,9 @@ def test_area_error_bars_and_x_distribution(run, tmp_path):
     plotted = F.x_distribution_figure([run])
     ax = plotted.figure.axes[0]
     heights = {p.get_gid(): p.get_height() for p in ax.patches}
-    assert heights == {"pbest:runA:320": 0.0, "pbest:runA:480": 1.0}   # 480 on every resample
+    assert heights == {"pbest:runA:320": 0.0, "pbest:runA:480": 1.0}  # 480 on every resample
     (cheap,) = lines(ax, "cheapest:runA")
-    assert cheap.get_xdata()[0] == pytest.approx(1.0)                 # 480's slot
+    assert cheap.get_xdata()[0] == pytest.approx(1.0)  # 480's slot
     assert [r[:3] for r in plotted.table.rows] == [["runA", 320, 0.0], ["runA", 480, 1.0]]
 
 
@@ -320,10 +415,14 @@ def test_cli_bootstrap_options(run_dir, tmp_path):
     result = invoke("plot", run_dir, "--out", out, "--bootstrap", "0")
     assert result.exit_code == 0, result.output
     assert sorted(p.name for p in out.iterdir()) == ["area.png", "cost.png", "mma.png"]
-    assert_one_line_error(invoke("plot", run_dir, "--out", out, "--figures", "xdist",
-                                 "--bootstrap", "0"), "xdist", "--bootstrap")
-    result = invoke("plot", run_dir, "--out", out, "--figures", "xdist,area", "--common-pairs",
-                    "--csv")
+    assert_one_line_error(
+        invoke("plot", run_dir, "--out", out, "--figures", "xdist", "--bootstrap", "0"),
+        "xdist",
+        "--bootstrap",
+    )
+    result = invoke(
+        "plot", run_dir, "--out", out, "--figures", "xdist,area", "--common-pairs", "--csv"
+    )
     assert result.exit_code == 0, result.output
     rows = (out / "area.csv").read_text().splitlines()
     # on the 9 pairs ok everywhere (4 i, 5 v) 640 px is comparable, and X: overall areas

@@ -23,8 +23,10 @@ from xres.store import RunStore
 
 # position error (m) of each of the 6 queries per resolution (between the 0.01 m steps of the
 # curve); None = no pose
-ERRORS = {1600: [0.125, 0.335, 0.615, 1.475, None, None],
-          3000: [0.125, 0.215, 0.335, 0.615, 0.935, None]}
+ERRORS = {
+    1600: [0.125, 0.335, 0.615, 1.475, None, None],
+    3000: [0.125, 0.215, 0.335, 0.615, 0.935, None],
+}
 BANDS = {1600: [100 / 6, 200 / 6, 300 / 6], 3000: [200 / 6, 300 / 6, 500 / 6]}
 PUBLISHED = "xrcnet_shortlist_3k.mat"
 
@@ -41,23 +43,43 @@ def inloc_run(tmp_path, reference_dir):
     base = tmp_path / "inloc"
     mat = reference_dir / "inloc" / PUBLISHED
     entries = [e for e in read_imglist(mat) if np.all(np.isfinite(e.P1))]
-    picked = ([e for e in entries if e.floor == "DUC1"][:3]
-              + [e for e in entries if e.floor == "DUC2"][:3])
-    gt = write_ground_truth(base / "gt.mat", [GroundTruthPose(e.queryname, e.floor, e.P1)
-                                              for e in picked])
-    manifest = {"method": "xrcnet", "dataset": "inloc", "resolutions": [1600, 3000],
-                "options": {"checkpoint": "/m/xrcnet.pth", "gt": None}}
+    picked = [e for e in entries if e.floor == "DUC1"][:3] + [
+        e for e in entries if e.floor == "DUC2"
+    ][:3]
+    gt = write_ground_truth(
+        base / "gt.mat", [GroundTruthPose(e.queryname, e.floor, e.P1) for e in picked]
+    )
+    manifest = {
+        "method": "xrcnet",
+        "dataset": "inloc",
+        "resolutions": [1600, 3000],
+        "options": {"checkpoint": "/m/xrcnet.pth", "gt": None},
+    }
     with RunStore.create(base / "inloc-run", manifest) as store:
         sweep.ensure_table(store)
         for res, errors in ERRORS.items():
             for e, err in zip(picked, errors):
                 P = None if err is None else moved(e.P1, err)
-                cut = sweep.CutoutResult(e.top1, 100, 90, 50 if P is not None else 0, P,
-                                         None if P is not None else "too few inliers")
-                sweep.add_row(store, sweep.InLocRow(res, e.queryname,
-                                                    "ok" if P is not None else "failed",
-                                                    top1=e.top1, n_inliers=cut.n_inliers, P=P,
-                                                    cutouts=[cut]))
+                cut = sweep.CutoutResult(
+                    e.top1,
+                    100,
+                    90,
+                    50 if P is not None else 0,
+                    P,
+                    None if P is not None else "too few inliers",
+                )
+                sweep.add_row(
+                    store,
+                    sweep.InLocRow(
+                        res,
+                        e.queryname,
+                        "ok" if P is not None else "failed",
+                        top1=e.top1,
+                        n_inliers=cut.n_inliers,
+                        P=P,
+                        cutouts=[cut],
+                    ),
+                )
     assert {cutout_floor(e.top1) for e in picked} == {"DUC1", "DUC2"}
     return base / "inloc-run", gt, mat
 
@@ -69,21 +91,28 @@ def test_curves_and_published_overlay(inloc_run):
     published = load_inloc_baselines([f"{mat}:XRCNet 3k"], gt)
     plotted = inloc_curve_figure([run], published)
     axes = plotted.figure.axes
-    assert [ax.get_title() for ax in axes] == ["DUC1 (3 queries)", "DUC2 (3 queries)",
-                                               "all floors (6 queries)"]
+    assert [ax.get_title() for ax in axes] == [
+        "DUC1 (3 queries)",
+        "DUC2 (3 queries)",
+        "all floors (6 queries)",
+    ]
     assert axes[0].get_xlabel() == "distance threshold (m)"
     assert "localised" in axes[0].get_ylabel()
     title = plotted.figure._suptitle.get_text()
     assert "inloc" in title and "xrcnet.pth" in title and "6 queries" in title
     both = axes[2]
     curves = {ln.get_gid(): ln for ln in both.get_lines() if ln.get_gid()}
-    assert set(curves) == {"inloc:inloc-run:1600:both", "inloc:inloc-run:3000:both",
-                           "inloc-baseline:XRCNet 3k:both"}
+    assert set(curves) == {
+        "inloc:inloc-run:1600:both",
+        "inloc:inloc-run:3000:both",
+        "inloc-baseline:XRCNet 3k:both",
+    }
     for res, errors in ERRORS.items():
         line = curves[f"inloc:inloc-run:{res}:both"]
         np.testing.assert_allclose(line.get_xdata(), CURVE_THRESHOLDS_M)
-        expected = [100 * sum(e is not None and e < t for e in errors) / 6
-                    for t in CURVE_THRESHOLDS_M]
+        expected = [
+            100 * sum(e is not None and e < t for e in errors) / 6 for t in CURVE_THRESHOLDS_M
+        ]
         np.testing.assert_allclose(line.get_ydata(), expected)
         assert line.get_xdata()[0] == 0 and line.get_xdata()[-1] == 2.0
     # the published file scored against its own poses: every query within any distance > 0
@@ -100,16 +129,29 @@ def test_bands_figure(inloc_run):
         (line,) = [ln for ln in both.get_lines() if ln.get_gid() == f"band:inloc-run:{t:g}:both"]
         np.testing.assert_array_equal(line.get_xdata(), [1600, 3000])
         np.testing.assert_allclose(line.get_ydata(), [BANDS[1600][j], BANDS[3000][j]])
-        (star,) = [ln for ln in both.get_lines()
-                   if ln.get_gid() == f"band-best:inloc-run:{t:g}:both"]
+        (star,) = [
+            ln for ln in both.get_lines() if ln.get_gid() == f"band-best:inloc-run:{t:g}:both"
+        ]
         assert star.get_xdata()[0] == 3000
 
 
 def test_cli(inloc_run, tmp_path):
     folder, gt, mat = inloc_run
     out = tmp_path / "figs"
-    result = CliRunner().invoke(cli, ["plot", str(folder), "--inloc-gt", str(gt), "--out",
-                                      str(out), "--csv", "--baseline-mat", f"{mat}:XRCNet"])
+    result = CliRunner().invoke(
+        cli,
+        [
+            "plot",
+            str(folder),
+            "--inloc-gt",
+            str(gt),
+            "--out",
+            str(out),
+            "--csv",
+            "--baseline-mat",
+            f"{mat}:XRCNet",
+        ],
+    )
     assert result.exit_code == 0, result.output
     for stem in ("inloc_curves", "inloc_bands"):
         assert (out / f"{stem}.png").stat().st_size > 0
@@ -121,14 +163,21 @@ def test_cli(inloc_run, tmp_path):
     assert len(result.stderr.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize("pipeline, label", [
-    (None, "xres pipeline"),
-    ({"lifting": "bilinear", "pnp": "xres", "rank": "inliers"}, "xres pipeline"),
-    ({"lifting": "official", "pnp": "official", "rank": "densepv", "dsift": "vlfeat"},
-     "official pipeline, DensePV (vlfeat)"),
-    ({"lifting": "official", "pnp": "official", "rank": "inliers"},
-     "lifting official, PnP official, ranked by inliers"),
-])
+@pytest.mark.parametrize(
+    "pipeline, label",
+    [
+        (None, "xres pipeline"),
+        ({"lifting": "bilinear", "pnp": "xres", "rank": "inliers"}, "xres pipeline"),
+        (
+            {"lifting": "official", "pnp": "official", "rank": "densepv", "dsift": "vlfeat"},
+            "official pipeline, DensePV (vlfeat)",
+        ),
+        (
+            {"lifting": "official", "pnp": "official", "rank": "inliers"},
+            "lifting official, PnP official, ranked by inliers",
+        ),
+    ],
+)
 def test_curves_say_which_pipeline(inloc_run, pipeline, label):
     from xres.plot.inloc import pipeline_label
 

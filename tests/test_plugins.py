@@ -82,13 +82,14 @@ def plugin(tmp_path, monkeypatch):
     (site / "xres_plugin_under_test.py").write_text(PLUGIN)
     dist = site / "xres_grid_plugin-1.0.dist-info"
     dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: xres-grid-plugin\n"
-                                   "Version: 1.0\n")
-    (dist / "entry_points.txt").write_text(textwrap.dedent("""\
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: xres-grid-plugin\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text(
+        textwrap.dedent("""\
         [xres.methods]
         grid = xres_plugin_under_test:GridMatcher
         broken = xres_plugin_under_test:Missing
-        """))
+        """)
+    )
     monkeypatch.syspath_prepend(str(site))
     importlib.invalidate_caches()
     yield site
@@ -110,8 +111,20 @@ def test_entry_point_is_listed_and_built(plugin):
 
 @pytest.mark.parametrize("method", ["grid", "xres_plugin_under_test:GridMatcher"])
 def test_plugin_sweeps_and_resumes(plugin, tree, tmp_path, method):
-    args = ["--dataset", "hpatches", "--root", tree, "--method", method,
-            "--resolutions", "64,96", "--runs-dir", tmp_path / "runs", "--bootstrap", 0]
+    args = [
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--method",
+        method,
+        "--resolutions",
+        "64,96",
+        "--runs-dir",
+        tmp_path / "runs",
+        "--bootstrap",
+        0,
+    ]
     first = sweep(*args)
     assert first.exit_code == 0, first.output
     (folder,) = (tmp_path / "runs").iterdir()
@@ -130,20 +143,33 @@ def test_plugin_sweeps_and_resumes(plugin, tree, tmp_path, method):
     assert key_rows(folder) == rows
 
 
-@pytest.mark.parametrize("method, fragment", [
-    ("no_such_module_xyz:Thing", "cannot import 'no_such_module_xyz'"),
-    ("xres_plugin_under_test:Missing", "has no 'Missing'"),
-    ("xres_plugin_under_test:Nameless", "'name' must be a short identifier"),
-    ("xres_plugin_under_test:BadDescribe", "describe() must return a dict"),
-    ("xres_plugin_under_test:NotJson", "describe() must be JSON-serialisable"),
-    ("xres_plugin_under_test:NoMatch", "it has no match()"),
-    ("xres_plugin_under_test:Strict", "cannot be built with device"),
-    ("broken", "does not load"),
-    ("nosuchmethod", "expected one of xrcnet, sift"),
-])
+@pytest.mark.parametrize(
+    "method, fragment",
+    [
+        ("no_such_module_xyz:Thing", "cannot import 'no_such_module_xyz'"),
+        ("xres_plugin_under_test:Missing", "has no 'Missing'"),
+        ("xres_plugin_under_test:Nameless", "'name' must be a short identifier"),
+        ("xres_plugin_under_test:BadDescribe", "describe() must return a dict"),
+        ("xres_plugin_under_test:NotJson", "describe() must be JSON-serialisable"),
+        ("xres_plugin_under_test:NoMatch", "it has no match()"),
+        ("xres_plugin_under_test:Strict", "cannot be built with device"),
+        ("broken", "does not load"),
+        ("nosuchmethod", "expected one of xrcnet, sift"),
+    ],
+)
 def test_bad_plugins_one_line(plugin, tree, tmp_path, method, fragment):
-    result = sweep("--dataset", "hpatches", "--root", tree, "--method", method,
-                   "--resolutions", "64", "--runs-dir", tmp_path / "runs")
+    result = sweep(
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--method",
+        method,
+        "--resolutions",
+        "64",
+        "--runs-dir",
+        tmp_path / "runs",
+    )
     # the dataset's notes may come first (the method is built after it is read): the error
     # is one line, the last, with exit code 2 and no traceback
     assert result.exit_code == 2 and "Traceback" not in result.output, result.output

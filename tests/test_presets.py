@@ -19,7 +19,7 @@ from test_sweep_cli import fake, sweep  # noqa: F401 (fixture)
 
 
 def test_help_lists_every_preset():
-    text = "".join(run("sweep", "--help").stdout.split())   # help wraps at hyphens too
+    text = "".join(run("sweep", "--help").stdout.split())  # help wraps at hyphens too
     for name, settings in PRESETS.items():
         assert "".join(f"{name}: {expand(settings)}".split()) in text
 
@@ -28,7 +28,7 @@ def test_paper_hpatches_is_the_paper_sweep():
     s = preset("paper-hpatches")
     assert (s["minimum"], s["maximum"], s["step"]) == GPU_RANGE == (720, 3840, 200)
     assert (s["dataset"], s["top"], s["method"]) == ("hpatches", 2000, "xrcnet")
-    assert "sequences" not in s    # the default: the official list of 108
+    assert "sequences" not in s  # the default: the official list of 108
 
 
 def _manifest(folder):
@@ -38,11 +38,25 @@ def _manifest(folder):
 
 def test_preset_applies_and_is_stated(tmp_path, fake):
     tree = make_tree(tmp_path / "hp", sequences=("i_ajuntament",))
-    result = sweep("--preset", "paper-hpatches", "--method", "fake", "--root", tree,
-                   "--runs-dir", tmp_path / "runs", "--run", "p", "--bootstrap", 0)
+    result = sweep(
+        "--preset",
+        "paper-hpatches",
+        "--method",
+        "fake",
+        "--root",
+        tree,
+        "--runs-dir",
+        tmp_path / "runs",
+        "--run",
+        "p",
+        "--bootstrap",
+        0,
+    )
     assert result.exit_code == 0, result.output
-    assert ("preset paper-hpatches: --dataset hpatches --min 720 --max 3840 --step 200 "
-            "--top 2000 --protocol xres; given beside it: --method") in result.stderr
+    assert (
+        "preset paper-hpatches: --dataset hpatches --min 720 --max 3840 --step 200 "
+        "--top 2000 --protocol xres; given beside it: --method"
+    ) in result.stderr
     m = _manifest(tmp_path / "runs" / "p")
     # 720..3840 by 200, each floored to a multiple of 16 as the resize does: 720, 912, ...
     assert m["resolutions"] == [r // 16 * 16 for r in range(720, 3841, 200)]
@@ -52,16 +66,32 @@ def test_preset_applies_and_is_stated(tmp_path, fake):
     assert m["options"]["preset"]["overridden"] == ["--method"]
 
 
-@pytest.mark.parametrize("extra, resolutions, top, said", [
-    (["--resolutions", "64,96"], [64, 96], 2000, "given beside it: --method, --resolutions"),
-    (["--max", "1000"], [720, 912], 2000, "--min 720 --step 200 --top 2000"),
-    (["--step", "1000"], [720, 1712, 2720, 3712], 2000, "given beside it: --method, --step"),
-    (["--top", "30", "--resolutions", "64"], [64], 30, "given beside it: --method, --top"),
-])
+@pytest.mark.parametrize(
+    "extra, resolutions, top, said",
+    [
+        (["--resolutions", "64,96"], [64, 96], 2000, "given beside it: --method, --resolutions"),
+        (["--max", "1000"], [720, 912], 2000, "--min 720 --step 200 --top 2000"),
+        (["--step", "1000"], [720, 1712, 2720, 3712], 2000, "given beside it: --method, --step"),
+        (["--top", "30", "--resolutions", "64"], [64], 30, "given beside it: --method, --top"),
+    ],
+)
 def test_options_beside_a_preset_override_it(tmp_path, fake, extra, resolutions, top, said):
     tree = make_tree(tmp_path / "hp", sequences=("i_ajuntament",))
-    result = sweep("--preset", "paper-hpatches", "--method", "fake", "--root", tree,
-                   "--runs-dir", tmp_path / "runs", "--run", "p", "--bootstrap", 0, *extra)
+    result = sweep(
+        "--preset",
+        "paper-hpatches",
+        "--method",
+        "fake",
+        "--root",
+        tree,
+        "--runs-dir",
+        tmp_path / "runs",
+        "--run",
+        "p",
+        "--bootstrap",
+        0,
+        *extra,
+    )
     assert result.exit_code == 0, result.output
     assert said in result.stderr
     m = _manifest(tmp_path / "runs" / "p")
@@ -70,8 +100,16 @@ def test_options_beside_a_preset_override_it(tmp_path, fake, extra, resolutions,
 
 def test_quick_preset_resumes_like_any_run(tmp_path, monkeypatch, fake):
     monkeypatch.setenv("XRES_CACHE", str(tmp_path / "cache"))
-    args = ["--preset", "quick", "--method", "fake", "--synth-sequences", 1,
-            "--runs-dir", tmp_path / "runs"]
+    args = [
+        "--preset",
+        "quick",
+        "--method",
+        "fake",
+        "--synth-sequences",
+        1,
+        "--runs-dir",
+        tmp_path / "runs",
+    ]
     first = sweep(*args)
     assert first.exit_code == 0, first.output
     (folder,) = (tmp_path / "runs").iterdir()

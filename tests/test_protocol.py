@@ -13,8 +13,13 @@ import numpy as np
 import pytest
 from xres.eval.metrics import summarise
 from xres.eval.protocol import apply_protocol, max_x_shift, x_factor
-from xres.eval.sweep import (build_manifest, default_run_name, evaluate_pair,
-                             evaluation_settings, legacy_identity)
+from xres.eval.sweep import (
+    build_manifest,
+    default_run_name,
+    evaluate_pair,
+    evaluation_settings,
+    legacy_identity,
+)
 from xres.methods import registry
 from xres.methods.base import Matches
 from xres.model.resize import resized_shape
@@ -66,11 +71,11 @@ def test_x_factor_is_the_ratio_of_the_ratios():
     assert (h, w) == (528, 720)
     assert x_factor(FOUR_THREE, RES) == pytest.approx((900 / 528) / (1200 / 720))
     assert x_factor(SQUARE, RES) == 1.0
-    assert x_factor(FOUR_THREE, 1600) == 1.0      # 1200 x 1600: both ratios 0.75
+    assert x_factor(FOUR_THREE, 1600) == 1.0  # 1200 x 1600: both ratios 0.75
     kp = np.array([[10.0, 20.0], [600.0, 5.0]])
     assert np.array_equal(apply_protocol("xres", kp, FOUR_THREE, RES), kp)
     official = apply_protocol("official", kp, FOUR_THREE, RES)
-    assert np.array_equal(official[:, 1], kp[:, 1])   # y: the height ratio in both
+    assert np.array_equal(official[:, 1], kp[:, 1])  # y: the height ratio in both
     assert np.allclose(official[:, 0], kp[:, 0] * x_factor(FOUR_THREE, RES))
 
 
@@ -80,24 +85,26 @@ def test_official_error_is_x_resized_times_the_ratio_difference(tmp_path):
     y_r = np.array([0.5, 50.5, 200.5, 400.5, 527.5])
     pair, method = _Pair(H), _Exact(H, x_r, y_r)
     xres_row = evaluate_pair(method, pair, RES, 100, "cpu")
-    assert xres_row.correct == [5] * 10                  # exact under per-axis scaling
-    assert xres_row.h_error < 1e-3   # ~0: OpenCV's estimate from 5 exact matches
+    assert xres_row.correct == [5] * 10  # exact under per-axis scaling
+    assert xres_row.h_error < 1e-3  # ~0: OpenCV's estimate from 5 exact matches
     row = evaluate_pair(method, pair, RES, 100, "cpu", tmp_path, protocol="official")
     Hn, Wn = FOUR_THREE
     h, w = resized_shape(Hn, Wn, RES)
-    expected = np.abs(x_r * (Hn / h - Wn / w))           # 0.019 ... 27.0 px
+    expected = np.abs(x_r * (Hn / h - Wn / w))  # 0.019 ... 27.0 px
     assert row.correct == [int(np.sum(expected <= t + 1e-9)) for t in range(1, 11)]
-    saved = np.load(tmp_path / row.matches_path)       # what was scored is what is saved
+    saved = np.load(tmp_path / row.matches_path)  # what was scored is what is saved
     native = method.match(*pair.load()[:2], RES, 100)
-    assert np.allclose(saved["keypoints_B"][:, 0] - native.keypoints_B[:, 0],
-                       x_r * (Hn / h - Wn / w), atol=1e-9)
+    assert np.allclose(
+        saved["keypoints_B"][:, 0] - native.keypoints_B[:, 0], x_r * (Hn / h - Wn / w), atol=1e-9
+    )
     assert np.allclose(saved["keypoints_A"], native.keypoints_A)  # A square: unchanged
 
 
 def _rows(n_matches_v):
-    return [PairRow(640, "i_a/1-2", "i", n_matches=4, correct=[2] * 10),
-            PairRow(640, "v_a/1-2", "v", n_matches=n_matches_v,
-                    correct=[min(1, n_matches_v)] * 10)]
+    return [
+        PairRow(640, "i_a/1-2", "i", n_matches=4, correct=[2] * 10),
+        PairRow(640, "v_a/1-2", "v", n_matches=n_matches_v, correct=[min(1, n_matches_v)] * 10),
+    ]
 
 
 def test_a_pair_without_matches_zero_in_xres_nan_in_official():
@@ -105,10 +112,12 @@ def test_a_pair_without_matches_zero_in_xres_nan_in_official():
     official_s = summarise(_rows(0), protocol="official")[0]
     assert xres_s["mma"]["v"] == [0.0] * 10 and xres_s["mma"]["overall"] == [0.25] * 10
     assert np.isnan(official_s["mma"]["v"]).all() and np.isnan(official_s["area"]["overall"])
-    assert official_s["mma"]["i"] == [0.5] * 10          # the other split is not touched
+    assert official_s["mma"]["i"] == [0.5] * 10  # the other split is not touched
     # with matches the protocols count alike
-    assert (summarise(_rows(2), protocol="official")[0]["mma"]
-            == summarise(_rows(2), protocol="xres")[0]["mma"])
+    assert (
+        summarise(_rows(2), protocol="official")[0]["mma"]
+        == summarise(_rows(2), protocol="xres")[0]["mma"]
+    )
 
 
 def test_max_shift_table_values():
@@ -129,8 +138,20 @@ def fake(monkeypatch):
 def test_protocol_is_part_of_the_identity(tmp_path, fake):
     tree = make_tree(tmp_path / "hp")
     runs = tmp_path / "runs"
-    base = ["--dataset", "hpatches", "--root", tree, "--sequences", "*", "--method", "fake",
-            "--resolutions", "64", "--runs-dir", runs]
+    base = [
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--sequences",
+        "*",
+        "--method",
+        "fake",
+        "--resolutions",
+        "64",
+        "--runs-dir",
+        runs,
+    ]
     assert sweep(*base, "--run", "r").exit_code == 0
     refused = sweep(*base, "--run", "r", "--protocol", "official")
     assert_one_line_error(refused, 'protocol: stored "xres", now "official"', "--run NEWNAME")
@@ -150,8 +171,18 @@ def test_protocol_is_part_of_the_identity(tmp_path, fake):
 
 
 def test_inloc_refuses_official(tmp_path):
-    result = sweep("--dataset", "inloc", "--root", tmp_path, "--shortlist", tmp_path / "s.mat",
-                   "--protocol", "official", "--runs-dir", tmp_path / "runs")
+    result = sweep(
+        "--dataset",
+        "inloc",
+        "--root",
+        tmp_path,
+        "--shortlist",
+        tmp_path / "s.mat",
+        "--protocol",
+        "official",
+        "--runs-dir",
+        tmp_path / "runs",
+    )
     assert_one_line_error(result, "--protocol official", "InLoc")
 
 
@@ -169,15 +200,27 @@ def _make_old(folder: Path) -> None:
 def test_a_run_of_an_older_xres_resumes_by_the_same_command(tmp_path, fake):
     tree = make_tree(tmp_path / "hp")
     runs = tmp_path / "runs"
-    args = ["--dataset", "hpatches", "--root", tree, "--sequences", "*", "--method", "fake",
-            "--resolutions", "64,96", "--runs-dir", runs]
+    args = [
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--sequences",
+        "*",
+        "--method",
+        "fake",
+        "--resolutions",
+        "64,96",
+        "--runs-dir",
+        runs,
+    ]
     assert sweep(*args).exit_code == 0
     (folder,) = list(runs.iterdir())
     _make_old(folder)
-    with RunStore.open(folder) as store:   # opening migrates: the column is back, NULL
+    with RunStore.open(folder) as store:  # opening migrates: the column is back, NULL
         assert {r.h_error for r in store.rows()} == {None}
         old = dict(store.manifest)
-    assert default_run_name(old) == folder.name     # same name, hence the same run
+    assert default_run_name(old) == folder.name  # same name, hence the same run
     result = sweep(*args, "--json", tmp_path / "s.json")
     assert result.exit_code == 0, result.output
     assert list(runs.iterdir()) == [folder]
@@ -216,8 +259,7 @@ def test_manifest_and_run_name():
     assert m["protocol"] == "xres" and "homography" in m["evaluation"]
     old = {k: v for k, v in m.items() if k not in ("protocol", "evaluation")}
     assert default_run_name(m) == default_run_name(old)
-    official = build_manifest(M(), "hpatches", "fp", {}, [64], 10, "cpu", {},
-                              protocol="official")
+    official = build_manifest(M(), "hpatches", "fp", {}, [64], 10, "cpu", {}, protocol="official")
     assert default_run_name(official) != default_run_name(m)
 
 
@@ -226,12 +268,29 @@ def test_read_only_old_store_reads_h_error_as_none(tmp_path, fake):
 
     tree = make_tree(tmp_path / "hp")
     runs = tmp_path / "runs"
-    assert sweep("--dataset", "hpatches", "--root", tree, "--sequences", "*", "--method",
-                 "fake", "--resolutions", "64", "--runs-dir", runs, "--run", "r").exit_code == 0
+    assert (
+        sweep(
+            "--dataset",
+            "hpatches",
+            "--root",
+            tree,
+            "--sequences",
+            "*",
+            "--method",
+            "fake",
+            "--resolutions",
+            "64",
+            "--runs-dir",
+            runs,
+            "--run",
+            "r",
+        ).exit_code
+        == 0
+    )
     _make_old(runs / "r")
     db = runs / "r" / "results.sqlite"
     conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)  # read-only, even for root
-    _migrate(conn)                                          # cannot add the column: no error
+    _migrate(conn)  # cannot add the column: no error
     store = RunStore(runs / "r", conn)
     rows = store.rows()
     assert len(rows) == 9 and {r.h_error for r in rows} == {None}
@@ -263,8 +322,20 @@ def test_figure_titles_name_the_protocol(tmp_path, fake):
 
     tree = make_tree(tmp_path / "hp")
     runs = tmp_path / "runs"
-    base = ["--dataset", "hpatches", "--root", tree, "--sequences", "*", "--method", "fake",
-            "--resolutions", "64", "--runs-dir", runs]
+    base = [
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--sequences",
+        "*",
+        "--method",
+        "fake",
+        "--resolutions",
+        "64",
+        "--runs-dir",
+        runs,
+    ]
     assert sweep(*base, "--run", "x").exit_code == 0
     assert sweep(*base, "--run", "o", "--protocol", "official").exit_code == 0
     x, o = load_run(runs / "x"), load_run(runs / "o")
@@ -277,13 +348,14 @@ def test_report_says_why_official_mma_is_nan(tmp_path):
 
     from xres.report import print_table, run_summary
 
-    store = RunStore.create(tmp_path / "run", {"method": "m", "dataset": "hpatches",
-                                               "protocol": "official"})
+    store = RunStore.create(
+        tmp_path / "run", {"method": "m", "dataset": "hpatches", "protocol": "official"}
+    )
     for row in _rows(0):
         store.add_row(row)
     summary = run_summary(store)
     assert summary["resolutions"][0]["n_no_match"] == 1
-    assert summary["resolutions"][0]["area"]["overall"] is None     # NaN in the JSON: null
+    assert summary["resolutions"][0]["area"]["overall"] is None  # NaN in the JSON: null
     console = Console(record=True, width=300)
     print_table(summary, console)
     text = console.export_text()

@@ -27,9 +27,22 @@ from test_sweep_cli import assert_one_line_error, fake, sweep  # noqa: F401 (fix
 @pytest.fixture
 def swept(tmp_path, fake):
     tree = make_tree(tmp_path / "hp", sequences=("i_ajuntament", "v_vitro"))
-    result = sweep("--dataset", "hpatches", "--root", tree, "--method", "fake",
-                   "--resolutions", "64,80,96", "--runs-dir", tmp_path / "runs", "--run", "r",
-                   "--bootstrap", 50)
+    result = sweep(
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--method",
+        "fake",
+        "--resolutions",
+        "64,80,96",
+        "--runs-dir",
+        tmp_path / "runs",
+        "--run",
+        "r",
+        "--bootstrap",
+        50,
+    )
     assert result.exit_code == 0, result.output
     folder = tmp_path / "runs" / "r"
     summary = json.loads(run("report", folder, "--bootstrap", 50, "--json", "-").stdout)
@@ -50,11 +63,12 @@ def test_csv_has_the_summary_numbers(swept):
     folder, summary = swept
     rows = list(csv.DictReader(io.StringIO(report(folder, "csv"))))
     assert [(int(r["resolution"]), r["split"]) for r in rows] == [
-        (res, split) for res in (64, 80, 96) for split in ("i", "v", "overall")]
+        (res, split) for res in (64, 80, 96) for split in ("i", "v", "overall")
+    ]
     by_res = {s["resolution"]: s for s in summary["resolutions"]}
     for r in rows:
         s = by_res[int(r["resolution"])]
-        assert float(r["area"]) == s["area"][r["split"]]                  # repr round-trips
+        assert float(r["area"]) == s["area"][r["split"]]  # repr round-trips
         assert [float(r["area_lo"]), float(r["area_hi"])] == s["area_ci"][r["split"]]
         assert [float(r[f"mma_{t}"]) for t in range(1, 11)] == s["mma"][r["split"]]
         assert int(r["n_ok"]) == s["n_ok"] == 10
@@ -104,7 +118,7 @@ def test_latex_table_structure(swept, tmp_path):
     text = report(folder, "latex")
     spec, rows = _tabular(text)
     assert spec == "r" * 8 and len(rows) == 1 + 3
-    for row in rows:   # every row has the spec's columns: 7 unescaped &
+    for row in rows:  # every row has the spec's columns: 7 unescaped &
         assert len(re.findall(r"(?<!\\)&", row)) == len(spec) - 1, row
     assert _braces_balance(text)
     assert r"\textbf{" in rows[1 + [64, 80, 96].index(summary["optimal"]["overall"])]
@@ -112,15 +126,30 @@ def test_latex_table_structure(swept, tmp_path):
         return  # no TeX here (it is not installed for the tests); the structure is checked
     doc = tmp_path / "t.tex"
     doc.write_text("\\documentclass{article}\n\\begin{document}\n" + text + "\\end{document}\n")
-    done = subprocess.run(["pdflatex", "-interaction=nonstopmode", "-halt-on-error", doc.name],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        ["pdflatex", "-interaction=nonstopmode", "-halt-on-error", doc.name],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stdout[-2000:]
 
 
-@pytest.mark.parametrize("raw, escaped", [
-    ("a_b", r"a\_b"), ("50%", r"50\%"), ("x & y", r"x \& y"), ("{a}", r"\{a\}"),
-    ("$5", r"\$5"), ("#1", r"\#1"), ("~", r"\textasciitilde{}"), ("a\\b", r"a\textbackslash{}b"),
-    ("plain 1.0 [2, 3]", "plain 1.0 [2, 3]")])
+@pytest.mark.parametrize(
+    "raw, escaped",
+    [
+        ("a_b", r"a\_b"),
+        ("50%", r"50\%"),
+        ("x & y", r"x \& y"),
+        ("{a}", r"\{a\}"),
+        ("$5", r"\$5"),
+        ("#1", r"\#1"),
+        ("~", r"\textasciitilde{}"),
+        ("a\\b", r"a\textbackslash{}b"),
+        ("plain 1.0 [2, 3]", "plain 1.0 [2, 3]"),
+    ],
+)
 def test_latex_escape(raw, escaped):
     assert latex_escape(raw) == escaped
 
@@ -128,5 +157,6 @@ def test_latex_escape(raw, escaped):
 def test_paper_formats_refuse_inloc_runs(tmp_path):
     RunStore.create(tmp_path / "inl", {"dataset": "inloc", "resolutions": [320]}).close()
     for fmt in ("csv", "markdown", "latex"):
-        assert_one_line_error(run("report", tmp_path / "inl", "--format", fmt),
-                              f"--format {fmt} is for HPatches runs")
+        assert_one_line_error(
+            run("report", tmp_path / "inl", "--format", fmt), f"--format {fmt} is for HPatches runs"
+        )

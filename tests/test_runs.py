@@ -30,9 +30,22 @@ def two_runs(tmp_path, fake):
     tree = make_tree(tmp_path / "hp", sequences=("i_ajuntament", "v_vitro"))
     runs = tmp_path / "runs"
     for name, res in (("old", "64,96"), ("new", "64,80,96,112,128")):
-        result = sweep("--dataset", "hpatches", "--root", tree, "--method", "fake",
-                       "--resolutions", res, "--runs-dir", runs, "--run", name,
-                       "--bootstrap", 0)
+        result = sweep(
+            "--dataset",
+            "hpatches",
+            "--root",
+            tree,
+            "--method",
+            "fake",
+            "--resolutions",
+            res,
+            "--runs-dir",
+            runs,
+            "--run",
+            name,
+            "--bootstrap",
+            0,
+        )
         assert result.exit_code == 0, result.output
     _touch(runs / "old", 1_000_000_000)
     _touch(runs / "new", 1_500_000_000)
@@ -41,7 +54,7 @@ def two_runs(tmp_path, fake):
 
 def test_latest_is_the_last_changed(two_runs):
     assert [p.name for p in find_runs(two_runs)] == ["new", "old"]
-    _touch(two_runs / "old", 1_600_000_000)           # resumed later: now the most recent
+    _touch(two_runs / "old", 1_600_000_000)  # resumed later: now the most recent
     assert latest_run(two_runs).name == "old"
 
 
@@ -51,8 +64,17 @@ def test_bare_report_and_plot_act_on_the_latest(two_runs, tmp_path):
     assert bare.exit_code == 0, bare.output
     assert bare.stdout == named.stdout
     assert f"run: {two_runs / 'new'} (the most recent under {two_runs}" in bare.stderr
-    plot = run("plot", "--runs-dir", two_runs, "--figures", "area", "--bootstrap", 0,
-               "--out", tmp_path / "fig")
+    plot = run(
+        "plot",
+        "--runs-dir",
+        two_runs,
+        "--figures",
+        "area",
+        "--bootstrap",
+        0,
+        "--out",
+        tmp_path / "fig",
+    )
     assert plot.exit_code == 0, plot.output
     assert f"run: {two_runs / 'new'}" in plot.stderr
     assert (tmp_path / "fig" / "area.png").is_file()
@@ -74,16 +96,17 @@ def test_runs_lists_every_run(two_runs):
     assert new["x"] == x is not None
     table = run("runs", "--runs-dir", two_runs)
     lines = [line.strip() for line in table.stdout.splitlines()]
-    assert any(line.startswith("new") and "64..128 by 16 (5)" in line and "50/50" in line
-               for line in lines), table.stdout
-    assert any(line.startswith("old") and "64,96" in line and "20/20" in line
-               for line in lines), table.stdout
+    assert any(
+        line.startswith("new") and "64..128 by 16 (5)" in line and "50/50" in line for line in lines
+    ), table.stdout
+    assert any(line.startswith("old") and "64,96" in line and "20/20" in line for line in lines), (
+        table.stdout
+    )
 
 
 @pytest.mark.parametrize("verb", [("report",), ("plot",)])
 def test_no_run_is_one_line(tmp_path, verb):
-    assert_one_line_error(run(*verb, "--runs-dir", tmp_path / "none"), "no run under",
-                          "xres sweep")
+    assert_one_line_error(run(*verb, "--runs-dir", tmp_path / "none"), "no run under", "xres sweep")
     (tmp_path / "empty" / "not-a-run").mkdir(parents=True)
     assert_one_line_error(run(*verb, "--runs-dir", tmp_path / "empty"), "no run under")
 
@@ -94,8 +117,16 @@ def test_runs_without_runs(tmp_path):
     assert "no run under" in result.stderr
 
 
-@pytest.mark.parametrize("values, text", [
-    ([], "-"), ([640], "640"), ([64, 96], "64,96"), ([320, 480, 640], "320,480,640"),
-    ([720, 920, 1120, 1320], "720..1320 by 200 (4)"), ([1, 2, 4, 8], "1,2,4,8")])
+@pytest.mark.parametrize(
+    "values, text",
+    [
+        ([], "-"),
+        ([640], "640"),
+        ([64, 96], "64,96"),
+        ([320, 480, 640], "320,480,640"),
+        ([720, 920, 1120, 1320], "720..1320 by 200 (4)"),
+        ([1, 2, 4, 8], "1,2,4,8"),
+    ],
+)
 def test_format_resolutions(values, text):
     assert format_resolutions(values) == text

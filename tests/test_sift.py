@@ -25,7 +25,7 @@ def pair():
 
 def test_resized_shape_floors_to_16():
     assert resized_shape(480, 640, 640) == (480, 640)
-    assert resized_shape(300, 451, 320) == (208, 320)   # 212.9 -> 208
+    assert resized_shape(300, 451, 320) == (208, 320)  # 212.9 -> 208
     assert resized_shape(100, 100, 330) == (320, 320)
     with pytest.raises(XresError, match="too small"):
         resized_shape(10, 1000, 100)
@@ -37,10 +37,10 @@ def test_matches_are_in_native_pixels(pair, resolution):
     m = SiftMethod().match(A, B, resolution, top=50)
     assert 10 <= len(m) <= 50
     assert m.keypoints_A.shape == m.keypoints_B.shape == (len(m), 2)
-    assert np.all(np.diff(m.scores) <= 0)                      # best first
+    assert np.all(np.diff(m.scores) <= 0)  # best first
     assert m.keypoints_A.max() < 256 and m.keypoints_A.min() > -1
     correct = correct_counts(m.keypoints_A, m.keypoints_B, H)
-    assert correct[2] / len(m) > 0.8                           # MMA@3 in native pixels
+    assert correct[2] / len(m) > 0.8  # MMA@3 in native pixels
 
 
 def test_blank_image_gives_no_matches():

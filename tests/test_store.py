@@ -9,9 +9,16 @@ import pytest
 from xres.errors import XresError
 from xres.store import DB_NAME, PairRow, RunStore, resolve_run
 
-MANIFEST = {"method": "fake", "method_config": {"k": 1}, "dataset": "hpatches",
-            "dataset_fingerprint": "abc", "resolutions": [320, 640], "top": 10,
-            "device": "cpu", "xres_version": "0"}
+MANIFEST = {
+    "method": "fake",
+    "method_config": {"k": 1},
+    "dataset": "hpatches",
+    "dataset_fingerprint": "abc",
+    "resolutions": [320, 640],
+    "top": 10,
+    "device": "cpu",
+    "xres_version": "0",
+}
 
 
 def row(res, pair, **kw):
@@ -21,20 +28,36 @@ def row(res, pair, **kw):
 def test_create_add_reopen(tmp_path):
     store = RunStore.create(tmp_path / "run", MANIFEST)
     assert store.manifest == MANIFEST
-    store.add_row(row(640, "v_b/1-2", n_matches=3, correct=[1] * 10, seconds=0.5,
-                      peak_mem_bytes=123, matches_path="matches/640/v_b/1-2.npz"))
+    store.add_row(
+        row(
+            640,
+            "v_b/1-2",
+            n_matches=3,
+            correct=[1] * 10,
+            seconds=0.5,
+            peak_mem_bytes=123,
+            matches_path="matches/640/v_b/1-2.npz",
+        )
+    )
     store.add_row(row(320, "i_a/1-3", status="failed", reason="corrupt"))
     # another connection sees both rows: each was committed on its own
     other = sqlite3.connect(tmp_path / "run" / DB_NAME)
     assert other.execute("SELECT COUNT(*) FROM pair_rows").fetchone()[0] == 2
     other.close()
     store.close()
-    with RunStore.open(tmp_path / "run" / DB_NAME) as again:   # the .sqlite works too
+    with RunStore.open(tmp_path / "run" / DB_NAME) as again:  # the .sqlite works too
         assert again.done_keys() == {(640, "v_b/1-2"), (320, "i_a/1-3")}
         rows = again.rows()
         assert [r.resolution for r in rows] == [320, 640]
-        assert rows[1] == row(640, "v_b/1-2", n_matches=3, correct=[1] * 10, seconds=0.5,
-                              peak_mem_bytes=123, matches_path="matches/640/v_b/1-2.npz")
+        assert rows[1] == row(
+            640,
+            "v_b/1-2",
+            n_matches=3,
+            correct=[1] * 10,
+            seconds=0.5,
+            peak_mem_bytes=123,
+            matches_path="matches/640/v_b/1-2.npz",
+        )
         assert again.rows(resolution=320)[0].reason == "corrupt"
         assert again.resolutions() == [320, 640]
         assert again.conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
@@ -84,8 +107,7 @@ def test_delete_rows_by_status(tmp_path):
         store.add_row(row(640, "i_a/1-2", status="failed", reason="corrupt"))
         assert store.delete_rows(("oom",)) == {"oom": 2}
         assert store.done_keys() == {(320, "i_a/1-2"), (640, "i_a/1-2")}
-        assert store.delete_rows(("failed", "oom"), table="inloc_rows") == {"failed": 0,
-                                                                            "oom": 0}
+        assert store.delete_rows(("failed", "oom"), table="inloc_rows") == {"failed": 0, "oom": 0}
         with pytest.raises(ValueError, match="statuses must be among"):
             store.delete_rows(("done",))
         assert store.delete_rows(("failed", "oom")) == {"failed": 1, "oom": 0}

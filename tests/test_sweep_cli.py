@@ -30,8 +30,7 @@ class Fake:
 
     name = "fake"
 
-    def __init__(self, interrupt_at=None, oom_resolution=None, delay=0.0,
-                 fail_resolution=None):
+    def __init__(self, interrupt_at=None, oom_resolution=None, delay=0.0, fail_resolution=None):
         self.calls = 0
         self.interrupt_at, self.oom_resolution, self.delay = interrupt_at, oom_resolution, delay
         self.fail_resolution = fail_resolution
@@ -51,7 +50,7 @@ class Fake:
         h, w = image_A.shape[:2]
         n = min(top, resolution // 8)
         xy = np.stack([np.linspace(0, w - 1, n), np.linspace(0, h - 1, n)], axis=1)
-        offset = (resolution % 5) / 2          # depends on the resolution, exactly
+        offset = (resolution % 5) / 2  # depends on the resolution, exactly
         return Matches(xy, xy + offset, np.linspace(1, 0, n))
 
 
@@ -76,8 +75,10 @@ def sweep(*args):
 
 def key_rows(folder):
     with RunStore.open(folder) as store:
-        return [(r.resolution, r.pair, r.split, r.status, r.n_matches, tuple(r.correct))
-                for r in store.rows()]
+        return [
+            (r.resolution, r.pair, r.split, r.status, r.n_matches, tuple(r.correct))
+            for r in store.rows()
+        ]
 
 
 def assert_one_line_error(result, *fragments):
@@ -92,13 +93,26 @@ def assert_one_line_error(result, *fragments):
 def test_synthetic_end_to_end_sift(tmp_path, monkeypatch):
     monkeypatch.setenv("XRES_CACHE", str(tmp_path / "cache"))
     runs = tmp_path / "runs"
-    args = ["--dataset", "synthetic", "--synth-sequences", 2, "--synth-size", 96,
-            "--method", "sift", "--resolutions", "100,64,96", "--runs-dir", runs,
-            "--json", tmp_path / "s.json"]
+    args = [
+        "--dataset",
+        "synthetic",
+        "--synth-sequences",
+        2,
+        "--synth-size",
+        96,
+        "--method",
+        "sift",
+        "--resolutions",
+        "100,64,96",
+        "--runs-dir",
+        runs,
+        "--json",
+        tmp_path / "s.json",
+    ]
     result = sweep(*args)
     assert result.exit_code == 0, result.output
     assert "100->96" in result.stderr and "optimal X =" in result.stdout
-    assert "96 px v_coffee/1-6: 20/20" in result.stderr         # plain progress lines
+    assert "96 px v_coffee/1-6: 20/20" in result.stderr  # plain progress lines
     summary = json.loads((tmp_path / "s.json").read_text())
     assert [s["resolution"] for s in summary["resolutions"]] == [64, 96]
     assert all(s["n_ok"] == 10 for s in summary["resolutions"])
@@ -111,18 +125,22 @@ def test_synthetic_end_to_end_sift(tmp_path, monkeypatch):
     assert report.exit_code == 0 and report.stdout == result.stdout
     as_json = CliRunner().invoke(cli, ["report", str(run), "--json", "-"])
     assert json.loads(as_json.stdout)["resolutions"] == summary["resolutions"]
-    again = sweep(*args)                                      # same command: all skipped
+    again = sweep(*args)  # same command: all skipped
     assert again.exit_code == 0 and "resuming: 20 row(s) stored" in again.stderr
     assert len(key_rows(run)) == 20
 
 
 def test_synth_command(tmp_path):
-    result = CliRunner().invoke(cli, ["synth", str(tmp_path / "s"), "--sequences", 3,
-                                      "--size", 80, "--seed", 1])
+    result = CliRunner().invoke(
+        cli, ["synth", str(tmp_path / "s"), "--sequences", 3, "--size", 80, "--seed", 1]
+    )
     assert result.exit_code == 0, result.output
     assert sorted(p.name for p in (tmp_path / "s").iterdir()) == [
-        "i_astronaut", "i_coffee", "synth.json", "v_coffee"]
-
+        "i_astronaut",
+        "i_coffee",
+        "synth.json",
+        "v_coffee",
+    ]
 
 
 def test_synth_inloc_missing_module(tmp_path, monkeypatch):
@@ -134,9 +152,23 @@ def test_synth_inloc_missing_module(tmp_path, monkeypatch):
 def test_hpatches_end_to_end_sift(tmp_path):
     tree = make_tree(tmp_path / "hp", sequences=("i_ajuntament", "v_vitro"))
     runs = tmp_path / "runs"
-    result = sweep("--dataset", "hpatches", "--root", tree, "--method", "sift",
-                   "--resolutions", "64,96", "--runs-dir", runs, "--run", "hp", "--top", 30,
-                   "--save-matches")
+    result = sweep(
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--method",
+        "sift",
+        "--resolutions",
+        "64,96",
+        "--runs-dir",
+        runs,
+        "--run",
+        "hp",
+        "--top",
+        30,
+        "--save-matches",
+    )
     assert result.exit_code == 0, result.output
     assert "8 oversized" in result.stderr and "106 of the 108" in result.stderr
     assert "optimal X =" in result.stdout
@@ -149,8 +181,22 @@ def test_hpatches_end_to_end_sift(tmp_path):
 
 def test_interrupt_then_resume_is_identical(tmp_path, tree, fake):
     runs = tmp_path / "runs"
-    base = ["--dataset", "hpatches", "--root", tree, "--sequences", "*", "--method", "fake",
-            "--resolutions", "64,96", "--runs-dir", runs, "--top", 7]
+    base = [
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--sequences",
+        "*",
+        "--method",
+        "fake",
+        "--resolutions",
+        "64,96",
+        "--runs-dir",
+        runs,
+        "--top",
+        7,
+    ]
     assert sweep(*base, "--run", "full").exit_code == 0
     full = key_rows(runs / "full")
     assert len(full) == 20 and len({(r[0], r[1]) for r in full}) == 20
@@ -161,29 +207,50 @@ def test_interrupt_then_resume_is_identical(tmp_path, tree, fake):
     assert "interrupted; 2 row(s) are stored" in cut.stderr and "Traceback" not in cut.output
     assert len(key_rows(runs / "cut")) == 2
 
-    fake["method"] = Fake(interrupt_at=5)                     # resume, interrupted again
+    fake["method"] = Fake(interrupt_at=5)  # resume, interrupted again
     assert sweep(*base, "--run", "cut").exit_code == 130
     assert len(key_rows(runs / "cut")) == 6
 
-    fake["method"] = Fake()                                   # --resume: stored settings
+    fake["method"] = Fake()  # --resume: stored settings
     done = sweep("--resume", runs / "cut", "--runs-dir", runs)
     assert done.exit_code == 0, done.output
     assert "resuming with its stored settings: 6 row(s)" in done.stderr
-    assert fake["method"].calls == 14                         # nothing repeated
+    assert fake["method"].calls == 14  # nothing repeated
     assert key_rows(runs / "cut") == full
 
 
 def test_kill_subprocess_then_resume(tmp_path, tree, fake):
     runs = tmp_path / "runs"
-    args = ["sweep", "--dataset", "hpatches", "--root", str(tree), "--sequences", "*",
-            "--method", "fake", "--resolutions", "64,96", "--runs-dir", str(runs),
-            "--run", "k", "--top", "7"]
-    script = ("import sys; sys.path.insert(0, sys.argv[1]); from test_sweep_cli import Fake;"
-              "from xres.methods import registry; "
-              "registry.FACTORIES['fake'] = lambda **kw: Fake(delay=0.15);"
-              "from xres.cli import cli; cli.main(sys.argv[2:])")
-    proc = subprocess.Popen([sys.executable, "-c", script, str(Path(__file__).parent), *args],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    args = [
+        "sweep",
+        "--dataset",
+        "hpatches",
+        "--root",
+        str(tree),
+        "--sequences",
+        "*",
+        "--method",
+        "fake",
+        "--resolutions",
+        "64,96",
+        "--runs-dir",
+        str(runs),
+        "--run",
+        "k",
+        "--top",
+        "7",
+    ]
+    script = (
+        "import sys; sys.path.insert(0, sys.argv[1]); from test_sweep_cli import Fake;"
+        "from xres.methods import registry; "
+        "registry.FACTORIES['fake'] = lambda **kw: Fake(delay=0.15);"
+        "from xres.cli import cli; cli.main(sys.argv[2:])"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script, str(Path(__file__).parent), *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     db = runs / "k" / "results.sqlite"
     try:
         deadline = time.time() + 60
@@ -207,8 +274,22 @@ def test_kill_subprocess_then_resume(tmp_path, tree, fake):
 
 def test_reuse_with_other_settings_is_refused(tmp_path, tree, fake):
     runs = tmp_path / "runs"
-    base = ["--dataset", "hpatches", "--root", tree, "--sequences", "*", "--method", "fake",
-            "--resolutions", "64", "--runs-dir", runs, "--run", "r"]
+    base = [
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--sequences",
+        "*",
+        "--method",
+        "fake",
+        "--resolutions",
+        "64",
+        "--runs-dir",
+        runs,
+        "--run",
+        "r",
+    ]
     assert sweep(*base, "--top", 5).exit_code == 0
     before = key_rows(runs / "r")
     refused = sweep(*base, "--top", 6)
@@ -227,9 +308,24 @@ def test_oom_and_corrupt_pairs_are_recorded(tmp_path, tree, fake):
     (tree / "v_tiny" / "5.ppm").write_bytes(b"not an image")
     fake["method"] = Fake(oom_resolution=96)
     runs = tmp_path / "runs"
-    result = sweep("--dataset", "hpatches", "--root", tree, "--sequences", "*",
-                   "--method", "fake", "--resolutions", "64,96,128", "--runs-dir", runs,
-                   "--run", "o", "--json", tmp_path / "o.json")
+    result = sweep(
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--sequences",
+        "*",
+        "--method",
+        "fake",
+        "--resolutions",
+        "64,96,128",
+        "--runs-dir",
+        runs,
+        "--run",
+        "o",
+        "--json",
+        tmp_path / "o.json",
+    )
     assert result.exit_code == 0, result.output
     assert "96 px: out of memory" in result.stderr
     summary = json.loads((tmp_path / "o.json").read_text())
@@ -241,10 +337,17 @@ def test_oom_and_corrupt_pairs_are_recorded(tmp_path, tree, fake):
     assert summary["optimal"]["overall"] is None and summary["complete"] == []
     assert [by_res[r]["n_expected"] for r in (64, 96, 128)] == [10, 10, 10]
     # ... but the 8 pairs ok at 64 and 128 px (96 has none) compare on equal terms
-    common = json.loads(CliRunner().invoke(cli, ["report", str(runs / "o"), "--json", "-",
-                                                 "--common-pairs"]).stdout)
-    assert common["common_pairs"] == {"n": 8, "i": 5, "v": 3, "of": 10,
-                                      "resolutions": [64, 128], "left_out": [96]}
+    common = json.loads(
+        CliRunner().invoke(cli, ["report", str(runs / "o"), "--json", "-", "--common-pairs"]).stdout
+    )
+    assert common["common_pairs"] == {
+        "n": 8,
+        "i": 5,
+        "v": 3,
+        "of": 10,
+        "resolutions": [64, 128],
+        "left_out": [96],
+    }
     assert common["optimal"]["overall"] in (64, 128)
     assert common["bootstrap"]["resolutions"] == [64, 128]
     reasons = {f["pair"]: f["reason"] for f in summary["failures"] if f["resolution"] == 64}
@@ -255,8 +358,22 @@ def test_oom_and_corrupt_pairs_are_recorded(tmp_path, tree, fake):
 
 def test_retry_recomputes_exactly_the_chosen_statuses(tmp_path, tree, fake):
     runs = tmp_path / "runs"
-    base = ["--dataset", "hpatches", "--root", tree, "--sequences", "*", "--method", "fake",
-            "--resolutions", "64,96,128", "--runs-dir", runs, "--top", 7]
+    base = [
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--sequences",
+        "*",
+        "--method",
+        "fake",
+        "--resolutions",
+        "64,96,128",
+        "--runs-dir",
+        runs,
+        "--top",
+        7,
+    ]
     fake["method"] = Fake(oom_resolution=96, fail_resolution=128)
     first = sweep(*base, "--run", "r")
     assert first.exit_code == 0, first.output
@@ -264,67 +381,93 @@ def test_retry_recomputes_exactly_the_chosen_statuses(tmp_path, tree, fake):
     before = key_rows(runs / "r")
     assert [r[3] for r in before] == ["ok"] * 10 + ["oom"] * 10 + ["failed"] * 10
 
-    fake["method"] = Fake()                                   # plain resume: keeps them all
+    fake["method"] = Fake()  # plain resume: keeps them all
     plain = sweep("--resume", runs / "r", "--runs-dir", runs)
     assert plain.exit_code == 0 and fake["method"].calls == 0
     assert key_rows(runs / "r") == before
 
-    fake["method"] = Fake(fail_resolution=128)                # memory freed: retry the oom
+    fake["method"] = Fake(fail_resolution=128)  # memory freed: retry the oom
     retry = sweep("--resume", runs / "r", "--runs-dir", runs, "--retry", "oom")
     assert retry.exit_code == 0, retry.output
     assert "--retry oom: 10 row(s) deleted to be computed again (10 oom)" in " ".join(
-        retry.stderr.split())
+        retry.stderr.split()
+    )
     assert fake["method"].calls == 10
     after = key_rows(runs / "r")
     assert [r[3] for r in after] == ["ok"] * 20 + ["failed"] * 10
     assert [r for r in after if r[0] != 96] == [r for r in before if r[0] != 96]
 
     fake["method"] = Fake()
-    again = sweep("--resume", runs / "r", "--runs-dir", runs, "--retry", "failed,oom",
-                  "--json", tmp_path / "s.json")
+    again = sweep(
+        "--resume",
+        runs / "r",
+        "--runs-dir",
+        runs,
+        "--retry",
+        "failed,oom",
+        "--json",
+        tmp_path / "s.json",
+    )
     assert again.exit_code == 0, again.output
     assert "10 row(s) deleted to be computed again (10 failed, 0 oom)" in " ".join(
-        again.stderr.split())
+        again.stderr.split()
+    )
     assert fake["method"].calls == 10
     assert json.loads((tmp_path / "s.json").read_text())["complete"] == [64, 96, 128]
-    assert sweep(*base, "--run", "ref").exit_code == 0          # the same as a clean run
+    assert sweep(*base, "--run", "ref").exit_code == 0  # the same as a clean run
     assert key_rows(runs / "r") == key_rows(runs / "ref")
     with RunStore.open(runs / "ref") as store:
         assert [p for p, _ in store.manifest["pairs"]] == [
-            f"{s}/1-{k}" for s in ("i_tiny", "v_tiny") for k in range(2, 7)]
+            f"{s}/1-{k}" for s in ("i_tiny", "v_tiny") for k in range(2, 7)
+        ]
 
 
-@pytest.mark.parametrize("args, fragment", [
-    (["--min", 900, "--max", 800], "--min (900) is larger than --max (800)"),
-    (["--min", 100, "--step", 0], "--step must be positive"),
-    (["--resolutions", "a,b"], "--resolutions must be integers"),
-    (["--resolutions", "8"], "at least 16"),
-    (["--resolutions", "64", "--min", "32"], "either --resolutions or --min"),
-    (["--method", "nope", "--resolutions", "64"], "unknown method 'nope'"),
-    (["--dataset", "hpatches", "--method", "sift"], "needs --root"),
-    (["--dataset", "hpatches", "--root", "MISSING", "--method", "sift"],
-     "dataset folder not found"),
-    (["--dataset", "hpatches", "--root", "EMPTY", "--method", "sift"],
-     "no HPatches sequences"),
-    (["--checkpoint", "MISSING/x.pt"], "checkpoint not found"),
-    (["--resume", "MISSING"], "no xres run"),
-    (["--retry", "ok", "--resolutions", "64"], "ok rows are results"),
-    (["--retry", "oom,nope", "--resolutions", "64"], "--retry takes oom and/or failed"),
-    (["--retry", ",", "--resolutions", "64"], "--retry takes oom and/or failed"),
-    (["--bootstrap", "-5", "--resolutions", "64"], "--bootstrap"),
-])
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["--min", 900, "--max", 800], "--min (900) is larger than --max (800)"),
+        (["--min", 100, "--step", 0], "--step must be positive"),
+        (["--resolutions", "a,b"], "--resolutions must be integers"),
+        (["--resolutions", "8"], "at least 16"),
+        (["--resolutions", "64", "--min", "32"], "either --resolutions or --min"),
+        (["--method", "nope", "--resolutions", "64"], "unknown method 'nope'"),
+        (["--dataset", "hpatches", "--method", "sift"], "needs --root"),
+        (
+            ["--dataset", "hpatches", "--root", "MISSING", "--method", "sift"],
+            "dataset folder not found",
+        ),
+        (["--dataset", "hpatches", "--root", "EMPTY", "--method", "sift"], "no HPatches sequences"),
+        (["--checkpoint", "MISSING/x.pt"], "checkpoint not found"),
+        (["--resume", "MISSING"], "no xres run"),
+        (["--retry", "ok", "--resolutions", "64"], "ok rows are results"),
+        (["--retry", "oom,nope", "--resolutions", "64"], "--retry takes oom and/or failed"),
+        (["--retry", ",", "--resolutions", "64"], "--retry takes oom and/or failed"),
+        (["--bootstrap", "-5", "--resolutions", "64"], "--bootstrap"),
+    ],
+)
 def test_bad_inputs_one_line_exit_2(tmp_path, args, fragment):
     (tmp_path / "EMPTY").mkdir()
-    args = [str(tmp_path / a) if a in ("MISSING", "EMPTY", "MISSING/x.pt") else a
-            for a in args]
+    args = [str(tmp_path / a) if a in ("MISSING", "EMPTY", "MISSING/x.pt") else a for a in args]
     assert_one_line_error(sweep(*args, "--runs-dir", tmp_path / "runs"), fragment)
 
 
 def test_unwritable_runs_dir_and_missing_checkpoint(tmp_path, tree, monkeypatch):
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    result = sweep("--dataset", "hpatches", "--root", tree, "--sequences", "*",
-                   "--method", "sift", "--resolutions", "64", "--runs-dir", blocker / "runs")
+    result = sweep(
+        "--dataset",
+        "hpatches",
+        "--root",
+        tree,
+        "--sequences",
+        "*",
+        "--method",
+        "sift",
+        "--resolutions",
+        "64",
+        "--runs-dir",
+        blocker / "runs",
+    )
     assert_one_line_error(result, "cannot write the run folder")
     import xres.assets
 
@@ -338,9 +481,22 @@ def test_unwritable_runs_dir_and_missing_checkpoint(tmp_path, tree, monkeypatch)
 def test_synthetic_xrcnet_checkpoint_end_to_end(tmp_path, monkeypatch, official_dir):
     pytest.importorskip("xres.methods.xrcnet")
     monkeypatch.setenv("XRES_CACHE", str(tmp_path / "cache"))
-    result = sweep("--dataset", "synthetic", "--synth-sequences", 1, "--synth-size", 128,
-                   "--checkpoint", official_dir / "xrcnet_random.pth.tar",
-                   "--resolutions", "96,128", "--top", 50, "--runs-dir", tmp_path / "runs")
+    result = sweep(
+        "--dataset",
+        "synthetic",
+        "--synth-sequences",
+        1,
+        "--synth-size",
+        128,
+        "--checkpoint",
+        official_dir / "xrcnet_random.pth.tar",
+        "--resolutions",
+        "96,128",
+        "--top",
+        50,
+        "--runs-dir",
+        tmp_path / "runs",
+    )
     assert result.exit_code == 0, result.output
     assert "optimal X =" in result.stdout
     (run,) = (tmp_path / "runs").iterdir()

@@ -9,8 +9,13 @@ import pytest
 from xres.data import synthetic
 from xres.data.base import read_homography
 from xres.data.images import read_image
-from xres.data.synthetic import (EVAL_IMAGES, TRAIN_IMAGES, SyntheticSet, make_synthetic,
-                                 open_synthetic)
+from xres.data.synthetic import (
+    EVAL_IMAGES,
+    TRAIN_IMAGES,
+    SyntheticSet,
+    make_synthetic,
+    open_synthetic,
+)
 from xres.errors import XresError
 
 
@@ -44,17 +49,15 @@ def test_viewpoint_homographies_map_image_1_onto_image_k(tiny):
         mask = cv2.warpPerspective(np.ones((h, w), np.float32), H, (w, h)) > 0.999
         mask = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         assert mask.mean() > 0.2
-        assert np.abs(warped - imk)[mask].mean() < 6.0   # same content, up to resampling
+        assert np.abs(warped - imk)[mask].mean() < 6.0  # same content, up to resampling
 
 
 def test_illumination_identity_and_change(tiny):
-    ims = [read_image(tiny / "i_astronaut" / f"{k}.ppm").astype(np.float32)
-           for k in range(1, 7)]
+    ims = [read_image(tiny / "i_astronaut" / f"{k}.ppm").astype(np.float32) for k in range(1, 7)]
     for k in range(2, 7):
-        np.testing.assert_array_equal(read_homography(tiny / "i_astronaut" / f"H_1_{k}"),
-                                      np.eye(3))
-        assert np.abs(ims[k - 1] - ims[0]).mean() > 3   # photometry changed
-    assert min(im.mean() for im in ims[1:]) < 0.5 * ims[0].mean()   # a night-like image
+        np.testing.assert_array_equal(read_homography(tiny / "i_astronaut" / f"H_1_{k}"), np.eye(3))
+        assert np.abs(ims[k - 1] - ims[0]).mean() > 3  # photometry changed
+    assert min(im.mean() for im in ims[1:]) < 0.5 * ims[0].mean()  # a night-like image
 
 
 def test_views_sample_inside_the_photograph():
@@ -80,7 +83,7 @@ def test_cache_and_errors(tmp_path, monkeypatch):
     ds = open_synthetic(sequences=1, seed=0, size=96)
     assert ds.root.parent == tmp_path / "cache" and ds.sequences == ["i_astronaut"]
     stamp = (ds.root / "i_astronaut" / "2.ppm").stat().st_mtime_ns
-    assert open_synthetic(sequences=1, seed=0, size=96).root == ds.root   # reused
+    assert open_synthetic(sequences=1, seed=0, size=96).root == ds.root  # reused
     assert (ds.root / "i_astronaut" / "2.ppm").stat().st_mtime_ns == stamp
     with pytest.raises(XresError, match="not empty"):
         make_synthetic(ds.root, sequences=1)

@@ -24,10 +24,18 @@ from xres.train.loop import (
 )
 from xres.train.loss import bilinear_target, query_cells, target_distribution
 
-TINY = {"image_size": 64, "batch_size": 2, "iterations": 2, "epochs": 1, "val_pairs": 2,
-        "num_key": 16, "optimizer": "adam", "lr": 1e-3, "train_backbone": True, "seed": 3}
-
-
+TINY = {
+    "image_size": 64,
+    "batch_size": 2,
+    "iterations": 2,
+    "epochs": 1,
+    "val_pairs": 2,
+    "num_key": 16,
+    "optimizer": "adam",
+    "lr": 1e-3,
+    "train_backbone": True,
+    "seed": 3,
+}
 
 
 # -- target ------------------------------------------------------------------------------
@@ -88,8 +96,7 @@ def test_synthetic_pairs_are_exact_and_disjoint_from_the_eval_images():
 def test_loss_decreases_on_one_fixed_pair():
     torch.manual_seed(0)
     cfg = TrainConfig(**TINY)
-    pair = tdata.SyntheticPairs(tdata.photo_split()[0][:1], 64, 32).sample(
-        np.random.default_rng(1))
+    pair = tdata.SyntheticPairs(tdata.photo_split()[0][:1], 64, 32).sample(np.random.default_rng(1))
     model = build_model(cfg)
     opt, _ = build_optimiser(model, cfg)
     set_train_mode(model, cfg)
@@ -138,11 +145,29 @@ def test_training_is_deterministic_and_resume_continues(tmp_path):
 
 def test_cli_train_synthetic_writes_a_run(tmp_path):
     out = tmp_path / "run"
-    r = run("train", "--out", out, "--image-size", 64, "--batch-size", 1, "--iterations", 1,
-            "--epochs", 1, "--val-count", 1, "--num-key", 8, "--seed", 5)
+    r = run(
+        "train",
+        "--out",
+        out,
+        "--image-size",
+        64,
+        "--batch-size",
+        1,
+        "--iterations",
+        1,
+        "--epochs",
+        1,
+        "--val-count",
+        1,
+        "--num-key",
+        8,
+        "--seed",
+        5,
+    )
     assert r.exit_code == 0, r.output
-    assert {"train.json", "log.txt", "epoch_001.pt", "best.pt", "state.pt"} <= \
-        {p.name for p in out.iterdir()}
+    assert {"train.json", "log.txt", "epoch_001.pt", "best.pt", "state.pt"} <= {
+        p.name for p in out.iterdir()
+    }
     saved = json.loads((out / "train.json").read_text())
     assert saved["config"]["seed"] == 5 and saved["config"]["image_size"] == 64
     one_line_error(run("train", "--out", out), "not empty")
@@ -170,8 +195,10 @@ def megadepth(tmp_path):
     for name, (h, w) in {"a.png": (48, 96), "b.png": (64, 64)}.items():
         cv2.imwrite(str(images / "scene" / name), rng.integers(0, 255, (h, w, 3), np.uint8))
     pairs = tmp_path / "pairs.txt"
-    lines = ["scene/a.png scene/b.png 48 24 32 32 0 0 10 10 95 47 63 63",
-             "scene/b.png scene/a.png 32 32 48 24 200 5 1 1"]
+    lines = [
+        "scene/a.png scene/b.png 48 24 32 32 0 0 10 10 95 47 63 63",
+        "scene/b.png scene/a.png 32 32 48 24 200 5 1 1",
+    ]
     pairs.write_text("\n".join(lines) + "\n")
     return pairs, images
 
@@ -180,7 +207,9 @@ def test_megadepth_pairs_are_parsed_and_scaled(megadepth):
     pairs, images = megadepth
     lines = tdata.read_pairs_file(pairs)
     assert [(p.line, p.image_1, len(p.points)) for p in lines] == [
-        (1, "scene/a.png", 3), (2, "scene/b.png", 2)]
+        (1, "scene/a.png", 3),
+        (2, "scene/b.png", 2),
+    ]
     source = tdata.MegaDepthPairs(pairs, images, 32, num_key=8)
     p = source.get(0, np.random.default_rng(0))
     assert p.image_A.shape == p.image_B.shape == (32, 32, 3)
@@ -195,49 +224,80 @@ def test_megadepth_pairs_are_parsed_and_scaled(megadepth):
 
 def test_cli_train_on_a_pairs_file(tmp_path, megadepth):
     pairs, images = megadepth
-    r = run("train", "--out", tmp_path / "run", "--pairs", pairs, "--images", images,
-            "--image-size", 32, "--epochs", 1, "--num-key", 4, "--batch-size", 1)
+    r = run(
+        "train",
+        "--out",
+        tmp_path / "run",
+        "--pairs",
+        pairs,
+        "--images",
+        images,
+        "--image-size",
+        32,
+        "--epochs",
+        1,
+        "--num-key",
+        4,
+        "--batch-size",
+        1,
+    )
     assert r.exit_code == 0, r.output
     assert "1 training / 1 validation pairs" in (tmp_path / "run" / "log.txt").read_text()
 
 
-@pytest.mark.parametrize("content, needles", [
-    ("a.png b.png 1 2 3\n", [":1:", "5 field"]),
-    ("# comment\na.png b.png 1 2 3 4\na.png b.png 1 2 3 x\n", [":3:", "'x' is not a number"]),
-    ("a.png b.png 1 2 3 4 5 6\n", [":1:", "multiple of 4"]),
-    ("\n", ["has no pairs"]),
-])
+@pytest.mark.parametrize(
+    "content, needles",
+    [
+        ("a.png b.png 1 2 3\n", [":1:", "5 field"]),
+        ("# comment\na.png b.png 1 2 3 4\na.png b.png 1 2 3 x\n", [":3:", "'x' is not a number"]),
+        ("a.png b.png 1 2 3 4 5 6\n", [":1:", "multiple of 4"]),
+        ("\n", ["has no pairs"]),
+    ],
+)
 def test_bad_pairs_lines_name_the_line(tmp_path, megadepth, content, needles):
     _, images = megadepth
     bad = tmp_path / "bad.txt"
     bad.write_text(content)
-    one_line_error(run("train", "--out", tmp_path / "r", "--pairs", bad, "--images", images),
-                   *needles)
+    one_line_error(
+        run("train", "--out", tmp_path / "r", "--pairs", bad, "--images", images), *needles
+    )
 
 
 def test_missing_pairs_file_images_dir_and_image(tmp_path, megadepth):
     pairs, images = megadepth
-    one_line_error(run("train", "--out", tmp_path / "r", "--pairs", tmp_path / "none.txt",
-                       "--images", images), "pairs file not found")
-    one_line_error(run("train", "--out", tmp_path / "r", "--pairs", pairs, "--images",
-                       tmp_path / "noimg"), "images folder not found")
+    one_line_error(
+        run("train", "--out", tmp_path / "r", "--pairs", tmp_path / "none.txt", "--images", images),
+        "pairs file not found",
+    )
+    one_line_error(
+        run("train", "--out", tmp_path / "r", "--pairs", pairs, "--images", tmp_path / "noimg"),
+        "images folder not found",
+    )
     one_line_error(run("train", "--out", tmp_path / "r", "--pairs", pairs), "--images")
     missing = tmp_path / "missing.txt"
     missing.write_text("scene/a.png scene/zzz.png 1 1 2 2\n")
-    one_line_error(run("train", "--out", tmp_path / "r", "--pairs", missing, "--images",
-                       images), "missing.txt:1", "scene/zzz.png")
+    one_line_error(
+        run("train", "--out", tmp_path / "r", "--pairs", missing, "--images", images),
+        "missing.txt:1",
+        "scene/zzz.png",
+    )
 
 
 # -- backbone weights --------------------------------------------------------------------
 def _torchvision_layout(model) -> dict:
-    names = {"0.0.": "conv1.", "0.1.": "bn1.", "0.4.": "layer1.", "1.0.": "layer2.",
-             "2.0.": "layer3."}
+    names = {
+        "0.0.": "conv1.",
+        "0.1.": "bn1.",
+        "0.4.": "layer1.",
+        "1.0.": "layer2.",
+        "2.0.": "layer3.",
+    }
     out = {}
     for key, value in model.state_dict().items():
         if key.startswith("FeatureExtraction.extractor_list."):
-            rest = key[len("FeatureExtraction.extractor_list."):]
+            rest = key[len("FeatureExtraction.extractor_list.") :]
             src = next(s for s in names if rest.startswith(s))
-            out[names[src] + rest[len(src):]] = value.clone()
+            out[names[src] + rest[len(src) :]] = value.clone()
     return out
 
 
@@ -258,14 +318,18 @@ def test_backbone_weights_map_from_torchvision_layout(tmp_path):
     for key in theirs:
         if "extractor_list" in key:
             assert torch.equal(mine[key], theirs[key]), key
-    assert not torch.equal(mine["FeatureExtraction.fine_layer_block.weight"],
-                           theirs["FeatureExtraction.fine_layer_block.weight"])
+    assert not torch.equal(
+        mine["FeatureExtraction.fine_layer_block.weight"],
+        theirs["FeatureExtraction.fine_layer_block.weight"],
+    )
     del state["layer2.0.conv1.weight"]
     torch.save(state, path)
     with pytest.raises(ValueError, match="missing 1 weights.*layer2.0.conv1.weight"):
         load_backbone_weights(build_model(TrainConfig(**TINY)), path)
-    one_line_error(run("train", "--out", tmp_path / "r", "--backbone-weights",
-                       tmp_path / "none.pth"), "backbone weights not found")
+    one_line_error(
+        run("train", "--out", tmp_path / "r", "--backbone-weights", tmp_path / "none.pth"),
+        "backbone weights not found",
+    )
 
 
 def test_ship_writes_an_fp16_checkpoint_with_config_and_log(tmp_path):

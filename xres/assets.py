@@ -18,6 +18,8 @@ def demo_checkpoint() -> Path:
     """The small demo model trained by xres on synthetic data (not the paper's weights)."""
     path = asset_path(DEMO_CHECKPOINT)
     if not path.is_file():
-        raise XresError("no shipped demo checkpoint in this installation; pass --checkpoint "
-                        "FILE (e.g. the official xrcnet.pth)")
+        raise XresError(
+            "no shipped demo checkpoint in this installation; pass --checkpoint "
+            "FILE (e.g. the official xrcnet.pth)"
+        )
     return path

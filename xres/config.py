@@ -47,23 +47,28 @@ class ModelConfig:
 
         if not isinstance(self.backbone, str):
             raise bad(f"backbone must be a name, got {self.backbone!r}")
-        for name, values in (("kernel_sizes", self.nc_kernel_sizes),
-                             ("channels", self.nc_channels)):
+        for name, values in (
+            ("kernel_sizes", self.nc_kernel_sizes),
+            ("channels", self.nc_channels),
+        ):
             if not values or not all(_is_int(v) and v >= 1 for v in values):
-                raise bad(f"NCNet {name} must be a list of positive integers, got "
-                          f"{list(values)!r}")
+                raise bad(f"NCNet {name} must be a list of positive integers, got {list(values)!r}")
         if not all(k % 2 == 1 for k in self.nc_kernel_sizes):
             raise bad(f"NCNet kernel_sizes must be odd, got {list(self.nc_kernel_sizes)}")
         if len(self.nc_kernel_sizes) != len(self.nc_channels):
-            raise bad(f"NCNet kernel_sizes {list(self.nc_kernel_sizes)} and channels "
-                      f"{list(self.nc_channels)} must have the same length")
+            raise bad(
+                f"NCNet kernel_sizes {list(self.nc_kernel_sizes)} and channels "
+                f"{list(self.nc_channels)} must have the same length"
+            )
         if self.nc_learned and self.nc_channels[-1] != 1:
             raise bad(f"NCNet channels must end with 1, got {list(self.nc_channels)}")
         for name, expected in BACKBONE_STRIDES.items():
             value = getattr(self, name)
             if value != expected:
-                raise bad(f"{name} must be {expected} (the backbones give coarse features "
-                          f"at 1/16 and fine ones at 1/4), got {value!r}")
+                raise bad(
+                    f"{name} must be {expected} (the backbones give coarse features "
+                    f"at 1/16 and fine ones at 1/4), got {value!r}"
+                )
         return self
 
     def to_dict(self) -> dict:
@@ -75,11 +80,14 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
-        return cls(backbone=d["backbone"], nc_learned=bool(d["nc_learned"]),
-                   nc_kernel_sizes=as_int_tuple(d["nc_kernel_sizes"], "nc_kernel_sizes"),
-                   nc_channels=as_int_tuple(d["nc_channels"], "nc_channels"),
-                   im_fe_ratio=as_int(d.get("im_fe_ratio", 16), "im_fe_ratio"),
-                   fine_coarse_ratio=as_int(d.get("fine_coarse_ratio", 4), "fine_coarse_ratio"))
+        return cls(
+            backbone=d["backbone"],
+            nc_learned=bool(d["nc_learned"]),
+            nc_kernel_sizes=as_int_tuple(d["nc_kernel_sizes"], "nc_kernel_sizes"),
+            nc_channels=as_int_tuple(d["nc_channels"], "nc_channels"),
+            im_fe_ratio=as_int(d.get("im_fe_ratio", 16), "im_fe_ratio"),
+            fine_coarse_ratio=as_int(d.get("fine_coarse_ratio", 4), "fine_coarse_ratio"),
+        )
 
 
 def _is_int(value) -> bool:
@@ -107,12 +115,15 @@ def from_official_json(config: dict, source: str = "config") -> ModelConfig:
     Defaults are the official loader's: NC learned unless ``NCNet.learned`` is false.
     """
     if not isinstance(config, dict):
-        raise XresError(f"{source}: expected a JSON object like the official "
-                        f"configs/xrcnet.json, got a {type(config).__name__}")
+        raise XresError(
+            f"{source}: expected a JSON object like the official "
+            f"configs/xrcnet.json, got a {type(config).__name__}"
+        )
     nc = config.get("NCNet", {})
     if not isinstance(nc, dict):
-        raise XresError(f"{source}: NCNet must be an object with kernel_sizes, channels and "
-                        f"learned, got {nc!r}")
+        raise XresError(
+            f"{source}: NCNet must be an object with kernel_sizes, channels and learned, got {nc!r}"
+        )
     try:
         model = ModelConfig(
             backbone=config.get("backbone", "resnet101fpn_3_1024_4"),
@@ -143,6 +154,8 @@ def known_config(name: str) -> dict:
     """The built-in copy of an official config, found by base name (``xrcnet.json``)."""
     base = Path(str(name)).name
     if base not in KNOWN_CONFIGS:
-        raise XresError(f"checkpoint names config {name!r}, not a known one "
-                        f"({', '.join(KNOWN_CONFIGS)}); pass --config FILE")
+        raise XresError(
+            f"checkpoint names config {name!r}, not a known one "
+            f"({', '.join(KNOWN_CONFIGS)}); pass --config FILE"
+        )
     return json.loads(resources.files("xres").joinpath("configs", base).read_text())

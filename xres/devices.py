@@ -36,10 +36,14 @@ def parse_device(spec: str | torch.device | None) -> torch.device:
         raise XresError(f"unknown device {spec!r}: use cpu, cuda, cuda:N or auto") from None
     if device.type == "cuda":
         if not torch.cuda.is_available():
-            raise XresError(f"device {spec!r} asked for but CUDA is not available here; use --device cpu")
+            raise XresError(
+                f"device {spec!r} asked for but CUDA is not available here; use --device cpu"
+            )
         index = device.index or 0
         if index >= torch.cuda.device_count():
-            raise XresError(f"device {spec!r} does not exist: {torch.cuda.device_count()} CUDA device(s)")
+            raise XresError(
+                f"device {spec!r} does not exist: {torch.cuda.device_count()} CUDA device(s)"
+            )
     elif device.type != "cpu":
         raise XresError(f"unsupported device {spec!r}: use cpu, cuda, cuda:N or auto")
     return device
@@ -73,10 +77,12 @@ def exact_precision():
 def precision_settings(half: bool) -> dict:
     """The precision a match runs with (inside :func:`exact_precision`), for the manifest."""
     with exact_precision():
-        return {"coarse_correlation": "fp16" if half else "fp32",
-                "other_stages": "fp32",
-                "tf32_matmul": bool(torch.backends.cuda.matmul.allow_tf32),
-                "tf32_cudnn": bool(torch.backends.cudnn.allow_tf32)}
+        return {
+            "coarse_correlation": "fp16" if half else "fp32",
+            "other_stages": "fp32",
+            "tf32_matmul": bool(torch.backends.cuda.matmul.allow_tf32),
+            "tf32_cudnn": bool(torch.backends.cudnn.allow_tf32),
+        }
 
 
 # --- placing the model's stages on devices (the paper's multi-GPU inference) ---------------
@@ -107,8 +113,11 @@ class Placement:
         a, b = self.stages[src], self.stages[dst]
         if a.name == b.name:
             return tensor
-        nbytes = tensor.nbytes() if hasattr(tensor, "nbytes") and callable(tensor.nbytes) \
+        nbytes = (
+            tensor.nbytes()
+            if hasattr(tensor, "nbytes") and callable(tensor.nbytes)
             else tensor.numel() * tensor.element_size()
+        )
         self.moves.append((name, int(nbytes), a.name, b.name))
         return tensor.to(b.device)
 
@@ -153,13 +162,16 @@ def stage_memory(height: int, width: int, channels: int = 256) -> dict:
     """Rough bytes each stage needs for a pair resized to (height, width)."""
     fine = (height // 4) * (width // 4)
     coarse = (height // 16) * (width // 16)
-    return {"backbone": 2 * fine * channels * 4 * 8,  # activations of both images
-            "coarse": coarse * coarse * 4,  # the whole 4D correlation
-            "fine": 2 * fine * channels * 4 + (512 << 20)}  # fine features + working tiles
+    return {
+        "backbone": 2 * fine * channels * 4 * 8,  # activations of both images
+        "coarse": coarse * coarse * 4,  # the whole 4D correlation
+        "fine": 2 * fine * channels * 4 + (512 << 20),
+    }  # fine features + working tiles
 
 
-def plan_placement(slots: list[Slot], need: dict | None = None,
-                   free: dict | None = None) -> Placement:
+def plan_placement(
+    slots: list[Slot], need: dict | None = None, free: dict | None = None
+) -> Placement:
     """Assign stages to slots: the stage needing most memory goes to the slot with most free
     memory left, and so on (greedy); one slot takes everything.
 

@@ -119,12 +119,16 @@ def env_info(environ: dict | None = None) -> DistInfo | None:
         local_rank = int(env.get("LOCAL_RANK", str(rank)))
         local_world = int(env.get("LOCAL_WORLD_SIZE", str(world)))
     except ValueError:
-        raise XresError(f"WORLD_SIZE/RANK/LOCAL_RANK must be integers (set by torchrun); got "
-                        f"WORLD_SIZE={env.get('WORLD_SIZE')!r} RANK={env.get('RANK')!r} "
-                        f"LOCAL_RANK={env.get('LOCAL_RANK')!r}") from None
+        raise XresError(
+            f"WORLD_SIZE/RANK/LOCAL_RANK must be integers (set by torchrun); got "
+            f"WORLD_SIZE={env.get('WORLD_SIZE')!r} RANK={env.get('RANK')!r} "
+            f"LOCAL_RANK={env.get('LOCAL_RANK')!r}"
+        ) from None
     if world < 1 or not 0 <= rank < world or local_rank < 0:
-        raise XresError(f"RANK must be in 0..WORLD_SIZE-1 and LOCAL_RANK >= 0; got RANK={rank} "
-                        f"WORLD_SIZE={world} LOCAL_RANK={local_rank} (launch with torchrun)")
+        raise XresError(
+            f"RANK must be in 0..WORLD_SIZE-1 and LOCAL_RANK >= 0; got RANK={rank} "
+            f"WORLD_SIZE={world} LOCAL_RANK={local_rank} (launch with torchrun)"
+        )
     return DistInfo(rank, world, local_rank, max(local_world, local_rank + 1))
 
 
@@ -147,13 +151,16 @@ def rank_device(spec: str | None, method: str, info: DistInfo) -> tuple[str, str
         if not torch.cuda.is_available():
             if spec == "auto":
                 return "cpu", "cpu"
-            raise XresError("--device cuda asked for but CUDA is not available on this rank; "
-                            "use --device cpu")
+            raise XresError(
+                "--device cuda asked for but CUDA is not available on this rank; use --device cpu"
+            )
         count = torch.cuda.device_count()
         index = 0 if count == 1 else info.local_rank
         if index >= count:
-            raise XresError(f"rank {info.rank} has LOCAL_RANK {info.local_rank} but sees "
-                            f"{count} GPU(s); use --nproc-per-node {count} or fewer")
+            raise XresError(
+                f"rank {info.rank} has LOCAL_RANK {info.local_rank} but sees "
+                f"{count} GPU(s); use --nproc-per-node {count} or fewer"
+            )
         return f"cuda:{index}", "cuda"
     device = parse_device(spec)
     return str(device), device.type
@@ -171,8 +178,10 @@ def rank_devices(spec: str | None, info: DistInfo | None) -> list[str] | None:
     local = 0 if info is None else info.local_rank
     if len(groups) > 1 and (info is None or len(groups) != info.local_world_size):
         n = 1 if info is None else info.local_world_size
-        raise XresError(f"--devices has {len(groups)} groups (split by ';') but there are {n} "
-                        f"process(es) on this node; give one group per process")
+        raise XresError(
+            f"--devices has {len(groups)} groups (split by ';') but there are {n} "
+            f"process(es) on this node; give one group per process"
+        )
     from xres.devices import parse_devices
 
     return [str(d) for d in parse_devices(groups[local if len(groups) > 1 else 0])]
@@ -221,8 +230,7 @@ class Group:
         setup_s = _timeout(TIMEOUT_ENV, DEFAULT_TIMEOUT_S)
         try:
             dist.init_process_group(self.backend, timeout=timedelta(seconds=init_s))
-            self._pg = dist.new_group(backend=self.backend,
-                                      timeout=timedelta(seconds=setup_s))
+            self._pg = dist.new_group(backend=self.backend, timeout=timedelta(seconds=setup_s))
         except (RuntimeError, ValueError, OSError) as exc:  # DistStoreError is a RuntimeError
             if dist.is_initialized():
                 dist.destroy_process_group()
@@ -231,7 +239,8 @@ class Group:
                 f"rank {self.rank}: the group of {self.world_size} ranks did not form within "
                 f"{init_s:g} s ({first}); rows stored so far are kept and the next run merges "
                 f"them; check that every rank started and the rendezvous address "
-                f"(MASTER_ADDR:MASTER_PORT, torchrun --rdzv-endpoint), then rerun") from None
+                f"(MASTER_ADDR:MASTER_PORT, torchrun --rdzv-endpoint), then rerun"
+            ) from None
         self._dist = dist
         try:
             self._kv = dist.distributed_c10d._get_default_store()
@@ -264,8 +273,7 @@ class Group:
     def log(self, message: str) -> None:
         """One timestamped line in this rank's log (nothing before :meth:`open_log`)."""
         if self._log is not None:
-            self._log.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} rank {self.rank}: "
-                            f"{message}\n")
+            self._log.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} rank {self.rank}: {message}\n")
 
     def broadcast(self, obj):
         """Rank 0's ``obj`` on every rank."""
@@ -337,8 +345,9 @@ class Group:
         elif not self.is_main:
             self.barrier()
 
-    def wait_finished(self, on_poll: Callable[[], None] = lambda: None,
-                      interval: float = 0.2) -> None:
+    def wait_finished(
+        self, on_poll: Callable[[], None] = lambda: None, interval: float = 0.2
+    ) -> None:
         """Rank 0: wait until every rank called :meth:`finished`, polling ``on_poll``."""
         if self._kv is None:
             self.barrier()
@@ -394,8 +403,9 @@ def measured_seconds(conn: sqlite3.Connection, table: str = "pair_rows") -> dict
     import statistics
 
     try:
-        rows = conn.execute(f"SELECT resolution, seconds FROM {table} "
-                            f"WHERE status = 'ok' AND seconds > 0").fetchall()
+        rows = conn.execute(
+            f"SELECT resolution, seconds FROM {table} WHERE status = 'ok' AND seconds > 0"
+        ).fetchall()
     except sqlite3.OperationalError:  # no such table yet
         return {}
     by_res: dict[int, list[float]] = {}
@@ -404,8 +414,11 @@ def measured_seconds(conn: sqlite3.Connection, table: str = "pair_rows") -> dict
     return {r: statistics.median(v) for r, v in by_res.items()}
 
 
-def expected_costs(resolutions: Iterable[int], measured: dict[int, float] | None = None,
-                   exponent: float = COST_EXPONENT) -> dict[int, float]:
+def expected_costs(
+    resolutions: Iterable[int],
+    measured: dict[int, float] | None = None,
+    exponent: float = COST_EXPONENT,
+) -> dict[int, float]:
     """Expected seconds (or relative cost) of one job per resolution.
 
     Measured medians are used where there are some; other resolutions follow a power law
@@ -429,8 +442,11 @@ def expected_costs(resolutions: Iterable[int], measured: dict[int, float] | None
     return {r: measured.get(r, math.exp(a + b * math.log(r))) for r in resolutions}
 
 
-def assign_jobs(jobs: Sequence[Key], world_size: int,
-                cost: dict[int, float] | Callable[[int], float] | None = None) -> list[list[Key]]:
+def assign_jobs(
+    jobs: Sequence[Key],
+    world_size: int,
+    cost: dict[int, float] | Callable[[int], float] | None = None,
+) -> list[list[Key]]:
     """Each rank's share of ``jobs`` (``(resolution, name)``), balanced by expected cost.
 
     Greedy longest-processing-time: jobs by decreasing cost (ties by key), each to the rank
@@ -446,6 +462,7 @@ def assign_jobs(jobs: Sequence[Key], world_size: int,
 
         def cost_of(r: int) -> float:
             return float(r) ** COST_EXPONENT if table is None else table[int(r)]
+
     order = sorted(set(jobs), key=lambda k: (-cost_of(k[0]), k))
     loads = [(0.0, rank) for rank in range(world_size)]
     shares: list[list[Key]] = [[] for _ in range(world_size)]
@@ -507,10 +524,12 @@ def check_shared_folder(group: Group, run_folder: Path, token: str) -> None:
     blind = [rank for rank, ok in enumerate(seen) if not ok]
     if blind:
         ranks = ", ".join(map(str, blind))
-        raise XresError(f"rank(s) {ranks} do not see the run folder {run_folder} that rank 0 "
-                        f"writes: --runs-dir must be on a filesystem every node shares (NFS, "
-                        f"Lustre, GPFS, ...; not a node's local disk or /tmp); nothing was "
-                        f"computed")
+        raise XresError(
+            f"rank(s) {ranks} do not see the run folder {run_folder} that rank 0 "
+            f"writes: --runs-dir must be on a filesystem every node shares (NFS, "
+            f"Lustre, GPFS, ...; not a node's local disk or /tmp); nothing was "
+            f"computed"
+        )
 
 
 def missing_rows(done: Iterable[Key], keys: Iterable[Key]) -> list[Key]:
@@ -550,8 +569,11 @@ def open_shard(run_folder: Path, rank: int, manifest: dict):
 def _row_count(conn: sqlite3.Connection) -> int:
     """Rows of a store or shard, in every results table it has."""
     tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-    return sum(conn.execute(f"SELECT count(*) FROM {t}").fetchone()[0]
-               for t in ("pair_rows", "inloc_rows") if t in tables)
+    return sum(
+        conn.execute(f"SELECT count(*) FROM {t}").fetchone()[0]
+        for t in ("pair_rows", "inloc_rows")
+        if t in tables
+    )
 
 
 def merge_shards(store, remove: bool = True) -> int:
@@ -572,14 +594,20 @@ def merge_shards(store, remove: bool = True) -> int:
     for path in shard_paths(store.folder):
         try:
             with sqlite3.connect(str(path), timeout=30) as probe:  # rolls back a torn commit
-                tables = {r[0] for r in probe.execute(
-                    "SELECT name FROM sqlite_master WHERE type='table'")}
-                stored = {k: json.loads(v) for k, v in probe.execute(
-                    "SELECT key, value FROM manifest")} if "manifest" in tables else {}
+                tables = {
+                    r[0] for r in probe.execute("SELECT name FROM sqlite_master WHERE type='table'")
+                }
+                stored = (
+                    {k: json.loads(v) for k, v in probe.execute("SELECT key, value FROM manifest")}
+                    if "manifest" in tables
+                    else {}
+                )
             probe.close()
         except (sqlite3.Error, ValueError) as exc:
-            raise XresError(f"shard {path} is damaged ({' '.join(str(exc).split())}); move "
-                            f"it away and rerun (the run's own rows are kept)") from None
+            raise XresError(
+                f"shard {path} is damaged ({' '.join(str(exc).split())}); move "
+                f"it away and rerun (the run's own rows are kept)"
+            ) from None
         if not stored:  # killed while it was being created: no manifest, hence no rows
             if remove:
                 shutil.rmtree(path.parent, ignore_errors=True)
@@ -588,8 +616,10 @@ def merge_shards(store, remove: bool = True) -> int:
         legacy = {k: main[k] for k in ("evaluation",) if k in main}
         differ = identity_differences(with_legacy(stored, legacy), with_legacy(main, legacy))
         if differ:
-            raise XresError(f"shard {path} was made with other settings than the run "
-                            f"({', '.join(differ)}); move it away and rerun")
+            raise XresError(
+                f"shard {path} was made with other settings than the run "
+                f"({', '.join(differ)}); move it away and rerun"
+            )
         copy = [t for t in ("pair_rows", "inloc_rows") if t in tables]
         if "inloc_rows" in copy:
             from xres.eval.inloc_sweep import ensure_table
@@ -601,14 +631,14 @@ def merge_shards(store, remove: bool = True) -> int:
             with conn:
                 for table in copy:
                     if table == "pair_rows":  # by name: an older shard lacks newer columns
-                        names = [c for c in pair_columns(conn, "shard")
-                                 if c in pair_columns(conn)]
+                        names = [c for c in pair_columns(conn, "shard") if c in pair_columns(conn)]
                         cols = ", ".join(names)
-                        conn.execute(f"INSERT OR IGNORE INTO main.pair_rows ({cols}) "
-                                     f"SELECT {cols} FROM shard.pair_rows")
+                        conn.execute(
+                            f"INSERT OR IGNORE INTO main.pair_rows ({cols}) "
+                            f"SELECT {cols} FROM shard.pair_rows"
+                        )
                         continue
-                    conn.execute(f"INSERT OR IGNORE INTO main.{table} SELECT * FROM "
-                                 f"shard.{table}")
+                    conn.execute(f"INSERT OR IGNORE INTO main.{table} SELECT * FROM shard.{table}")
             added += conn.total_changes - before
         finally:
             conn.execute("DETACH DATABASE shard")
@@ -662,8 +692,14 @@ def progress_factory(advance: Callable[..., None]):
     return progress
 
 
-def run_share(group: Group, run_folder: Path, manifest: dict, share: Sequence[Key],
-              run: Callable, on_progress: Callable[[], None] = lambda: None) -> int:
+def run_share(
+    group: Group,
+    run_folder: Path,
+    manifest: dict,
+    share: Sequence[Key],
+    run: Callable,
+    on_progress: Callable[[], None] = lambda: None,
+) -> int:
     """Run this rank's ``share`` into its shard and count it in the group.
 
     ``run(shard, only, advance)`` runs the jobs ``only`` into ``shard`` calling
@@ -706,9 +742,14 @@ def global_bar(group: Group, advance: Callable[..., None], start: int, label: st
     return poll
 
 
-def torchrun_command(sweep_args: Sequence[str], nproc_per_node: str, nnodes: str = "1",
-                     rdzv_endpoint: str | None = None, max_restarts: int | None = None,
-                     rdzv_id: str = "xres-sweep") -> str:
+def torchrun_command(
+    sweep_args: Sequence[str],
+    nproc_per_node: str,
+    nnodes: str = "1",
+    rdzv_endpoint: str | None = None,
+    max_restarts: int | None = None,
+    rdzv_id: str = "xres-sweep",
+) -> str:
     """The shell command that runs ``xres sweep SWEEP_ARGS`` under torchrun.
 
     One node: ``torchrun --standalone``; several: c10d rendezvous at ``rdzv_endpoint``
@@ -721,9 +762,18 @@ def torchrun_command(sweep_args: Sequence[str], nproc_per_node: str, nnodes: str
         parts += ["--standalone", "--nproc-per-node", str(nproc_per_node)]
     else:
         endpoint = shlex.quote(rdzv_endpoint) if rdzv_endpoint else '"$MASTER_ADDR:29500"'
-        parts += ["--nnodes", shlex.quote(str(nnodes)), "--nproc-per-node",
-                  str(nproc_per_node), "--rdzv-backend", "c10d", "--rdzv-endpoint", endpoint,
-                  "--rdzv-id", rdzv_id]
+        parts += [
+            "--nnodes",
+            shlex.quote(str(nnodes)),
+            "--nproc-per-node",
+            str(nproc_per_node),
+            "--rdzv-backend",
+            "c10d",
+            "--rdzv-endpoint",
+            endpoint,
+            "--rdzv-id",
+            rdzv_id,
+        ]
     if max_restarts is not None:
         parts += ["--max-restarts", str(int(max_restarts))]
     parts += ["-m", "xres", "sweep"] + [shlex.quote(str(a)) for a in sweep_args]

@@ -21,16 +21,35 @@ RANGE_KEYS = ("minimum", "maximum", "step", "resolutions")
 
 PRESETS: dict[str, dict] = {
     # XRCNet's HPatches sweep: 720..3840 by 200, top 2000, the official 108 sequences
-    "paper-hpatches": {"dataset": "hpatches", "method": "xrcnet", "minimum": 720,
-                       "maximum": 3840, "step": 200, "top": 2000, "protocol": "xres"},
+    "paper-hpatches": {
+        "dataset": "hpatches",
+        "method": "xrcnet",
+        "minimum": 720,
+        "maximum": 3840,
+        "step": 200,
+        "top": 2000,
+        "protocol": "xres",
+    },
     # the resolutions of the published InLoc results (DualRC-Net 1600, XRCNet 3000 and 3840),
     # 2000 matches per pair, the official pipeline (lifting, PnP, DensePV)
-    "paper-inloc": {"dataset": "inloc", "method": "xrcnet", "resolutions": "1600,3000,3840",
-                    "top": 2000, "inloc_lifting": "official", "inloc_pnp": "official",
-                    "inloc_rank": "densepv"},
+    "paper-inloc": {
+        "dataset": "inloc",
+        "method": "xrcnet",
+        "resolutions": "1600,3000,3840",
+        "top": 2000,
+        "inloc_lifting": "official",
+        "inloc_pnp": "official",
+        "inloc_rank": "densepv",
+    },
     # a CPU-sized look (well under a minute with the demo model on 2 cores)
-    "quick": {"dataset": "synthetic", "synth_sequences": 2, "synth_size": 320,
-              "resolutions": "160,240,320", "top": 500, "bootstrap": 200},
+    "quick": {
+        "dataset": "synthetic",
+        "synth_sequences": 2,
+        "synth_size": 320,
+        "resolutions": "160,240,320",
+        "top": 500,
+        "bootstrap": 200,
+    },
 }
 
 FLAGS = {"minimum": "--min", "maximum": "--max"}  # the other keys: --key-with-dashes

@@ -22,8 +22,9 @@ SWEEP = {"sequences": 4, "seed": 0, "size": 640, "resolutions": [320, 480], "top
 TOLERANCE = 0.10  # overall area may fall at most this much (of 5) below the record
 
 
-def measure(checkpoint: str | Path, sweep: dict = SWEEP, workdir: str | Path | None = None
-            ) -> dict[int, float]:
+def measure(
+    checkpoint: str | Path, sweep: dict = SWEEP, workdir: str | Path | None = None
+) -> dict[int, float]:
     """Overall area per resolution of the fixed sweep, via ``xres sweep``."""
     from click.testing import CliRunner
 
@@ -33,14 +34,38 @@ def measure(checkpoint: str | Path, sweep: dict = SWEEP, workdir: str | Path | N
         root = Path(tmp) / "synthetic"
         out = Path(tmp) / "summary.json"
         runner = CliRunner()
-        synth = runner.invoke(cli, ["synth", str(root), "--sequences", str(sweep["sequences"]),
-                                    "--seed", str(sweep["seed"]), "--size", str(sweep["size"])])
+        synth = runner.invoke(
+            cli,
+            [
+                "synth",
+                str(root),
+                "--sequences",
+                str(sweep["sequences"]),
+                "--seed",
+                str(sweep["seed"]),
+                "--size",
+                str(sweep["size"]),
+            ],
+        )
         if synth.exit_code != 0:
             raise RuntimeError(f"xres synth failed: {synth.output.strip()}")
-        args = ["sweep", "--dataset", "synthetic", "--root", str(root), "--checkpoint",
-                str(checkpoint), "--resolutions", ",".join(map(str, sweep["resolutions"])),
-                "--top", str(sweep["top"]), "--runs-dir", str(Path(tmp) / "runs"),
-                "--json", str(out)]
+        args = [
+            "sweep",
+            "--dataset",
+            "synthetic",
+            "--root",
+            str(root),
+            "--checkpoint",
+            str(checkpoint),
+            "--resolutions",
+            ",".join(map(str, sweep["resolutions"])),
+            "--top",
+            str(sweep["top"]),
+            "--runs-dir",
+            str(Path(tmp) / "runs"),
+            "--json",
+            str(out),
+        ]
         result = runner.invoke(cli, args)
         if result.exit_code != 0:
             raise RuntimeError(f"xres sweep failed: {result.output.strip()}")
@@ -71,9 +96,17 @@ def main(argv=None) -> int:
     checkpoint = Path(args.checkpoint) if args.checkpoint else demo_checkpoint()
     measured = measure(checkpoint)
     if args.record:
-        args.record_file.write_text(json.dumps(
-            {"sweep": SWEEP, "tolerance": TOLERANCE,
-             "areas": {str(k): round(v, 4) for k, v in measured.items()}}, indent=1) + "\n")
+        args.record_file.write_text(
+            json.dumps(
+                {
+                    "sweep": SWEEP,
+                    "tolerance": TOLERANCE,
+                    "areas": {str(k): round(v, 4) for k, v in measured.items()},
+                },
+                indent=1,
+            )
+            + "\n"
+        )
         print(f"recorded {measured} -> {args.record_file}")
         return 0
     record = json.loads(args.record_file.read_text())
@@ -82,8 +115,10 @@ def main(argv=None) -> int:
     if problems:
         print(f"regression check FAILED ({checkpoint.name}: {shown}): " + "; ".join(problems))
         return 1
-    print(f"regression check passed ({checkpoint.name}: {shown}; record "
-          f"{record['areas']}, tolerance {record.get('tolerance', TOLERANCE)})")
+    print(
+        f"regression check passed ({checkpoint.name}: {shown}; record "
+        f"{record['areas']}, tolerance {record.get('tolerance', TOLERANCE)})"
+    )
     return 0
 
 

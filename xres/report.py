@@ -34,18 +34,27 @@ SPLIT_NAMES = {"i": "illum", "v": "view", "overall": "all"}
 MMA_AT = (1, 3, 5, 10)
 
 
-def run_summary(store: RunStore, common_pairs: bool = False,
-                bootstrap: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> dict:
+def run_summary(
+    store: RunStore,
+    common_pairs: bool = False,
+    bootstrap: int = DEFAULT_RESAMPLES,
+    seed: int = DEFAULT_SEED,
+) -> dict:
     """The run's summary (see the module docstring); ``bootstrap`` resamples (0: none)."""
     rows = store.rows()
     manifest = store.manifest
-    return _clean({
-        "run": str(store.folder),
-        "manifest": manifest,
-        **run_results(rows, manifest, common_pairs, bootstrap, seed),
-        "failures": [{"resolution": r.resolution, "pair": r.pair, "status": r.status,
-                      "reason": r.reason} for r in rows if r.status != "ok"],
-    })
+    return _clean(
+        {
+            "run": str(store.folder),
+            "manifest": manifest,
+            **run_results(rows, manifest, common_pairs, bootstrap, seed),
+            "failures": [
+                {"resolution": r.resolution, "pair": r.pair, "status": r.status, "reason": r.reason}
+                for r in rows
+                if r.status != "ok"
+            ],
+        }
+    )
 
 
 def run_protocol(manifest: dict) -> str:
@@ -110,10 +119,19 @@ def _homography_table(summary: dict, Table, box):
     if not rows:
         return None
     optimal_h = summary.get("optimal_homography") or {}
-    table = Table(title="homography accuracy (RANSAC H, corner error)",
-                  box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1))
-    for name, justify in (("px", "right"), ("split", "left"), ("<=1/3/5 px", "right"),
-                          ("AUC@1/3/5", "left"), ("no H", "right")):
+    table = Table(
+        title="homography accuracy (RANSAC H, corner error)",
+        box=box.SIMPLE_HEAD,
+        pad_edge=False,
+        padding=(0, 1),
+    )
+    for name, justify in (
+        ("px", "right"),
+        ("split", "left"),
+        ("<=1/3/5 px", "right"),
+        ("AUC@1/3/5", "left"),
+        ("no H", "right"),
+    ):
         table.add_column(name, justify=justify, no_wrap=True)
     for s in rows:
         h, res = s["homography"], s["resolution"]
@@ -121,11 +139,14 @@ def _homography_table(summary: dict, Table, box):
             mark = "*" if optimal_h.get(split) == res else " "
             if split == "overall" and optimal_h.get("overall") == res:
                 mark = "H"
-            table.add_row(f"{res}" if j == 0 else "", SPLIT_NAMES[split],
-                          "/".join(_fmt(v, 2) for v in h["within"][split]),
-                          "/".join(_fmt(v, 2) for v in h["auc"][split]) + mark,
-                          f"{h['n_failed']}/{h['n_pairs']}" if j == 0 else "",
-                          end_section=split == "overall")
+            table.add_row(
+                f"{res}" if j == 0 else "",
+                SPLIT_NAMES[split],
+                "/".join(_fmt(v, 2) for v in h["within"][split]),
+                "/".join(_fmt(v, 2) for v in h["auc"][split]) + mark,
+                f"{h['n_failed']}/{h['n_pairs']}" if j == 0 else "",
+                end_section=split == "overall",
+            )
     return table
 
 
@@ -133,29 +154,40 @@ def _print_no_match_note(summary: dict, console) -> None:
     """Under the official protocol a pair without matches makes its split's MMA NaN."""
     if summary.get("protocol") != "official":
         return
-    hit = [f"{s['resolution']} px: {s['n_no_match']}" for s in summary["resolutions"]
-           if s.get("n_no_match")]
+    hit = [
+        f"{s['resolution']} px: {s['n_no_match']}"
+        for s in summary["resolutions"]
+        if s.get("n_no_match")
+    ]
     if hit:
-        console.print(f"protocol official: pair(s) without matches ({', '.join(hit)}) make "
-                      f"the MMA of their split and the overall MMA NaN there, as the official "
-                      f"script's 0 / 0 (protocol xres counts them as 0)")
+        console.print(
+            f"protocol official: pair(s) without matches ({', '.join(hit)}) make "
+            f"the MMA of their split and the overall MMA NaN there, as the official "
+            f"script's 0 / 0 (protocol xres counts them as 0)"
+        )
 
 
 def _print_homography_x(summary: dict, console) -> None:
     optimal_h = summary.get("optimal_homography") or {}
     x = optimal_h.get("overall")
     if x is None:
-        console.print("homography X: none (no resolution has homography errors for all its "
-                      "ok pairs; runs of an older xres did not compute them)")
+        console.print(
+            "homography X: none (no resolution has homography errors for all its "
+            "ok pairs; runs of an older xres did not compute them)"
+        )
         return
     s = next(r for r in summary["resolutions"] if r["resolution"] == x)
     h = s["homography"]
-    console.print(f"homography X = {x} px (AUC@3 px {h['auc']['overall'][1]:.3f}; "
-                  f"{h['n_failed']} of {h['n_pairs']} pairs without a homography); MMA's X "
-                  f"= {summary['optimal'].get('overall')} px")
-    console.print("(H: RANSAC homography from the matches, mean error of image 1's corners, "
-                  "native px; fraction of pairs within 1/3/5 px and AUC of the error curve up "
-                  "to 1/3/5 px; H marks the largest overall AUC@3)")
+    console.print(
+        f"homography X = {x} px (AUC@3 px {h['auc']['overall'][1]:.3f}; "
+        f"{h['n_failed']} of {h['n_pairs']} pairs without a homography); MMA's X "
+        f"= {summary['optimal'].get('overall')} px"
+    )
+    console.print(
+        "(H: RANSAC homography from the matches, mean error of image 1's corners, "
+        "native px; fraction of pairs within 1/3/5 px and AUC of the error curve up "
+        "to 1/3/5 px; H marks the largest overall AUC@3)"
+    )
 
 
 def print_table(summary: dict, console=None) -> None:
@@ -170,14 +202,20 @@ def print_table(summary: dict, console=None) -> None:
     optimal = summary["optimal"]
     boot = summary.get("bootstrap")
     common = summary.get("common_pairs")
-    title = (f"{manifest.get('method', '?')} on {manifest.get('dataset', '?')}, top "
-             f"{manifest.get('top', '?')}, {manifest.get('device', '?')}, protocol "
-             f"{run_protocol(manifest)}")
+    title = (
+        f"{manifest.get('method', '?')} on {manifest.get('dataset', '?')}, top "
+        f"{manifest.get('top', '?')}, {manifest.get('device', '?')}, protocol "
+        f"{run_protocol(manifest)}"
+    )
     if common is not None:
         title += f"; areas over the {common['n']} common pairs"
     table = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 0))
-    columns = [("X px", "right"), ("split", "left"), *((f"@{t}", "right") for t in MMA_AT),
-               ("area", "left")]
+    columns = [
+        ("X px", "right"),
+        ("split", "left"),
+        *((f"@{t}", "right") for t in MMA_AT),
+        ("area", "left"),
+    ]
     if boot:
         columns.append(("95%", "left"))
     columns += [("s/pair", "right"), ("peak mem", "right"), ("ok/fail/oom", "right")]
@@ -191,13 +229,19 @@ def print_table(summary: dict, console=None) -> None:
             first = j == 0
             head = f"{res}" + (" X" if optimal.get("overall") == res else "")
             head += "" if s.get("complete", True) else " !"
-            cells = [head if first else "", SPLIT_NAMES[split],
-                     *[_fmt(mma[t - 1]) for t in MMA_AT], _fmt(s["area"][split]) + mark]
+            cells = [
+                head if first else "",
+                SPLIT_NAMES[split],
+                *[_fmt(mma[t - 1]) for t in MMA_AT],
+                _fmt(s["area"][split]) + mark,
+            ]
             if boot:
                 cells.append(_half_width((s.get("area_ci") or {}).get(split)))
-            cells += [_fmt(s["seconds_per_pair"], 2) if first else "",
-                      format_bytes(s["peak_mem_bytes"]) if first else "",
-                      f"{s['n_ok']}/{s['n_failed']}/{s['n_oom']}" if first else ""]
+            cells += [
+                _fmt(s["seconds_per_pair"], 2) if first else "",
+                format_bytes(s["peak_mem_bytes"]) if first else "",
+                f"{s['n_ok']}/{s['n_failed']}/{s['n_oom']}" if first else "",
+            ]
             table.add_row(*cells, end_section=split == "overall")
     console.print(table)
     _print_no_match_note(summary, console)
@@ -208,16 +252,25 @@ def print_table(summary: dict, console=None) -> None:
         console.print(h_table)
     by_res = {s["resolution"]: s for s in summary["resolutions"]}
     if common is not None:
-        left = (f"; left out (no ok pair): {', '.join(f'{r} px' for r in common['left_out'])}"
-                if common["left_out"] else "")
-        console.print(f"--common-pairs: areas over the {common['n']} of the {common['of']} "
-                      f"selected pairs that are ok at every resolution (i {common['i']}, "
-                      f"v {common['v']}){left}")
+        left = (
+            f"; left out (no ok pair): {', '.join(f'{r} px' for r in common['left_out'])}"
+            if common["left_out"]
+            else ""
+        )
+        console.print(
+            f"--common-pairs: areas over the {common['n']} of the {common['of']} "
+            f"selected pairs that are ok at every resolution (i {common['i']}, "
+            f"v {common['v']}){left}"
+        )
     if optimal.get("overall") is None:
-        console.print("optimal X: none (no resolution has every selected pair ok; see the "
-                      "incomplete ones below)" if common is None else
-                      "optimal X: none (no pair is ok at every resolution)")
+        console.print(
+            "optimal X: none (no resolution has every selected pair ok; see the "
+            "incomplete ones below)"
+            if common is None
+            else "optimal X: none (no pair is ok at every resolution)"
+        )
     else:
+
         def describe(split: str) -> str:
             x = optimal.get(split)
             if x is None:
@@ -226,15 +279,19 @@ def print_table(summary: dict, console=None) -> None:
             extra = f", 95% CI {_interval(ci)}" if ci else ""
             return f"{x} px (area {by_res[x]['area'][split]:.3f}{extra})"
 
-        console.print(f"optimal X = {describe('overall')}; best illumination: "
-                      f"{describe('i')}; best viewpoint: {describe('v')}")
+        console.print(
+            f"optimal X = {describe('overall')}; best illumination: "
+            f"{describe('i')}; best viewpoint: {describe('v')}"
+        )
         if boot:
             cheap = boot["cheapest_as_good"]
             vs = by_res[cheap]["vs_x"]
-            why = ("X itself: every smaller resolution is significantly below X"
-                   if cheap == optimal["overall"] else
-                   f"area(X) - area({cheap}) <= 0 in {vs['p_not_below']:.1%} of the "
-                   f"resamples, >= 5%")
+            why = (
+                "X itself: every smaller resolution is significantly below X"
+                if cheap == optimal["overall"]
+                else f"area(X) - area({cheap}) <= 0 in {vs['p_not_below']:.1%} of the "
+                f"resamples, >= 5%"
+            )
             console.print(f"cheapest resolution as good as X: {cheap} px ({why})")
             console.print(
                 f"bootstrap: {boot['resamples']} paired resamples of the "
@@ -245,57 +302,95 @@ def print_table(summary: dict, console=None) -> None:
                 f"resamples in which the resolution has the largest overall area. As good as "
                 f"X: the 5% quantile of area(X) - area(r) over the resamples is <= 0 "
                 f"(one-sided paired bootstrap test at 5%; in brackets the share of resamples "
-                f"with area(X) - area(r) <= 0)")
+                f"with area(X) - area(r) <= 0)"
+            )
         _print_homography_x(summary, console)
-        console.print("(MMA at 1/3/5/10 px; area under the MMA curve over 1..6 px, max 5; "
-                      "* best per split, X = optimal: largest overall area)")
+        console.print(
+            "(MMA at 1/3/5/10 px; area under the MMA curve over 1..6 px, max 5; "
+            "* best per split, X = optimal: largest overall area)"
+        )
     incomplete = [s for s in summary["resolutions"] if not s.get("complete", True)]
     if incomplete:
         listed = "; ".join(
             f"{s['resolution']} px: {s['n_ok']} of {s['n_expected']} ok ({s['n_failed']} "
-            f"failed, {s['n_oom']} oom, {s['n_missing']} not computed)" for s in incomplete)
+            f"failed, {s['n_oom']} oom, {s['n_missing']} not computed)"
+            for s in incomplete
+        )
         if common is None:
             why = "(not every selected pair ok), never X or a best"
             hint = ", or compare on the pairs every resolution has with --common-pairs"
         else:
             why, hint = "(not every selected pair ok; ranked here on the common pairs)", ""
         run = summary.get("run", "RUN")
-        console.print(f"! incomplete {why}: {listed}; finish with 'xres sweep --resume {run}', "
-                      f"recompute failed and oom pairs with --retry oom,failed{hint}")
+        console.print(
+            f"! incomplete {why}: {listed}; finish with 'xres sweep --resume {run}', "
+            f"recompute failed and oom pairs with --retry oom,failed{hint}"
+        )
     n_bad = len(summary.get("failures", []))
     if n_bad:
-        console.print(f"{n_bad} (resolution, pair) row(s) failed or ran out of memory and are "
-                      f"left out of the MMA; see 'failures' in --json")
+        console.print(
+            f"{n_bad} (resolution, pair) row(s) failed or ran out of memory and are "
+            f"left out of the MMA; see 'failures' in --json"
+        )
 
 
 def _bootstrap_table(summary: dict, Table, box):
     """One line per bootstrapped resolution: overall area and its interval, the split
     intervals, how often it is X, and whether it is as good as X."""
     boot = summary["bootstrap"]
-    table = Table(title=f"paired bootstrap, {boot['resamples']} resamples, seed "
-                        f"{boot['seed']}", box=box.SIMPLE_HEAD, pad_edge=False,
-                  padding=(0, 0))
-    for name, justify in (("px", "right"), ("area", "right"), ("95% CI", "left"),
-                          ("illum 95% CI", "left"), ("view 95% CI", "left"),
-                          ("P(X)", "right"), ("as good as X", "left")):
+    table = Table(
+        title=f"paired bootstrap, {boot['resamples']} resamples, seed {boot['seed']}",
+        box=box.SIMPLE_HEAD,
+        pad_edge=False,
+        padding=(0, 0),
+    )
+    for name, justify in (
+        ("px", "right"),
+        ("area", "right"),
+        ("95% CI", "left"),
+        ("illum 95% CI", "left"),
+        ("view 95% CI", "left"),
+        ("P(X)", "right"),
+        ("as good as X", "left"),
+    ):
         table.add_column(name, justify=justify, no_wrap=True)
     for s in summary["resolutions"]:
         if s.get("p_best") is None:
             continue
         ci = s["area_ci"]
         vs = s["vs_x"]
-        table.add_row(str(s["resolution"]), _fmt(s["area"]["overall"]),
-                      _interval(ci["overall"]), _interval(ci["i"]), _interval(ci["v"]),
-                      _fmt(s["p_best"]), f"{'yes' if vs['as_good'] else 'no'} "
-                                         f"({vs['p_not_below']:.3f})")
+        table.add_row(
+            str(s["resolution"]),
+            _fmt(s["area"]["overall"]),
+            _interval(ci["overall"]),
+            _interval(ci["i"]),
+            _interval(ci["v"]),
+            _fmt(s["p_best"]),
+            f"{'yes' if vs['as_good'] else 'no'} ({vs['p_not_below']:.3f})",
+        )
     return table
 
 
 # -- the summary as files a paper or a spreadsheet reads (xres report --format) ------------
 FORMATS = ("table", "csv", "json", "markdown", "latex")
-CSV_COLUMNS = ("resolution", "split", "complete", "optimal", "best", "n_ok", "n_failed",
-               "n_oom", "n_expected", *(f"mma_{t}" for t in range(1, 11)), "area", "area_lo",
-               "area_hi", "p_best", "seconds_per_pair", "peak_mem_bytes")
+CSV_COLUMNS = (
+    "resolution",
+    "split",
+    "complete",
+    "optimal",
+    "best",
+    "n_ok",
+    "n_failed",
+    "n_oom",
+    "n_expected",
+    *(f"mma_{t}" for t in range(1, 11)),
+    "area",
+    "area_lo",
+    "area_hi",
+    "p_best",
+    "seconds_per_pair",
+    "peak_mem_bytes",
+)
 
 
 def summary_records(summary: dict) -> list[dict]:
@@ -308,18 +403,26 @@ def summary_records(summary: dict) -> list[dict]:
         for split in ("i", "v", "overall"):
             ci = (s.get("area_ci") or {}).get(split) or (None, None)
             mma = list(s["mma"][split]) + [None] * (10 - len(s["mma"][split]))
-            records.append({
-                "resolution": s["resolution"], "split": split,
-                "complete": bool(s.get("complete", True)),
-                "optimal": split == "overall" and optimal.get("overall") == s["resolution"],
-                "best": optimal.get(split) == s["resolution"],
-                "n_ok": s["n_ok"], "n_failed": s["n_failed"], "n_oom": s["n_oom"],
-                "n_expected": s.get("n_expected"),
-                **{f"mma_{t}": mma[t - 1] for t in range(1, 11)},
-                "area": s["area"][split], "area_lo": ci[0], "area_hi": ci[1],
-                "p_best": s.get("p_best") if split == "overall" else None,
-                "seconds_per_pair": s.get("seconds_per_pair"),
-                "peak_mem_bytes": s.get("peak_mem_bytes")})
+            records.append(
+                {
+                    "resolution": s["resolution"],
+                    "split": split,
+                    "complete": bool(s.get("complete", True)),
+                    "optimal": split == "overall" and optimal.get("overall") == s["resolution"],
+                    "best": optimal.get(split) == s["resolution"],
+                    "n_ok": s["n_ok"],
+                    "n_failed": s["n_failed"],
+                    "n_oom": s["n_oom"],
+                    "n_expected": s.get("n_expected"),
+                    **{f"mma_{t}": mma[t - 1] for t in range(1, 11)},
+                    "area": s["area"][split],
+                    "area_lo": ci[0],
+                    "area_hi": ci[1],
+                    "p_best": s.get("p_best") if split == "overall" else None,
+                    "seconds_per_pair": s.get("seconds_per_pair"),
+                    "peak_mem_bytes": s.get("peak_mem_bytes"),
+                }
+            )
     return records
 
 
@@ -350,17 +453,20 @@ def _paper_rows(summary: dict) -> tuple[list[str], list[list[tuple[str, bool]]],
         row = [(f"{res}{mark}", False)]
         for split in ("i", "v", "overall"):
             ci = (s.get("area_ci") or {}).get(split)
-            cell = _fmt(s["area"][split]) + (f" {_interval(ci)}" if ci and ci[0] is not None
-                                              else "")
+            cell = _fmt(s["area"][split]) + (
+                f" {_interval(ci)}" if ci and ci[0] is not None else ""
+            )
             row.append((cell, optimal.get(split) == res))
         row += [(_fmt(s["mma"]["overall"][t - 1]), False) for t in MMA_AT]
         rows.append(row)
     manifest = summary.get("manifest", {})
-    notes.append(f"{manifest.get('method', '?')} on {manifest.get('dataset', '?')}, top "
-                 f"{manifest.get('top', '?')}, protocol {run_protocol(manifest)}. Area under "
-                 f"the MMA curve over 1..6 px (max 5)"
-                 + ("; in brackets the 95% paired bootstrap interval" if summary.get("bootstrap")
-                    else "") + "; bold: best per split, X: optimal resolution.")
+    notes.append(
+        f"{manifest.get('method', '?')} on {manifest.get('dataset', '?')}, top "
+        f"{manifest.get('top', '?')}, protocol {run_protocol(manifest)}. Area under "
+        f"the MMA curve over 1..6 px (max 5)"
+        + ("; in brackets the 95% paired bootstrap interval" if summary.get("bootstrap") else "")
+        + "; bold: best per split, X: optimal resolution."
+    )
     if any(not s.get("complete", True) for s in summary["resolutions"]):
         notes.append("!: incomplete resolution (not every selected pair ok), never X or a best.")
     return header, rows, notes
@@ -369,16 +475,24 @@ def _paper_rows(summary: dict) -> tuple[list[str], list[list[tuple[str, bool]]],
 def to_markdown(summary: dict) -> str:
     """The paper table (:func:`_paper_rows`) as a GitHub Markdown table and its caption."""
     header, rows, notes = _paper_rows(summary)
-    lines = ["| " + " | ".join(header) + " |",
-             "|" + "|".join("---:" for _ in header) + "|"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---:" for _ in header) + "|"]
     for row in rows:
         lines.append("| " + " | ".join(f"**{c}**" if bold else c for c, bold in row) + " |")
     return "\n".join(lines) + "\n\n" + " ".join(notes) + "\n"
 
 
-LATEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
-                 "_": r"\_", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}",
-                 "^": r"\textasciicircum{}"}
+LATEX_SPECIAL = {
+    "\\": r"\textbackslash{}",
+    "&": r"\&",
+    "%": r"\%",
+    "$": r"\$",
+    "#": r"\#",
+    "_": r"\_",
+    "{": r"\{",
+    "}": r"\}",
+    "~": r"\textasciitilde{}",
+    "^": r"\textasciicircum{}",
+}
 
 
 def latex_escape(text: str) -> str:
@@ -393,12 +507,28 @@ def to_latex(summary: dict) -> str:
     spec = "r" * len(header)
     body = [" & ".join(latex_escape(h) for h in header) + r" \\", r"\hline"]
     for row in rows:
-        body.append(" & ".join(rf"\textbf{{{latex_escape(c)}}}" if bold else latex_escape(c)
-                               for c, bold in row) + r" \\")
-    return "\n".join([r"\begin{table}", r"\centering",
-                      rf"\caption{{{latex_escape(' '.join(notes))}}}",
-                      rf"\begin{{tabular}}{{{spec}}}", r"\hline", *body, r"\hline",
-                      r"\end{tabular}", r"\end{table}"]) + "\n"
+        body.append(
+            " & ".join(
+                rf"\textbf{{{latex_escape(c)}}}" if bold else latex_escape(c) for c, bold in row
+            )
+            + r" \\"
+        )
+    return (
+        "\n".join(
+            [
+                r"\begin{table}",
+                r"\centering",
+                rf"\caption{{{latex_escape(' '.join(notes))}}}",
+                rf"\begin{{tabular}}{{{spec}}}",
+                r"\hline",
+                *body,
+                r"\hline",
+                r"\end{tabular}",
+                r"\end{table}",
+            ]
+        )
+        + "\n"
+    )
 
 
 def render(summary: dict, fmt: str) -> str:

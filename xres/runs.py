@@ -20,8 +20,7 @@ DEFAULT_RUNS_DIR = Path("xres-runs")  # the default of ``xres sweep --runs-dir``
 
 def last_change(folder: Path) -> float:
     """Newest mtime (seconds since the epoch) of the run's store files."""
-    times = [p.stat().st_mtime for p in (folder / DB_NAME, folder / f"{DB_NAME}-wal")
-             if p.exists()]
+    times = [p.stat().st_mtime for p in (folder / DB_NAME, folder / f"{DB_NAME}-wal") if p.exists()]
     return max(times) if times else 0.0
 
 
@@ -42,8 +41,10 @@ def latest_run(runs_dir: str | Path) -> Path:
     """
     found = find_runs(runs_dir)
     if not found:
-        raise XresError(f"no run under {runs_dir} (no folder with {DB_NAME}); start one with "
-                        f"'xres sweep', or give RUN or --runs-dir DIR")
+        raise XresError(
+            f"no run under {runs_dir} (no folder with {DB_NAME}); start one with "
+            f"'xres sweep', or give RUN or --runs-dir DIR"
+        )
     return found[0]
 
 
@@ -57,10 +58,14 @@ def run_info(folder: Path) -> dict:
         manifest = store.manifest
         inloc = manifest.get("dataset") == "inloc"
         table = "inloc_rows" if inloc else "pair_rows"
-        tables = {r[0] for r in store.conn.execute(
-            "SELECT name FROM sqlite_master WHERE type='table'")}
-        done = (store.conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
-                if table in tables else 0)
+        tables = {
+            r[0] for r in store.conn.execute("SELECT name FROM sqlite_master WHERE type='table'")
+        }
+        done = (
+            store.conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
+            if table in tables
+            else 0
+        )
         resolutions = [int(r) for r in manifest.get("resolutions") or ()]
         pairs = manifest.get("pairs") or []
         total = len(resolutions) * len(pairs) if pairs and not inloc else None
@@ -73,13 +78,22 @@ def run_info(folder: Path) -> dict:
     if checkpoint:
         checkpoint = Path(str(checkpoint)).name
     elif config.get("weights_sha256") or config.get("checkpoint_sha256"):
-        checkpoint = "sha256 " + str(config.get("weights_sha256")
-                                     or config.get("checkpoint_sha256"))[:12]
+        checkpoint = (
+            "sha256 " + str(config.get("weights_sha256") or config.get("checkpoint_sha256"))[:12]
+        )
     changed = datetime.datetime.fromtimestamp(last_change(folder))
-    return {"name": folder.name, "folder": str(folder), "method": manifest.get("method"),
-            "checkpoint": checkpoint, "dataset": manifest.get("dataset"),
-            "resolutions": resolutions, "done": int(done), "total": total, "x": x,
-            "last_change": changed.isoformat(timespec="seconds")}
+    return {
+        "name": folder.name,
+        "folder": str(folder),
+        "method": manifest.get("method"),
+        "checkpoint": checkpoint,
+        "dataset": manifest.get("dataset"),
+        "resolutions": resolutions,
+        "done": int(done),
+        "total": total,
+        "x": x,
+        "last_change": changed.isoformat(timespec="seconds"),
+    }
 
 
 def format_resolutions(resolutions: list[int]) -> str:

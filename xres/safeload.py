@@ -83,18 +83,20 @@ def load_npy(path: str | Path) -> np.ndarray:
     try:
         array = RestrictedUnpickler(stream).load()
     except pickle.UnpicklingError as exc:
-        raise XresError(f"{path} holds a pickle that needs code beyond numpy arrays "
-                        f"({_first_line(exc)}); xres never runs it") from None
+        raise XresError(
+            f"{path} holds a pickle that needs code beyond numpy arrays "
+            f"({_first_line(exc)}); xres never runs it"
+        ) from None
     except Exception as exc:  # noqa: BLE001 - any malformed pickle is bad input here
         raise XresError(f"{path} is a damaged .npy file ({type(exc).__name__})") from None
     if not isinstance(array, np.ndarray) or array.shape != tuple(shape):
-        raise XresError(f"{path}: its pickle does not hold the {shape} array its header "
-                        f"announces")
+        raise XresError(f"{path}: its pickle does not hold the {shape} array its header announces")
     return array
 
 
-def torch_load(path: str | Path, what: str, allowed: tuple = (),
-               map_location: str | object = "cpu") -> object:
+def torch_load(
+    path: str | Path, what: str, allowed: tuple = (), map_location: str | object = "cpu"
+) -> object:
     """``torch.load(path, weights_only=True)`` with ``allowed`` globals; bad files raise an
     XresError naming ``what`` the file should be. Nothing in the file is executed."""
     import torch
@@ -106,12 +108,23 @@ def torch_load(path: str | Path, what: str, allowed: tuple = (),
     except pickle.UnpicklingError as exc:
         found = re.search(r"GLOBAL ([\w.]+)", str(exc))
         needs = f" ({found.group(1)})" if found else ""
-        raise XresError(f"{path} is not {what}: it needs code beyond tensors{needs}, which "
-                        f"xres never executes") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError, TypeError,
-            KeyError, AttributeError, IndexError) as exc:
-        raise XresError(f"{path} is not {what} (damaged or truncated: "
-                        f"{_first_line(exc)})") from None
+        raise XresError(
+            f"{path} is not {what}: it needs code beyond tensors{needs}, which xres never executes"
+        ) from None
+    except (
+        RuntimeError,
+        EOFError,
+        zipfile.BadZipFile,
+        ValueError,
+        OSError,
+        TypeError,
+        KeyError,
+        AttributeError,
+        IndexError,
+    ) as exc:
+        raise XresError(
+            f"{path} is not {what} (damaged or truncated: {_first_line(exc)})"
+        ) from None
 
 
 _UNSAFE_ADVICE = re.compile(r"weights_only", re.IGNORECASE)

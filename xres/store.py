@@ -82,13 +82,33 @@ MATCHES_DIR = "matches"
 SCHEMA_VERSION = 2  # 2: pair_rows.h_error
 THRESHOLDS = tuple(range(1, 11))
 STATUSES = ("ok", "failed", "oom")
-IDENTITY_KEYS = ("method", "method_config", "dataset", "dataset_fingerprint", "resolutions",
-                 "top", "device", "protocol", "evaluation")
+IDENTITY_KEYS = (
+    "method",
+    "method_config",
+    "dataset",
+    "dataset_fingerprint",
+    "resolutions",
+    "top",
+    "device",
+    "protocol",
+    "evaluation",
+)
 # identity keys that runs made before them lack, and the value such a run was made with
 # ("evaluation" depends on the dataset: the sweep passes it, see xres.eval.sweep)
 LEGACY_IDENTITY = {"protocol": "xres"}
-PAIR_COLUMNS = ("resolution", "pair", "split", "status", "reason", "n_matches", "correct",
-                "seconds", "peak_mem_bytes", "matches_path", "h_error")
+PAIR_COLUMNS = (
+    "resolution",
+    "pair",
+    "split",
+    "status",
+    "reason",
+    "n_matches",
+    "correct",
+    "seconds",
+    "peak_mem_bytes",
+    "matches_path",
+    "h_error",
+)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS manifest (
@@ -145,8 +165,7 @@ class PairRow:
             raise ValueError(f"status must be one of {STATUSES}, got {self.status!r}")
         self.correct = [int(c) for c in self.correct]
         if len(self.correct) != len(THRESHOLDS):
-            raise ValueError(f"correct must have {len(THRESHOLDS)} counts, "
-                             f"got {len(self.correct)}")
+            raise ValueError(f"correct must have {len(THRESHOLDS)} counts, got {len(self.correct)}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -175,17 +194,25 @@ def explain_sqlite_error(exc: BaseException, db: str | Path | None = None) -> st
     text = " ".join(str(exc).split()) or type(exc).__name__
     low = text.lower()
     if "locked" in low or "busy" in low:
-        return (f"the run store{where} is locked by another process ({text}); wait for it "
-                f"to finish, then rerun the same command (stored rows are kept)")
+        return (
+            f"the run store{where} is locked by another process ({text}); wait for it "
+            f"to finish, then rerun the same command (stored rows are kept)"
+        )
     if "full" in low:
-        return (f"the disk holding the run store{where} is full ({text}); free some space, "
-                f"then rerun the same command to continue (stored rows are kept)")
+        return (
+            f"the disk holding the run store{where} is full ({text}); free some space, "
+            f"then rerun the same command to continue (stored rows are kept)"
+        )
     if "readonly" in low or "read-only" in low:
-        return (f"the run store{where} cannot be written ({text}); make it writable or "
-                f"copy the run folder somewhere writable and resume it there")
+        return (
+            f"the run store{where} cannot be written ({text}); make it writable or "
+            f"copy the run folder somewhere writable and resume it there"
+        )
     if "not a database" in low or "malformed" in low:
-        return (f"the run store{where} is damaged ({text}); restore it from a copy or "
-                f"start a new run with --run NEWNAME")
+        return (
+            f"the run store{where} is damaged ({text}); restore it from a copy or "
+            f"start a new run with --run NEWNAME"
+        )
     return f"the run store{where} failed ({text}); stored rows are kept"
 
 
@@ -211,22 +238,28 @@ class RunStore:
         folder = resolve_run(path)
         db = folder / DB_NAME
         if db.exists() and not cls.is_blank(folder):
-            raise XresError(f"a run already exists at {folder}; resume it with --resume "
-                            f"{folder} or choose another name with --run NEWNAME")
+            raise XresError(
+                f"a run already exists at {folder}; resume it with --resume "
+                f"{folder} or choose another name with --run NEWNAME"
+            )
         tmp = folder / f".{DB_NAME}.creating-{os.getpid()}"
         try:
             folder.mkdir(parents=True, exist_ok=True)
             tmp.unlink(missing_ok=True)
             conn = sqlite3.connect(str(tmp), timeout=30)
         except (OSError, sqlite3.Error) as exc:
-            raise XresError(f"cannot write the run folder {folder}: {exc}; choose a writable "
-                            f"place with --runs-dir DIR") from None
+            raise XresError(
+                f"cannot write the run folder {folder}: {exc}; choose a writable "
+                f"place with --runs-dir DIR"
+            ) from None
         try:  # the whole store in a temporary file, renamed into place once complete
             conn.executescript(_SCHEMA)
             conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             with conn:
-                conn.executemany("INSERT OR REPLACE INTO manifest VALUES (?, ?)",
-                                 [(k, json.dumps(v)) for k, v in manifest.items()])
+                conn.executemany(
+                    "INSERT OR REPLACE INTO manifest VALUES (?, ?)",
+                    [(k, json.dumps(v)) for k, v in manifest.items()],
+                )
             conn.close()
             for leftover in (db.with_name(db.name + "-wal"), db.with_name(db.name + "-shm")):
                 leftover.unlink(missing_ok=True)  # of a blank store being replaced
@@ -235,8 +268,10 @@ class RunStore:
         except (OSError, sqlite3.Error) as exc:
             conn.close()
             tmp.unlink(missing_ok=True)
-            raise XresError(f"cannot write the run store {db}: {exc}; free some space or "
-                            f"choose a writable place with --runs-dir DIR") from None
+            raise XresError(
+                f"cannot write the run store {db}: {exc}; free some space or "
+                f"choose a writable place with --runs-dir DIR"
+            ) from None
         return cls(folder, conn)
 
     @classmethod
@@ -255,8 +290,10 @@ class RunStore:
         folder = resolve_run(path)
         db = resolve_db(path)
         if not db.exists():
-            raise FileNotFoundError(f"no xres run at {folder} (expected {db}); list runs "
-                                    f"with 'ls xres-runs' or start one with 'xres sweep'")
+            raise FileNotFoundError(
+                f"no xres run at {folder} (expected {db}); list runs "
+                f"with 'ls xres-runs' or start one with 'xres sweep'"
+            )
         try:
             conn = _connect_readonly(db) if readonly else _connect(db, journal)
             tables = _tables(conn)
@@ -264,10 +301,14 @@ class RunStore:
             raise XresError(f"{db} is not a readable xres run store: {exc}") from None
         if not {"manifest", "pair_rows"} <= tables:
             conn.close()
-            blank = " (its creation was interrupted: rerun the command that made it)" \
-                if not tables else ""
-            raise XresError(f"{db} is not an xres run store (tables manifest and pair_rows "
-                            f"missing){blank}")
+            blank = (
+                " (its creation was interrupted: rerun the command that made it)"
+                if not tables
+                else ""
+            )
+            raise XresError(
+                f"{db} is not an xres run store (tables manifest and pair_rows missing){blank}"
+            )
         if not readonly:
             _migrate(conn)
         store = cls(folder, conn, db)
@@ -295,8 +336,9 @@ class RunStore:
                     return True
                 if not {"manifest", "pair_rows"} <= tables:
                     return False
-                n = conn.execute("SELECT (SELECT COUNT(*) FROM manifest) + "
-                                 "(SELECT COUNT(*) FROM pair_rows)").fetchone()[0]
+                n = conn.execute(
+                    "SELECT (SELECT COUNT(*) FROM manifest) + (SELECT COUNT(*) FROM pair_rows)"
+                ).fetchone()[0]
                 return n == 0
             finally:
                 conn.close()
@@ -315,8 +357,10 @@ class RunStore:
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise XresError(f"cannot write the run folder {folder}: {exc}; choose a writable "
-                            f"place with --runs-dir DIR") from None
+            raise XresError(
+                f"cannot write the run folder {folder}: {exc}; choose a writable "
+                f"place with --runs-dir DIR"
+            ) from None
         lock = _acquire_lock(folder)
         try:
             if cls.exists(folder) and not cls.is_blank(folder):
@@ -359,22 +403,26 @@ class RunStore:
             try:
                 out[key] = json.loads(value)
             except (TypeError, ValueError):
-                raise XresError(f"{self.db_path} is damaged: manifest entry {key!r} is not "
-                                f"JSON; restore the file from a copy or start a new run "
-                                f"with --run NEWNAME") from None
+                raise XresError(
+                    f"{self.db_path} is damaged: manifest entry {key!r} is not "
+                    f"JSON; restore the file from a copy or start a new run "
+                    f"with --run NEWNAME"
+                ) from None
         return out
 
     def set_manifest(self, key: str, value) -> None:
         """Add or change one manifest entry (not an identity key of a run with rows)."""
         try:
             with self.conn:
-                self.conn.execute("INSERT OR REPLACE INTO manifest VALUES (?, ?)",
-                                  (key, json.dumps(value)))
+                self.conn.execute(
+                    "INSERT OR REPLACE INTO manifest VALUES (?, ?)", (key, json.dumps(value))
+                )
         except sqlite3.Error as exc:
             raise XresError(explain_sqlite_error(exc, self.db_path)) from None
 
-    def check_compatible(self, manifest: dict, keys: tuple[str, ...] = IDENTITY_KEYS,
-                         legacy: dict | None = None) -> None:
+    def check_compatible(
+        self, manifest: dict, keys: tuple[str, ...] = IDENTITY_KEYS, legacy: dict | None = None
+    ) -> None:
         """Refuse (XresError) when ``manifest`` differs from the stored one on ``keys``.
 
         A key a manifest lacks counts as ``legacy[key]`` (default ``LEGACY_IDENTITY``): the
@@ -384,19 +432,27 @@ class RunStore:
         manifest = with_legacy(manifest, legacy)
         differ = identity_differences(stored, manifest, keys)
         if differ:
-            detail = "; ".join(f"{k}: stored {_short(stored.get(k))}, now "
-                               f"{_short(manifest.get(k))}" for k in differ)
-            raise XresError(f"run {self.folder} was made with other settings ({detail}); "
-                            f"start a new run with --run NEWNAME (nothing stored was changed)")
+            detail = "; ".join(
+                f"{k}: stored {_short(stored.get(k))}, now {_short(manifest.get(k))}"
+                for k in differ
+            )
+            raise XresError(
+                f"run {self.folder} was made with other settings ({detail}); "
+                f"start a new run with --run NEWNAME (nothing stored was changed)"
+            )
 
     # -- rows ----------------------------------------------------------------------------
     def done_keys(self) -> set[tuple[int, str]]:
         try:
-            return {(int(r), str(p)) for r, p in self.conn.execute(
-                "SELECT resolution, pair FROM pair_rows")}
+            return {
+                (int(r), str(p))
+                for r, p in self.conn.execute("SELECT resolution, pair FROM pair_rows")
+            }
         except (TypeError, ValueError):
-            raise XresError(f"{self.db_path} is damaged: a row's resolution is not an "
-                            f"integer; restore the file from a copy or delete that row") from None
+            raise XresError(
+                f"{self.db_path} is damaged: a row's resolution is not an "
+                f"integer; restore the file from a copy or delete that row"
+            ) from None
 
     def add_row(self, row: PairRow) -> None:
         """Insert (or replace) one row and commit it.
@@ -410,11 +466,20 @@ class RunStore:
                 self.conn.execute(
                     f"INSERT OR REPLACE INTO pair_rows ({', '.join(PAIR_COLUMNS)}) VALUES "
                     f"({', '.join('?' * len(PAIR_COLUMNS))})",
-                    (int(row.resolution), row.pair, row.split, row.status, row.reason,
-                     int(row.n_matches), json.dumps([int(c) for c in row.correct]),
-                     float(row.seconds),
-                     None if row.peak_mem_bytes is None else int(row.peak_mem_bytes),
-                     row.matches_path, None if row.h_error is None else float(row.h_error)))
+                    (
+                        int(row.resolution),
+                        row.pair,
+                        row.split,
+                        row.status,
+                        row.reason,
+                        int(row.n_matches),
+                        json.dumps([int(c) for c in row.correct]),
+                        float(row.seconds),
+                        None if row.peak_mem_bytes is None else int(row.peak_mem_bytes),
+                        row.matches_path,
+                        None if row.h_error is None else float(row.h_error),
+                    ),
+                )
         except sqlite3.Error as exc:
             raise XresError(explain_sqlite_error(exc, self.db_path)) from None
 
@@ -433,7 +498,8 @@ class RunStore:
             with self.conn:
                 for status in statuses:
                     counts[status] = self.conn.execute(
-                        f'DELETE FROM "{table}" WHERE status = ?', (status,)).rowcount
+                        f'DELETE FROM "{table}" WHERE status = ?', (status,)
+                    ).rowcount
         except sqlite3.Error as exc:
             raise XresError(explain_sqlite_error(exc, self.db_path)) from None
         return counts
@@ -441,8 +507,10 @@ class RunStore:
     def rows(self, resolution: int | None = None) -> list[PairRow]:
         # a store opened read-only before its migration has no h_error column: NULL
         h_error = "h_error" if "h_error" in pair_columns(self.conn) else "NULL"
-        sql = ("SELECT resolution, pair, split, status, reason, n_matches, correct, seconds, "
-               f"peak_mem_bytes, matches_path, {h_error} FROM pair_rows")
+        sql = (
+            "SELECT resolution, pair, split, status, reason, n_matches, correct, seconds, "
+            f"peak_mem_bytes, matches_path, {h_error} FROM pair_rows"
+        )
         args: tuple = ()
         if resolution is not None:
             sql += " WHERE resolution = ?"
@@ -456,28 +524,44 @@ class RunStore:
             correct = json.loads(r[6])
             if not isinstance(correct, list):
                 raise ValueError(f"correct is {type(correct).__name__}, expected a list")
-            row = PairRow(resolution=int(r[0]), pair=str(r[1]), split=r[2], status=r[3],
-                          reason=r[4], n_matches=int(r[5]), correct=correct,
-                          seconds=float(r[7]), peak_mem_bytes=r[8], matches_path=r[9],
-                          h_error=None if r[10] is None else float(r[10]))
+            row = PairRow(
+                resolution=int(r[0]),
+                pair=str(r[1]),
+                split=r[2],
+                status=r[3],
+                reason=r[4],
+                n_matches=int(r[5]),
+                correct=correct,
+                seconds=float(r[7]),
+                peak_mem_bytes=r[8],
+                matches_path=r[9],
+                h_error=None if r[10] is None else float(r[10]),
+            )
             if row.n_matches < 0 or any(c < 0 or c > row.n_matches for c in row.correct):
                 raise ValueError(f"counts {row.correct} do not fit {row.n_matches} matches")
         except (TypeError, ValueError) as exc:
-            raise XresError(f"{self.db_path} is damaged: row ({r[0]}, {r[1]}): {exc}; "
-                            f"restore the file from a copy or delete that row") from None
+            raise XresError(
+                f"{self.db_path} is damaged: row ({r[0]}, {r[1]}): {exc}; "
+                f"restore the file from a copy or delete that row"
+            ) from None
         return row
 
     # -- content of the dataset's files --------------------------------------------------
-    def check_files(self, root: str | Path, files: Iterable[str | Path],
-                    readonly: bool = False) -> None:
+    def check_files(
+        self, root: str | Path, files: Iterable[str | Path], readonly: bool = False
+    ) -> None:
         """Refuse (XresError, naming them) files whose content changed since the run
         recorded them; record the new ones. A file is re-read only when its size or mtime
         differs from the recorded one."""
         root = Path(root)
         try:
             self.conn.executescript(_FILES_SCHEMA)
-            known = {p: (size, mtime, digest) for p, size, mtime, digest in self.conn.execute(
-                f"SELECT path, size, mtime_ns, digest FROM {FILES_TABLE}")}
+            known = {
+                p: (size, mtime, digest)
+                for p, size, mtime, digest in self.conn.execute(
+                    f"SELECT path, size, mtime_ns, digest FROM {FILES_TABLE}"
+                )
+            }
         except sqlite3.Error as exc:
             raise XresError(explain_sqlite_error(exc, self.db_path)) from None
         changed, updates = [], []
@@ -496,16 +580,20 @@ class RunStore:
             else:
                 updates.append((rel, stat.st_size, stat.st_mtime_ns, digest))
         if changed:
-            shown = ", ".join(changed[:5]) + (f", ... {len(changed) - 5} more"
-                                              if len(changed) > 5 else "")
-            raise XresError(f"run {self.folder} was computed on other content: {len(changed)} "
-                            f"file(s) of {root} changed since ({shown}); restore them, or "
-                            f"start a new run with --run NEWNAME (nothing stored was changed)")
+            shown = ", ".join(changed[:5]) + (
+                f", ... {len(changed) - 5} more" if len(changed) > 5 else ""
+            )
+            raise XresError(
+                f"run {self.folder} was computed on other content: {len(changed)} "
+                f"file(s) of {root} changed since ({shown}); restore them, or "
+                f"start a new run with --run NEWNAME (nothing stored was changed)"
+            )
         if updates:
             try:
                 with self.conn:
-                    self.conn.executemany(f"INSERT OR REPLACE INTO {FILES_TABLE} VALUES "
-                                          f"(?, ?, ?, ?)", updates)
+                    self.conn.executemany(
+                        f"INSERT OR REPLACE INTO {FILES_TABLE} VALUES (?, ?, ?, ?)", updates
+                    )
             except sqlite3.Error as exc:
                 raise XresError(explain_sqlite_error(exc, self.db_path)) from None
 
@@ -521,17 +609,21 @@ def _acquire_lock(folder: Path):
     try:
         handle = open(path, "a+")  # noqa: SIM115 - held open for the lock's life
     except OSError as exc:
-        raise XresError(f"cannot write the lock file {path}: {exc}; the run folder must be "
-                        f"writable to sweep into it") from None
+        raise XresError(
+            f"cannot write the lock file {path}: {exc}; the run folder must be "
+            f"writable to sweep into it"
+        ) from None
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         handle.seek(0)
         holder = handle.read(32).strip() or "?"
         handle.close()
-        raise XresError(f"run {folder} is being written by another xres process (pid "
-                        f"{holder}); wait for it to finish, or stop it, then rerun the same "
-                        f"command to continue") from None
+        raise XresError(
+            f"run {folder} is being written by another xres process (pid "
+            f"{holder}); wait for it to finish, or stop it, then rerun the same "
+            f"command to continue"
+        ) from None
     handle.truncate(0)
     handle.write(str(os.getpid()))
     handle.flush()
@@ -557,8 +649,9 @@ def with_legacy(stored: dict, legacy: dict | None = None) -> dict:
     return {**{k: v for k, v in legacy.items() if k not in stored}, **stored}
 
 
-def identity_differences(stored: dict, manifest: dict,
-                         keys: tuple[str, ...] = IDENTITY_KEYS) -> list[str]:
+def identity_differences(
+    stored: dict, manifest: dict, keys: tuple[str, ...] = IDENTITY_KEYS
+) -> list[str]:
     """The identity keys on which two manifests differ (missing keys read as None)."""
     return [k for k in keys if _canon(stored.get(k)) != _canon(manifest.get(k))]
 

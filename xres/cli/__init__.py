@@ -29,8 +29,7 @@ VERBS = {
 }
 
 
-INTERRUPTED = ("interrupted; everything already stored is kept; rerun the same command to "
-               "continue")
+INTERRUPTED = "interrupted; everything already stored is kept; rerun the same command to continue"
 
 
 class LazyGroup(click.Group):
@@ -41,8 +40,7 @@ class LazyGroup(click.Group):
     (``error: interrupted ...``, exit 130).
     """
 
-    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True,
-             **extra):
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         from xres.cli._errors import UsageLine, one_line

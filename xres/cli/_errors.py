@@ -22,8 +22,14 @@ def one_line_errors(func):
     def wrapper(*args, **kwargs):
         try:
             return func(*args, **kwargs)
-        except (XresError, FileNotFoundError, NotADirectoryError, IsADirectoryError,
-                PermissionError, FileExistsError) as exc:
+        except (
+            XresError,
+            FileNotFoundError,
+            NotADirectoryError,
+            IsADirectoryError,
+            PermissionError,
+            FileExistsError,
+        ) as exc:
             msg = " ".join(str(exc).split()) or type(exc).__name__
             raise UsageLine(msg) from None
         except sqlite3.Error as exc:

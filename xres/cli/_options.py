@@ -17,14 +17,29 @@ BOOTSTRAP_SEED = 0
 def results_options(common_pairs_help: str, bootstrap_help: str) -> Callable:
     """``--common-pairs``, ``--bootstrap N`` and ``--bootstrap-seed`` (the areas, intervals
     and X a verb shows), with each verb's own words on what they change there."""
+
     def decorate(command: Callable) -> Callable:
-        for option in reversed((
-            click.option("--common-pairs", is_flag=True, help=common_pairs_help),
-            click.option("--bootstrap", "bootstrap", type=int, default=BOOTSTRAP_RESAMPLES,
-                         show_default=True, help=bootstrap_help),
-            click.option("--bootstrap-seed", type=int, default=BOOTSTRAP_SEED,
-                         show_default=True, help="Seed of the bootstrap resamples."),
-        )):
+        for option in reversed(
+            (
+                click.option("--common-pairs", is_flag=True, help=common_pairs_help),
+                click.option(
+                    "--bootstrap",
+                    "bootstrap",
+                    type=int,
+                    default=BOOTSTRAP_RESAMPLES,
+                    show_default=True,
+                    help=bootstrap_help,
+                ),
+                click.option(
+                    "--bootstrap-seed",
+                    type=int,
+                    default=BOOTSTRAP_SEED,
+                    show_default=True,
+                    help="Seed of the bootstrap resamples.",
+                ),
+            )
+        ):
             command = option(command)
         return command
+
     return decorate

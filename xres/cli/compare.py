@@ -16,18 +16,38 @@ from xres.cli._errors import one_line_errors
 @click.command("compare")
 @click.argument("run_a", type=click.Path(path_type=Path))
 @click.argument("run_b", type=click.Path(path_type=Path))
-@click.option("--resolution", "-r", type=int, default=None,
-              help="Resolution of RUN_A (and of RUN_B unless --resolution-b) [default: "
-                   "RUN_A's optimal X].")
-@click.option("--resolution-b", type=int, default=None,
-              help="Resolution of RUN_B [default: --resolution].")
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
-              help="Folder for the figure [default: figures/ in RUN_A].")
-@click.option("--format", "formats", default="png", show_default=True,
-              help="Comma-separated file formats: png, pdf, svg.")
+@click.option(
+    "--resolution",
+    "-r",
+    type=int,
+    default=None,
+    help="Resolution of RUN_A (and of RUN_B unless --resolution-b) [default: RUN_A's optimal X].",
+)
+@click.option(
+    "--resolution-b", type=int, default=None, help="Resolution of RUN_B [default: --resolution]."
+)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Folder for the figure [default: figures/ in RUN_A].",
+)
+@click.option(
+    "--format",
+    "formats",
+    default="png",
+    show_default=True,
+    help="Comma-separated file formats: png, pdf, svg.",
+)
 @click.option("--csv", "write_csv", is_flag=True, help="Also write the table as compare.csv.")
-@click.option("--top-pairs", type=click.IntRange(min=0), default=10, show_default=True,
-              help="How many of the pairs where the runs disagree most to list.")
+@click.option(
+    "--top-pairs",
+    type=click.IntRange(min=0),
+    default=10,
+    show_default=True,
+    help="How many of the pairs where the runs disagree most to list.",
+)
 @one_line_errors
 def command(run_a, run_b, resolution, resolution_b, out_dir, formats, write_csv, top_pairs):
     """Compare two runs (or resolutions) pair by pair."""
@@ -52,14 +72,21 @@ def command(run_a, run_b, resolution, resolution_b, out_dir, formats, write_csv,
     label_b = f"{B.name} {res_b} px" if same or res_a != res_b else B.name
     if label_a == label_b:
         label_a, label_b = f"A: {label_a}", f"B: {label_b}"
-    comp = compare_ratios(correct_ratios(r for r in A.rows if r.resolution == res_a),
-                          correct_ratios(r for r in B.rows if r.resolution == res_b),
-                          label_a, label_b)
-    heading = (f"{label_a} vs {label_b} | " + title_line(
-        [A.dataset, B.dataset], [A.checkpoint, B.checkpoint], [len(comp.pairs)]))
+    comp = compare_ratios(
+        correct_ratios(r for r in A.rows if r.resolution == res_a),
+        correct_ratios(r for r in B.rows if r.resolution == res_b),
+        label_a,
+        label_b,
+    )
+    heading = f"{label_a} vs {label_b} | " + title_line(
+        [A.dataset, B.dataset], [A.checkpoint, B.checkpoint], [len(comp.pairs)]
+    )
 
-    table = Table(title=f"N(tau-; tau+): {label_a} over {label_b} / {label_b} over {label_a}"
-                        f" ({len(comp.pairs)} pairs)", box=box.SIMPLE_HEAD)
+    table = Table(
+        title=f"N(tau-; tau+): {label_a} over {label_b} / {label_b} over {label_a}"
+        f" ({len(comp.pairs)} pairs)",
+        box=box.SIMPLE_HEAD,
+    )
     longest = max(comp.tau_plus, key=lambda t: len(comp.tau_minus[t]))
     table.add_column("tau+ \\ tau-", justify="right")
     for m in comp.tau_minus[longest]:
@@ -69,20 +96,27 @@ def command(run_a, run_b, resolution, resolution_b, out_dir, formats, write_csv,
         table.add_row(f"{tau:g}", *cells, *[""] * (len(comp.tau_minus[longest]) - len(cells)))
     out.print(table)
     if top_pairs:
-        worst = Table(title="pairs where they disagree most (ratio correct <= 3 px)",
-                      box=box.SIMPLE_HEAD)
-        for name, justify in (("pair", "left"), (label_a, "right"), (label_b, "right"),
-                              ("difference", "right")):
+        worst = Table(
+            title="pairs where they disagree most (ratio correct <= 3 px)", box=box.SIMPLE_HEAD
+        )
+        for name, justify in (
+            ("pair", "left"),
+            (label_a, "right"),
+            (label_b, "right"),
+            ("difference", "right"),
+        ):
             worst.add_column(name, justify=justify)
         for pair, a, b in comp.disagreements(top_pairs):
             worst.add_row(pair, f"{a:.3f}", f"{b:.3f}", f"{a - b:+.3f}")
         out.print(worst)
     for label, left in comp.left_out.items():
         if left:
-            note(f"note: {len(left)} pair(s) finished only in {label} are left out "
-                 f"(e.g. {left[0]})")
+            note(
+                f"note: {len(left)} pair(s) finished only in {label} are left out (e.g. {left[0]})"
+            )
     plotted = comparison_figure(comp, heading)
     plotted.stem = "compare_" + "_vs_".join(
-        f"{run.name}_{res}" for run, res in ((A, res_a), (B, res_b))).replace("/", "_")
+        f"{run.name}_{res}" for run, res in ((A, res_a), (B, res_b))
+    ).replace("/", "_")
     for path in save(plotted, out_dir or A.folder / "figures", fmts, write_csv):
         out.print(str(path), markup=False, highlight=False, soft_wrap=True)

@@ -14,20 +14,31 @@ from xres.cli._errors import one_line_errors
 
 @click.command("export")
 @click.argument("run", type=click.Path(path_type=Path))
-@click.option("--format", "fmt", type=click.Choice(["official-txt", "d2net-npy", "hloc-h5"]),
-              required=True,
-              help="official-txt: lines MMA_i / MMA_v / MMA (1..10 px), as the official "
-                   "XRCNet script; d2net-npy: the D2-Net benchmark cache (a pickle, as the "
-                   "official caches); hloc-h5: the matches of a run swept with "
-                   "--save-matches, one <prefix>_matches.h5 (a group per resolution, "
-                   "pair -> keypoints0, keypoints1, scores; needs xres[h5]).")
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True,
-              help="Folder for the files <prefix>_<resolution>_<top>.txt|.npy (made if "
-                   "missing; files of the same name are replaced).")
-@click.option("--prefix", default=None,
-              help="File name prefix [default: the run's folder name].")
-@click.option("--resolutions", default=None,
-              help="Comma-separated resolutions to export [default: every resolution].")
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["official-txt", "d2net-npy", "hloc-h5"]),
+    required=True,
+    help="official-txt: lines MMA_i / MMA_v / MMA (1..10 px), as the official "
+    "XRCNet script; d2net-npy: the D2-Net benchmark cache (a pickle, as the "
+    "official caches); hloc-h5: the matches of a run swept with "
+    "--save-matches, one <prefix>_matches.h5 (a group per resolution, "
+    "pair -> keypoints0, keypoints1, scores; needs xres[h5]).",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Folder for the files <prefix>_<resolution>_<top>.txt|.npy (made if "
+    "missing; files of the same name are replaced).",
+)
+@click.option("--prefix", default=None, help="File name prefix [default: the run's folder name].")
+@click.option(
+    "--resolutions",
+    default=None,
+    help="Comma-separated resolutions to export [default: every resolution].",
+)
 @one_line_errors
 def command(run, fmt, out_dir, prefix, resolutions):
     """Write the MMA curves of RUN, one file per resolution."""
@@ -42,24 +53,34 @@ def command(run, fmt, out_dir, prefix, resolutions):
     with RunStore.open(run) as store:
         manifest = store.manifest
         if manifest.get("dataset") == "inloc":
-            raise XresError(f"run {store.folder} is an InLoc run; its ImgList .mat and "
-                            f"benchmark .txt files are in {store.folder / 'inloc'}")
+            raise XresError(
+                f"run {store.folder} is an InLoc run; its ImgList .mat and "
+                f"benchmark .txt files are in {store.folder / 'inloc'}"
+            )
         rows = store.rows()
         name = store.folder.name
     if not rows:
-        raise XresError(f"run {name} has no rows to export; run or resume it with "
-                        f"'xres sweep --resume {run}'")
+        raise XresError(
+            f"run {name} has no rows to export; run or resume it with 'xres sweep --resume {run}'"
+        )
     try:
         if fmt == "hloc-h5":
             from xres.eval.hloc_export import write_hloc_h5
 
-            path, notes = write_hloc_h5(store.folder, rows, Path(out_dir) /
-                                        f"{prefix or name}_matches.h5", manifest, wanted)
+            path, notes = write_hloc_h5(
+                store.folder, rows, Path(out_dir) / f"{prefix or name}_matches.h5", manifest, wanted
+            )
             paths = [path]
         else:
-            paths, notes = export_rows(rows, fmt, out_dir, prefix or name,
-                                       int(manifest.get("top", 0)), run_protocol(manifest),
-                                       wanted)
+            paths, notes = export_rows(
+                rows,
+                fmt,
+                out_dir,
+                prefix or name,
+                int(manifest.get("top", 0)),
+                run_protocol(manifest),
+                wanted,
+            )
     except ValueError as exc:
         raise XresError(str(exc)) from None
     for message in notes:

@@ -16,27 +16,76 @@ from xres.cli._errors import one_line_errors
 @click.command("heatmap")
 @click.argument("image_a", type=click.Path(path_type=Path))
 @click.argument("image_b", type=click.Path(path_type=Path))
-@click.option("--point", "-p", required=True, metavar="X,Y",
-              help="Query point in native pixels of IMAGE_A, e.g. 120,80.")
-@click.option("--resolutions", default="640", show_default=True,
-              help="Comma-separated resolutions (longer side, px; multiples of 16).")
-@click.option("--checkpoint", "-c", type=click.Path(path_type=Path), default=None,
-              help="Official .pth/.pth.tar or xres checkpoint [default: the shipped demo model].")
-@click.option("--config", type=click.Path(path_type=Path), default=None,
-              help="Official-layout JSON config overriding the one the checkpoint names.")
-@click.option("--homography", "-H", type=click.Path(path_type=Path), default=None,
-              help="3x3 text file mapping IMAGE_A pixels to IMAGE_B (HPatches H_1_k): marks "
-                   "the ground truth.")
+@click.option(
+    "--point",
+    "-p",
+    required=True,
+    metavar="X,Y",
+    help="Query point in native pixels of IMAGE_A, e.g. 120,80.",
+)
+@click.option(
+    "--resolutions",
+    default="640",
+    show_default=True,
+    help="Comma-separated resolutions (longer side, px; multiples of 16).",
+)
+@click.option(
+    "--checkpoint",
+    "-c",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Official .pth/.pth.tar or xres checkpoint [default: the shipped demo model].",
+)
+@click.option(
+    "--config",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Official-layout JSON config overriding the one the checkpoint names.",
+)
+@click.option(
+    "--homography",
+    "-H",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="3x3 text file mapping IMAGE_A pixels to IMAGE_B (HPatches H_1_k): marks "
+    "the ground truth.",
+)
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto.")
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("heatmaps"),
-              show_default=True, help="Folder for the figure.")
-@click.option("--format", "formats", default="png", show_default=True,
-              help="Comma-separated file formats: png, pdf, svg.")
-@click.option("--csv", "write_csv", is_flag=True,
-              help="Also write the peak of each map (and its error) as CSV.")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path),
+    default=Path("heatmaps"),
+    show_default=True,
+    help="Folder for the figure.",
+)
+@click.option(
+    "--format",
+    "formats",
+    default="png",
+    show_default=True,
+    help="Comma-separated file formats: png, pdf, svg.",
+)
+@click.option(
+    "--csv",
+    "write_csv",
+    is_flag=True,
+    help="Also write the peak of each map (and its error) as CSV.",
+)
 @one_line_errors
-def command(image_a, image_b, point, resolutions, checkpoint, config, homography, device,
-            out_dir, formats, write_csv):
+def command(
+    image_a,
+    image_b,
+    point,
+    resolutions,
+    checkpoint,
+    config,
+    homography,
+    device,
+    out_dir,
+    formats,
+    write_csv,
+):
     """Heatmap of the re-weighted correlation of POINT of IMAGE_A over IMAGE_B."""
     from xres.cli.plot import _note as note
     from xres.console import out
@@ -70,12 +119,15 @@ def command(image_a, image_b, point, resolutions, checkpoint, config, homography
         checkpoint = default_checkpoint()
     loaded = load_checkpoint(checkpoint, config)
     model = loaded.model.to(dev)
-    maps = compute_maps(model, img_a, img_b, xy, res_list, dev,
-                        note=lambda m: note(f"note: {m}"))
+    maps = compute_maps(model, img_a, img_b, xy, res_list, dev, note=lambda m: note(f"note: {m}"))
     if not maps:
-        raise XresError(f"no resolution could be computed: out of memory at each of {res_list}; try smaller --resolutions")
-    heading = (f"{Path(image_a).name} -> {Path(image_b).name} | {Path(checkpoint).name} | "
-               f"query ({xy[0]:g}, {xy[1]:g})")
+        raise XresError(
+            f"no resolution could be computed: out of memory at each of {res_list}; try smaller --resolutions"
+        )
+    heading = (
+        f"{Path(image_a).name} -> {Path(image_b).name} | {Path(checkpoint).name} | "
+        f"query ({xy[0]:g}, {xy[1]:g})"
+    )
     stem = f"heatmap_{Path(image_a).stem}_{Path(image_b).stem}_{xy[0]:g}_{xy[1]:g}"
     plotted = heatmap_figure(img_a, img_b, xy, maps, gt, heading, stem=stem)
     for path in save(plotted, out_dir, fmts, write_csv):
@@ -88,12 +140,14 @@ def _parse_point(spec: str, shape: tuple[int, int]) -> tuple[float, float]:
     try:
         x, y = (float(v) for v in spec.replace(" ", "").split(","))
     except ValueError:
-        raise XresError(f"--point must be X,Y in pixels of image A, like 120,80; got "
-                        f"{spec!r}") from None
+        raise XresError(
+            f"--point must be X,Y in pixels of image A, like 120,80; got {spec!r}"
+        ) from None
     h, w = shape
     if not (0 <= x < w and 0 <= y < h):
-        raise XresError(f"--point {x:g},{y:g} is outside image A ({w}x{h} px: x in [0, {w}), "
-                        f"y in [0, {h}))")
+        raise XresError(
+            f"--point {x:g},{y:g} is outside image A ({w}x{h} px: x in [0, {w}), y in [0, {h}))"
+        )
     return x, y
 
 
@@ -132,11 +186,17 @@ def compute_maps(model, image_A, image_B, point, resolutions, device, note=print
                 filtered = None
                 if model.NeighConsensus is not None:
                     filtered = model.filter_correlation(correlation_4d(coarse_A, coarse_B))
-                stats = fast.coarse_stats(coarse_A, coarse_B, default_budget(device),
-                                          filtered=filtered)
+                stats = fast.coarse_stats(
+                    coarse_A, coarse_B, default_budget(device), filtered=filtered
+                )
                 ha, wa, hb, wb = stats.shape
-                cell = query_cell(point, image_A.shape[:2], tuple(x_A.shape[-2:]),
-                                  tuple(fine_A.shape[-2:]), cfg.fine_stride)
+                cell = query_cell(
+                    point,
+                    image_A.shape[:2],
+                    tuple(x_A.shape[-2:]),
+                    tuple(fine_A.shape[-2:]),
+                    cfg.fine_stride,
+                )
                 q = torch.tensor([cell], device=device)
                 weights, corners = bilinear_corners(q, cfg.fine_coarse_ratio, ha, wa)
                 rows = fast.c2_rows(stats, corners[0], True).reshape(4, hb, wb)
@@ -147,7 +207,14 @@ def compute_maps(model, image_A, image_B, point, resolutions, device, note=print
             note(f"{res} px: out of memory, left out ({' '.join(str(exc).split())[:120]})")
             continue
         top, value = peak(m)
-        maps.append(QueryMap(res, m, cell, top,
-                             cell_centre_native(top, image_B.shape[:2], tuple(x_B.shape[-2:]),
-                                                cfg.fine_stride), value))
+        maps.append(
+            QueryMap(
+                res,
+                m,
+                cell,
+                top,
+                cell_centre_native(top, image_B.shape[:2], tuple(x_B.shape[-2:]), cfg.fine_stride),
+                value,
+            )
+        )
     return maps

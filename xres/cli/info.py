@@ -11,8 +11,12 @@ from xres.cli._errors import one_line_errors
 
 @click.command("info")
 @click.argument("checkpoint", type=click.Path(path_type=Path))
-@click.option("--config", type=click.Path(path_type=Path), default=None,
-              help="Official-layout JSON config overriding the one the checkpoint names.")
+@click.option(
+    "--config",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Official-layout JSON config overriding the one the checkpoint names.",
+)
 @one_line_errors
 def command(checkpoint, config):
     """Print the backbone, consensus, parameter count and source format of CHECKPOINT."""
@@ -21,8 +25,11 @@ def command(checkpoint, config):
 
     ck = load_checkpoint(checkpoint, config)
     cfg = ck.config
-    consensus = (f"learned 4D (kernels {list(cfg.nc_kernel_sizes)}, channels {list(cfg.nc_channels)})"
-                 if cfg.nc_learned else "identity (parameter-free mutual matching only)")
+    consensus = (
+        f"learned 4D (kernels {list(cfg.nc_kernel_sizes)}, channels {list(cfg.nc_channels)})"
+        if cfg.nc_learned
+        else "identity (parameter-free mutual matching only)"
+    )
     lines = [
         ("file", str(ck.path)),
         ("format", ck.source_format),

@@ -9,14 +9,28 @@ from xres.cli._errors import one_line_errors
 
 
 @click.command("inloc-score")
-@click.argument("files", nargs=-1, required=True,
-                type=click.Path(dir_okay=False, path_type=str))
-@click.option("--gt", "gt", required=True, type=click.Path(dir_okay=False, path_type=str),
-              help="Ground truth .mat with DUC1_RefList / DUC2_RefList (not shipped).")
-@click.option("--max-angle", default=10.0, show_default=True, type=click.FloatRange(min=0),
-              help="Orientation error (degrees) above which a query counts as failed.")
-@click.option("--json", "as_json", is_flag=True, default=False,
-              help="Print the scores as JSON instead of a table.")
+@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=str))
+@click.option(
+    "--gt",
+    "gt",
+    required=True,
+    type=click.Path(dir_okay=False, path_type=str),
+    help="Ground truth .mat with DUC1_RefList / DUC2_RefList (not shipped).",
+)
+@click.option(
+    "--max-angle",
+    default=10.0,
+    show_default=True,
+    type=click.FloatRange(min=0),
+    help="Orientation error (degrees) above which a query counts as failed.",
+)
+@click.option(
+    "--json",
+    "as_json",
+    is_flag=True,
+    default=False,
+    help="Print the scores as JSON instead of a table.",
+)
 @one_line_errors
 def command(files: tuple[str, ...], gt: str, max_angle: float, as_json: bool) -> None:
     """Percentage of queries localised within 0.25 / 0.5 / 1 m (and --max-angle) per floor.
@@ -44,12 +58,21 @@ def command(files: tuple[str, ...], gt: str, max_angle: float, as_json: bool) ->
     table.add_column("floor (queries)", no_wrap=True)
     for t in first.thresholds:
         table.add_column(f"{t:g} m", justify="right", no_wrap=True)
-    best = {(fl, i): max(s.percent[fl][i] for s in scores.values())
-            for fl in first.floors for i in range(len(first.thresholds))}
+    best = {
+        (fl, i): max(s.percent[fl][i] for s in scores.values())
+        for fl in first.floors
+        for i in range(len(first.thresholds))
+    }
     for f, s in scores.items():
         for k, fl in enumerate(s.floors):
-            cells = [f"{v:.1f}" + ("*" if len(scores) > 1 and v == best[(fl, i)] else "")
-                     for i, v in enumerate(s.percent[fl])]
-            table.add_row(Path(f).stem if k == 0 else "", f"{fl} ({s.counts[fl]})", *cells,
-                          end_section=k == len(s.floors) - 1)
+            cells = [
+                f"{v:.1f}" + ("*" if len(scores) > 1 and v == best[(fl, i)] else "")
+                for i, v in enumerate(s.percent[fl])
+            ]
+            table.add_row(
+                Path(f).stem if k == 0 else "",
+                f"{fl} ({s.counts[fl]})",
+                *cells,
+                end_section=k == len(s.floors) - 1,
+            )
     out.print(table)

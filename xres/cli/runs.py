@@ -11,8 +11,13 @@ from xres.runs import DEFAULT_RUNS_DIR
 
 
 @click.command("runs")
-@click.option("--runs-dir", type=click.Path(path_type=Path), default=DEFAULT_RUNS_DIR,
-              show_default=True, help="Folder that holds the runs (as 'xres sweep').")
+@click.option(
+    "--runs-dir",
+    type=click.Path(path_type=Path),
+    default=DEFAULT_RUNS_DIR,
+    show_default=True,
+    help="Folder that holds the runs (as 'xres sweep').",
+)
 @click.option("--json", "as_json", is_flag=True, help="One JSON list on stdout, no table.")
 @one_line_errors
 def command(runs_dir, as_json):
@@ -34,15 +39,29 @@ def command(runs_dir, as_json):
         console.note(f"no run under {runs_dir}; start one with 'xres sweep'")
         return
     table = Table(box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1))
-    for name, justify in (("run", "left"), ("method", "left"), ("checkpoint", "left"),
-                          ("dataset", "left"), ("resolutions", "left"), ("rows", "right"),
-                          ("X", "right"), ("last change", "left")):
+    for name, justify in (
+        ("run", "left"),
+        ("method", "left"),
+        ("checkpoint", "left"),
+        ("dataset", "left"),
+        ("resolutions", "left"),
+        ("rows", "right"),
+        ("X", "right"),
+        ("last change", "left"),
+    ):
         table.add_column(name, justify=justify, no_wrap=True)
     for info in infos:
         rows = f"{info['done']}/{info['total'] if info['total'] is not None else '?'}"
-        table.add_row(info["name"], str(info["method"]), info["checkpoint"] or "-",
-                      str(info["dataset"]), format_resolutions(info["resolutions"]), rows,
-                      "-" if info["x"] is None else str(info["x"]), info["last_change"])
+        table.add_row(
+            info["name"],
+            str(info["method"]),
+            info["checkpoint"] or "-",
+            str(info["dataset"]),
+            format_resolutions(info["resolutions"]),
+            rows,
+            "-" if info["x"] is None else str(info["x"]),
+            info["last_change"],
+        )
     # piped: whole lines (a file or grep reads them), not cut to an 80-column guess
     if console.out.is_terminal:
         console.out.print(table)
@@ -58,6 +77,10 @@ def most_recent(runs_dir: Path) -> Path:
     from xres.runs import latest_run
 
     folder = latest_run(runs_dir)
-    console.err.print(f"run: {folder} (the most recent under {runs_dir}; 'xres runs' lists "
-                      f"them)", markup=False, highlight=False, soft_wrap=True)
+    console.err.print(
+        f"run: {folder} (the most recent under {runs_dir}; 'xres runs' lists them)",
+        markup=False,
+        highlight=False,
+        soft_wrap=True,
+    )
     return folder

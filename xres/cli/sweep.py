@@ -24,9 +24,27 @@ from xres.presets import help_text as preset_help
 
 DATASETS = ("synthetic", "hpatches", "inloc")
 # options restored from the manifest by --resume when not given on the command line
-RESUMABLE = ("dataset", "root", "sequences", "image_list", "synth_sequences", "seed",
-             "synth_size", "shortlist", "gt", "method", "checkpoint", "config", "top", "device",
-             "inloc_lifting", "inloc_pnp", "inloc_rank", "dsift", "protocol")
+RESUMABLE = (
+    "dataset",
+    "root",
+    "sequences",
+    "image_list",
+    "synth_sequences",
+    "seed",
+    "synth_size",
+    "shortlist",
+    "gt",
+    "method",
+    "checkpoint",
+    "config",
+    "top",
+    "device",
+    "inloc_lifting",
+    "inloc_pnp",
+    "inloc_rank",
+    "dsift",
+    "protocol",
+)
 INLOC_OPTIONS = ("inloc_lifting", "inloc_pnp", "inloc_rank", "dsift")
 # options of --launcher torchrun, left out of the command it prints
 LAUNCH_OPTIONS = ("launcher", "nproc_per_node", "nnodes", "rdzv_endpoint", "max_restarts")
@@ -34,134 +52,327 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
 
 
 @click.command("sweep")
-@click.option("--preset", "preset_name", type=click.Choice(list(PRESETS)), default=None,
-              is_eager=True, callback=lambda ctx, _, value: _apply_preset(ctx, value),
-              help=f"Named settings; options given beside it override them (a resolution "
-                   f"option replaces its range). {preset_help()}.")
-@click.option("--dataset", type=click.Choice(DATASETS), default="synthetic", show_default=True,
-              help="synthetic: made from scikit-image photographs and cached (no download).")
-@click.option("--root", type=click.Path(path_type=Path), default=None,
-              help="Dataset folder (hpatches: hpatches-sequences-release or its parent; "
-                   "synthetic: a folder from 'xres synth' [default: cached set]).")
-@click.option("--sequences", "sequences", multiple=True,
-              help="HPatches sequences, names or globs, repeatable or comma-separated "
-                   "[default: the official 108].")
-@click.option("--image-list", type=click.Path(path_type=Path), default=None,
-              help="HPatches: file of image paths or sequence names to use.")
-@click.option("--synth-sequences", type=click.IntRange(min=1), default=6, show_default=True,
-              help="Synthetic: number of sequences (i and v alternate).")
+@click.option(
+    "--preset",
+    "preset_name",
+    type=click.Choice(list(PRESETS)),
+    default=None,
+    is_eager=True,
+    callback=lambda ctx, _, value: _apply_preset(ctx, value),
+    help=f"Named settings; options given beside it override them (a resolution "
+    f"option replaces its range). {preset_help()}.",
+)
+@click.option(
+    "--dataset",
+    type=click.Choice(DATASETS),
+    default="synthetic",
+    show_default=True,
+    help="synthetic: made from scikit-image photographs and cached (no download).",
+)
+@click.option(
+    "--root",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Dataset folder (hpatches: hpatches-sequences-release or its parent; "
+    "synthetic: a folder from 'xres synth' [default: cached set]).",
+)
+@click.option(
+    "--sequences",
+    "sequences",
+    multiple=True,
+    help="HPatches sequences, names or globs, repeatable or comma-separated "
+    "[default: the official 108].",
+)
+@click.option(
+    "--image-list",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="HPatches: file of image paths or sequence names to use.",
+)
+@click.option(
+    "--synth-sequences",
+    type=click.IntRange(min=1),
+    default=6,
+    show_default=True,
+    help="Synthetic: number of sequences (i and v alternate).",
+)
 @click.option("--seed", type=int, default=0, show_default=True, help="Synthetic: seed.")
-@click.option("--synth-size", type=click.IntRange(min=64), default=640, show_default=True,
-              help="Synthetic: longer side of the images, px.")
-@click.option("--shortlist", type=click.Path(path_type=Path), default=None,
-              help="InLoc: ImgList .mat with each query's shortlisted cutouts.")
-@click.option("--gt", type=click.Path(path_type=Path), default=None,
-              help="InLoc: ground-truth .mat to score the poses (optional).")
-@click.option("--inloc-lifting", type=click.Choice(["official", "bilinear"]),
-              default="official", show_default=True,
-              help="InLoc: cutout keypoints to 3D: official (nearest XYZcut pixel, the "
-                   "official coordinates) or bilinear (xres's own).")
-@click.option("--inloc-pnp", type=click.Choice(["official", "xres"]), default="official",
-              show_default=True,
-              help="InLoc: PnP settings: official (LO-RANSAC P3P, 0.2 deg, <= 10000 "
-                   "iterations, 95%) or xres (12 px at 4032, >= 12 inliers).")
-@click.option("--inloc-rank", type=click.Choice(["densepv", "inliers"]), default="densepv",
-              show_default=True,
-              help="InLoc: rank the cutouts by dense pose verification (official; needs "
-                   "database/scans) or by PnP inliers (xres's own).")
-@click.option("--dsift", type=click.Choice(["auto", "vlfeat", "opencv"]), default="auto",
-              show_default=True,
-              help="InLoc DensePV dense SIFT: vlfeat (libvlfeat1, as vl_phow), opencv "
-                   "(SIFT on a grid), auto (vlfeat where installed).")
-@click.option("--scan-cache-gb", type=click.FloatRange(min=0), default=4.0, show_default=True,
-              help="InLoc DensePV: memory for the scans kept once read (the least recently "
-                   "used go first; the numbers do not depend on it).")
-@click.option("--method", default="xrcnet", show_default=True,
-              help="Matcher: xrcnet, sift (SIFT + mutual nearest neighbours, no checkpoint), "
-                   "loftr or disk-lightglue (kornia: pip install 'xres[kornia]'; --weights "
-                   "FILE), a plugin of entry point group xres.methods, or module:Class.")
-@click.option("--checkpoint", "--weights", "-c", type=click.Path(path_type=Path), default=None,
-              help="xrcnet checkpoint [default: the shipped demo model]; for loftr and "
-                   "disk-lightglue the weights file (--weights) [default: random weights].")
-@click.option("--config", type=click.Path(path_type=Path), default=None,
-              help="Official-layout JSON config overriding the one the checkpoint names.")
-@click.option("--min", "--min-resolution", "minimum", type=int, default=None,
-              help="Smallest resolution, px [default: 720 with --max/--step].")
-@click.option("--max", "--max-resolution", "maximum", type=int, default=None,
-              help="Largest resolution, px [default: 3840 with --min/--step]. Under torchrun "
-                   "write --max-resolution (torchrun takes --max for --max-restarts).")
+@click.option(
+    "--synth-size",
+    type=click.IntRange(min=64),
+    default=640,
+    show_default=True,
+    help="Synthetic: longer side of the images, px.",
+)
+@click.option(
+    "--shortlist",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="InLoc: ImgList .mat with each query's shortlisted cutouts.",
+)
+@click.option(
+    "--gt",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="InLoc: ground-truth .mat to score the poses (optional).",
+)
+@click.option(
+    "--inloc-lifting",
+    type=click.Choice(["official", "bilinear"]),
+    default="official",
+    show_default=True,
+    help="InLoc: cutout keypoints to 3D: official (nearest XYZcut pixel, the "
+    "official coordinates) or bilinear (xres's own).",
+)
+@click.option(
+    "--inloc-pnp",
+    type=click.Choice(["official", "xres"]),
+    default="official",
+    show_default=True,
+    help="InLoc: PnP settings: official (LO-RANSAC P3P, 0.2 deg, <= 10000 "
+    "iterations, 95%) or xres (12 px at 4032, >= 12 inliers).",
+)
+@click.option(
+    "--inloc-rank",
+    type=click.Choice(["densepv", "inliers"]),
+    default="densepv",
+    show_default=True,
+    help="InLoc: rank the cutouts by dense pose verification (official; needs "
+    "database/scans) or by PnP inliers (xres's own).",
+)
+@click.option(
+    "--dsift",
+    type=click.Choice(["auto", "vlfeat", "opencv"]),
+    default="auto",
+    show_default=True,
+    help="InLoc DensePV dense SIFT: vlfeat (libvlfeat1, as vl_phow), opencv "
+    "(SIFT on a grid), auto (vlfeat where installed).",
+)
+@click.option(
+    "--scan-cache-gb",
+    type=click.FloatRange(min=0),
+    default=4.0,
+    show_default=True,
+    help="InLoc DensePV: memory for the scans kept once read (the least recently "
+    "used go first; the numbers do not depend on it).",
+)
+@click.option(
+    "--method",
+    default="xrcnet",
+    show_default=True,
+    help="Matcher: xrcnet, sift (SIFT + mutual nearest neighbours, no checkpoint), "
+    "loftr or disk-lightglue (kornia: pip install 'xres[kornia]'; --weights "
+    "FILE), a plugin of entry point group xres.methods, or module:Class.",
+)
+@click.option(
+    "--checkpoint",
+    "--weights",
+    "-c",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="xrcnet checkpoint [default: the shipped demo model]; for loftr and "
+    "disk-lightglue the weights file (--weights) [default: random weights].",
+)
+@click.option(
+    "--config",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Official-layout JSON config overriding the one the checkpoint names.",
+)
+@click.option(
+    "--min",
+    "--min-resolution",
+    "minimum",
+    type=int,
+    default=None,
+    help="Smallest resolution, px [default: 720 with --max/--step].",
+)
+@click.option(
+    "--max",
+    "--max-resolution",
+    "maximum",
+    type=int,
+    default=None,
+    help="Largest resolution, px [default: 3840 with --min/--step]. Under torchrun "
+    "write --max-resolution (torchrun takes --max for --max-restarts).",
+)
 @click.option("--step", type=int, default=None, help="Resolution step, px [default: 200].")
-@click.option("--resolutions", default=None,
-              help="Comma-separated resolutions, e.g. 1600,3000 [default: 320,480,640 on CPU, "
-                   "720..3840 by 200 on CUDA].")
-@click.option("--top", type=click.IntRange(min=1), default=2000, show_default=True,
-              help="Matches kept per pair (top-N by score).")
-@click.option("--protocol", type=click.Choice(["xres", "official"]), default="xres",
-              show_default=True,
-              help="How matches return to native pixels: xres (x by the width ratio, y by the "
-                   "height ratio) or official (both by the height ratio, as the official "
-                   "HPatches script; a pair without matches makes its split's MMA NaN). Part "
-                   "of the run's identity.")
-@click.option("--device", default="auto", show_default=True,
-              help="cpu, cuda, cuda:N or auto (the first GPU if there is one, else the CPU).")
-@click.option("--run", "--run-name", "run_name", default=None,
-              help="Run name under --runs-dir [default: <dataset>-<method>-<settings hash>]. "
-                   "Under torchrun write --run-name (torchrun takes --run for --run-path).")
-@click.option("--runs-dir", type=click.Path(path_type=Path), default=Path("xres-runs"),
-              show_default=True, help="Folder that holds the runs.")
-@click.option("--resume", "resume", default=None,
-              help="Continue RUN (folder, results.sqlite, or name under --runs-dir) with its "
-                   "stored settings.")
-@click.option("--retry", "retry", default=None, metavar="oom,failed",
-              help="With a run that exists: delete its rows of these statuses first, so they "
-                   "are computed again (e.g. after freeing memory); a plain resume keeps them.")
+@click.option(
+    "--resolutions",
+    default=None,
+    help="Comma-separated resolutions, e.g. 1600,3000 [default: 320,480,640 on CPU, "
+    "720..3840 by 200 on CUDA].",
+)
+@click.option(
+    "--top",
+    type=click.IntRange(min=1),
+    default=2000,
+    show_default=True,
+    help="Matches kept per pair (top-N by score).",
+)
+@click.option(
+    "--protocol",
+    type=click.Choice(["xres", "official"]),
+    default="xres",
+    show_default=True,
+    help="How matches return to native pixels: xres (x by the width ratio, y by the "
+    "height ratio) or official (both by the height ratio, as the official "
+    "HPatches script; a pair without matches makes its split's MMA NaN). Part "
+    "of the run's identity.",
+)
+@click.option(
+    "--device",
+    default="auto",
+    show_default=True,
+    help="cpu, cuda, cuda:N or auto (the first GPU if there is one, else the CPU).",
+)
+@click.option(
+    "--run",
+    "--run-name",
+    "run_name",
+    default=None,
+    help="Run name under --runs-dir [default: <dataset>-<method>-<settings hash>]. "
+    "Under torchrun write --run-name (torchrun takes --run for --run-path).",
+)
+@click.option(
+    "--runs-dir",
+    type=click.Path(path_type=Path),
+    default=Path("xres-runs"),
+    show_default=True,
+    help="Folder that holds the runs.",
+)
+@click.option(
+    "--resume",
+    "resume",
+    default=None,
+    help="Continue RUN (folder, results.sqlite, or name under --runs-dir) with its "
+    "stored settings.",
+)
+@click.option(
+    "--retry",
+    "retry",
+    default=None,
+    metavar="oom,failed",
+    help="With a run that exists: delete its rows of these statuses first, so they "
+    "are computed again (e.g. after freeing memory); a plain resume keeps them.",
+)
 @results_options(
-    common_pairs_help=("Table: areas over the pairs that are ok at every resolution (says how "
-                       "many), so resolutions with failures compare on equal terms."),
-    bootstrap_help=("Table: paired bootstrap resamples of the pairs for the 95% intervals, "
-                    "X's distribution and the cheapest resolution as good as X (0: none)."))
+    common_pairs_help=(
+        "Table: areas over the pairs that are ok at every resolution (says how "
+        "many), so resolutions with failures compare on equal terms."
+    ),
+    bootstrap_help=(
+        "Table: paired bootstrap resamples of the pairs for the 95% intervals, "
+        "X's distribution and the cheapest resolution as good as X (0: none)."
+    ),
+)
 @click.option("--save-matches", is_flag=True, help="Write each pair's matches as npz.")
-@click.option("--json", "json_path", type=click.Path(path_type=Path), default=None,
-              help="Also write the summary as JSON to this file ('-' for stdout).")
-@click.option("--devices", default=None,
-              help="Devices of one process for a model split, e.g. cuda:0,cuda:1; under "
-                   "torchrun one group per process, split by ';' (cuda:0,cuda:1;cuda:2,"
-                   "cuda:3). Passed to the method [default: --device].")
-@click.option("--launcher", type=click.Choice(["none", "torchrun"]), default="none",
-              show_default=True,
-              help="torchrun: print the torchrun command that runs this sweep over several "
-                   "processes (GPUs, nodes) and exit.")
-@click.option("--nproc-per-node", default=None,
-              help="--launcher torchrun: processes per node: N, gpu, cpu or auto "
-                   "[default: gpu with --device cuda/auto].")
-@click.option("--nnodes", default="1", show_default=True,
-              help="--launcher torchrun: nodes (N or MIN:MAX).")
-@click.option("--rdzv-endpoint", default=None,
-              help="--launcher torchrun with several nodes: HOST:PORT of the rendezvous "
-                   "[default: \"$MASTER_ADDR:29500\"].")
-@click.option("--max-restarts", type=click.IntRange(min=0), default=None,
-              help="--launcher torchrun: restarts of the worker group after a failure (each "
-                   "resumes the run) [default: torchrun's, 0].")
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Also write the summary as JSON to this file ('-' for stdout).",
+)
+@click.option(
+    "--devices",
+    default=None,
+    help="Devices of one process for a model split, e.g. cuda:0,cuda:1; under "
+    "torchrun one group per process, split by ';' (cuda:0,cuda:1;cuda:2,"
+    "cuda:3). Passed to the method [default: --device].",
+)
+@click.option(
+    "--launcher",
+    type=click.Choice(["none", "torchrun"]),
+    default="none",
+    show_default=True,
+    help="torchrun: print the torchrun command that runs this sweep over several "
+    "processes (GPUs, nodes) and exit.",
+)
+@click.option(
+    "--nproc-per-node",
+    default=None,
+    help="--launcher torchrun: processes per node: N, gpu, cpu or auto "
+    "[default: gpu with --device cuda/auto].",
+)
+@click.option(
+    "--nnodes", default="1", show_default=True, help="--launcher torchrun: nodes (N or MIN:MAX)."
+)
+@click.option(
+    "--rdzv-endpoint",
+    default=None,
+    help="--launcher torchrun with several nodes: HOST:PORT of the rendezvous "
+    '[default: "$MASTER_ADDR:29500"].',
+)
+@click.option(
+    "--max-restarts",
+    type=click.IntRange(min=0),
+    default=None,
+    help="--launcher torchrun: restarts of the worker group after a failure (each "
+    "resumes the run) [default: torchrun's, 0].",
+)
 @click.pass_context
 @one_line_errors
-def command(ctx, preset_name, dataset, root, sequences, image_list, synth_sequences, seed,
-            synth_size, shortlist, gt, inloc_lifting, inloc_pnp, inloc_rank, dsift,
-            scan_cache_gb, method, checkpoint, config, minimum, maximum, step, resolutions, top,
-            protocol, device, run_name, runs_dir, resume, retry, common_pairs, bootstrap,
-            bootstrap_seed, save_matches, json_path, devices, launcher, nproc_per_node, nnodes,
-            rdzv_endpoint, max_restarts):
+def command(
+    ctx,
+    preset_name,
+    dataset,
+    root,
+    sequences,
+    image_list,
+    synth_sequences,
+    seed,
+    synth_size,
+    shortlist,
+    gt,
+    inloc_lifting,
+    inloc_pnp,
+    inloc_rank,
+    dsift,
+    scan_cache_gb,
+    method,
+    checkpoint,
+    config,
+    minimum,
+    maximum,
+    step,
+    resolutions,
+    top,
+    protocol,
+    device,
+    run_name,
+    runs_dir,
+    resume,
+    retry,
+    common_pairs,
+    bootstrap,
+    bootstrap_seed,
+    save_matches,
+    json_path,
+    devices,
+    launcher,
+    nproc_per_node,
+    nnodes,
+    rdzv_endpoint,
+    max_restarts,
+):
     """Evaluate a matcher at several test resolutions; print MMA, areas and the optimal X."""
     from xres import console, distributed
     from xres.errors import XresError
 
     if launcher == "torchrun":
-        console.out.print(_torchrun_line(ctx, device, nproc_per_node, nnodes, rdzv_endpoint,
-                                         max_restarts), markup=False, soft_wrap=True)
+        console.out.print(
+            _torchrun_line(ctx, device, nproc_per_node, nnodes, rdzv_endpoint, max_restarts),
+            markup=False,
+            soft_wrap=True,
+        )
         return
     stray = [f"--{k.replace('_', '-')}" for k in LAUNCH_OPTIONS[1:] if _given(ctx, k)]
     if stray:
-        raise XresError(f"{', '.join(stray)} only go with --launcher torchrun (which prints "
-                        f"the command); add --launcher torchrun or leave them out")
+        raise XresError(
+            f"{', '.join(stray)} only go with --launcher torchrun (which prints "
+            f"the command); add --launcher torchrun or leave them out"
+        )
     info = distributed.env_info()
     if info is None:
         return _sweep(ctx, None)
@@ -184,23 +395,46 @@ def _sweep(ctx: click.Context, group) -> None:
     o = ctx.params
     info = None if group is None else group.info
     main = group is None or group.is_main
-    params = {k: o[k] for k in ("dataset", "root", "sequences", "image_list",
-                                "synth_sequences", "seed", "synth_size", "shortlist", "gt",
-                                "method", "checkpoint", "config", "top", "device",
-                                "inloc_lifting", "inloc_pnp", "inloc_rank", "dsift",
-                                "protocol")}
+    params = {
+        k: o[k]
+        for k in (
+            "dataset",
+            "root",
+            "sequences",
+            "image_list",
+            "synth_sequences",
+            "seed",
+            "synth_size",
+            "shortlist",
+            "gt",
+            "method",
+            "checkpoint",
+            "config",
+            "top",
+            "device",
+            "inloc_lifting",
+            "inloc_pnp",
+            "inloc_rank",
+            "dsift",
+            "protocol",
+        )
+    }
     given = {k for k in params if _given(ctx, k)}
     range_given = any(_given(ctx, k) for k in ("minimum", "maximum", "step", "resolutions"))
-    minimum, maximum, step, resolutions = (o["minimum"], o["maximum"], o["step"],
-                                           o["resolutions"])
+    minimum, maximum, step, resolutions = (o["minimum"], o["maximum"], o["step"], o["resolutions"])
     resume, run_name, runs_dir, devices = o["resume"], o["run_name"], o["runs_dir"], o["devices"]
     if o["preset_name"] is not None:
         params["preset"] = _preset_used(ctx, o["preset_name"])
         if params["preset"]["range_replaced"]:  # the preset's range gives way to the user's
             minimum, maximum, step, resolutions = (
                 v if _source(ctx, k) != click.core.ParameterSource.DEFAULT_MAP else None
-                for k, v in (("minimum", minimum), ("maximum", maximum), ("step", step),
-                             ("resolutions", resolutions)))
+                for k, v in (
+                    ("minimum", minimum),
+                    ("maximum", maximum),
+                    ("step", step),
+                    ("resolutions", resolutions),
+                )
+            )
 
     retry_statuses = engine.parse_retry(o["retry"])
     bootstrap = check_resamples(o["bootstrap"])
@@ -215,9 +449,11 @@ def _sweep(ctx: click.Context, group) -> None:
         def open_resumed():
             nonlocal resumed
             if RunStore.is_blank(path):
-                raise XresError(f"run {path} holds no settings yet (its creation was "
-                                f"interrupted); rerun the sweep command that made it (not "
-                                f"--resume): it makes the run again")
+                raise XresError(
+                    f"run {path} holds no settings yet (its creation was "
+                    f"interrupted); rerun the sweep command that made it (not "
+                    f"--resume): it makes the run again"
+                )
             resumed = RunStore.open(path)
             return resumed.manifest
 
@@ -232,13 +468,16 @@ def _sweep(ctx: click.Context, group) -> None:
     for key in ("root", "image_list", "shortlist", "gt", "checkpoint", "config"):
         if params[key] is not None:
             params[key] = Path(params[key]).expanduser().resolve()
-    params["sequences"] = [s for item in params["sequences"] or () for s in
-                           str(item).split(",") if s.strip()]
+    params["sequences"] = [
+        s for item in params["sequences"] or () for s in str(item).split(",") if s.strip()
+    ]
 
     params["protocol"] = params.get("protocol") or "xres"  # runs of an older xres: xres
     if params["dataset"] == "inloc" and params["protocol"] != "xres":
-        raise XresError("--protocol official reproduces the official HPatches script; InLoc "
-                        "runs use --protocol xres")
+        raise XresError(
+            "--protocol official reproduces the official HPatches script; InLoc "
+            "runs use --protocol xres"
+        )
 
     # 1. cheap checks first: device, resolutions, checkpoint (every rank: all stop or none)
     def checks():
@@ -250,8 +489,7 @@ def _sweep(ctx: click.Context, group) -> None:
         used = [dev]
         if rank_devs and params["method"] != "sift":
             dev, used = rank_devs[0], rank_devs
-        res_list, notes = engine.parse_resolutions(minimum, maximum, step, resolutions,
-                                                   device=dev)
+        res_list, notes = engine.parse_resolutions(minimum, maximum, step, resolutions, device=dev)
         if main:
             for message in notes:
                 console.note(f"note: {message}")
@@ -271,16 +509,30 @@ def _sweep(ctx: click.Context, group) -> None:
         # the device kind, not its spelling: auto, cuda, cuda:0 and torchrun's cuda:N agree
         return dev, engine.recorded_device(used), rank_devs, res_list, ",".join(used)
 
-    dev, manifest_dev, rank_devs, res_list, used = (checks() if group is None
-                                                    else group.agree(checks))
+    dev, manifest_dev, rank_devs, res_list, used = (
+        checks() if group is None else group.agree(checks)
+    )
     params["devices"] = devices
-    setup = {"params": params, "dev": dev, "used": used, "manifest_dev": manifest_dev,
-             "rank_devs": rank_devs, "res_list": res_list, "save_matches": o["save_matches"],
-             "resumed": resumed, "run_name": run_name, "runs_dir": runs_dir,
-             "json_path": o["json_path"], "retry": retry_statuses,
-             "scan_cache_gb": o["scan_cache_gb"],
-             "table": {"common_pairs": o["common_pairs"], "bootstrap": bootstrap,
-                       "seed": o["bootstrap_seed"]}}
+    setup = {
+        "params": params,
+        "dev": dev,
+        "used": used,
+        "manifest_dev": manifest_dev,
+        "rank_devs": rank_devs,
+        "res_list": res_list,
+        "save_matches": o["save_matches"],
+        "resumed": resumed,
+        "run_name": run_name,
+        "runs_dir": runs_dir,
+        "json_path": o["json_path"],
+        "retry": retry_statuses,
+        "scan_cache_gb": o["scan_cache_gb"],
+        "table": {
+            "common_pairs": o["common_pairs"],
+            "bootstrap": bootstrap,
+            "seed": o["bootstrap_seed"],
+        },
+    }
     if group is not None:
         _run_distributed(group, setup)
         return
@@ -308,32 +560,54 @@ def _sweep_into(store, setup: dict, pairs, matcher) -> None:
     try:
         if params["dataset"] == "inloc":
             pipe = _inloc_pipeline(params)
-            console.note(f"InLoc pipeline: {pipe.name} (lifting {pipe.lifting}, PnP "
-                         f"{pipe.pnp}, ranked by {pipe.rank}"
-                         + (f", dense SIFT {pipe.dsift})" if pipe.rank == "densepv" else ")"))
-            result = engine.run_inloc(store=store, method=matcher, resolutions=res_list,
-                                      root=params["root"], shortlist=params["shortlist"],
-                                      gt=params["gt"], top=params["top"],
-                                      progress=console.progress, pipeline=pipe,
-                                      scan_cache_gb=setup["scan_cache_gb"])
+            console.note(
+                f"InLoc pipeline: {pipe.name} (lifting {pipe.lifting}, PnP "
+                f"{pipe.pnp}, ranked by {pipe.rank}"
+                + (f", dense SIFT {pipe.dsift})" if pipe.rank == "densepv" else ")")
+            )
+            result = engine.run_inloc(
+                store=store,
+                method=matcher,
+                resolutions=res_list,
+                root=params["root"],
+                shortlist=params["shortlist"],
+                gt=params["gt"],
+                top=params["top"],
+                progress=console.progress,
+                pipeline=pipe,
+                scan_cache_gb=setup["scan_cache_gb"],
+            )
             engine.print_inloc_result(result, console.out, store)
             return
         total = len(res_list) * len(pairs)
         with console.progress(total, "sweep") as advance:
-            counts = engine.run_sweep(store, matcher, pairs, res_list, params["top"],
-                                      setup["used"], save_matches, advance=advance,
-                                      note=lambda m: console.note(f"note: {m}"),
-                                      protocol=params["protocol"])
+            counts = engine.run_sweep(
+                store,
+                matcher,
+                pairs,
+                res_list,
+                params["top"],
+                setup["used"],
+                save_matches,
+                advance=advance,
+                note=lambda m: console.note(f"note: {m}"),
+                protocol=params["protocol"],
+            )
     except KeyboardInterrupt:
         kept = len(store.done_keys())
         store.close()
-        console.fail(f"interrupted; {kept} row(s) are stored in {store.folder}; rerun the same "
-                     f"command or 'xres sweep --resume {store.folder}' to continue", code=130)
+        console.fail(
+            f"interrupted; {kept} row(s) are stored in {store.folder}; rerun the same "
+            f"command or 'xres sweep --resume {store.folder}' to continue",
+            code=130,
+        )
     if counts["failed"] or counts["oom"]:
-        console.note(f"note: {counts['failed']} pair(s) failed and {counts['oom']} ran out of "
-                     f"memory in this call (reasons in 'xres report {store.folder} --json -'); "
-                     f"a plain resume keeps them, 'xres sweep --resume {store.folder} --retry "
-                     f"oom,failed' computes them again")
+        console.note(
+            f"note: {counts['failed']} pair(s) failed and {counts['oom']} ran out of "
+            f"memory in this call (reasons in 'xres report {store.folder} --json -'); "
+            f"a plain resume keeps them, 'xres sweep --resume {store.folder} --retry "
+            f"oom,failed' computes them again"
+        )
     _print_summary(store, json_path, setup["table"])
     if params["dataset"] == "synthetic":
         console.note(HPATCHES_HINT)
@@ -342,7 +616,8 @@ def _sweep_into(store, setup: dict, pairs, matcher) -> None:
 HPATCHES_HINT = (
     "This was the synthetic set. On HPatches (hpatches-sequences-release) with the official "
     "weights: xres sweep --dataset hpatches --root DIR --checkpoint xrcnet.pth --min 720 "
-    "--max 3840 --step 200 --device cuda   (then: xres plot RUN --baseline-dir cache-top)")
+    "--max 3840 --step 200 --device cuda   (then: xres plot RUN --baseline-dir cache-top)"
+)
 
 
 def _dataset_and_method(setup: dict, first=None):
@@ -365,8 +640,9 @@ def _dataset_and_method(setup: dict, first=None):
             fingerprint, ds_info, ds_name = ds.fingerprint(), ds.info(), ds.name
             setup["content"] = ds.content_files()
         else:
-            fingerprint, ds_info, ds_name = engine.inloc_fingerprint(params["root"],
-                                                                     params["shortlist"])
+            fingerprint, ds_info, ds_name = engine.inloc_fingerprint(
+                params["root"], params["shortlist"]
+            )
             from xres.data.inloc import read_shortlist
 
             read_shortlist(params["shortlist"])  # a bad one is refused before a run is made
@@ -374,22 +650,43 @@ def _dataset_and_method(setup: dict, first=None):
             pairs = []
     extra = {"devices": setup["rank_devs"]} if setup["rank_devs"] else {}
     try:
-        matcher = build_method(params["method"], checkpoint=params["checkpoint"],
-                               device=setup["dev"], config=params["config"], **extra)
+        matcher = build_method(
+            params["method"],
+            checkpoint=params["checkpoint"],
+            device=setup["dev"],
+            config=params["config"],
+            **extra,
+        )
     except TypeError as exc:
         if not extra or "devices" not in str(exc):
             raise
-        raise XresError(f"method {params['method']!r} does not take several devices "
-                        f"(--devices); use --device") from None
-    options = {k: (str(v) if isinstance(v, Path) else v) for k, v in params.items()
-               if (k != "devices" or v is not None)
-               and (k not in INLOC_OPTIONS or params["dataset"] == "inloc")}
-    manifest = engine.build_manifest(matcher, ds_name, fingerprint, ds_info,
-                                     setup["res_list"], params["top"], setup["manifest_dev"],
-                                     options, setup["save_matches"], pairs, params["protocol"])
+        raise XresError(
+            f"method {params['method']!r} does not take several devices (--devices); use --device"
+        ) from None
+    options = {
+        k: (str(v) if isinstance(v, Path) else v)
+        for k, v in params.items()
+        if (k != "devices" or v is not None)
+        and (k not in INLOC_OPTIONS or params["dataset"] == "inloc")
+    }
+    manifest = engine.build_manifest(
+        matcher,
+        ds_name,
+        fingerprint,
+        ds_info,
+        setup["res_list"],
+        params["top"],
+        setup["manifest_dev"],
+        options,
+        setup["save_matches"],
+        pairs,
+        params["protocol"],
+    )
     if params["dataset"] == "inloc":  # the pipeline makes the numbers: part of the identity
-        manifest["method_config"] = {**manifest["method_config"],
-                                     "inloc_pipeline": _inloc_pipeline(params).describe()}
+        manifest["method_config"] = {
+            **manifest["method_config"],
+            "inloc_pipeline": _inloc_pipeline(params).describe(),
+        }
     return pairs, matcher, manifest
 
 
@@ -439,22 +736,26 @@ def _open_store(setup: dict, manifest: dict):
         store.close()
         raise
     if merged:
-        console.note(f"run: merged {merged} row(s) from the shards of an interrupted "
-                     f"torchrun sweep")
+        console.note(
+            f"run: merged {merged} row(s) from the shards of an interrupted torchrun sweep"
+        )
     if setup["retry"]:
         table = "inloc_rows" if setup["params"]["dataset"] == "inloc" else "pair_rows"
         deleted = store.delete_rows(setup["retry"], table)
         detail = ", ".join(f"{n} {status}" for status, n in deleted.items())
-        console.note(f"run: --retry {','.join(setup['retry'])}: {sum(deleted.values())} "
-                     f"row(s) deleted to be computed again ({detail})")
+        console.note(
+            f"run: --retry {','.join(setup['retry'])}: {sum(deleted.values())} "
+            f"row(s) deleted to be computed again ({detail})"
+        )
     n_stored = len(store.done_keys())
     if setup["params"]["dataset"] == "inloc":
         n_stored = len(engine._inloc_module().done_keys(store))
     if n_stored and resumed is None:
         console.note(f"run: {store.folder} (resuming: {n_stored} row(s) stored)")
     elif resumed is not None:
-        console.note(f"run: {store.folder} (resuming with its stored settings: "
-                     f"{n_stored} row(s) stored)")
+        console.note(
+            f"run: {store.folder} (resuming with its stored settings: {n_stored} row(s) stored)"
+        )
     return store
 
 
@@ -499,13 +800,18 @@ def _run_distributed(group, setup: dict) -> None:
         keys = [(r, n) for r in res_list for n in names]
         jobs = [k for k in keys if k not in done]
         costs = distributed.expected_costs(
-            res_list, distributed.measured_seconds(store.conn, table))
+            res_list, distributed.measured_seconds(store.conn, table)
+        )
         token = uuid.uuid4().hex[:12]
         distributed.write_marker(store.folder, token)  # every rank must see it (below)
-        return {"folder": str(store.folder), "total": len(keys),
-                "done": len(keys) - len(jobs), "names": names,
-                "plan": distributed.assign_jobs(jobs, group.world_size, costs),
-                "token": token}
+        return {
+            "folder": str(store.folder),
+            "total": len(keys),
+            "done": len(keys) - len(jobs),
+            "names": names,
+            "plan": distributed.assign_jobs(jobs, group.world_size, costs),
+            "token": token,
+        }
 
     payload = group.from_main(plan)
     group.token = payload["token"]
@@ -521,17 +827,33 @@ def _run_distributed(group, setup: dict) -> None:
 
     def run(shard, only, advance):
         if inloc:
-            return engine.run_inloc(store=shard, method=matcher, resolutions=res_list,
-                                    root=params["root"], shortlist=params["shortlist"],
-                                    gt=None, top=params["top"], only=only,
-                                    progress=distributed.progress_factory(advance),
-                                    pipeline=_inloc_pipeline(params),
-                                    scan_cache_gb=setup["scan_cache_gb"])
-        return engine.run_sweep(shard, matcher, pairs, res_list, params["top"],
-                                setup["used"], setup["save_matches"], advance=advance,
-                                note=lambda m: console.note(f"note: rank {group.rank}: {m}"),
-                                only=only, matches_folder=folder,
-                                protocol=params["protocol"])
+            return engine.run_inloc(
+                store=shard,
+                method=matcher,
+                resolutions=res_list,
+                root=params["root"],
+                shortlist=params["shortlist"],
+                gt=None,
+                top=params["top"],
+                only=only,
+                progress=distributed.progress_factory(advance),
+                pipeline=_inloc_pipeline(params),
+                scan_cache_gb=setup["scan_cache_gb"],
+            )
+        return engine.run_sweep(
+            shard,
+            matcher,
+            pairs,
+            res_list,
+            params["top"],
+            setup["used"],
+            setup["save_matches"],
+            advance=advance,
+            note=lambda m: console.note(f"note: rank {group.rank}: {m}"),
+            only=only,
+            matches_folder=folder,
+            protocol=params["protocol"],
+        )
 
     # 4. every rank its share; rank 0 shows the group's progress, then merges the shards
     try:
@@ -539,8 +861,10 @@ def _run_distributed(group, setup: dict) -> None:
             distributed.run_share(group, folder, manifest, share, run)
             return
         label = f"{'InLoc' if inloc else 'sweep'} ({group.world_size} ranks)"
-        console.note(f"run: {group.world_size} ranks share {payload['total'] - payload['done']}"
-                     f" job(s); rank logs in {log_path.parent}")
+        console.note(
+            f"run: {group.world_size} ranks share {payload['total'] - payload['done']}"
+            f" job(s); rank logs in {log_path.parent}"
+        )
         with console.progress(payload["total"], label) as bar:
             if payload["done"]:
                 bar(payload["done"], f"resuming: {payload['done']} stored")
@@ -551,8 +875,11 @@ def _run_distributed(group, setup: dict) -> None:
         if store is not None:
             store.close()
         if group.is_main:
-            console.fail(f"interrupted; the rows stored so far are kept in {folder} (and its "
-                         f"shards); rerun the same command to continue", code=130)
+            console.fail(
+                f"interrupted; the rows stored so far are kept in {folder} (and its "
+                f"shards); rerun the same command to continue",
+                code=130,
+            )
         raise SystemExit(130) from None
     merged = distributed.merge_shards(store)
     written = group.add("rows", 0)
@@ -561,25 +888,29 @@ def _run_distributed(group, setup: dict) -> None:
     missing = distributed.missing_rows(done, keys)
     if missing:  # no table and no X from a part of the run
         store.close()
-        raise XresError(f"{len(missing)} of {len(keys)} job(s) are missing from {folder} "
-                        f"after the merge (the ranks stored {written} row(s), {merged} "
-                        f"reached it); rerun the same command to compute them")
+        raise XresError(
+            f"{len(missing)} of {len(keys)} job(s) are missing from {folder} "
+            f"after the merge (the ranks stored {written} row(s), {merged} "
+            f"reached it); rerun the same command to compute them"
+        )
     if inloc:
         from xres.data.inloc import read_ground_truth
 
         module = engine._inloc_module()
         lists = dict.fromkeys(payload["names"])
         gt_map = read_ground_truth(params["gt"]) if params["gt"] is not None else None
-        result = module.collect_result(store, res_list, lists, gt_map, computed=merged,
-                                       skipped=payload["done"])
+        result = module.collect_result(
+            store, res_list, lists, gt_map, computed=merged, skipped=payload["done"]
+        )
         engine.print_inloc_result(result, console.out, store)
     else:
         _print_summary(store, setup["json_path"], setup["table"])
     store.close()
 
 
-def _torchrun_line(ctx: click.Context, device, nproc_per_node, nnodes, rdzv_endpoint,
-                   max_restarts) -> str:
+def _torchrun_line(
+    ctx: click.Context, device, nproc_per_node, nnodes, rdzv_endpoint, max_restarts
+) -> str:
     """The torchrun command for this invocation's options (less the launcher's own)."""
     from xres import distributed
     from xres.errors import XresError
@@ -591,24 +922,31 @@ def _torchrun_line(ctx: click.Context, device, nproc_per_node, nnodes, rdzv_endp
 
             spec = "cuda" if torch.cuda.is_available() else "cpu"
         if spec != "cuda":
-            raise XresError("--launcher torchrun needs --nproc-per-node N (processes per node; "
-                            "'gpu' with --device cuda)")
+            raise XresError(
+                "--launcher torchrun needs --nproc-per-node N (processes per node; "
+                "'gpu' with --device cuda)"
+            )
         nproc_per_node = "gpu"
     nproc = str(nproc_per_node).strip().lower()
     if nproc not in NPROC_WORDS and not (nproc.isdigit() and int(nproc) >= 1):
-        raise click.BadParameter(f"expected a number >= 1 or one of {', '.join(NPROC_WORDS)}, "
-                                 f"got {nproc_per_node!r}", param_hint="--nproc-per-node")
+        raise click.BadParameter(
+            f"expected a number >= 1 or one of {', '.join(NPROC_WORDS)}, got {nproc_per_node!r}",
+            param_hint="--nproc-per-node",
+        )
     args: list[str] = []
     for param in ctx.command.params:
-        if (not isinstance(param, click.Option) or param.name in LAUNCH_OPTIONS
-                or not _given(ctx, param.name)):
+        if (
+            not isinstance(param, click.Option)
+            or param.name in LAUNCH_OPTIONS
+            or not _given(ctx, param.name)
+        ):
             continue
         flag = max((o for o in param.opts if o.startswith("--")), key=len)
         value = ctx.params[param.name]
         if param.is_flag:
             args += [flag] if value else []
             continue
-        for item in (value if param.multiple else [value]):
+        for item in value if param.multiple else [value]:
             args += [flag, str(item)]
     return distributed.torchrun_command(args, nproc, str(nnodes), rdzv_endpoint, max_restarts)
 
@@ -644,14 +982,20 @@ def _preset_used(ctx: click.Context, name: str) -> dict:
     # --resolutions beside a --min/--max/--step preset (or the reverse) replaces its range;
     # --max beside a --min/--max/--step preset changes only the maximum
     family = {"resolutions"} if "resolutions" in settings else {"minimum", "maximum", "step"}
-    user_range = [k for k in RANGE_KEYS if k not in settings and _given(ctx, k)
-                  and _source(ctx, k) != from_map]
+    user_range = [
+        k
+        for k in RANGE_KEYS
+        if k not in settings and _given(ctx, k) and _source(ctx, k) != from_map
+    ]
     range_replaced = any(k not in family for k in user_range)
-    used = {k: v for k, v in settings.items() if k not in overridden
-            and not (range_replaced and k in RANGE_KEYS)}
+    used = {
+        k: v
+        for k, v in settings.items()
+        if k not in overridden and not (range_replaced and k in RANGE_KEYS)
+    }
     beside = [flag(k) for k in overridden + user_range]
     extra = f"; given beside it: {', '.join(beside)}" if beside else ""
-    console.err.print(f"preset {name}: {expand(used)}{extra}", markup=False, highlight=False,
-                      soft_wrap=True)
-    return {"name": name, "settings": used, "overridden": beside,
-            "range_replaced": range_replaced}
+    console.err.print(
+        f"preset {name}: {expand(used)}{extra}", markup=False, highlight=False, soft_wrap=True
+    )
+    return {"name": name, "settings": used, "overridden": beside, "range_replaced": range_replaced}

@@ -19,53 +19,116 @@ def _milestones(ctx, param, value):
     try:
         return tuple(int(v) for v in value.split(",") if v.strip())
     except ValueError:
-        raise click.BadParameter(f"expected comma-separated epoch numbers like 5,10,15, got "
-                                 f"{value!r}") from None
+        raise click.BadParameter(
+            f"expected comma-separated epoch numbers like 5,10,15, got {value!r}"
+        ) from None
 
 
 @click.command("train")
-@click.option("--out", "-o", type=click.Path(path_type=Path), default=None,
-              help="Run folder for checkpoints, log.txt and train.json (new or empty).")
-@click.option("--resume", type=click.Path(path_type=Path), default=None,
-              help="Continue the run in this folder from its last finished epoch.")
-@click.option("--dataset", type=click.Choice(["synthetic"]), default=None,
-              help="Synthetic pairs from the shipped photographs [default when no --pairs].")
-@click.option("--pairs", type=click.Path(path_type=Path), default=None,
-              help="MegaDepth-format pairs file: 'image1 image2 x1 y1 x2 y2 ...' per line.")
-@click.option("--images", type=click.Path(path_type=Path), default=None,
-              help="Folder the pairs file's image paths are relative to.")
-@click.option("--val-pairs", "val_pairs_file", type=click.Path(path_type=Path), default=None,
-              help="Validation pairs file (MegaDepth format) [default: last tenth of --pairs].")
-@click.option("--config-file", type=click.Path(path_type=Path), default=None,
-              help="JSON settings (official configs/xrcnet.json layout or xres keys); "
-                   "flags override it.")
+@click.option(
+    "--out",
+    "-o",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Run folder for checkpoints, log.txt and train.json (new or empty).",
+)
+@click.option(
+    "--resume",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Continue the run in this folder from its last finished epoch.",
+)
+@click.option(
+    "--dataset",
+    type=click.Choice(["synthetic"]),
+    default=None,
+    help="Synthetic pairs from the shipped photographs [default when no --pairs].",
+)
+@click.option(
+    "--pairs",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="MegaDepth-format pairs file: 'image1 image2 x1 y1 x2 y2 ...' per line.",
+)
+@click.option(
+    "--images",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Folder the pairs file's image paths are relative to.",
+)
+@click.option(
+    "--val-pairs",
+    "val_pairs_file",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Validation pairs file (MegaDepth format) [default: last tenth of --pairs].",
+)
+@click.option(
+    "--config-file",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="JSON settings (official configs/xrcnet.json layout or xres keys); flags override it.",
+)
 @click.option("--backbone", default=None, help="Backbone [default: resnet18fpn_3_256_4].")
-@click.option("--image-size", type=int, default=None,
-              help="Square training image side, px, multiple of 16 [default: 400].")
+@click.option(
+    "--image-size",
+    type=int,
+    default=None,
+    help="Square training image side, px, multiple of 16 [default: 400].",
+)
 @click.option("--batch-size", type=int, default=None, help="Pairs per batch [default: 4].")
-@click.option("--num-key", type=int, default=None,
-              help="Correspondences per pair and direction [default: 128].")
-@click.option("--optimizer", type=click.Choice(["sgd", "adam"]), default=None,
-              help="Optimiser [default: sgd, momentum 0.9].")
+@click.option(
+    "--num-key",
+    type=int,
+    default=None,
+    help="Correspondences per pair and direction [default: 128].",
+)
+@click.option(
+    "--optimizer",
+    type=click.Choice(["sgd", "adam"]),
+    default=None,
+    help="Optimiser [default: sgd, momentum 0.9].",
+)
 @click.option("--lr", type=float, default=None, help="Learning rate [default: 0.01].")
-@click.option("--milestones", callback=_milestones, default=None,
-              help="Epochs at which the lr is multiplied by --gamma [default: 5,10,15].")
+@click.option(
+    "--milestones",
+    callback=_milestones,
+    default=None,
+    help="Epochs at which the lr is multiplied by --gamma [default: 5,10,15].",
+)
 @click.option("--gamma", type=float, default=None, help="lr factor at milestones [default: 0.5].")
 @click.option("--epochs", type=int, default=None, help="Number of epochs [default: 40].")
-@click.option("--iterations", type=int, default=None,
-              help="Batches per epoch with synthetic data [default: 100].")
-@click.option("--val-count", "val_pairs", type=int, default=None,
-              help="Synthetic validation pairs [default: 32].")
-@click.option("--train-backbone/--freeze-backbone", default=None,
-              help="Train the ResNet too, or only the FPN layers [default: frozen].")
-@click.option("--backbone-weights", type=click.Path(path_type=Path), default=None,
-              help="ImageNet ResNet state dict in torchvision's key layout (layer4/fc ignored).")
+@click.option(
+    "--iterations",
+    type=int,
+    default=None,
+    help="Batches per epoch with synthetic data [default: 100].",
+)
+@click.option(
+    "--val-count",
+    "val_pairs",
+    type=int,
+    default=None,
+    help="Synthetic validation pairs [default: 32].",
+)
+@click.option(
+    "--train-backbone/--freeze-backbone",
+    default=None,
+    help="Train the ResNet too, or only the FPN layers [default: frozen].",
+)
+@click.option(
+    "--backbone-weights",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="ImageNet ResNet state dict in torchvision's key layout (layer4/fc ignored).",
+)
 @click.option("--seed", type=int, default=None, help="Random seed [default: 1].")
 @click.option("--threads", type=int, default=None, help="torch CPU threads [default: torch's].")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto.")
 @one_line_errors
-def command(out, resume, dataset, pairs, images, val_pairs_file, config_file, threads, device,
-            **flags):
+def command(
+    out, resume, dataset, pairs, images, val_pairs_file, config_file, threads, device, **flags
+):
     """Train XRCNet with the strong (ground-truth correspondence) loss."""
     import torch
 
@@ -77,19 +140,30 @@ def command(out, resume, dataset, pairs, images, val_pairs_file, config_file, th
     if threads:
         torch.set_num_threads(threads)
     dev = parse_device(device)
-    command_line = "xres train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) \
-        if len(sys.argv) > 1 and sys.argv[1] == "train" else "xres train (from Python)"
+    command_line = (
+        "xres train " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+        if len(sys.argv) > 1 and sys.argv[1] == "train"
+        else "xres train (from Python)"
+    )
     if resume is not None:
         given = [k for k, v in flags.items() if v is not None and k != "epochs"]
         if out is not None or pairs or images or config_file or dataset or given:
-            extra = ", ".join(_OPTION.get(k, "--" + k.replace("_", "-")) for k in given) or "--out/--pairs"
-            raise XresError(f"--resume continues a run with its own settings; drop {extra} "
-                            f"(only --epochs may change)")
+            extra = (
+                ", ".join(_OPTION.get(k, "--" + k.replace("_", "-")) for k in given)
+                or "--out/--pairs"
+            )
+            raise XresError(
+                f"--resume continues a run with its own settings; drop {extra} "
+                f"(only --epochs may change)"
+            )
         cfg, _ = resume_config(resume, flags.get("epochs"))
-        state = train(cfg, resume, resume=True, command=command_line, device=dev,
-                      progress=progress, log=note)
-        note(f"finished epoch {state.epoch}; best validation loss {state.best:.6f} -> "
-             f"{resume / 'best.pt'}")
+        state = train(
+            cfg, resume, resume=True, command=command_line, device=dev, progress=progress, log=note
+        )
+        note(
+            f"finished epoch {state.epoch}; best validation loss {state.best:.6f} -> "
+            f"{resume / 'best.pt'}"
+        )
         return
     if out is None:
         raise XresError("missing --out DIR (the run folder), or --resume DIR")
@@ -103,12 +177,17 @@ def command(out, resume, dataset, pairs, images, val_pairs_file, config_file, th
             raise XresError("--dataset synthetic and --pairs/--images exclude each other")
         if pairs is None or images is None:
             raise XresError("a pairs file needs both --pairs FILE and --images DIR")
-        settings.update(dataset="megadepth", pairs=str(pairs), images=str(images),
-                        val_pairs_file=str(val_pairs_file) if val_pairs_file else None)
+        settings.update(
+            dataset="megadepth",
+            pairs=str(pairs),
+            images=str(images),
+            val_pairs_file=str(val_pairs_file) if val_pairs_file else None,
+        )
     for key, value in flags.items():
         if value is not None:
             settings[key] = str(value) if isinstance(value, Path) else value
     cfg = TrainConfig.from_dict(settings).validate()
     state = train(cfg, out, command=command_line, device=dev, progress=progress, log=note)
-    note(f"finished epoch {state.epoch}; best validation loss {state.best:.6f} -> "
-         f"{out / 'best.pt'}")
+    note(
+        f"finished epoch {state.epoch}; best validation loss {state.best:.6f} -> {out / 'best.pt'}"
+    )

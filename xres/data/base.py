@@ -51,8 +51,11 @@ class Pair:
 
     def load(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(image_A, image_B, H): uint8 RGB (H, W, 3) twice and a (3, 3) float64 homography."""
-        H = (read_homography(self.homography) if isinstance(self.homography, (str, Path))
-             else check_homography(np.asarray(self.homography, dtype=np.float64), "array"))
+        H = (
+            read_homography(self.homography)
+            if isinstance(self.homography, (str, Path))
+            else check_homography(np.asarray(self.homography, dtype=np.float64), "array")
+        )
         return read_image(self.path_A), read_image(self.path_B), H
 
 
@@ -64,8 +67,9 @@ def read_homography(path: str | Path) -> np.ndarray:
     try:
         H = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except ValueError as exc:
-        raise XresError(f"corrupt homography file {path}: {exc} (expected 3 lines of 3 "
-                        f"numbers)") from None
+        raise XresError(
+            f"corrupt homography file {path}: {exc} (expected 3 lines of 3 numbers)"
+        ) from None
     return check_homography(H, str(path))
 
 

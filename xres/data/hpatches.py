@@ -22,8 +22,16 @@ from xres.data.base import Dataset, Pair, fingerprint_files
 from xres.errors import XresError
 
 RELEASE = "hpatches-sequences-release"
-EXCLUDED = ("i_contruction", "i_crownnight", "i_dc", "i_pencils", "i_whitebuilding",
-            "v_artisans", "v_astronautis", "v_talent")
+EXCLUDED = (
+    "i_contruction",
+    "i_crownnight",
+    "i_dc",
+    "i_pencils",
+    "i_whitebuilding",
+    "v_artisans",
+    "v_astronautis",
+    "v_talent",
+)
 IMAGE_EXTS = (".ppm", ".png", ".jpg", ".jpeg")
 N_IMAGES = 6
 
@@ -38,14 +46,18 @@ def find_release(root: str | Path) -> Path:
     """The folder that holds the ``i_*`` / ``v_*`` sequence folders under ``root``."""
     root = Path(root).expanduser()
     if not root.is_dir():
-        raise FileNotFoundError(f"dataset folder not found: {root} (pass --root with the "
-                                f"{RELEASE} folder or its parent)")
+        raise FileNotFoundError(
+            f"dataset folder not found: {root} (pass --root with the "
+            f"{RELEASE} folder or its parent)"
+        )
     for cand in (root, root / RELEASE, root / "hpatches_sequences" / RELEASE):
         if cand.is_dir() and any(_is_sequence(p) for p in cand.iterdir()):
             return cand
-    raise XresError(f"no HPatches sequences (i_*/ v_* folders) found in {root}, "
-                    f"{root / RELEASE} or {root / 'hpatches_sequences' / RELEASE}; pass "
-                    f"--root with the {RELEASE} folder or its parent")
+    raise XresError(
+        f"no HPatches sequences (i_*/ v_* folders) found in {root}, "
+        f"{root / RELEASE} or {root / 'hpatches_sequences' / RELEASE}; pass "
+        f"--root with the {RELEASE} folder or its parent"
+    )
 
 
 def _is_sequence(p: Path) -> bool:
@@ -67,8 +79,10 @@ def read_sequence_list(path: str | Path) -> list[str]:
         if name not in names:
             names.append(name)
     if not names:
-        raise XresError(f"image list {path} names no sequence (expected lines like "
-                        f"'.../v_vitro/1.ppm' or 'v_vitro')")
+        raise XresError(
+            f"image list {path} names no sequence (expected lines like "
+            f"'.../v_vitro/1.ppm' or 'v_vitro')"
+        )
     return names
 
 
@@ -77,8 +91,13 @@ class HPatches(Dataset):
 
     name = "hpatches"
 
-    def __init__(self, root: str | Path, sequences: list[str] | tuple[str, ...] | None = None,
-                 image_list: str | Path | None = None, name: str | None = None):
+    def __init__(
+        self,
+        root: str | Path,
+        sequences: list[str] | tuple[str, ...] | None = None,
+        image_list: str | Path | None = None,
+        name: str | None = None,
+    ):
         super().__init__()
         if name:
             self.name = name
@@ -92,8 +111,10 @@ class HPatches(Dataset):
             for pattern in sequences:
                 hits = fnmatch.filter(available, pattern)
                 if not hits:
-                    raise XresError(f"no sequence matches {pattern!r} in {self.root} "
-                                    f"(e.g. {', '.join(available[:3])})")
+                    raise XresError(
+                        f"no sequence matches {pattern!r} in {self.root} "
+                        f"(e.g. {', '.join(available[:3])})"
+                    )
                 chosen += [h for h in hits if h not in chosen]
         else:
             wanted = read_sequence_list(image_list) if image_list else default_sequences()
@@ -101,16 +122,22 @@ class HPatches(Dataset):
             chosen = [s for s in wanted if s in available]
             missing = [s for s in wanted if s not in available]
             if not image_list:
-                self.notes.append(f"HPatches: the official {len(wanted)} sequences (the 8 "
-                                  f"oversized ones, {', '.join(EXCLUDED)}, are excluded as in "
-                                  f"the official and D2-Net evaluations)")
+                self.notes.append(
+                    f"HPatches: the official {len(wanted)} sequences (the 8 "
+                    f"oversized ones, {', '.join(EXCLUDED)}, are excluded as in "
+                    f"the official and D2-Net evaluations)"
+                )
             if missing:
-                self.notes.append(f"HPatches: {len(missing)} of the {len(wanted)} listed "
-                                  f"sequences are missing in {self.root}: "
-                                  f"{', '.join(missing[:10])}{' ...' if len(missing) > 10 else ''}")
+                self.notes.append(
+                    f"HPatches: {len(missing)} of the {len(wanted)} listed "
+                    f"sequences are missing in {self.root}: "
+                    f"{', '.join(missing[:10])}{' ...' if len(missing) > 10 else ''}"
+                )
             if not chosen:
-                raise XresError(f"none of the {len(wanted)} listed sequences is in "
-                                f"{self.root}; choose some with --sequences 'v_*'")
+                raise XresError(
+                    f"none of the {len(wanted)} listed sequences is in "
+                    f"{self.root}; choose some with --sequences 'v_*'"
+                )
         self.sequences = sorted(chosen)
 
     def _image(self, seq: str, k: int) -> Path:
@@ -125,9 +152,15 @@ class HPatches(Dataset):
         for seq in self.sequences:
             image_1 = self._image(seq, 1)
             for k in range(2, N_IMAGES + 1):
-                out.append(Pair(name=f"{seq}/1-{k}", split=seq[0], path_A=image_1,
-                                path_B=self._image(seq, k),
-                                homography=self.root / seq / f"H_1_{k}"))
+                out.append(
+                    Pair(
+                        name=f"{seq}/1-{k}",
+                        split=seq[0],
+                        path_A=image_1,
+                        path_B=self._image(seq, k),
+                        homography=self.root / seq / f"H_1_{k}",
+                    )
+                )
         return out
 
     def _files(self) -> list[Path]:
@@ -144,5 +177,10 @@ class HPatches(Dataset):
         return self.root, self._files()
 
     def info(self) -> dict:
-        return {"name": self.name, "root": str(self.root), "selection": self.selection,
-                "sequences": self.sequences, "n_pairs": len(self.sequences) * (N_IMAGES - 1)}
+        return {
+            "name": self.name,
+            "root": str(self.root),
+            "selection": self.selection,
+            "sequences": self.sequences,
+            "n_pairs": len(self.sequences) * (N_IMAGES - 1),
+        }

@@ -29,8 +29,11 @@ def read_image(path: str | Path) -> np.ndarray:
     except cv2.error as exc:  # e.g. a header claiming more than CV_IO_MAX_IMAGE_PIXELS
         if "insufficient memory" in str(exc).lower():
             raise MemoryError(f"out of memory decoding {path}") from None
-        why = "its header claims more pixels than OpenCV's limit CV_IO_MAX_IMAGE_PIXELS" \
-            if "CV_IO_MAX_IMAGE_PIXELS" in str(exc) else _cv_reason(exc)
+        why = (
+            "its header claims more pixels than OpenCV's limit CV_IO_MAX_IMAGE_PIXELS"
+            if "CV_IO_MAX_IMAGE_PIXELS" in str(exc)
+            else _cv_reason(exc)
+        )
         raise XresError(f"not a readable image: {path} ({why})") from None
     if image is None:
         raise XresError(f"not a readable image: {path} (expected PNG, JPEG, PPM, ...)")

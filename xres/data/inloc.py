@@ -66,11 +66,14 @@ def parse_cutout_name(name: str) -> CutoutName:
     """
     parts = str(name).replace("\\", "/").strip("/").split("/")
     if len(parts) < 3 or not all(parts[-3:]) or "_" not in parts[-1]:
-        raise XresError(f"cutout name {name!r} is not <floor>/<scan>/<building>_cutout_...jpg "
-                        f"(e.g. DUC1/024/DUC_cutout_024_330_0.jpg)")
+        raise XresError(
+            f"cutout name {name!r} is not <floor>/<scan>/<building>_cutout_...jpg "
+            f"(e.g. DUC1/024/DUC_cutout_024_330_0.jpg)"
+        )
     floor, scan, file = parts[-3:]
-    return CutoutName(name="/".join(parts[-3:]), floor=floor, scan=scan,
-                      building=file.split("_", 1)[0])
+    return CutoutName(
+        name="/".join(parts[-3:]), floor=floor, scan=scan, building=file.split("_", 1)[0]
+    )
 
 
 def cutout_floor(name: str) -> str:
@@ -95,8 +98,13 @@ def xyz_path(root: str | Path, name: str) -> Path:
 def alignment_path(root: str | Path, name: str) -> Path:
     """The alignment file of the scan a cutout comes from."""
     c = parse_cutout_name(name)
-    return (Path(root) / ALIGNMENT_DIR / c.floor / "transformations"
-            / f"{c.building}_trans_{c.scan}.txt")
+    return (
+        Path(root)
+        / ALIGNMENT_DIR
+        / c.floor
+        / "transformations"
+        / f"{c.building}_trans_{c.scan}.txt"
+    )
 
 
 def scan_path(root: str | Path, name: str) -> Path:
@@ -113,13 +121,17 @@ def find_queries(root: str | Path) -> list[str]:
     """
     root = Path(root)
     if not root.is_dir():
-        raise XresError(f"InLoc root {root} is not a folder; pass the folder holding query/ "
-                        f"and database/ with --root DIR")
+        raise XresError(
+            f"InLoc root {root} is not a folder; pass the folder holding query/ "
+            f"and database/ with --root DIR"
+        )
     folder = root / QUERY_DIR
     names = sorted({p.name for g in _QUERY_GLOB for p in folder.glob(g) if p.is_file()})
     if not names:
-        raise XresError(f"no queries found: expected {folder}/IMG_*.JPG (the InLoc release "
-                        f"layout); check --root")
+        raise XresError(
+            f"no queries found: expected {folder}/IMG_*.JPG (the InLoc release "
+            f"layout); check --root"
+        )
     return names
 
 
@@ -132,11 +144,13 @@ def _loadmat(path: Path, what: str) -> dict:
     try:
         return scipy.io.loadmat(str(path))
     except NotImplementedError:
-        raise XresError(f"{path} is a MATLAB v7.3 (HDF5) file; save it with -v7 "
-                        f"(scipy reads v5/v7 only)") from None
+        raise XresError(
+            f"{path} is a MATLAB v7.3 (HDF5) file; save it with -v7 (scipy reads v5/v7 only)"
+        ) from None
     except Exception as exc:  # noqa: BLE001 - scipy raises a zoo of types on corrupt files
-        raise XresError(f"{path} is not a readable .mat file ({type(exc).__name__}: "
-                        f"{exc})") from None
+        raise XresError(
+            f"{path} is not a readable .mat file ({type(exc).__name__}: {exc})"
+        ) from None
 
 
 def read_xyzcut(path: str | Path) -> np.ndarray:
@@ -153,8 +167,9 @@ def read_xyzcut(path: str | Path) -> np.ndarray:
         raise XresError(f"{path} has no XYZcut (variables: {keys})")
     xyz = np.asarray(mat["XYZcut"])
     if xyz.ndim != 3 or xyz.shape[2] != 3 or not np.issubdtype(xyz.dtype, np.number):
-        raise XresError(f"XYZcut in {path} has shape {xyz.shape} ({xyz.dtype}); expected "
-                        f"numeric (H, W, 3)")
+        raise XresError(
+            f"XYZcut in {path} has shape {xyz.shape} ({xyz.dtype}); expected numeric (H, W, 3)"
+        )
     return xyz.astype(np.float64, copy=False)
 
 
@@ -179,17 +194,22 @@ def read_scan(path: str | Path) -> Scan:
     mat = _loadmat(path, "scan file")
     if "A" not in mat:
         keys = sorted(k for k in mat if not k.startswith("__"))
-        raise XresError(f"{path} has no A (variables: {keys}); expected the InLoc scan cell "
-                        f"A with A{{1..3}} XYZ and A{{5..7}} RGB")
+        raise XresError(
+            f"{path} has no A (variables: {keys}); expected the InLoc scan cell "
+            f"A with A{{1..3}} XYZ and A{{5..7}} RGB"
+        )
     cell = np.asarray(mat["A"])
     items = list(cell.ravel()) if cell.dtype == object else []
     sizes = {np.asarray(a).size for a in items[:7]}
     if len(items) < 7 or len(sizes) != 1:
-        raise XresError(f"A in {path} is {cell.dtype} {cell.shape} with element sizes "
-                        f"{sorted(sizes)}; expected a cell of 7 equally sized arrays "
-                        f"(X, Y, Z, intensity, R, G, B)")
-    xyz = np.stack([np.asarray(items[i], dtype=np.float64).ravel(order="F")
-                    for i in range(3)], axis=1)
+        raise XresError(
+            f"A in {path} is {cell.dtype} {cell.shape} with element sizes "
+            f"{sorted(sizes)}; expected a cell of 7 equally sized arrays "
+            f"(X, Y, Z, intensity, R, G, B)"
+        )
+    xyz = np.stack(
+        [np.asarray(items[i], dtype=np.float64).ravel(order="F") for i in range(3)], axis=1
+    )
     rgb_items = [np.asarray(items[i]).ravel(order="F") for i in range(4, 7)]
     rgb = np.stack(rgb_items, axis=1)
     if rgb.dtype != np.uint8:
@@ -208,8 +228,9 @@ def write_scan(path: str | Path, xyz: np.ndarray, rgb: np.ndarray) -> Path:
     cell = np.empty((1, 7), dtype=object)
     for i in range(3):
         cell[0, i] = xyz[..., i].reshape(shape).astype(np.float32)
-    cell[0, 3] = (rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
-                  / 255.0).reshape(shape)
+    cell[0, 3] = (
+        rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32) / 255.0
+    ).reshape(shape)
     for i in range(3):
         cell[0, 4 + i] = rgb[..., i].reshape(shape).astype(np.uint8)
     path = Path(path)
@@ -238,19 +259,24 @@ def read_alignment(path: str | Path) -> np.ndarray:
         except ValueError:
             row = []
         if len(row) != 4:
-            raise XresError(f"alignment file {path} line {i + 1} is {text.strip()!r}; "
-                            f"expected 4 numbers (P_after on lines {P_AFTER_LINES[0] + 1}.."
-                            f"{P_AFTER_LINES[-1] + 1}, a 4 x 4 matrix)")
+            raise XresError(
+                f"alignment file {path} line {i + 1} is {text.strip()!r}; "
+                f"expected 4 numbers (P_after on lines {P_AFTER_LINES[0] + 1}.."
+                f"{P_AFTER_LINES[-1] + 1}, a 4 x 4 matrix)"
+            )
         rows.append(row)
     P = np.array(rows)
     if not np.all(np.isfinite(P)) or not np.allclose(P[3], [0, 0, 0, 1], atol=1e-6):
-        raise XresError(f"P_after in {path} has last row {P[3].tolist()}; expected a rigid "
-                        f"4 x 4 transform ending in 0 0 0 1")
+        raise XresError(
+            f"P_after in {path} has last row {P[3].tolist()}; expected a rigid "
+            f"4 x 4 transform ending in 0 0 0 1"
+        )
     return P
 
 
-def write_alignment(path: str | Path, P_after: np.ndarray,
-                    P_before: np.ndarray | None = None) -> None:
+def write_alignment(
+    path: str | Path, P_after: np.ndarray, P_before: np.ndarray | None = None
+) -> None:
     """Write an alignment file in the release layout (P_after on zero-based lines 7..10)."""
     P_before = np.eye(4) if P_before is None else np.asarray(P_before)
 
@@ -329,21 +355,28 @@ def read_imglist(path: str | Path, variable: str = "ImgList") -> list[ImgListEnt
     mat = _loadmat(path, "ImgList file")
     if variable not in mat:
         keys = sorted(k for k in mat if not k.startswith("__"))
-        raise XresError(f"{path} has no {variable} (variables: {keys}); expected an InLoc "
-                        f"result or shortlist file")
+        raise XresError(
+            f"{path} has no {variable} (variables: {keys}); expected an InLoc "
+            f"result or shortlist file"
+        )
     data = mat[variable]
     names = data.dtype.names or ()
     if not {"queryname", "topNname"} <= set(names):
-        raise XresError(f"{variable} in {path} has fields {list(names)}; expected at least "
-                        f"queryname and topNname")
+        raise XresError(
+            f"{variable} in {path} has fields {list(names)}; expected at least "
+            f"queryname and topNname"
+        )
     entries = []
     for i, rec in enumerate(data.ravel()):
         try:
             top = [_mat_text(n) for n in _mat_cell(rec["topNname"])]
             top = [n for n in top if n]
-            scores = (np.asarray(rec["topNscore"], dtype=float).ravel()
-                      if "topNscore" in names else np.zeros(len(top)))
-            poses = ([_mat_pose(p) for p in _mat_cell(rec["P"])] if "P" in names else [])
+            scores = (
+                np.asarray(rec["topNscore"], dtype=float).ravel()
+                if "topNscore" in names
+                else np.zeros(len(top))
+            )
+            poses = [_mat_pose(p) for p in _mat_cell(rec["P"])] if "P" in names else []
             entries.append(ImgListEntry(_mat_text(rec["queryname"]), top, scores, poses))
         except (ValueError, TypeError, IndexError) as exc:
             raise XresError(f"{variable}({i + 1}) in {path} is malformed: {exc}") from None
@@ -362,8 +395,7 @@ def write_imglist(path: str | Path, entries: list[ImgListEntry]) -> Path:
         poses = np.empty((1, k), dtype=object)
         for j in range(k):
             names[0, j] = str(e.topNname[j])
-            poses[0, j] = (np.asarray(e.P[j], dtype=float) if j < len(e.P)
-                           else NAN_POSE.copy())
+            poses[0, j] = np.asarray(e.P[j], dtype=float) if j < len(e.P) else NAN_POSE.copy()
         scores = np.zeros(k) if len(e.topNscore) != k else np.asarray(e.topNscore, float)
         data[0, i] = (str(e.queryname), names, scores.reshape(1, k), poses)
     path = Path(path)
@@ -397,12 +429,37 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
     R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
     # the eigenvector of the symmetric 4 x 4 matrix K3 (Bar-Itzhack), robust for any R
     m = R
-    K = np.array([
-        [m[0, 0] - m[1, 1] - m[2, 2], m[1, 0] + m[0, 1], m[2, 0] + m[0, 2], m[2, 1] - m[1, 2]],
-        [m[1, 0] + m[0, 1], m[1, 1] - m[0, 0] - m[2, 2], m[2, 1] + m[1, 2], m[0, 2] - m[2, 0]],
-        [m[2, 0] + m[0, 2], m[2, 1] + m[1, 2], m[2, 2] - m[0, 0] - m[1, 1], m[1, 0] - m[0, 1]],
-        [m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], m[0, 0] + m[1, 1] + m[2, 2]],
-    ]) / 3.0
+    K = (
+        np.array(
+            [
+                [
+                    m[0, 0] - m[1, 1] - m[2, 2],
+                    m[1, 0] + m[0, 1],
+                    m[2, 0] + m[0, 2],
+                    m[2, 1] - m[1, 2],
+                ],
+                [
+                    m[1, 0] + m[0, 1],
+                    m[1, 1] - m[0, 0] - m[2, 2],
+                    m[2, 1] + m[1, 2],
+                    m[0, 2] - m[2, 0],
+                ],
+                [
+                    m[2, 0] + m[0, 2],
+                    m[2, 1] + m[1, 2],
+                    m[2, 2] - m[0, 0] - m[1, 1],
+                    m[1, 0] - m[0, 1],
+                ],
+                [
+                    m[2, 1] - m[1, 2],
+                    m[0, 2] - m[2, 0],
+                    m[1, 0] - m[0, 1],
+                    m[0, 0] + m[1, 1] + m[2, 2],
+                ],
+            ]
+        )
+        / 3.0
+    )
     w, V = np.linalg.eigh(K)
     x, y, z, qw = V[:, np.argmax(w)]
     q = np.array([qw, x, y, z])
@@ -412,11 +469,13 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
 def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     """R (3, 3) of a quaternion (qw, qx, qy, qz) (normalised first)."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def read_benchmark_txt(path: str | Path) -> dict[str, np.ndarray]:
@@ -427,8 +486,9 @@ def read_benchmark_txt(path: str | Path) -> dict[str, np.ndarray]:
             continue
         parts = line.split()
         if len(parts) != 8:
-            raise XresError(f"{path} line {n} has {len(parts)} fields; expected 8 "
-                            f"(name qw qx qy qz tx ty tz)")
+            raise XresError(
+                f"{path} line {n} has {len(parts)} fields; expected 8 (name qw qx qy qz tx ty tz)"
+            )
         v = np.array([float(x) for x in parts[1:]])
         R = quaternion_to_rotation(v[:4])
         poses[parts[0]] = np.hstack([R, v[4:, None]])
@@ -461,15 +521,16 @@ def read_ground_truth(path: str | Path) -> dict[str, GroundTruthPose]:
     floors = {m["floor"]: k for k in mat if (m := _REFLIST.match(k))}
     if not floors:
         keys = sorted(k for k in mat if not k.startswith("__"))
-        raise XresError(f"ground truth {path} has no <floor>_RefList variable (found "
-                        f"{keys}); expected DUC1_RefList and DUC2_RefList")
+        raise XresError(
+            f"ground truth {path} has no <floor>_RefList variable (found "
+            f"{keys}); expected DUC1_RefList and DUC2_RefList"
+        )
     gt: dict[str, GroundTruthPose] = {}
     for floor, key in sorted(floors.items()):
         data = mat[key]
         names = data.dtype.names or ()
         if not {"queryname", "P"} <= set(names):
-            raise XresError(f"{key} in {path} has fields {list(names)}; expected queryname "
-                            f"and P")
+            raise XresError(f"{key} in {path} has fields {list(names)}; expected queryname and P")
         for i, rec in enumerate(data.ravel()):
             try:
                 q = _mat_text(rec["queryname"])
@@ -478,11 +539,12 @@ def read_ground_truth(path: str | Path) -> dict[str, GroundTruthPose]:
             except (ValueError, TypeError, IndexError) as exc:
                 raise XresError(f"{key}({i + 1}) in {path} is malformed: {exc}") from None
             if P.shape != (3, 4) or not np.all(np.isfinite(P)):
-                raise XresError(f"{key}({i + 1}) ({q}) in {path} has pose of shape "
-                                f"{P.shape}; expected a finite 3 x 4 [R | t]")
+                raise XresError(
+                    f"{key}({i + 1}) ({q}) in {path} has pose of shape "
+                    f"{P.shape}; expected a finite 3 x 4 [R | t]"
+                )
             if q in gt:
-                raise XresError(f"ground truth {path} lists {q} twice ({gt[q].floor} and "
-                                f"{floor})")
+                raise XresError(f"ground truth {path} lists {q} twice ({gt[q].floor} and {floor})")
             gt[q] = GroundTruthPose(q, floor, P, db)
     return gt
 
@@ -491,15 +553,25 @@ def write_ground_truth(path: str | Path, poses: list[GroundTruthPose]) -> Path:
     """Write ground truth in the official format: one ``<floor>_RefList`` per floor."""
     import scipy.io
 
-    dtype = [("queryname", "O"), ("reldbname", "O"), ("P", "O"), ("label", "O"),
-             ("med_reproj_err", "O")]
+    dtype = [
+        ("queryname", "O"),
+        ("reldbname", "O"),
+        ("P", "O"),
+        ("label", "O"),
+        ("med_reproj_err", "O"),
+    ]
     out = {}
     for floor in sorted({p.floor for p in poses}):
         items = [p for p in poses if p.floor == floor]
         data = np.zeros((1, len(items)), dtype=dtype)
         for i, p in enumerate(items):
-            data[0, i] = (p.queryname, p.reldbname or f"{floor}/unknown.ptx",
-                          np.asarray(p.P, dtype=float), np.array([[1.0]]), np.array([[0.0]]))
+            data[0, i] = (
+                p.queryname,
+                p.reldbname or f"{floor}/unknown.ptx",
+                np.asarray(p.P, dtype=float),
+                np.array([[1.0]]),
+                np.array([[0.0]]),
+            )
         out[f"{floor}_RefList"] = data
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -515,6 +587,7 @@ def read_shortlist(path: str | Path, top: int = 10) -> dict[str, list[str]]:
     """
     entries = read_imglist(path)
     if not entries:
-        raise XresError(f"shortlist {path} lists no query; expected an ImgList with one "
-                        f"entry per query")
+        raise XresError(
+            f"shortlist {path} lists no query; expected an ImgList with one entry per query"
+        )
     return {e.queryname: list(e.topNname[:top]) for e in entries}

@@ -34,9 +34,18 @@ from pathlib import Path
 
 import numpy as np
 
-from xres.data.inloc import (CUTOUT_DIR, QUERY_DIR, GroundTruthPose, ImgListEntry,
-                             alignment_path, scan_path, write_alignment, write_ground_truth,
-                             write_imglist, write_scan)
+from xres.data.inloc import (
+    CUTOUT_DIR,
+    QUERY_DIR,
+    GroundTruthPose,
+    ImgListEntry,
+    alignment_path,
+    scan_path,
+    write_alignment,
+    write_ground_truth,
+    write_imglist,
+    write_scan,
+)
 from xres.errors import XresError
 from xres.eval.pose import query_intrinsics
 from xres.methods.base import Matches
@@ -45,8 +54,15 @@ FLOORS = ("DUC1", "DUC2")
 BUILDING = "DUC"
 PHOTOS = {  # disjoint per floor, so that the other floor's cutouts do not match
     "DUC1": ("astronaut", "coffee", "chelsea", "rocket", "camera", "coins", "gravel"),
-    "DUC2": ("immunohistochemistry", "motorcycle", "retina", "hubble_deep_field", "moon",
-             "cell", "brick"),
+    "DUC2": (
+        "immunohistochemistry",
+        "motorcycle",
+        "retina",
+        "hubble_deep_field",
+        "moon",
+        "cell",
+        "brick",
+    ),
 }
 ROOM = (8.0, 6.0, 3.0)  # x, y, height in metres
 PIXELS_PER_METRE = 160
@@ -68,8 +84,13 @@ class Plane:
     height: float
 
     def to_dict(self) -> dict:
-        return {"origin": list(self.origin), "u": list(self.u), "v": list(self.v),
-                "width": self.width, "height": self.height}
+        return {
+            "origin": list(self.origin),
+            "u": list(self.u),
+            "v": list(self.v),
+            "width": self.width,
+            "height": self.height,
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> Plane:
@@ -90,14 +111,29 @@ class View:
     scan: str = ""
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "kind": self.kind, "floor": self.floor, "scan": self.scan,
-                "K": self.K.tolist(), "P": self.P.tolist(), "width": self.width,
-                "height": self.height}
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "floor": self.floor,
+            "scan": self.scan,
+            "K": self.K.tolist(),
+            "P": self.P.tolist(),
+            "width": self.width,
+            "height": self.height,
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> View:
-        return cls(d["name"], d["kind"], d["floor"], np.array(d["K"]), np.array(d["P"]),
-                   int(d["width"]), int(d["height"]), d.get("scan", ""))
+        return cls(
+            d["name"],
+            d["kind"],
+            d["floor"],
+            np.array(d["K"]),
+            np.array(d["P"]),
+            int(d["width"]),
+            int(d["height"]),
+            d.get("scan", ""),
+        )
 
     @property
     def centre(self) -> np.ndarray:
@@ -113,8 +149,8 @@ class InLocScene:
     gt: Path
     queries: list[str]
     cutouts: list[str]
-    poses: dict[str, np.ndarray] = field(default_factory=dict)   # query -> P (3, 4)
-    floors: dict[str, str] = field(default_factory=dict)         # query -> floor
+    poses: dict[str, np.ndarray] = field(default_factory=dict)  # query -> P (3, 4)
+    floors: dict[str, str] = field(default_factory=dict)  # query -> floor
     shortlists: dict[str, list[str]] = field(default_factory=dict)
 
 
@@ -137,8 +173,9 @@ def _rays(view: View, points: np.ndarray) -> np.ndarray:
     return hom @ M
 
 
-def raycast(planes: list[Plane], centre: np.ndarray, dirs: np.ndarray
-            ) -> tuple[np.ndarray, np.ndarray]:
+def raycast(
+    planes: list[Plane], centre: np.ndarray, dirs: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Nearest hit of rays ``centre + s dirs`` (s > 0): (s (N,), plane index (N,), -1 none)."""
     n = dirs.shape[0]
     best = np.full(n, np.inf)
@@ -152,15 +189,21 @@ def raycast(planes: list[Plane], centre: np.ndarray, dirs: np.ndarray
         # a, b of the hit: (centre - o + s d) . u, without forming the points
         a = (centre - o) @ u + s * (dirs @ u)
         b = (centre - o) @ v + s * (dirs @ v)
-        hit = ((np.abs(denom) > 1e-12) & (s > 1e-9) & (a >= 0) & (a <= pl.width)
-               & (b >= 0) & (b <= pl.height) & (s < best))
+        hit = (
+            (np.abs(denom) > 1e-12)
+            & (s > 1e-9)
+            & (a >= 0)
+            & (a <= pl.width)
+            & (b >= 0)
+            & (b <= pl.height)
+            & (s < best)
+        )
         best[hit] = s[hit]
         index[hit] = k
     return best, index
 
 
-def view_xyz(planes: list[Plane], view: View, points: np.ndarray | None = None
-             ) -> np.ndarray:
+def view_xyz(planes: list[Plane], view: View, points: np.ndarray | None = None) -> np.ndarray:
     """World points seen at pixel centres: (H, W, 3) (or (N, 3) at ``points``), NaN = none."""
     if points is None:
         xs, ys = np.meshgrid(np.arange(view.width), np.arange(view.height))
@@ -174,8 +217,13 @@ def view_xyz(planes: list[Plane], view: View, points: np.ndarray | None = None
     return xyz.reshape(view.height, view.width, 3) if points is None else xyz
 
 
-def render(planes: list[Plane], textures: list[np.ndarray], view: View,
-           supersample: int = 2, background: int = 48) -> np.ndarray:
+def render(
+    planes: list[Plane],
+    textures: list[np.ndarray],
+    view: View,
+    supersample: int = 2,
+    background: int = 48,
+) -> np.ndarray:
     """uint8 RGB (H, W, 3) of the textured planes seen by ``view`` (z-buffered)."""
     import cv2
 
@@ -200,22 +248,28 @@ def render(planes: list[Plane], textures: list[np.ndarray], view: View,
         # 1/z is affine in pixels on a plane: (n_c . K^-1 [x, y, 1]) / (n_c . o_c)
         coef = (n_c @ Kinv) / (n_c @ o_c)
         inv_depth = coef[0] * xs[None, :] + coef[1] * ys[:, None] + coef[2]
-        cover = cv2.warpPerspective(np.ones((th, tw), np.uint8), A, (W, H),
-                                    flags=cv2.INTER_NEAREST, borderValue=0)
+        cover = cv2.warpPerspective(
+            np.ones((th, tw), np.uint8), A, (W, H), flags=cv2.INTER_NEAREST, borderValue=0
+        )
         use = (cover > 0) & (inv_depth > zbuf)
         if not use.any():
             continue
-        colour = cv2.warpPerspective(tex, A, (W, H), flags=cv2.INTER_LINEAR,
-                                     borderMode=cv2.BORDER_REPLICATE)
+        colour = cv2.warpPerspective(
+            tex, A, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
         np.copyto(image, colour, where=use[:, :, None])
         np.copyto(zbuf, inv_depth, where=use)
     small = cv2.resize(image, (view.width, view.height), interpolation=cv2.INTER_AREA)
     return np.clip(np.rint(small), 0, 255).astype(np.uint8)
 
 
-def scan_cloud(planes: list[Plane], textures: list[np.ndarray], centre: np.ndarray,
-               step_deg: float = 0.5, blur_texels: float = 2.0
-               ) -> tuple[np.ndarray, np.ndarray]:
+def scan_cloud(
+    planes: list[Plane],
+    textures: list[np.ndarray],
+    centre: np.ndarray,
+    step_deg: float = 0.5,
+    blur_texels: float = 2.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """A laser scan from ``centre``: (rows, cols, 3) world points (NaN where a ray hits
     nothing) and (rows, cols, 3) uint8 colours, every ``step_deg`` in azimuth (columns) and
     elevation (rows, +90 to -90 degrees)."""
@@ -264,8 +318,9 @@ def _photo(name: str) -> np.ndarray:
     return to_rgb(np.ascontiguousarray(img), source=f"skimage.data.{name}")
 
 
-def _mosaic(width_px: int, height_px: int, photos: list[np.ndarray],
-            rng: np.random.Generator) -> np.ndarray:
+def _mosaic(
+    width_px: int, height_px: int, photos: list[np.ndarray], rng: np.random.Generator
+) -> np.ndarray:
     """Rows of randomly cropped, flipped and tinted photographs filling width x height."""
     import cv2
 
@@ -279,12 +334,15 @@ def _mosaic(width_px: int, height_px: int, photos: list[np.ndarray],
             ch = int(rng.integers(int(0.6 * h), h + 1))
             cw = int(rng.integers(int(0.6 * w), w + 1))
             y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
-            tile = img[y0:y0 + ch, x0:x0 + cw]
+            tile = img[y0 : y0 + ch, x0 : x0 + cw]
             if rng.random() < 0.5:
                 tile = tile[:, ::-1]
             scale = row_h / ch
-            tile = cv2.resize(np.ascontiguousarray(tile), (max(8, int(cw * scale)), row_h),
-                              interpolation=cv2.INTER_AREA)
+            tile = cv2.resize(
+                np.ascontiguousarray(tile),
+                (max(8, int(cw * scale)), row_h),
+                interpolation=cv2.INTER_AREA,
+            )
             tint = rng.uniform(0.75, 1.15, size=3)
             row.append(np.clip(tile * tint, 0, 255).astype(np.uint8))
             x += tile.shape[1]
@@ -298,19 +356,21 @@ def room(floor: str, rng: np.random.Generator) -> tuple[list[Plane], list[np.nda
     Lx, Ly, Hz = ROOM
     photos = [_photo(n) for n in PHOTOS[floor]]
     planes = [
-        Plane((0, 0, Hz), (1, 0, 0), (0, 0, -1), Lx, Hz),      # wall y = 0
-        Plane((Lx, Ly, Hz), (-1, 0, 0), (0, 0, -1), Lx, Hz),   # wall y = Ly
-        Plane((0, Ly, Hz), (0, -1, 0), (0, 0, -1), Ly, Hz),    # wall x = 0
-        Plane((Lx, 0, Hz), (0, 1, 0), (0, 0, -1), Ly, Hz),     # wall x = Lx
-        Plane((0, 0, 0), (1, 0, 0), (0, 1, 0), Lx, Ly),        # floor
+        Plane((0, 0, Hz), (1, 0, 0), (0, 0, -1), Lx, Hz),  # wall y = 0
+        Plane((Lx, Ly, Hz), (-1, 0, 0), (0, 0, -1), Lx, Hz),  # wall y = Ly
+        Plane((0, Ly, Hz), (0, -1, 0), (0, 0, -1), Ly, Hz),  # wall x = 0
+        Plane((Lx, 0, Hz), (0, 1, 0), (0, 0, -1), Ly, Hz),  # wall x = Lx
+        Plane((0, 0, 0), (1, 0, 0), (0, 1, 0), Lx, Ly),  # floor
     ]
     # a free-standing panel, off-centre, at an angle
     a = np.radians(rng.uniform(20, 70))
     cx, cy = rng.uniform(0.35 * Lx, 0.65 * Lx), rng.uniform(0.3 * Ly, 0.45 * Ly)
     u = (float(np.cos(a)), float(np.sin(a)), 0.0)
     planes.append(Plane((cx - 0.6 * u[0], cy - 0.6 * u[1], 1.8), u, (0, 0, -1), 1.2, 1.4))
-    textures = [_mosaic(int(p.width * PIXELS_PER_METRE), int(p.height * PIXELS_PER_METRE),
-                        photos, rng) for p in planes]
+    textures = [
+        _mosaic(int(p.width * PIXELS_PER_METRE), int(p.height * PIXELS_PER_METRE), photos, rng)
+        for p in planes
+    ]
     return planes, textures
 
 
@@ -318,8 +378,9 @@ def _rigid(rng: np.random.Generator) -> np.ndarray:
     """A random 4 x 4 rigid transform (scan to world): any yaw, a small tilt, a shift."""
     from scipy.spatial.transform import Rotation
 
-    R = Rotation.from_euler("zyx", [rng.uniform(-180, 180), rng.uniform(-3, 3),
-                                    rng.uniform(-3, 3)], degrees=True).as_matrix()
+    R = Rotation.from_euler(
+        "zyx", [rng.uniform(-180, 180), rng.uniform(-3, 3), rng.uniform(-3, 3)], degrees=True
+    ).as_matrix()
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = rng.uniform(-20, 20, size=3)
@@ -334,8 +395,13 @@ def _overlap(planes: list[Plane], query_xyz: np.ndarray, view: View) -> float:
     z = cam[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = (cam @ view.K.T)[:, :2] / z[:, None]
-    inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] <= view.width - 1) & \
-             (uv[:, 1] >= 0) & (uv[:, 1] <= view.height - 1)
+    inside = (
+        (z > 1e-6)
+        & (uv[:, 0] >= 0)
+        & (uv[:, 0] <= view.width - 1)
+        & (uv[:, 1] >= 0)
+        & (uv[:, 1] <= view.height - 1)
+    )
     if not inside.any():
         return 0.0
     s, _ = raycast(planes, view.centre, _rays(view, uv[inside]))
@@ -344,10 +410,18 @@ def _overlap(planes: list[Plane], query_xyz: np.ndarray, view: View) -> float:
 
 
 # -- the scene ---------------------------------------------------------------------------
-def make_inloc_scene(out_dir: str | Path, seed: int = 0, size: tuple[int, int] = (640, 480),
-                     queries_per_floor: int = 3, scans_per_floor: int = 2,
-                     yaw_step: int = 60, shortlist_size: int = 10, distractors: int = 2,
-                     jpeg_quality: int = 95, scan_step_deg: float | None = 0.5) -> InLocScene:
+def make_inloc_scene(
+    out_dir: str | Path,
+    seed: int = 0,
+    size: tuple[int, int] = (640, 480),
+    queries_per_floor: int = 3,
+    scans_per_floor: int = 2,
+    yaw_step: int = 60,
+    shortlist_size: int = 10,
+    distractors: int = 2,
+    jpeg_quality: int = 95,
+    scan_step_deg: float | None = 0.5,
+) -> InLocScene:
     """Write a synthetic InLoc-like scene under ``out_dir`` (see the module docstring).
 
     Args:
@@ -390,18 +464,19 @@ def make_inloc_scene(out_dir: str | Path, seed: int = 0, size: tuple[int, int] =
             if scan_step_deg is not None:
                 xyz_w, rgb = scan_cloud(planes, textures, centre, scan_step_deg)
                 xyz_s = xyz_w @ to_scan[:3, :3].T + to_scan[:3, 3]
-                write_scan(scan_path(out, f"{floor}/{scan}/{BUILDING}_cutout_{scan}_0_0.jpg"),
-                           xyz_s, rgb)
+                write_scan(
+                    scan_path(out, f"{floor}/{scan}/{BUILDING}_cutout_{scan}_0_0.jpg"), xyz_s, rgb
+                )
             for yaw in range(0, 360, yaw_step):
                 name = f"{floor}/{scan}/{BUILDING}_cutout_{scan}_{yaw}_0.jpg"
                 view = View(name, "cutout", floor, K_cut, look(centre, yaw), W, H, scan)
                 views.append(view)
                 xyz = view_xyz(planes, view)
                 xyz_scan = xyz @ to_scan[:3, :3].T + to_scan[:3, 3]
-                _write_jpeg(out / CUTOUT_DIR / name, render(planes, textures, view),
-                            jpeg_quality)
-                scipy.io.savemat(str(out / CUTOUT_DIR / (name + ".mat")),
-                                 {"XYZcut": xyz_scan.astype(np.float32)})
+                _write_jpeg(out / CUTOUT_DIR / name, render(planes, textures, view), jpeg_quality)
+                scipy.io.savemat(
+                    str(out / CUTOUT_DIR / (name + ".mat")), {"XYZcut": xyz_scan.astype(np.float32)}
+                )
 
     cutout_views = {v.name: v for v in views}
     qi = 1000
@@ -413,13 +488,13 @@ def make_inloc_scene(out_dir: str | Path, seed: int = 0, size: tuple[int, int] =
             scan, centre = scans[floor][k % len(scans[floor])]
             view = _query_view(planes, rng, centre, yaw_step, K_q, W, H, floor, f"IMG_{qi}.JPG")
             qi += 1
-            _write_jpeg(out / QUERY_DIR / view.name, render(planes, textures, view),
-                        jpeg_quality)
+            _write_jpeg(out / QUERY_DIR / view.name, render(planes, textures, view), jpeg_quality)
             xs, ys = np.meshgrid(np.arange(0, W, step), np.arange(0, H, step))
             q_xyz = view_xyz(planes, view, np.stack([xs.ravel(), ys.ravel()], 1))
             q_xyz = q_xyz[np.all(np.isfinite(q_xyz), axis=1)]
-            same = [(n, _overlap(planes, q_xyz, v)) for n, v in cutout_views.items()
-                    if v.floor == floor]
+            same = [
+                (n, _overlap(planes, q_xyz, v)) for n, v in cutout_views.items() if v.floor == floor
+            ]
             same.sort(key=lambda item: -item[1])
             other = [n for n, v in cutout_views.items() if v.floor != floor]
             n_dis = min(distractors, len(other), shortlist_size)
@@ -435,21 +510,31 @@ def make_inloc_scene(out_dir: str | Path, seed: int = 0, size: tuple[int, int] =
             poses[view.name] = view.P
             floors[view.name] = floor
             shortlists[view.name] = names
-            gts.append(GroundTruthPose(view.name, floor, view.P,
-                                       f"{floor}/{BUILDING}_scan_{scan}.ptx"))
+            gts.append(
+                GroundTruthPose(view.name, floor, view.P, f"{floor}/{BUILDING}_scan_{scan}.ptx")
+            )
             views.append(view)
 
-    shortlist = write_imglist(out / SHORTLIST_FILE, [
-        ImgListEntry(q, shortlists[q], np.array(
-            [1.0 if i == 0 else 1.0 - i / 20 for i in range(len(shortlists[q]))]))
-        for q in queries])
+    shortlist = write_imglist(
+        out / SHORTLIST_FILE,
+        [
+            ImgListEntry(
+                q,
+                shortlists[q],
+                np.array([1.0 if i == 0 else 1.0 - i / 20 for i in range(len(shortlists[q]))]),
+            )
+            for q in queries
+        ],
+    )
     gt = write_ground_truth(out / GT_FILE, gts)
-    meta = {"version": 1, "seed": seed, "floors": {f: [p.to_dict() for p in scenes[f][0]]
-                                                   for f in FLOORS},
-            "views": [v.to_dict() for v in views]}
+    meta = {
+        "version": 1,
+        "seed": seed,
+        "floors": {f: [p.to_dict() for p in scenes[f][0]] for f in FLOORS},
+        "views": [v.to_dict() for v in views],
+    }
     (out / SCENE_FILE).write_text(json.dumps(meta, indent=1))
-    return InLocScene(out, shortlist, gt, queries, list(cutout_views), poses, floors,
-                      shortlists)
+    return InLocScene(out, shortlist, gt, queries, list(cutout_views), poses, floors, shortlists)
 
 
 def _query_view(planes, rng, centre, yaw_step, K, W, H, floor, name) -> View:
@@ -476,8 +561,9 @@ def _write_jpeg(path: Path, rgb: np.ndarray, quality: int) -> None:
     import cv2
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    ok, data = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]),
-                            [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    ok, data = cv2.imencode(
+        ".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+    )
     if not ok:
         raise XresError(f"could not encode {path}")
     path.write_bytes(data.tobytes())
@@ -506,16 +592,21 @@ class SceneMatcher:
         self.root = Path(root)
         meta_path = self.root / SCENE_FILE
         if not meta_path.exists():
-            raise FileNotFoundError(f"not a synthetic InLoc scene: {meta_path} is missing "
-                                    f"(make one with make_inloc_scene)")
+            raise FileNotFoundError(
+                f"not a synthetic InLoc scene: {meta_path} is missing "
+                f"(make one with make_inloc_scene)"
+            )
         meta = json.loads(meta_path.read_text())
         self.planes = {f: [Plane.from_dict(p) for p in ps] for f, ps in meta["floors"].items()}
         self.step = int(step)
         self.views: dict[str, View] = {}
         for d in meta["views"]:
             view = View.from_dict(d)
-            path = (self.root / QUERY_DIR / view.name if view.kind == "query"
-                    else self.root / CUTOUT_DIR / view.name)
+            path = (
+                self.root / QUERY_DIR / view.name
+                if view.kind == "query"
+                else self.root / CUTOUT_DIR / view.name
+            )
             if path.exists():
                 self.views[_image_key(read_image(path))] = view
 
@@ -525,19 +616,16 @@ class SceneMatcher:
     def _view(self, image: np.ndarray) -> View:
         view = self.views.get(_image_key(image))
         if view is None:
-            raise XresError(f"image {image.shape} is not one of the scene's images "
-                            f"({self.root})")
+            raise XresError(f"image {image.shape} is not one of the scene's images ({self.root})")
         return view
 
-    def match(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int,
-              top: int) -> Matches:
+    def match(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int, top: int) -> Matches:
         a, b = self._view(image_A), self._view(image_B)
         empty = Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
         if a.floor != b.floor:
             return empty
         planes = self.planes[a.floor]
-        xs, ys = np.meshgrid(np.arange(0, b.width, self.step),
-                             np.arange(0, b.height, self.step))
+        xs, ys = np.meshgrid(np.arange(0, b.width, self.step), np.arange(0, b.height, self.step))
         kp_b = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(float)
         X = view_xyz(planes, b, kp_b)
         ok = np.all(np.isfinite(X), axis=1)
@@ -546,8 +634,12 @@ class SceneMatcher:
         z = cam[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             kp_a = (cam @ a.K.T)[:, :2] / z[:, None]
-        inside = (z > 1e-6) & np.all(kp_a >= 0, axis=1) & (kp_a[:, 0] <= a.width - 1) & \
-                 (kp_a[:, 1] <= a.height - 1)
+        inside = (
+            (z > 1e-6)
+            & np.all(kp_a >= 0, axis=1)
+            & (kp_a[:, 0] <= a.width - 1)
+            & (kp_a[:, 1] <= a.height - 1)
+        )
         kp_a, kp_b, z = kp_a[inside], kp_b[inside], z[inside]
         if len(z):
             s, _ = raycast(planes, a.centre, _rays(a, kp_a))

@@ -34,8 +34,19 @@ from xres.errors import XresError
 
 GENERATOR_VERSION = 1
 EVAL_IMAGES = ("astronaut", "coffee", "chelsea", "rocket")
-TRAIN_IMAGES = ("camera", "brick", "grass", "gravel", "coins", "moon", "hubble_deep_field",
-                "immunohistochemistry", "retina", "motorcycle_left", "motorcycle_right")
+TRAIN_IMAGES = (
+    "camera",
+    "brick",
+    "grass",
+    "gravel",
+    "coins",
+    "moon",
+    "hubble_deep_field",
+    "immunohistochemistry",
+    "retina",
+    "motorcycle_left",
+    "motorcycle_right",
+)
 DEFAULT_SIZE = 640
 N_IMAGES = 6
 
@@ -45,8 +56,9 @@ def load_photo(name: str) -> np.ndarray:
     from skimage import data
 
     if name not in EVAL_IMAGES + TRAIN_IMAGES:
-        raise XresError(f"unknown photograph {name!r}; expected one of "
-                        f"{', '.join(EVAL_IMAGES + TRAIN_IMAGES)}")
+        raise XresError(
+            f"unknown photograph {name!r}; expected one of {', '.join(EVAL_IMAGES + TRAIN_IMAGES)}"
+        )
     if name.startswith("motorcycle_"):
         left, right, _ = data.stereo_motorcycle()
         image = left if name.endswith("left") else right
@@ -69,8 +81,14 @@ def _frame(h: int, w: int) -> np.ndarray:
 
 
 def _rect(cx: float, cy: float, half_w: float, half_h: float) -> np.ndarray:
-    return np.array([[cx - half_w, cy - half_h], [cx + half_w, cy - half_h],
-                     [cx + half_w, cy + half_h], [cx - half_w, cy + half_h]])
+    return np.array(
+        [
+            [cx - half_w, cy - half_h],
+            [cx + half_w, cy - half_h],
+            [cx + half_w, cy + half_h],
+            [cx - half_w, cy + half_h],
+        ]
+    )
 
 
 def _convex_same_orientation(quad: np.ndarray) -> bool:
@@ -82,15 +100,17 @@ def _convex_same_orientation(quad: np.ndarray) -> bool:
 def _homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     import cv2
 
-    return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32)
-                                       ).astype(np.float64)
+    return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32)).astype(
+        np.float64
+    )
 
 
-def _view_quad(rng: np.random.Generator, ws: int, hs: int, base_half: tuple[float, float],
-               strength: float) -> np.ndarray:
+def _view_quad(
+    rng: np.random.Generator, ws: int, hs: int, base_half: tuple[float, float], strength: float
+) -> np.ndarray:
     """A convex quadrilateral inside the photograph (ws x hs): where a view samples from."""
     for attempt in range(400):
-        s = strength * (0.985 ** attempt)  # relax slowly when the view does not fit
+        s = strength * (0.985**attempt)  # relax slowly when the view does not fit
         scale = np.exp(rng.uniform(-1, 1) * np.log(1.6) * s)
         theta = np.deg2rad(rng.uniform(-35, 35) * s)
         hw, hh = base_half[0] * scale, base_half[1] * scale
@@ -101,18 +121,22 @@ def _view_quad(rng: np.random.Generator, ws: int, hs: int, base_half: tuple[floa
         tilt = rng.uniform(0, 0.55) * s
         side = rng.integers(4)
         if side == 0:
-            quad[[0, 1], 0] *= 1 - tilt   # top shorter
+            quad[[0, 1], 0] *= 1 - tilt  # top shorter
         elif side == 1:
-            quad[[2, 3], 0] *= 1 - tilt   # bottom shorter
+            quad[[2, 3], 0] *= 1 - tilt  # bottom shorter
         elif side == 2:
-            quad[[0, 3], 1] *= 1 - tilt   # left shorter
+            quad[[0, 3], 1] *= 1 - tilt  # left shorter
         else:
-            quad[[1, 2], 1] *= 1 - tilt   # right shorter
+            quad[[1, 2], 1] *= 1 - tilt  # right shorter
         quad += rng.uniform(-0.15, 0.15, size=(4, 2)) * np.array([hw, hh]) * s
         c, si = np.cos(theta), np.sin(theta)
         quad = quad @ np.array([[c, si], [-si, c]]) + np.array([cx, cy])
-        inside = (quad[:, 0].min() >= 0 and quad[:, 1].min() >= 0
-                  and quad[:, 0].max() <= ws - 1 and quad[:, 1].max() <= hs - 1)
+        inside = (
+            quad[:, 0].min() >= 0
+            and quad[:, 1].min() >= 0
+            and quad[:, 0].max() <= ws - 1
+            and quad[:, 1].max() <= hs - 1
+        )
         if inside and _convex_same_orientation(quad):
             return quad
     raise RuntimeError("could not place a view inside the photograph")  # not reached
@@ -121,14 +145,19 @@ def _view_quad(rng: np.random.Generator, ws: int, hs: int, base_half: tuple[floa
 def _warp(photo: np.ndarray, frame_to_photo: np.ndarray, h: int, w: int) -> np.ndarray:
     import cv2
 
-    return cv2.warpPerspective(photo, frame_to_photo, (w, h),
-                               flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
-                               borderMode=cv2.BORDER_REFLECT)
+    return cv2.warpPerspective(
+        photo,
+        frame_to_photo,
+        (w, h),
+        flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REFLECT,
+    )
 
 
 # -- photometry --------------------------------------------------------------------------
-def _photometric(image: np.ndarray, rng: np.random.Generator, strength: float,
-                 night: bool) -> np.ndarray:
+def _photometric(
+    image: np.ndarray, rng: np.random.Generator, strength: float, night: bool
+) -> np.ndarray:
     import cv2
 
     x = image.astype(np.float32) / 255.0
@@ -157,8 +186,9 @@ def _out_size(hs: int, ws: int, size: int) -> tuple[int, int]:
     return max(16, round(hs * scale)), max(16, round(ws * scale))
 
 
-def make_sequence(folder: Path, split: str, photo: np.ndarray, rng: np.random.Generator,
-                  size: int = DEFAULT_SIZE) -> None:
+def make_sequence(
+    folder: Path, split: str, photo: np.ndarray, rng: np.random.Generator, size: int = DEFAULT_SIZE
+) -> None:
     """Write one sequence (6 images, 5 homographies) into ``folder``."""
     import cv2
 
@@ -178,8 +208,9 @@ def make_sequence(folder: Path, split: str, photo: np.ndarray, rng: np.random.Ge
             H = np.linalg.inv(to_photo_k) @ to_photo_1
             Hs.append(H / H[2, 2])
     else:
-        base = cv2.resize(photo, (w, h), interpolation=cv2.INTER_AREA if max(hs, ws) > size
-                          else cv2.INTER_CUBIC)
+        base = cv2.resize(
+            photo, (w, h), interpolation=cv2.INTER_AREA if max(hs, ws) > size else cv2.INTER_CUBIC
+        )
         images.append(base)
         night_k = int(rng.integers(4, N_IMAGES + 1))  # at least one night-like image
         for k in range(2, N_IMAGES + 1):
@@ -206,9 +237,14 @@ def sequence_plan(sequences: int, images: tuple[str, ...]) -> list[tuple[str, st
     return plan
 
 
-def make_synthetic(out: str | Path, sequences: int = 8, seed: int = 0,
-                   size: int = DEFAULT_SIZE, images: tuple[str, ...] = EVAL_IMAGES,
-                   progress=None) -> Path:
+def make_synthetic(
+    out: str | Path,
+    sequences: int = 8,
+    seed: int = 0,
+    size: int = DEFAULT_SIZE,
+    images: tuple[str, ...] = EVAL_IMAGES,
+    progress=None,
+) -> Path:
     """Write a synthetic HPatches-layout set into ``out``; returns ``out``.
 
     ``progress`` is an optional ``advance()`` callable called once per sequence.
@@ -234,8 +270,13 @@ def make_synthetic(out: str | Path, sequences: int = 8, seed: int = 0,
         for j, (name, photo_name) in enumerate(sequence_plan(sequences, tuple(images))):
             if photo_name not in photos:
                 photos[photo_name] = load_photo(photo_name)
-            make_sequence(partial / name, name[0], photos[photo_name],
-                          np.random.default_rng([seed, j]), size=size)
+            make_sequence(
+                partial / name,
+                name[0],
+                photos[photo_name],
+                np.random.default_rng([seed, j]),
+                size=size,
+            )
             if progress:
                 progress()
         params = synth_params(sequences, seed, size, images)
@@ -245,14 +286,20 @@ def make_synthetic(out: str | Path, sequences: int = 8, seed: int = 0,
         os.replace(partial, out)
     except OSError as exc:
         shutil.rmtree(partial, ignore_errors=True)
-        raise XresError(f"cannot write the synthetic set {out}: {exc}; free some space or "
-                        f"choose another folder") from None
+        raise XresError(
+            f"cannot write the synthetic set {out}: {exc}; free some space or choose another folder"
+        ) from None
     return out
 
 
 def synth_params(sequences: int, seed: int, size: int, images) -> dict:
-    return {"generator": GENERATOR_VERSION, "sequences": int(sequences), "seed": int(seed),
-            "size": int(size), "images": list(images)}
+    return {
+        "generator": GENERATOR_VERSION,
+        "sequences": int(sequences),
+        "seed": int(seed),
+        "size": int(size),
+        "images": list(images),
+    }
 
 
 class SyntheticSet(HPatches):
@@ -265,9 +312,11 @@ class SyntheticSet(HPatches):
         try:
             self.params = json.loads((root / "synth.json").read_text())
         except (OSError, ValueError):
-            raise XresError(f"{root} is not a synthetic set (no readable synth.json): give "
-                            f"a new or empty folder to make one there, or one made by 'xres "
-                            f"synth'") from None
+            raise XresError(
+                f"{root} is not a synthetic set (no readable synth.json): give "
+                f"a new or empty folder to make one there, or one made by 'xres "
+                f"synth'"
+            ) from None
         super().__init__(root, sequences=["[iv]_*"])
 
     def fingerprint(self) -> str:
@@ -279,8 +328,13 @@ class SyntheticSet(HPatches):
         return {**super().info(), "params": self.params}
 
 
-def open_synthetic(root: str | Path | None = None, sequences: int = 6, seed: int = 0,
-                   size: int = DEFAULT_SIZE, **_ignored) -> SyntheticSet:
+def open_synthetic(
+    root: str | Path | None = None,
+    sequences: int = 6,
+    seed: int = 0,
+    size: int = DEFAULT_SIZE,
+    **_ignored,
+) -> SyntheticSet:
     """The synthetic set at ``root``, made there first when it does not exist; without
     ``root``, the one cached for these parameters (made on first use) under
     :func:`cache_root`."""

@@ -24,8 +24,10 @@ import numpy as np
 
 from xres.errors import XresError
 
-FORMATS = ("a .txt with lines 'MMA_i ...', 'MMA_v ...', 'MMA ...' (10 values each)",
-           "a D2-Net .npy cache (i_err, v_err, stats) with thresholds 1..15")
+FORMATS = (
+    "a .txt with lines 'MMA_i ...', 'MMA_v ...', 'MMA ...' (10 values each)",
+    "a D2-Net .npy cache (i_err, v_err, stats) with thresholds 1..15",
+)
 N_PAIRS = {"i": 260, "v": 280}  # official 540 HPatches pairs
 
 

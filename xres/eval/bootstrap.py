@@ -53,13 +53,13 @@ class Bootstrap:
     resolutions: tuple[int, ...]
     resamples: int
     seed: int
-    n_pairs: dict[str, int]             # pairs per split ("i", "v")
-    interval: dict[str, np.ndarray]     # split ("i", "v", "overall") -> (R, 2) lo, hi
-    p_best: np.ndarray                  # (R,)
-    x: int                              # the X the differences are taken from
-    p_not_below: np.ndarray             # (R,) fraction of resamples with area(X)-area(r) <= 0
-    diff_q05: np.ndarray                # (R,) 5% quantile of area(X) - area(r)
-    as_good: np.ndarray                 # (R,) bool
+    n_pairs: dict[str, int]  # pairs per split ("i", "v")
+    interval: dict[str, np.ndarray]  # split ("i", "v", "overall") -> (R, 2) lo, hi
+    p_best: np.ndarray  # (R,)
+    x: int  # the X the differences are taken from
+    p_not_below: np.ndarray  # (R,) fraction of resamples with area(X)-area(r) <= 0
+    diff_q05: np.ndarray  # (R,) 5% quantile of area(X) - area(r)
+    as_good: np.ndarray  # (R,) bool
     cheapest: int
 
     def at(self, resolution: int) -> int:
@@ -69,13 +69,14 @@ class Bootstrap:
 def check_resamples(n: int, option: str = "--bootstrap") -> int:
     """The number of resamples a user asked for (0: no bootstrap); XresError if negative."""
     if n < 0:
-        raise XresError(f"{option} is the number of bootstrap resamples, 0 (none) or more, "
-                        f"e.g. {option} {DEFAULT_RESAMPLES}; got {n}")
+        raise XresError(
+            f"{option} is the number of bootstrap resamples, 0 (none) or more, "
+            f"e.g. {option} {DEFAULT_RESAMPLES}; got {n}"
+        )
     return int(n)
 
 
-def area_weights(n_thresholds: int = len(THRESHOLDS), upto: int = AREA_THRESHOLDS
-                 ) -> np.ndarray:
+def area_weights(n_thresholds: int = len(THRESHOLDS), upto: int = AREA_THRESHOLDS) -> np.ndarray:
     """Trapezoid weights (n_thresholds,) so that ``curve @ w`` is the area over 1..``upto``."""
     w = np.zeros(n_thresholds)
     w[:upto] = 1.0
@@ -83,8 +84,9 @@ def area_weights(n_thresholds: int = len(THRESHOLDS), upto: int = AREA_THRESHOLD
     return w
 
 
-def curves_array(rows: Sequence[PairRow], pairs: Sequence[str], resolutions: Sequence[int]
-                 ) -> np.ndarray:
+def curves_array(
+    rows: Sequence[PairRow], pairs: Sequence[str], resolutions: Sequence[int]
+) -> np.ndarray:
     """Per-pair MMA curves (len(pairs), len(resolutions), 10) from ``ok`` rows.
 
     Raises:
@@ -98,8 +100,10 @@ def curves_array(rows: Sequence[PairRow], pairs: Sequence[str], resolutions: Seq
             out[index[r.pair], slot[int(r.resolution)]] = pair_mma(r.correct, r.n_matches)
     if np.isnan(out).any():
         p, j = np.argwhere(np.isnan(out[..., 0]))[0]
-        raise ValueError(f"pair {pairs[p]} has no ok row at {resolutions[j]} px; only "
-                         f"comparable resolutions can be bootstrapped")
+        raise ValueError(
+            f"pair {pairs[p]} has no ok row at {resolutions[j]} px; only "
+            f"comparable resolutions can be bootstrapped"
+        )
     return out
 
 
@@ -117,9 +121,14 @@ def _order_stat(sorted_values: np.ndarray, q: float) -> np.ndarray:
     return sorted_values[k - 1]
 
 
-def paired_bootstrap(curves: np.ndarray, splits: Sequence[str], resolutions: Sequence[int],
-                     resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED,
-                     x: int | None = None) -> Bootstrap:
+def paired_bootstrap(
+    curves: np.ndarray,
+    splits: Sequence[str],
+    resolutions: Sequence[int],
+    resamples: int = DEFAULT_RESAMPLES,
+    seed: int = DEFAULT_SEED,
+    x: int | None = None,
+) -> Bootstrap:
     """Paired, split-stratified bootstrap of the areas (see the module docstring).
 
     Args:
@@ -135,15 +144,17 @@ def paired_bootstrap(curves: np.ndarray, splits: Sequence[str], resolutions: Seq
     splits = np.asarray(splits)
     res = tuple(int(r) for r in resolutions)
     if curves.ndim != 3 or curves.shape[:2] != (len(splits), len(res)) or not len(res):
-        raise ValueError(f"curves must be (pairs, resolutions, thresholds) with "
-                         f"{len(splits)} pairs and {len(res)} resolutions, got {curves.shape}")
+        raise ValueError(
+            f"curves must be (pairs, resolutions, thresholds) with "
+            f"{len(splits)} pairs and {len(res)} resolutions, got {curves.shape}"
+        )
     if list(res) != sorted(set(res)):
         raise ValueError(f"resolutions must be increasing, got {list(res)}")
     if resamples < 1:
         raise ValueError(f"resamples must be at least 1, got {resamples}")
     if not len(splits) or not set(splits.tolist()) <= set(SPLIT_ORDER):
         raise ValueError(f"splits must be 'i' or 'v', one per pair, got {sorted(set(splits))}")
-    per_pair = curves @ area_weights(curves.shape[2])          # (P, R)
+    per_pair = curves @ area_weights(curves.shape[2])  # (P, R)
     # centred on the first pair, so pairs that are all alike give exactly zero width
     centre = per_pair[0]
     centred = per_pair - centre
@@ -154,7 +165,7 @@ def paired_bootstrap(curves: np.ndarray, splits: Sequence[str], resolutions: Seq
         counts[split] = len(members)
         if len(members):
             weights = resample_counts(len(members), resamples, rng).astype(np.float64)
-            sums[split] = weights @ centred[members]              # (B, R)
+            sums[split] = weights @ centred[members]  # (B, R)
     areas = {s: centre + sums[s] / counts[s] for s in sums}
     areas["overall"] = centre + sum(sums.values()) / sum(counts.values())
     tail = (1 - LEVEL) / 2
@@ -164,8 +175,9 @@ def paired_bootstrap(curves: np.ndarray, splits: Sequence[str], resolutions: Seq
             interval[split] = np.full((len(res), 2), np.nan)
             continue
         ordered = np.sort(areas[split], axis=0)
-        interval[split] = np.stack([_order_stat(ordered, tail),
-                                    _order_stat(ordered, 1 - tail)], axis=1)
+        interval[split] = np.stack(
+            [_order_stat(ordered, tail), _order_stat(ordered, 1 - tail)], axis=1
+        )
     overall = np.round(areas["overall"], TIE_DECIMALS)
     p_best = np.bincount(np.argmax(overall, axis=1), minlength=len(res)) / resamples
     if x is None:
@@ -173,12 +185,20 @@ def paired_bootstrap(curves: np.ndarray, splits: Sequence[str], resolutions: Seq
         x = res[int(np.argmax(full))]
     if int(x) not in res:
         raise ValueError(f"X = {x} is not one of the resolutions {list(res)}")
-    diff = overall[:, [res.index(int(x))]] - overall              # (B, R)
+    diff = overall[:, [res.index(int(x))]] - overall  # (B, R)
     below = np.count_nonzero(diff <= 0, axis=0)
     needed = math.ceil(round(ALPHA * resamples, 9))
     as_good = below >= needed
     return Bootstrap(
-        resolutions=res, resamples=int(resamples), seed=int(seed), n_pairs=counts,
-        interval=interval, p_best=p_best, x=int(x), p_not_below=below / resamples,
-        diff_q05=_order_stat(np.sort(diff, axis=0), ALPHA), as_good=as_good,
-        cheapest=res[int(np.flatnonzero(as_good)[0])])
+        resolutions=res,
+        resamples=int(resamples),
+        seed=int(seed),
+        n_pairs=counts,
+        interval=interval,
+        p_best=p_best,
+        x=int(x),
+        p_not_below=below / resamples,
+        diff_q05=_order_stat(np.sort(diff, axis=0), ALPHA),
+        as_good=as_good,
+        cheapest=res[int(np.flatnonzero(as_good)[0])],
+    )

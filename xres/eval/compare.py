@@ -41,11 +41,11 @@ def tau_minus_values(tau_plus: float, step: float = TAU_STEP) -> np.ndarray:
     return np.round(np.arange(n + 1) * step, 10)
 
 
-def criterion(ratios_A: np.ndarray, ratios_B: np.ndarray, tau_minus: float,
-              tau_plus: float) -> int:
+def criterion(ratios_A: np.ndarray, ratios_B: np.ndarray, tau_minus: float, tau_plus: float) -> int:
     """N(tau-; tau+, A, B): pairs with A > tau+ and B < tau- (aligned arrays)."""
-    return int(np.count_nonzero((np.asarray(ratios_A) > tau_plus)
-                                & (np.asarray(ratios_B) < tau_minus)))
+    return int(
+        np.count_nonzero((np.asarray(ratios_A) > tau_plus) & (np.asarray(ratios_B) < tau_minus))
+    )
 
 
 @dataclass
@@ -68,14 +68,19 @@ class Comparison:
         (ties by pair name)."""
         diff = np.abs(self.ratios_A - self.ratios_B)
         order = sorted(range(len(self.pairs)), key=lambda i: (-diff[i], self.pairs[i]))
-        return [(self.pairs[i], float(self.ratios_A[i]), float(self.ratios_B[i]))
-                for i in order[:n]]
+        return [
+            (self.pairs[i], float(self.ratios_A[i]), float(self.ratios_B[i])) for i in order[:n]
+        ]
 
 
-def compare_ratios(ratios_A: Mapping[str, float], ratios_B: Mapping[str, float],
-                   label_A: str = "A", label_B: str = "B",
-                   tau_plus: Sequence[float] = TAU_PLUS, step: float = TAU_STEP
-                   ) -> Comparison:
+def compare_ratios(
+    ratios_A: Mapping[str, float],
+    ratios_B: Mapping[str, float],
+    label_A: str = "A",
+    label_B: str = "B",
+    tau_plus: Sequence[float] = TAU_PLUS,
+    step: float = TAU_STEP,
+) -> Comparison:
     """The criterion both ways on the pairs present in both ``ratios`` dicts.
 
     Raises:
@@ -83,18 +88,22 @@ def compare_ratios(ratios_A: Mapping[str, float], ratios_B: Mapping[str, float],
     """
     common = sorted(set(ratios_A) & set(ratios_B))
     if not common:
-        raise XresError(f"{label_A} and {label_B} have no finished pair in common ({label_A}: "
-                        f"{len(ratios_A)} ok pair(s), e.g. {_first(ratios_A)}; {label_B}: "
-                        f"{len(ratios_B)}, e.g. {_first(ratios_B)}); compare runs of the "
-                        f"same dataset")
+        raise XresError(
+            f"{label_A} and {label_B} have no finished pair in common ({label_A}: "
+            f"{len(ratios_A)} ok pair(s), e.g. {_first(ratios_A)}; {label_B}: "
+            f"{len(ratios_B)}, e.g. {_first(ratios_B)}); compare runs of the "
+            f"same dataset"
+        )
     a = np.array([ratios_A[p] for p in common], dtype=np.float64)
     b = np.array([ratios_B[p] for p in common], dtype=np.float64)
     taus = tuple(float(t) for t in tau_plus)
     minus = {t: tau_minus_values(t, step) for t in taus}
     ab = {t: np.array([criterion(a, b, m, t) for m in minus[t]]) for t in taus}
     ba = {t: np.array([criterion(b, a, m, t) for m in minus[t]]) for t in taus}
-    left = {label_A: sorted(set(ratios_A) - set(common)),
-            label_B: sorted(set(ratios_B) - set(common))}
+    left = {
+        label_A: sorted(set(ratios_A) - set(common)),
+        label_B: sorted(set(ratios_B) - set(common)),
+    }
     return Comparison(label_A, label_B, common, a, b, taus, minus, ab, ba, left)
 
 

@@ -41,14 +41,16 @@ def expected_pairs(manifest: Mapping, rows: Iterable[PairRow]) -> tuple[dict[str
         return dict(sorted(pair_list(stored).items())), "manifest"
     sequences = (manifest.get("dataset_info") or {}).get("sequences")
     if sequences:
-        pairs = {f"{seq}/1-{k}": str(seq)[0] for seq in sequences
-                 for k in range(2, HPATCHES_IMAGES + 1)}
+        pairs = {
+            f"{seq}/1-{k}": str(seq)[0] for seq in sequences for k in range(2, HPATCHES_IMAGES + 1)
+        }
         return dict(sorted(pairs.items())), "dataset_info"
     return dict(sorted({r.pair: r.split for r in rows}.items())), "stored rows"
 
 
-def common_pairs(rows: Iterable[PairRow], expected: Mapping[str, str],
-                 resolutions: Iterable[int] = ()) -> tuple[dict[str, str], list[int], list[int]]:
+def common_pairs(
+    rows: Iterable[PairRow], expected: Mapping[str, str], resolutions: Iterable[int] = ()
+) -> tuple[dict[str, str], list[int], list[int]]:
     """The expected pairs that are ``ok`` at every resolution with at least one ``ok`` pair.
 
     Returns:

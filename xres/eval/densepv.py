@@ -41,8 +41,9 @@ RGB2GRAY = np.array([0.298936021293775, 0.587043074451121, 0.114020904255103])
 def _cubic(x: np.ndarray) -> np.ndarray:
     ax = np.abs(x)
     ax2, ax3 = ax * ax, ax * ax * ax
-    return ((1.5 * ax3 - 2.5 * ax2 + 1) * (ax <= 1)
-            + (-0.5 * ax3 + 2.5 * ax2 - 4 * ax + 2) * ((ax > 1) & (ax <= 2)))
+    return (1.5 * ax3 - 2.5 * ax2 + 1) * (ax <= 1) + (-0.5 * ax3 + 2.5 * ax2 - 4 * ax + 2) * (
+        (ax > 1) & (ax <= 2)
+    )
 
 
 def _contributions(n_in: int, n_out: int, scale: float):
@@ -66,8 +67,9 @@ def _contributions(n_in: int, n_out: int, scale: float):
     mirror = np.concatenate([np.arange(n_in), np.arange(n_in)[::-1]])  # symmetric padding
     idx = mirror[(idx.astype(np.int64) - 1) % (2 * n_in)]
     # duplicates (mirrored taps) are summed by the conversion
-    return scipy.sparse.coo_matrix((w.ravel(), (np.repeat(np.arange(n_out), taps),
-                                                idx.ravel())), shape=(n_out, n_in)).tocsr()
+    return scipy.sparse.coo_matrix(
+        (w.ravel(), (np.repeat(np.arange(n_out), taps), idx.ravel())), shape=(n_out, n_in)
+    ).tocsr()
 
 
 def imresize(image: np.ndarray, scale: float = SCALE) -> np.ndarray:
@@ -88,8 +90,8 @@ def imresize(image: np.ndarray, scale: float = SCALE) -> np.ndarray:
 
     C = a.reshape(H, W, -1).shape[2]
     flat = a.reshape(H, W * C).astype(np.float64)
-    tmp = finish(rows @ flat).reshape(out_h, W, C)                      # along y
-    out = finish(cols @ tmp.transpose(1, 0, 2).reshape(W, out_h * C))   # along x
+    tmp = finish(rows @ flat).reshape(out_h, W, C)  # along y
+    out = finish(cols @ tmp.transpose(1, 0, 2).reshape(W, out_h * C))  # along x
     out = out.reshape(out_w, out_h, C).transpose(1, 0, 2)
     out = out.reshape((out_h, out_w) + a.shape[2:])
     return out.astype(np.uint8) if is_u8 else out
@@ -123,8 +125,9 @@ def transform(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.stack([x * R[i, 0] + y * R[i, 1] + z * R[i, 2] + t[i] for i in range(3)], axis=1)
 
 
-def render_points(points: np.ndarray, values: np.ndarray, P: np.ndarray, K: np.ndarray,
-                  width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+def render_points(
+    points: np.ndarray, values: np.ndarray, P: np.ndarray, K: np.ndarray, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Z-buffered point rendering (step 2 of the module docstring).
 
     Args:
@@ -172,8 +175,9 @@ def normalise(image: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return out
 
 
-def densepv_score(query_grey: np.ndarray, synth: np.ndarray, valid: np.ndarray,
-                  backend: str = "auto") -> float:
+def densepv_score(
+    query_grey: np.ndarray, synth: np.ndarray, valid: np.ndarray, backend: str = "auto"
+) -> float:
     """DensePV's score of one rendering (steps 3 and 4 of the module docstring).
 
     Args:
@@ -187,8 +191,10 @@ def densepv_score(query_grey: np.ndarray, synth: np.ndarray, valid: np.ndarray,
     """
     valid = np.asarray(valid, dtype=bool)
     if valid.shape != np.shape(query_grey) or valid.shape != np.shape(synth):
-        raise ValueError(f"query {np.shape(query_grey)}, synthetic {np.shape(synth)} and "
-                         f"mask {valid.shape} must have one shape")
+        raise ValueError(
+            f"query {np.shape(query_grey)}, synthetic {np.shape(synth)} and "
+            f"mask {valid.shape} must have one shape"
+        )
     if not valid.any():
         return 0.0
     centres, dq = dense_sift(normalise(query_grey, valid), backend=backend)
@@ -203,8 +209,14 @@ def densepv_score(query_grey: np.ndarray, synth: np.ndarray, valid: np.ndarray,
     return math.inf if med == 0 else 1.0 / med
 
 
-def pose_score(query_grey: np.ndarray, K: np.ndarray, points: np.ndarray,
-               grey: np.ndarray, P: np.ndarray | None, backend: str = "auto") -> float:
+def pose_score(
+    query_grey: np.ndarray,
+    K: np.ndarray,
+    points: np.ndarray,
+    grey: np.ndarray,
+    P: np.ndarray | None,
+    backend: str = "auto",
+) -> float:
     """The DensePV score of pose ``P`` (None or NaN: 0) against world ``points`` with
     per-point ``grey`` values."""
     if P is None or not np.all(np.isfinite(P)):

@@ -47,28 +47,45 @@ OPENCV_TO_VLFEAT = (np.arange(16)[:, None] * 8 + (-np.arange(8)) % 8).ravel()
 
 # -- VLFeat through ctypes -----------------------------------------------------------------
 class _Keypoint(ctypes.Structure):
-    _fields_ = [("x", ctypes.c_double), ("y", ctypes.c_double), ("s", ctypes.c_double),
-                ("norm", ctypes.c_double)]
+    _fields_ = [
+        ("x", ctypes.c_double),
+        ("y", ctypes.c_double),
+        ("s", ctypes.c_double),
+        ("norm", ctypes.c_double),
+    ]
 
 
 class _Geometry(ctypes.Structure):
-    _fields_ = [("numBinT", ctypes.c_int), ("numBinX", ctypes.c_int),
-                ("numBinY", ctypes.c_int), ("binSizeX", ctypes.c_int),
-                ("binSizeY", ctypes.c_int)]
+    _fields_ = [
+        ("numBinT", ctypes.c_int),
+        ("numBinX", ctypes.c_int),
+        ("numBinY", ctypes.c_int),
+        ("binSizeX", ctypes.c_int),
+        ("binSizeY", ctypes.c_int),
+    ]
 
 
 class _DsiftFilter(ctypes.Structure):
     """``VlDsiftFilter`` of VLFeat 0.9.21's ``vl/dsift.h`` (its setters are inline, so the
     fields are set here and ``_vl_dsift_update_buffers`` is called, as they do)."""
 
-    _fields_ = [("imWidth", ctypes.c_int), ("imHeight", ctypes.c_int),
-                ("stepX", ctypes.c_int), ("stepY", ctypes.c_int),
-                ("boundMinX", ctypes.c_int), ("boundMinY", ctypes.c_int),
-                ("boundMaxX", ctypes.c_int), ("boundMaxY", ctypes.c_int),
-                ("geom", _Geometry), ("useFlatWindow", ctypes.c_int),
-                ("windowSize", ctypes.c_double), ("numFrames", ctypes.c_int),
-                ("descrSize", ctypes.c_int), ("frames", ctypes.POINTER(_Keypoint)),
-                ("descrs", ctypes.POINTER(ctypes.c_float))]
+    _fields_ = [
+        ("imWidth", ctypes.c_int),
+        ("imHeight", ctypes.c_int),
+        ("stepX", ctypes.c_int),
+        ("stepY", ctypes.c_int),
+        ("boundMinX", ctypes.c_int),
+        ("boundMinY", ctypes.c_int),
+        ("boundMaxX", ctypes.c_int),
+        ("boundMaxY", ctypes.c_int),
+        ("geom", _Geometry),
+        ("useFlatWindow", ctypes.c_int),
+        ("windowSize", ctypes.c_double),
+        ("numFrames", ctypes.c_int),
+        ("descrSize", ctypes.c_int),
+        ("frames", ctypes.POINTER(_Keypoint)),
+        ("descrs", ctypes.POINTER(ctypes.c_float)),
+    ]
 
 
 @lru_cache(maxsize=1)
@@ -84,13 +101,21 @@ def _libvl():
             lib.vl_dsift_new_basic.restype = ctypes.POINTER(_DsiftFilter)
             lib.vl_dsift_new_basic.argtypes = [ctypes.c_int] * 4
             lib._vl_dsift_update_buffers.argtypes = [ctypes.POINTER(_DsiftFilter)]
-            lib.vl_dsift_process.argtypes = [ctypes.POINTER(_DsiftFilter),
-                                             ctypes.POINTER(ctypes.c_float)]
+            lib.vl_dsift_process.argtypes = [
+                ctypes.POINTER(_DsiftFilter),
+                ctypes.POINTER(ctypes.c_float),
+            ]
             lib.vl_dsift_delete.argtypes = [ctypes.POINTER(_DsiftFilter)]
-            lib.vl_imsmooth_f.argtypes = [ctypes.POINTER(ctypes.c_float), ctypes.c_size_t,
-                                          ctypes.POINTER(ctypes.c_float), ctypes.c_size_t,
-                                          ctypes.c_size_t, ctypes.c_size_t, ctypes.c_double,
-                                          ctypes.c_double]
+            lib.vl_imsmooth_f.argtypes = [
+                ctypes.POINTER(ctypes.c_float),
+                ctypes.c_size_t,
+                ctypes.POINTER(ctypes.c_float),
+                ctypes.c_size_t,
+                ctypes.c_size_t,
+                ctypes.c_size_t,
+                ctypes.c_double,
+                ctypes.c_double,
+            ]
             lib.vl_get_version_string.restype = ctypes.c_char_p
             return lib
         except (OSError, AttributeError):
@@ -111,13 +136,16 @@ def resolve_backend(backend: str = "auto") -> str:
         ValueError: an unknown backend, or ``vlfeat`` without the library.
     """
     if backend not in BACKENDS:
-        raise ValueError(f"dense SIFT backend must be one of {', '.join(BACKENDS)}, got "
-                         f"{backend!r}")
+        raise ValueError(
+            f"dense SIFT backend must be one of {', '.join(BACKENDS)}, got {backend!r}"
+        )
     if backend == "auto":
         return "vlfeat" if _libvl() is not None else "opencv"
     if backend == "vlfeat" and _libvl() is None:
-        raise ValueError("dense SIFT backend vlfeat needs VLFeat's library (libvl.so.1; on "
-                         "Debian/Ubuntu: apt-get install libvlfeat1); or use --dsift opencv")
+        raise ValueError(
+            "dense SIFT backend vlfeat needs VLFeat's library (libvl.so.1; on "
+            "Debian/Ubuntu: apt-get install libvlfeat1); or use --dsift opencv"
+        )
     return backend
 
 
@@ -125,8 +153,7 @@ def _as_float_ptr(a: np.ndarray):
     return a.ctypes.data_as(ctypes.POINTER(ctypes.c_float))
 
 
-def _vlfeat_phow(image: np.ndarray, size: int, step: int
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def _vlfeat_phow(image: np.ndarray, size: int, step: int) -> tuple[np.ndarray, np.ndarray]:
     lib = _libvl()
     img = np.ascontiguousarray(image, dtype=np.float32)
     H, W = img.shape
@@ -155,8 +182,7 @@ def _vlfeat_phow(image: np.ndarray, size: int, step: int
     return frames, desc
 
 
-def grid_centres(width: int, height: int, size: int = BIN_SIZE, step: int = STEP
-                 ) -> np.ndarray:
+def grid_centres(width: int, height: int, size: int = BIN_SIZE, step: int = STEP) -> np.ndarray:
     """(N, 2) x y centres of ``vl_dsift``'s frames over a whole ``width`` x ``height``
     image: 4 x 4 bins of ``size`` px span ``3 size + 1`` pixel centres, the first frame
     starts at pixel 0, every ``step`` px, rows outer (VLFeat's order)."""
@@ -167,8 +193,7 @@ def grid_centres(width: int, height: int, size: int = BIN_SIZE, step: int = STEP
     return np.stack([gx.ravel(), gy.ravel()], axis=1)
 
 
-def _opencv_phow(image: np.ndarray, size: int, step: int
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def _opencv_phow(image: np.ndarray, size: int, step: int) -> tuple[np.ndarray, np.ndarray]:
     import cv2
 
     H, W = image.shape
@@ -179,13 +204,16 @@ def _opencv_phow(image: np.ndarray, size: int, step: int
     keypoints = [cv2.KeyPoint(float(x), float(y), size / 1.5, 0.0) for x, y in centres]
     out_kp, desc = cv2.SIFT_create().compute(u8, keypoints)
     if desc is None or len(out_kp) != len(keypoints):
-        raise RuntimeError(f"OpenCV SIFT kept {0 if desc is None else len(out_kp)} of "
-                           f"{len(keypoints)} grid keypoints")
+        raise RuntimeError(
+            f"OpenCV SIFT kept {0 if desc is None else len(out_kp)} of "
+            f"{len(keypoints)} grid keypoints"
+        )
     return centres, desc[:, OPENCV_TO_VLFEAT].astype(np.float32)
 
 
-def dense_sift(image: np.ndarray, size: int = BIN_SIZE, step: int = STEP,
-               backend: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+def dense_sift(
+    image: np.ndarray, size: int = BIN_SIZE, step: int = STEP, backend: str = "auto"
+) -> tuple[np.ndarray, np.ndarray]:
     """``vl_phow(image, 'sizes', size, 'step', step)`` (grey, one size).
 
     Args:

@@ -37,8 +37,10 @@ SUFFIX = {"official-txt": ".txt", "d2net-npy": ".npy"}
 def official_txt(rows: list[PairRow], protocol: str = "xres") -> str:
     """The official ``.txt`` of one resolution's ok rows."""
     curves = mma_curves(((r.split, r.correct, r.n_matches) for r in rows), protocol)
-    return "\n".join(f"{name} " + " ".join(str(float(v)) for v in curves[key])
-                     for name, key in (("MMA_i", "i"), ("MMA_v", "v"), ("MMA", "overall")))
+    return "\n".join(
+        f"{name} " + " ".join(str(float(v)) for v in curves[key])
+        for name, key in (("MMA_i", "i"), ("MMA_v", "v"), ("MMA", "overall"))
+    )
 
 
 def d2net_cache(rows: list[PairRow], protocol: str = "xres") -> np.ndarray:
@@ -57,8 +59,7 @@ def d2net_cache(rows: list[PairRow], protocol: str = "xres") -> np.ndarray:
         images = feats.setdefault(seq, {})
         images[1] = max(images.get(1, 0), int(r.n_matches))
         images[k] = int(r.n_matches)
-    n_feats = np.array([n for seq in feats for _, n in sorted(feats[seq].items())],
-                       dtype=np.int64)
+    n_feats = np.array([n for seq in feats for _, n in sorted(feats[seq].items())], dtype=np.int64)
     cache = np.empty(3, dtype=object)
     cache[0], cache[1], cache[2] = i_err, v_err, [seq_type, n_feats, n_matches]
     return cache
@@ -73,8 +74,9 @@ def _pair_order(pair: str) -> tuple[str, int]:
         return pair, 0
 
 
-def rows_by_resolution(rows: list[PairRow], resolutions: list[int] | None = None
-                       ) -> tuple[dict[int, list[PairRow]], list[int]]:
+def rows_by_resolution(
+    rows: list[PairRow], resolutions: list[int] | None = None
+) -> tuple[dict[int, list[PairRow]], list[int]]:
     """(rows per resolution, the resolutions asked for: all the run has by default).
 
     Raises:
@@ -86,14 +88,22 @@ def rows_by_resolution(rows: list[PairRow], resolutions: list[int] | None = None
     wanted = sorted(by_res) if resolutions is None else [int(r) for r in resolutions]
     missing = [r for r in wanted if r not in by_res]
     if missing:
-        raise ValueError(f"resolution(s) {', '.join(map(str, missing))} not in the run; it "
-                         f"has {', '.join(map(str, sorted(by_res))) or 'no rows'}")
+        raise ValueError(
+            f"resolution(s) {', '.join(map(str, missing))} not in the run; it "
+            f"has {', '.join(map(str, sorted(by_res))) or 'no rows'}"
+        )
     return by_res, wanted
 
 
-def export_rows(rows: list[PairRow], fmt: str, out_dir: str | Path, prefix: str, top: int,
-                protocol: str = "xres",
-                resolutions: list[int] | None = None) -> tuple[list[Path], list[str]]:
+def export_rows(
+    rows: list[PairRow],
+    fmt: str,
+    out_dir: str | Path,
+    prefix: str,
+    top: int,
+    protocol: str = "xres",
+    resolutions: list[int] | None = None,
+) -> tuple[list[Path], list[str]]:
     """Write one file per resolution, ``<prefix>_<resolution>_<top><suffix>`` (the official
     naming, e.g. ``xrcnet_3000_2000.txt``). Returns (paths, notes)."""
     if fmt not in FORMATS:
@@ -112,8 +122,10 @@ def export_rows(rows: list[PairRow], fmt: str, out_dir: str | Path, prefix: str,
             notes.append(f"{res} px: no ok pair, nothing written")
             continue
         if left:
-            notes.append(f"{res} px: {left} failed or out-of-memory pair(s) left out "
-                         f"({len(ok)} pairs written)")
+            notes.append(
+                f"{res} px: {left} failed or out-of-memory pair(s) left out "
+                f"({len(ok)} pairs written)"
+            )
         path = out_dir / f"{prefix}_{res}_{top}{SUFFIX[fmt]}"
         tmp = path.with_name(path.name + ".tmp")
         try:

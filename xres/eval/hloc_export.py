@@ -42,8 +42,13 @@ def pair_key(pair: str) -> str:
     return f"{name0.replace('/', '-')}/{name1.replace('/', '-')}"
 
 
-def write_hloc_h5(folder: Path, rows: list[PairRow], path: Path, manifest: dict,
-                  resolutions: list[int] | None = None) -> tuple[Path, list[str]]:
+def write_hloc_h5(
+    folder: Path,
+    rows: list[PairRow],
+    path: Path,
+    manifest: dict,
+    resolutions: list[int] | None = None,
+) -> tuple[Path, list[str]]:
     """Write the saved matches of ``rows`` (a run in ``folder``) to ``path``; (path, notes).
 
     Raises:
@@ -55,11 +60,19 @@ def write_hloc_h5(folder: Path, rows: list[PairRow], path: Path, manifest: dict,
     except ImportError:
         raise XresError("--format hloc-h5 needs h5py: pip install 'xres[h5]'") from None
     by_res, wanted = rows_by_resolution(rows, resolutions)
-    saved = {res: [r for r in by_res[res] if r.status == "ok" and r.matches_path
-                   and (folder / r.matches_path).is_file()] for res in wanted}
+    saved = {
+        res: [
+            r
+            for r in by_res[res]
+            if r.status == "ok" and r.matches_path and (folder / r.matches_path).is_file()
+        ]
+        for res in wanted
+    }
     if not any(saved.values()):
-        raise XresError(f"run {folder.name} has no saved matches; sweep with --save-matches "
-                        f"(a new run: --run NEWNAME, since stored rows are not recomputed)")
+        raise XresError(
+            f"run {folder.name} has no saved matches; sweep with --save-matches "
+            f"(a new run: --run NEWNAME, since stored rows are not recomputed)"
+        )
     notes = []
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
@@ -69,19 +82,28 @@ def write_hloc_h5(folder: Path, rows: list[PairRow], path: Path, manifest: dict,
             for res in wanted:
                 left = len(by_res[res]) - len(saved[res])
                 if left:
-                    notes.append(f"{res} px: {left} pair(s) without saved matches (not ok, or "
-                                 f"swept without --save-matches) left out")
+                    notes.append(
+                        f"{res} px: {left} pair(s) without saved matches (not ok, or "
+                        f"swept without --save-matches) left out"
+                    )
                 group = f.create_group(str(res))
-                group.attrs.update({"resolution": res, "top": int(manifest.get("top", 0)),
-                                    "method": str(manifest.get("method")),
-                                    "protocol": str(manifest.get("protocol") or "xres")})
+                group.attrs.update(
+                    {
+                        "resolution": res,
+                        "top": int(manifest.get("top", 0)),
+                        "method": str(manifest.get("method")),
+                        "protocol": str(manifest.get("protocol") or "xres"),
+                    }
+                )
                 for r in saved[res]:
                     with np.load(folder / r.matches_path) as npz:
                         pair = group.create_group(pair_key(r.pair))
-                        pair.create_dataset("keypoints0",
-                                            data=npz["keypoints_A"].astype(np.float32))
-                        pair.create_dataset("keypoints1",
-                                            data=npz["keypoints_B"].astype(np.float32))
+                        pair.create_dataset(
+                            "keypoints0", data=npz["keypoints_A"].astype(np.float32)
+                        )
+                        pair.create_dataset(
+                            "keypoints1", data=npz["keypoints_B"].astype(np.float32)
+                        )
                         pair.create_dataset("scores", data=npz["scores"].astype(np.float32))
                     pair.attrs["pair"] = r.pair
         os.replace(tmp, path)

@@ -25,9 +25,13 @@ import numpy as np
 from xres.eval.metrics import project, trapezoid
 
 # OpenCV cv2.findHomography(method=cv2.RANSAC); the threshold is in native px of image k
-RANSAC = {"estimator": "cv2.findHomography RANSAC", "reproj_threshold_px": 3.0,
-          "max_iters": 10000, "confidence": 0.999,
-          "corners": "(0,0) (W,0) (W,H) (0,H) of image 1, mean distance in image k"}
+RANSAC = {
+    "estimator": "cv2.findHomography RANSAC",
+    "reproj_threshold_px": 3.0,
+    "max_iters": 10000,
+    "confidence": 0.999,
+    "corners": "(0,0) (W,0) (W,H) (0,H) of image 1, mean distance in image k",
+}
 MIN_MATCHES = 4
 HOMOGRAPHY_THRESHOLDS = (1, 3, 5)
 X_THRESHOLD = 3  # the homography X: the resolution of the largest overall AUC@3 px
@@ -56,9 +60,14 @@ def estimate_homography(keypoints_A: np.ndarray, keypoints_B: np.ndarray) -> np.
     if len(kA) < MIN_MATCHES:
         return None
     try:
-        H, _ = cv2.findHomography(kA, kB, cv2.RANSAC, RANSAC["reproj_threshold_px"],
-                                  maxIters=RANSAC["max_iters"],
-                                  confidence=RANSAC["confidence"])
+        H, _ = cv2.findHomography(
+            kA,
+            kB,
+            cv2.RANSAC,
+            RANSAC["reproj_threshold_px"],
+            maxIters=RANSAC["max_iters"],
+            confidence=RANSAC["confidence"],
+        )
     except cv2.error:  # degenerate input (e.g. all points equal)
         return None
     if H is None or H.shape != (3, 3) or not np.isfinite(H).all():
@@ -66,8 +75,9 @@ def estimate_homography(keypoints_A: np.ndarray, keypoints_B: np.ndarray) -> np.
     return H
 
 
-def homography_error(keypoints_A: np.ndarray, keypoints_B: np.ndarray, H_gt: np.ndarray,
-                     width: int, height: int) -> float:
+def homography_error(
+    keypoints_A: np.ndarray, keypoints_B: np.ndarray, H_gt: np.ndarray, width: int, height: int
+) -> float:
     """Corner error (px) of the homography estimated from the matches; inf on failure.
 
     ``width``, ``height``: native size of image 1 (A).
@@ -78,8 +88,9 @@ def homography_error(keypoints_A: np.ndarray, keypoints_B: np.ndarray, H_gt: np.
     return corner_error(H, H_gt, width, height)
 
 
-def fraction_within(errors: Sequence[float],
-                    thresholds: Sequence[float] = HOMOGRAPHY_THRESHOLDS) -> list[float]:
+def fraction_within(
+    errors: Sequence[float], thresholds: Sequence[float] = HOMOGRAPHY_THRESHOLDS
+) -> list[float]:
     """Fraction of the pairs with error <= t, per threshold (NaN when there is no pair)."""
     e = np.asarray(errors, dtype=np.float64)
     if e.size == 0:
@@ -87,8 +98,9 @@ def fraction_within(errors: Sequence[float],
     return [float(np.mean(e <= t)) for t in thresholds]
 
 
-def error_auc(errors: Sequence[float],
-              thresholds: Sequence[float] = HOMOGRAPHY_THRESHOLDS) -> list[float]:
+def error_auc(
+    errors: Sequence[float], thresholds: Sequence[float] = HOMOGRAPHY_THRESHOLDS
+) -> list[float]:
     """Normalised area under the cumulative error curve up to each threshold (see module)."""
     e = np.sort(np.asarray(errors, dtype=np.float64))
     if e.size == 0:

@@ -58,8 +58,9 @@ def pose_error(P: np.ndarray, P_gt: np.ndarray) -> tuple[float, float]:
     return position, float(np.degrees(np.arccos(cos)))
 
 
-def query_errors(entries: Iterable[ImgListEntry],
-                 gt: Mapping[str, GroundTruthPose]) -> list[QueryError]:
+def query_errors(
+    entries: Iterable[ImgListEntry], gt: Mapping[str, GroundTruthPose]
+) -> list[QueryError]:
     """Errors of every ground-truth query (in ground-truth order) under the scoring rule."""
     by_name = {e.queryname: e for e in entries}
     out = []
@@ -78,17 +79,20 @@ def query_errors(entries: Iterable[ImgListEntry],
     return out
 
 
-def effective_errors(errors: Sequence[QueryError],
-                     max_angle_deg: float = MAX_ANGLE_DEG) -> np.ndarray:
+def effective_errors(
+    errors: Sequence[QueryError], max_angle_deg: float = MAX_ANGLE_DEG
+) -> np.ndarray:
     """Position errors (N,), ``inf`` for failed queries and those over ``max_angle_deg``."""
     pos = np.array([e.position_m for e in errors], dtype=np.float64)
     ori = np.array([e.orientation_deg for e in errors], dtype=np.float64)
     return np.where(ori <= max_angle_deg, pos, np.inf)
 
 
-def localised_percentage(errors: Sequence[QueryError] | np.ndarray,
-                         thresholds: Sequence[float] = THRESHOLDS_M,
-                         max_angle_deg: float = MAX_ANGLE_DEG) -> np.ndarray:
+def localised_percentage(
+    errors: Sequence[QueryError] | np.ndarray,
+    thresholds: Sequence[float] = THRESHOLDS_M,
+    max_angle_deg: float = MAX_ANGLE_DEG,
+) -> np.ndarray:
     """Percentage of queries with position error below each threshold (orientation within
     ``max_angle_deg``). ``errors`` is a list of :class:`QueryError` or already effective
     position errors (inf = failed). Returns (T,) float64; all 0 when there are no queries."""
@@ -102,10 +106,11 @@ def localised_percentage(errors: Sequence[QueryError] | np.ndarray,
     return 100.0 * (eff[None, :] < t[:, None]).sum(axis=1) / eff.size
 
 
-def localisation_curve(errors: Sequence[QueryError] | np.ndarray,
-                       thresholds: Sequence[float] = CURVE_THRESHOLDS_M,
-                       max_angle_deg: float = MAX_ANGLE_DEG
-                       ) -> tuple[np.ndarray, np.ndarray]:
+def localisation_curve(
+    errors: Sequence[QueryError] | np.ndarray,
+    thresholds: Sequence[float] = CURVE_THRESHOLDS_M,
+    max_angle_deg: float = MAX_ANGLE_DEG,
+) -> tuple[np.ndarray, np.ndarray]:
     """(thresholds (T,) m, percentage localised (T,)): the figure's curve (0..2 m)."""
     t = np.asarray(thresholds, dtype=np.float64)
     return t, localised_percentage(errors, t, max_angle_deg)
@@ -132,22 +137,28 @@ class InLocScore:
     def floors(self) -> list[str]:
         return list(self.percent)
 
-    def curve(self, floor: str = ALL_FLOORS,
-              thresholds: Sequence[float] = CURVE_THRESHOLDS_M
-              ) -> tuple[np.ndarray, np.ndarray]:
+    def curve(
+        self, floor: str = ALL_FLOORS, thresholds: Sequence[float] = CURVE_THRESHOLDS_M
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Percentage localised vs distance threshold for one floor (or all)."""
         errs = [e for e in self.errors if floor == ALL_FLOORS or e.floor == floor]
         return localisation_curve(errs, thresholds, self.max_angle_deg)
 
     def to_dict(self) -> dict:
-        return {"thresholds": list(self.thresholds), "max_angle_deg": self.max_angle_deg,
-                "percent": {f: [float(v) for v in p] for f, p in self.percent.items()},
-                "counts": dict(self.counts)}
+        return {
+            "thresholds": list(self.thresholds),
+            "max_angle_deg": self.max_angle_deg,
+            "percent": {f: [float(v) for v in p] for f, p in self.percent.items()},
+            "counts": dict(self.counts),
+        }
 
 
-def score_entries(entries: Iterable[ImgListEntry], gt: Mapping[str, GroundTruthPose],
-                  thresholds: Sequence[float] = THRESHOLDS_M,
-                  max_angle_deg: float = MAX_ANGLE_DEG) -> InLocScore:
+def score_entries(
+    entries: Iterable[ImgListEntry],
+    gt: Mapping[str, GroundTruthPose],
+    thresholds: Sequence[float] = THRESHOLDS_M,
+    max_angle_deg: float = MAX_ANGLE_DEG,
+) -> InLocScore:
     """Score result entries against the ground truth, per floor and for all floors."""
     errors = query_errors(entries, gt)
     floors = sorted({e.floor for e in errors})
@@ -156,13 +167,15 @@ def score_entries(entries: Iterable[ImgListEntry], gt: Mapping[str, GroundTruthP
         errs = [e for e in errors if floor == ALL_FLOORS or e.floor == floor]
         percent[floor] = localised_percentage(errs, thresholds, max_angle_deg)
         counts[floor] = len(errs)
-    return InLocScore(tuple(float(t) for t in thresholds), percent, counts, max_angle_deg,
-                      errors)
+    return InLocScore(tuple(float(t) for t in thresholds), percent, counts, max_angle_deg, errors)
 
 
-def score_file(result: str | Path, gt: str | Path | Mapping[str, GroundTruthPose],
-               thresholds: Sequence[float] = THRESHOLDS_M,
-               max_angle_deg: float = MAX_ANGLE_DEG) -> InLocScore:
+def score_file(
+    result: str | Path,
+    gt: str | Path | Mapping[str, GroundTruthPose],
+    thresholds: Sequence[float] = THRESHOLDS_M,
+    max_angle_deg: float = MAX_ANGLE_DEG,
+) -> InLocScore:
     """Score an ``ImgList`` .mat file against a ground-truth file (or loaded mapping).
 
     Raises:
@@ -171,22 +184,30 @@ def score_file(result: str | Path, gt: str | Path | Mapping[str, GroundTruthPose
     gt_map = read_ground_truth(gt) if isinstance(gt, (str, Path)) else gt
     entries = list(read_imglist(result))
     if not any(e.queryname in gt_map for e in entries):
-        example = f" (e.g. {entries[0].queryname!r}; the ground truth has " \
-                  f"{next(iter(gt_map), 'none')!r})" if entries else ""
-        raise XresError(f"{result}: none of its {len(entries)} queries is in the ground "
-                        f"truth{example}; give the ground truth of the same query set")
+        example = (
+            f" (e.g. {entries[0].queryname!r}; the ground truth has {next(iter(gt_map), 'none')!r})"
+            if entries
+            else ""
+        )
+        raise XresError(
+            f"{result}: none of its {len(entries)} queries is in the ground "
+            f"truth{example}; give the ground truth of the same query set"
+        )
     return score_entries(entries, gt_map, thresholds, max_angle_deg)
 
 
-def bands_by_resolution(scores: Mapping[int, InLocScore], floor: str = ALL_FLOORS
-                        ) -> tuple[np.ndarray, dict[float, np.ndarray]]:
+def bands_by_resolution(
+    scores: Mapping[int, InLocScore], floor: str = ALL_FLOORS
+) -> tuple[np.ndarray, dict[float, np.ndarray]]:
     """The accuracy bands against resolution: (resolutions (R,), {threshold: (R,) %})."""
     res = np.array(sorted(scores), dtype=np.int64)
     if not len(res):
         return res, {}
     thresholds = scores[int(res[0])].thresholds
-    bands = {t: np.array([scores[int(r)].percent[floor][i] for r in res])
-             for i, t in enumerate(thresholds)}
+    bands = {
+        t: np.array([scores[int(r)].percent[floor][i] for r in res])
+        for i, t in enumerate(thresholds)
+    }
     return res, bands
 
 

@@ -44,15 +44,36 @@ from pathlib import Path
 
 import numpy as np
 
-from xres.data.inloc import (NAN_POSE, SCAN_DIR, ImgListEntry, alignment_path, cutout_path,
-                             find_queries, query_path, read_alignment, read_ground_truth,
-                             read_scan, read_shortlist, read_xyzcut, scan_path,
-                             write_benchmark_txt, write_imglist, xyz_path)
+from xres.data.inloc import (
+    NAN_POSE,
+    SCAN_DIR,
+    ImgListEntry,
+    alignment_path,
+    cutout_path,
+    find_queries,
+    query_path,
+    read_alignment,
+    read_ground_truth,
+    read_scan,
+    read_shortlist,
+    read_xyzcut,
+    scan_path,
+    write_benchmark_txt,
+    write_imglist,
+    xyz_path,
+)
 from xres.errors import XresError
 from xres.eval.inloc_score import InLocScore, score_entries
-from xres.eval.pose import (OFFICIAL_PNP, XRES_PNP, PnPOptions, estimate_pose,
-                            lift_keypoints, lift_keypoints_nearest,
-                            official_query_intrinsics, query_intrinsics)
+from xres.eval.pose import (
+    OFFICIAL_PNP,
+    XRES_PNP,
+    PnPOptions,
+    estimate_pose,
+    lift_keypoints,
+    lift_keypoints_nearest,
+    official_query_intrinsics,
+    query_intrinsics,
+)
 
 TABLE = "inloc_rows"
 SHORTLIST_TOP = 10
@@ -86,8 +107,9 @@ class InLocPipeline:
     def __post_init__(self):
         for name, allowed in (("lifting", LIFTINGS), ("pnp", PNPS), ("rank", RANKINGS)):
             if getattr(self, name) not in allowed:
-                raise ValueError(f"InLoc {name} must be one of {', '.join(allowed)}, got "
-                                 f"{getattr(self, name)!r}")
+                raise ValueError(
+                    f"InLoc {name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
+                )
 
     @property
     def pnp_options(self) -> PnPOptions:
@@ -115,8 +137,13 @@ class InLocPipeline:
         from xres.eval.dsift import vlfeat_version
 
         p = self.resolved()
-        d = {"lifting": p.lifting, "pnp": p.pnp, "rank": p.rank, "dsift": p.dsift,
-             "pnp_settings": p.pnp_options.describe()}
+        d = {
+            "lifting": p.lifting,
+            "pnp": p.pnp,
+            "rank": p.rank,
+            "dsift": p.dsift,
+            "pnp_settings": p.pnp_options.describe(),
+        }
         if p.dsift == "vlfeat":
             d["vlfeat"] = vlfeat_version()
         if p.dsift == "opencv":
@@ -143,10 +170,12 @@ def pipeline_from_options(options: dict) -> InLocPipeline:
         XresError: an unknown choice, or ``dsift`` ``vlfeat`` without the library.
     """
     try:
-        pipe = InLocPipeline(lifting=options.get("inloc_lifting") or "official",
-                             pnp=options.get("inloc_pnp") or "official",
-                             rank=options.get("inloc_rank") or "densepv",
-                             dsift=options.get("dsift") or "auto")
+        pipe = InLocPipeline(
+            lifting=options.get("inloc_lifting") or "official",
+            pnp=options.get("inloc_pnp") or "official",
+            rank=options.get("inloc_rank") or "densepv",
+            dsift=options.get("dsift") or "auto",
+        )
     except ValueError as exc:
         raise XresError(str(exc)) from None
     return pipe.resolved()
@@ -181,23 +210,34 @@ class CutoutResult:
     n_inliers: int = 0
     P: np.ndarray | None = None
     reason: str | None = None
-    score: float | None = None     # DensePV score; None when ranked by inliers
-    pv_seconds: float = 0.0        # time spent in DensePV (render + dense SIFT)
+    score: float | None = None  # DensePV score; None when ranked by inliers
+    pv_seconds: float = 0.0  # time spent in DensePV (render + dense SIFT)
 
     def to_dict(self) -> dict:
-        d = {"name": self.name, "n_matches": self.n_matches, "n_lifted": self.n_lifted,
-             "n_inliers": self.n_inliers,
-             "P": None if self.P is None else np.asarray(self.P).tolist(),
-             "reason": self.reason}
+        d = {
+            "name": self.name,
+            "n_matches": self.n_matches,
+            "n_lifted": self.n_lifted,
+            "n_inliers": self.n_inliers,
+            "P": None if self.P is None else np.asarray(self.P).tolist(),
+            "reason": self.reason,
+        }
         if self.score is not None:
             d["score"], d["pv_seconds"] = float(self.score), float(self.pv_seconds)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> CutoutResult:
-        return cls(d["name"], d["n_matches"], d["n_lifted"], d["n_inliers"],
-                   None if d["P"] is None else np.array(d["P"], dtype=float), d["reason"],
-                   d.get("score"), d.get("pv_seconds", 0.0))
+        return cls(
+            d["name"],
+            d["n_matches"],
+            d["n_lifted"],
+            d["n_inliers"],
+            None if d["P"] is None else np.array(d["P"], dtype=float),
+            d["reason"],
+            d.get("score"),
+            d.get("pv_seconds", 0.0),
+        )
 
 
 @dataclass
@@ -225,18 +265,26 @@ class InLocRow:
         rows: those with a pose first, by inliers, ties in shortlist order, ``topNscore``
         the inlier counts."""
         if self.ranked_by_densepv:
-            order = sorted(range(len(self.cutouts)),
-                           key=lambda i: (-(self.cutouts[i].score or 0.0), i))
+            order = sorted(
+                range(len(self.cutouts)), key=lambda i: (-(self.cutouts[i].score or 0.0), i)
+            )
         else:
-            order = sorted(range(len(self.cutouts)),
-                           key=lambda i: (-(self.cutouts[i].P is not None),
-                                          -self.cutouts[i].n_inliers, i))
+            order = sorted(
+                range(len(self.cutouts)),
+                key=lambda i: (-(self.cutouts[i].P is not None), -self.cutouts[i].n_inliers, i),
+            )
         cs = [self.cutouts[i] for i in order]
-        return ImgListEntry(self.query, [c.name for c in cs],
-                            np.array([float(c.score or 0.0) if self.ranked_by_densepv
-                                      else float(c.n_inliers) for c in cs]),
-                            [NAN_POSE.copy() if c.P is None else np.asarray(c.P, float)
-                             for c in cs])
+        return ImgListEntry(
+            self.query,
+            [c.name for c in cs],
+            np.array(
+                [
+                    float(c.score or 0.0) if self.ranked_by_densepv else float(c.n_inliers)
+                    for c in cs
+                ]
+            ),
+            [NAN_POSE.copy() if c.P is None else np.asarray(c.P, float) for c in cs],
+        )
 
 
 @dataclass
@@ -257,8 +305,9 @@ class InLocSweepResult:
 def _conn(store) -> sqlite3.Connection:
     conn = store if isinstance(store, sqlite3.Connection) else getattr(store, "conn", None)
     if not isinstance(conn, sqlite3.Connection):
-        raise TypeError(f"expected a RunStore (with .conn) or a sqlite3.Connection, got "
-                        f"{type(store).__name__}")
+        raise TypeError(
+            f"expected a RunStore (with .conn) or a sqlite3.Connection, got {type(store).__name__}"
+        )
     return conn
 
 
@@ -269,8 +318,7 @@ def ensure_table(store) -> None:
 
 def done_keys(store) -> set[tuple[int, str]]:
     ensure_table(store)
-    return {(int(r), q) for r, q in _conn(store).execute(
-        f"SELECT resolution, query FROM {TABLE}")}
+    return {(int(r), q) for r, q in _conn(store).execute(f"SELECT resolution, query FROM {TABLE}")}
 
 
 def add_row(store, row: InLocRow) -> None:
@@ -281,32 +329,56 @@ def add_row(store, row: InLocRow) -> None:
     with conn:
         conn.execute(
             f"INSERT OR REPLACE INTO {TABLE} VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (int(row.resolution), row.query, row.status, row.reason, row.top1,
-             int(row.n_inliers), None if row.P is None else json.dumps(
-                 np.asarray(row.P).tolist()),
-             json.dumps([c.to_dict() for c in row.cutouts]), float(row.seconds)))
+            (
+                int(row.resolution),
+                row.query,
+                row.status,
+                row.reason,
+                row.top1,
+                int(row.n_inliers),
+                None if row.P is None else json.dumps(np.asarray(row.P).tolist()),
+                json.dumps([c.to_dict() for c in row.cutouts]),
+                float(row.seconds),
+            ),
+        )
 
 
 def read_rows(store, resolution: int | None = None) -> list[InLocRow]:
     """Stored rows, ordered by resolution then query."""
     ensure_table(store)
-    sql = (f"SELECT resolution, query, status, reason, top1, n_inliers, pose, cutouts, "
-           f"seconds FROM {TABLE}")
+    sql = (
+        f"SELECT resolution, query, status, reason, top1, n_inliers, pose, cutouts, "
+        f"seconds FROM {TABLE}"
+    )
     args: tuple = ()
     if resolution is not None:
         sql += " WHERE resolution = ?"
         args = (int(resolution),)
     sql += " ORDER BY resolution, query"
-    return [InLocRow(int(r[0]), r[1], r[2], r[3], r[4], int(r[5]),
-                     None if r[6] is None else np.array(json.loads(r[6]), dtype=float),
-                     [CutoutResult.from_dict(d) for d in json.loads(r[7])], float(r[8]))
-            for r in _conn(store).execute(sql, args)]
+    return [
+        InLocRow(
+            int(r[0]),
+            r[1],
+            r[2],
+            r[3],
+            r[4],
+            int(r[5]),
+            None if r[6] is None else np.array(json.loads(r[6]), dtype=float),
+            [CutoutResult.from_dict(d) for d in json.loads(r[7])],
+            float(r[8]),
+        )
+        for r in _conn(store).execute(sql, args)
+    ]
 
 
 def stored_resolutions(store) -> list[int]:
     ensure_table(store)
-    return [int(r[0]) for r in _conn(store).execute(
-        f"SELECT DISTINCT resolution FROM {TABLE} ORDER BY resolution")]
+    return [
+        int(r[0])
+        for r in _conn(store).execute(
+            f"SELECT DISTINCT resolution FROM {TABLE} ORDER BY resolution"
+        )
+    ]
 
 
 # -- one query ---------------------------------------------------------------------------
@@ -339,9 +411,11 @@ class _CutoutCache:
         from xres.data.images import read_image
 
         try:
-            return _Cutout(read_image(cutout_path(self.root, name)),
-                           read_xyzcut(xyz_path(self.root, name)),
-                           read_alignment(alignment_path(self.root, name)))
+            return _Cutout(
+                read_image(cutout_path(self.root, name)),
+                read_xyzcut(xyz_path(self.root, name)),
+                read_alignment(alignment_path(self.root, name)),
+            )
         except (XresError, OSError) as exc:
             return exc
 
@@ -350,8 +424,9 @@ def _is_oom(exc: BaseException) -> bool:
     if isinstance(exc, MemoryError) or type(exc).__name__ == "OutOfMemoryError":
         return True
     text = str(exc).lower()
-    return isinstance(exc, RuntimeError) and ("out of memory" in text
-                                              or "can't allocate memory" in text)
+    return isinstance(exc, RuntimeError) and (
+        "out of memory" in text or "can't allocate memory" in text
+    )
 
 
 def _short(exc: BaseException) -> str:
@@ -367,8 +442,9 @@ class _DensePV:
     beyond ``scan_cache_gb`` (the last one read is always kept); the last ``renders``
     renders are kept, and the query at 1/8 is made once per query."""
 
-    def __init__(self, root: Path, backend: str, scan_cache_gb: float = SCAN_CACHE_GB,
-                 renders: int = 32):
+    def __init__(
+        self, root: Path, backend: str, scan_cache_gb: float = SCAN_CACHE_GB, renders: int = 32
+    ):
         self.root, self.backend = Path(root), backend
         self.max_bytes, self.n_renders = int(scan_cache_gb * 2**30), renders
         self.scans: OrderedDict[Path, tuple | Exception] = OrderedDict()
@@ -436,8 +512,7 @@ class _DensePV:
         path, xyz, grey = self._scan(cutout)
         key = (path, np.asarray(P, dtype=np.float64).tobytes(), w, h, K.tobytes())
         if key not in self.renders:
-            self._lru_put(self.renders, key, render_points(xyz, grey, P, K, w, h),
-                          self.n_renders)
+            self._lru_put(self.renders, key, render_points(xyz, grey, P, K, w, h), self.n_renders)
         self.renders.move_to_end(key)
         synth, valid = self.renders[key]
         return densepv_score(grey_q, synth, valid, self.backend)
@@ -447,16 +522,25 @@ def check_scan_folder(root: str | Path, pipeline: InLocPipeline) -> None:
     """Raise XresError when DensePV is to run and ``root`` has no scan folder."""
     folder = Path(root) / SCAN_DIR
     if pipeline.rank == "densepv" and not folder.is_dir():
-        raise XresError(f"scan folder not found: {folder} (DensePV renders each cutout's "
-                        f"scan <floor>/<building>_scan_<scan>.ptx.mat from there); add the "
-                        f"InLoc scans, or rank by PnP inliers with --inloc-rank inliers")
+        raise XresError(
+            f"scan folder not found: {folder} (DensePV renders each cutout's "
+            f"scan <floor>/<building>_scan_<scan>.ptx.mat from there); add the "
+            f"InLoc scans, or rank by PnP inliers with --inloc-rank inliers"
+        )
 
 
-def localise_query(method, root: Path, query: str, cutouts: Sequence[str], resolution: int,
-                   top: int = DEFAULT_TOP, pnp: PnPOptions | None = None,
-                   cache: _CutoutCache | None = None,
-                   pipeline: InLocPipeline | None = None,
-                   densepv: _DensePV | None = None) -> InLocRow:
+def localise_query(
+    method,
+    root: Path,
+    query: str,
+    cutouts: Sequence[str],
+    resolution: int,
+    top: int = DEFAULT_TOP,
+    pnp: PnPOptions | None = None,
+    cache: _CutoutCache | None = None,
+    pipeline: InLocPipeline | None = None,
+    densepv: _DensePV | None = None,
+) -> InLocRow:
     """Localise one query at one resolution against its cutouts (see module docstring).
 
     ``pipeline`` defaults to :data:`OFFICIAL_PIPELINE`; ``pnp``, when given, replaces its
@@ -503,11 +587,11 @@ def localise_query(method, root: Path, query: str, cutouts: Sequence[str], resol
         world, idx = lift(matches.keypoints_B, cut.xyz, cut.P_after, (cw, ch))
         res.n_lifted = int(idx.size)
         if idx.size < pnp.min_matches:
-            res.reason = (f"{idx.size} of {res.n_matches} matches have depth; PnP needs "
-                          f"{pnp.min_matches}")
+            res.reason = (
+                f"{idx.size} of {res.n_matches} matches have depth; PnP needs {pnp.min_matches}"
+            )
             continue
-        est = estimate_pose(np.asarray(matches.keypoints_A)[idx], world, width, height, pnp,
-                            K=K)
+        est = estimate_pose(np.asarray(matches.keypoints_A)[idx], world, width, height, pnp, K=K)
         res.n_inliers, res.P, res.reason = est.num_inliers, est.P, est.reason
     if row.status != "oom" and pipeline.rank == "densepv":
         densepv = densepv or _DensePV(Path(root), pipeline.dsift)
@@ -530,8 +614,9 @@ def localise_query(method, root: Path, query: str, cutouts: Sequence[str], resol
         row.status = "failed"
         detail = "; ".join(f"{c.name}: {c.reason}" for c in row.cutouts) or "empty shortlist"
         if any(c.P is not None for c in row.cutouts):
-            row.reason = (f"the best DensePV score ({entry.top1}) has no pose (P{{1}} is "
-                          f"NaN): {detail}")
+            row.reason = (
+                f"the best DensePV score ({entry.top1}) has no pose (P{{1}} is NaN): {detail}"
+            )
         else:
             row.reason = f"no usable matches (no cutout gave a pose): {detail}"
         row.top1 = entry.top1
@@ -546,14 +631,21 @@ def _no_progress(total: int, description: str):
     yield lambda n=1, label=None: None
 
 
-def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
-                    shortlist: str | Path, gt: str | Path | None = None,
-                    top: int = DEFAULT_TOP, progress: Callable | None = None,
-                    pnp: PnPOptions | None = None,
-                    n_cutouts: int = SHORTLIST_TOP,
-                    only: Collection[tuple[int, str]] | None = None,
-                    pipeline: InLocPipeline | None = None,
-                    scan_cache_gb: float = SCAN_CACHE_GB) -> InLocSweepResult:
+def run_inloc_sweep(
+    store,
+    method,
+    resolutions: Sequence[int],
+    root: str | Path,
+    shortlist: str | Path,
+    gt: str | Path | None = None,
+    top: int = DEFAULT_TOP,
+    progress: Callable | None = None,
+    pnp: PnPOptions | None = None,
+    n_cutouts: int = SHORTLIST_TOP,
+    only: Collection[tuple[int, str]] | None = None,
+    pipeline: InLocPipeline | None = None,
+    scan_cache_gb: float = SCAN_CACHE_GB,
+) -> InLocSweepResult:
     """Localise every shortlisted query at every resolution, storing each result as made.
 
     Args:
@@ -596,26 +688,27 @@ def run_inloc_sweep(store, method, resolutions: Sequence[int], root: str | Path,
     todo = [key for key in keys if key not in done]
     skipped = len(keys) - len(todo)
     cache = _CutoutCache(root)
-    densepv = (_DensePV(root, pipeline.dsift, scan_cache_gb)
-               if pipeline.rank == "densepv" else None)
+    densepv = _DensePV(root, pipeline.dsift, scan_cache_gb) if pipeline.rank == "densepv" else None
     progress = progress or _no_progress
     with progress(len(todo), "InLoc") as advance:
         for r, q in todo:
-            row = localise_query(method, root, q, lists[q], r, top, pnp, cache, pipeline,
-                                 densepv)
+            row = localise_query(method, root, q, lists[q], r, top, pnp, cache, pipeline, densepv)
             add_row(store, row)
             advance(1, f"InLoc {r}px {q}")
-    return collect_result(store, resolutions, lists, gt_map, computed=len(todo),
-                          skipped=skipped)
+    return collect_result(store, resolutions, lists, gt_map, computed=len(todo), skipped=skipped)
 
 
-def collect_result(store, resolutions: Sequence[int], lists: dict[str, list[str]],
-                   gt_map: dict | None, computed: int = 0,
-                   skipped: int = 0) -> InLocSweepResult:
+def collect_result(
+    store,
+    resolutions: Sequence[int],
+    lists: dict[str, list[str]],
+    gt_map: dict | None,
+    computed: int = 0,
+    skipped: int = 0,
+) -> InLocSweepResult:
     """The stored rows of the shortlisted queries per resolution, scored when ``gt_map``
     (:func:`xres.data.inloc.read_ground_truth`) is given."""
-    by_res = {r: [row for row in read_rows(store, r) if row.query in lists]
-              for r in resolutions}
+    by_res = {r: [row for row in read_rows(store, r) if row.query in lists] for r in resolutions}
     result = InLocSweepResult(by_res, computed=computed, skipped=skipped)
     if gt_map is None:
         result.note = "no ground truth given (--gt): poses stored, scoring skipped"
@@ -627,8 +720,10 @@ def collect_result(store, resolutions: Sequence[int], lists: dict[str, list[str]
 def score_store(store, gt: str | Path) -> dict[int, InLocScore]:
     """Scores per stored resolution of a run against a ground-truth file."""
     gt_map = read_ground_truth(gt)
-    return {r: score_entries([row.to_imglist_entry() for row in read_rows(store, r)], gt_map)
-            for r in stored_resolutions(store)}
+    return {
+        r: score_entries([row.to_imglist_entry() for row in read_rows(store, r)], gt_map)
+        for r in stored_resolutions(store)
+    }
 
 
 def export_results(store, out_dir: str | Path, prefix: str = "inloc") -> list[Path]:

@@ -33,15 +33,20 @@ def project(points: np.ndarray, H: np.ndarray) -> np.ndarray:
         return p[:, :2] / p[:, 2:3]
 
 
-def reprojection_errors(keypoints_A: np.ndarray, keypoints_B: np.ndarray,
-                        H: np.ndarray) -> np.ndarray:
+def reprojection_errors(
+    keypoints_A: np.ndarray, keypoints_B: np.ndarray, H: np.ndarray
+) -> np.ndarray:
     """Distances (N,) between ``H``-projected ``keypoints_A`` and ``keypoints_B`` (pixels)."""
     kB = np.asarray(keypoints_B, dtype=np.float64).reshape(-1, 2)
     return np.linalg.norm(project(keypoints_A, H) - kB, axis=1)
 
 
-def correct_counts(keypoints_A: np.ndarray, keypoints_B: np.ndarray, H: np.ndarray,
-                   thresholds: Sequence[int] = THRESHOLDS) -> list[int]:
+def correct_counts(
+    keypoints_A: np.ndarray,
+    keypoints_B: np.ndarray,
+    H: np.ndarray,
+    thresholds: Sequence[int] = THRESHOLDS,
+) -> list[int]:
     """Number of matches with error <= t for each threshold t (default 1..10 px).
 
     A match whose projection is not finite (point on the homography's horizon) is wrong.
@@ -60,8 +65,9 @@ def pair_mma(correct: Sequence[int], n_matches: int, protocol: str = "xres") -> 
     return np.full_like(correct, np.nan) if protocol == "official" else np.zeros_like(correct)
 
 
-def mma_curves(pairs: Iterable[tuple[str, Sequence[int], int]],
-               protocol: str = "xres") -> dict[str, np.ndarray]:
+def mma_curves(
+    pairs: Iterable[tuple[str, Sequence[int], int]], protocol: str = "xres"
+) -> dict[str, np.ndarray]:
     """MMA curves from ``(split, correct, n_matches)`` per pair.
 
     Returns ``{"i", "v", "overall"}`` -> (10,) arrays; a split without pairs gives NaNs.
@@ -72,8 +78,7 @@ def mma_curves(pairs: Iterable[tuple[str, Sequence[int], int]],
     everything = per["i"] + per["v"]
     out = {}
     for key, values in (("i", per["i"]), ("v", per["v"]), ("overall", everything)):
-        out[key] = (np.mean(values, axis=0) if values
-                    else np.full(len(THRESHOLDS), np.nan))
+        out[key] = np.mean(values, axis=0) if values else np.full(len(THRESHOLDS), np.nan)
     return out
 
 
@@ -93,9 +98,13 @@ def areas(curves: dict[str, np.ndarray]) -> dict[str, float]:
     return {k: area(v) for k, v in curves.items()}
 
 
-def summarise(rows, expected: Mapping[str, str] | None = None,
-              resolutions: Iterable[int] = (),
-              over: Mapping[str, str] | None = None, protocol: str = "xres") -> list[dict]:
+def summarise(
+    rows,
+    expected: Mapping[str, str] | None = None,
+    resolutions: Iterable[int] = (),
+    over: Mapping[str, str] | None = None,
+    protocol: str = "xres",
+) -> list[dict]:
     """Per-resolution summary of store rows (:class:`xres.store.PairRow`).
 
     Args:
@@ -134,30 +143,31 @@ def summarise(rows, expected: Mapping[str, str] | None = None,
         ok_names = {r.pair for r in ok}
         used = [r for r in ok if r.pair in use]
         complete = bool(expected) and all(p in ok_names for p in expected)
-        comparable = complete if over is None else bool(over) and all(
-            p in ok_names for p in over)
+        comparable = complete if over is None else bool(over) and all(p in ok_names for p in over)
         stored = {r.pair for r in group}
         curves = mma_curves(((r.split, r.correct, r.n_matches) for r in used), protocol)
         mems = [r.peak_mem_bytes for r in ok if r.peak_mem_bytes is not None]
-        summary.append({
-            "resolution": res,
-            "mma": {k: [float(x) for x in v] for k, v in curves.items()},
-            "area": {k: area(v) for k, v in curves.items()},
-            "n_pairs": len(group),
-            "n_ok": len(ok),
-            "n_failed": sum(r.status == "failed" for r in group),
-            "n_oom": sum(r.status == "oom" for r in group),
-            "n_expected": len(expected),
-            "n_missing": sum(p not in stored for p in expected),
-            "n_used": len(used),
-            "complete": complete,
-            "comparable": comparable,
-            "seconds_per_pair": float(np.mean([r.seconds for r in ok])) if ok else None,
-            "peak_mem_bytes": int(max(mems)) if mems else None,
-            "mean_matches": float(np.mean([r.n_matches for r in ok])) if ok else None,
-            "n_no_match": sum(r.n_matches == 0 for r in used),
-            "homography": homography_summary(used),
-        })
+        summary.append(
+            {
+                "resolution": res,
+                "mma": {k: [float(x) for x in v] for k, v in curves.items()},
+                "area": {k: area(v) for k, v in curves.items()},
+                "n_pairs": len(group),
+                "n_ok": len(ok),
+                "n_failed": sum(r.status == "failed" for r in group),
+                "n_oom": sum(r.status == "oom" for r in group),
+                "n_expected": len(expected),
+                "n_missing": sum(p not in stored for p in expected),
+                "n_used": len(used),
+                "complete": complete,
+                "comparable": comparable,
+                "seconds_per_pair": float(np.mean([r.seconds for r in ok])) if ok else None,
+                "peak_mem_bytes": int(max(mems)) if mems else None,
+                "mean_matches": float(np.mean([r.n_matches for r in ok])) if ok else None,
+                "n_no_match": sum(r.n_matches == 0 for r in used),
+                "homography": homography_summary(used),
+            }
+        )
     return summary
 
 
@@ -173,13 +183,18 @@ def homography_summary(ok_rows) -> dict | None:
     ok_rows = list(ok_rows)
     if not ok_rows or any(r.h_error is None for r in ok_rows):
         return None
-    errors = {"i": [r.h_error for r in ok_rows if r.split == "i"],
-              "v": [r.h_error for r in ok_rows if r.split == "v"]}
+    errors = {
+        "i": [r.h_error for r in ok_rows if r.split == "i"],
+        "v": [r.h_error for r in ok_rows if r.split == "v"],
+    }
     errors["overall"] = errors["i"] + errors["v"]
-    return {"thresholds_px": list(HOMOGRAPHY_THRESHOLDS), "n_pairs": len(ok_rows),
-            "n_failed": sum(not np.isfinite(r.h_error) for r in ok_rows),
-            "within": {k: fraction_within(v) for k, v in errors.items()},
-            "auc": {k: error_auc(v) for k, v in errors.items()}}
+    return {
+        "thresholds_px": list(HOMOGRAPHY_THRESHOLDS),
+        "n_pairs": len(ok_rows),
+        "n_failed": sum(not np.isfinite(r.h_error) for r in ok_rows),
+        "within": {k: fraction_within(v) for k, v in errors.items()},
+        "auc": {k: error_auc(v) for k, v in errors.items()},
+    }
 
 
 def optimal_homography(summary: list[dict]) -> dict[str, int | None]:
@@ -191,10 +206,13 @@ def optimal_homography(summary: list[dict]) -> dict[str, int | None]:
     k = HOMOGRAPHY_THRESHOLDS.index(X_THRESHOLD)
     best: dict[str, int | None] = {}
     for split in SPLITS:
-        cands = [(s["homography"]["auc"][split][k], s["resolution"]) for s in summary
-                 if s.get("comparable", True) and s.get("homography")
-                 and s["homography"]["auc"][split][k]
-                 == s["homography"]["auc"][split][k]]
+        cands = [
+            (s["homography"]["auc"][split][k], s["resolution"])
+            for s in summary
+            if s.get("comparable", True)
+            and s.get("homography")
+            and s["homography"]["auc"][split][k] == s["homography"]["auc"][split][k]
+        ]
         best[split] = max(cands, key=lambda c: (c[0], -c[1]))[1] if cands else None
     return best
 
@@ -208,8 +226,10 @@ def optimal_resolution(summary: list[dict]) -> dict[str, int | None]:
     """
     best: dict[str, int | None] = {}
     for split in SPLITS:
-        cands = [(s["area"][split], s["resolution"]) for s in summary
-                 if s.get("comparable", True)
-                 and s["area"][split] == s["area"][split]]  # not NaN
+        cands = [
+            (s["area"][split], s["resolution"])
+            for s in summary
+            if s.get("comparable", True) and s["area"][split] == s["area"][split]
+        ]  # not NaN
         best[split] = max(cands, key=lambda c: (c[0], -c[1]))[1] if cands else None
     return best

@@ -44,8 +44,7 @@ FOCAL_FULL = FULL_WIDTH * 28.0 / 36.0  # 3136 px at 4032 x 3024
 def query_intrinsics(width: int, height: int) -> np.ndarray:
     """K (3, 3) of an InLoc query image of ``width`` x ``height`` native pixels."""
     f = FOCAL_FULL * max(width, height) / FULL_WIDTH
-    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0],
-                     [0.0, 0.0, 1.0]])
+    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
 def official_query_intrinsics(width: int, height: int) -> np.ndarray:
@@ -81,8 +80,12 @@ def bilinear_xyz(xyz: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.nd
     x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
     out = np.zeros((points.shape[0], 3))
     valid = inside.copy()
-    for xi, yi, w in ((x0, y0, (1 - fx) * (1 - fy)), (x1, y0, fx * (1 - fy)),
-                      (x0, y1, (1 - fx) * fy), (x1, y1, fx * fy)):
+    for xi, yi, w in (
+        (x0, y0, (1 - fx) * (1 - fy)),
+        (x1, y0, fx * (1 - fy)),
+        (x0, y1, (1 - fx) * fy),
+        (x1, y1, fx * fy),
+    ):
         v = xyz[yi, xi]
         used = w > 0
         valid &= ~used | np.all(np.isfinite(v), axis=1)
@@ -91,9 +94,12 @@ def bilinear_xyz(xyz: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.nd
     return out, valid
 
 
-def lift_keypoints(keypoints: np.ndarray, xyz: np.ndarray, P_after: np.ndarray,
-                   image_size: tuple[int, int] | None = None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def lift_keypoints(
+    keypoints: np.ndarray,
+    xyz: np.ndarray,
+    P_after: np.ndarray,
+    image_size: tuple[int, int] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Cutout keypoints -> world points through XYZcut (bilinear) and the scan alignment.
 
     Args:
@@ -118,9 +124,12 @@ def lift_keypoints(keypoints: np.ndarray, xyz: np.ndarray, P_after: np.ndarray,
     return world, idx
 
 
-def lift_keypoints_nearest(keypoints: np.ndarray, xyz: np.ndarray, P_after: np.ndarray,
-                           image_size: tuple[int, int] | None = None
-                           ) -> tuple[np.ndarray, np.ndarray]:
+def lift_keypoints_nearest(
+    keypoints: np.ndarray,
+    xyz: np.ndarray,
+    P_after: np.ndarray,
+    image_size: tuple[int, int] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """The official lifting: cutout keypoints -> world points through XYZcut, nearest pixel.
 
     With ``x_norm = x / W_img`` (see the module docstring), the 1-based column is
@@ -205,9 +214,16 @@ XRES_PNP = PnPOptions()
 # the published pipeline (ht_lo_ransac_p3p): 0.2 degrees, at most 10000 iterations, shrunk
 # adaptively to 95% confidence, no minimum; least-squares refinement on the inliers; a pose
 # is NaN only with fewer than 3 matches or when no sample gives one
-OFFICIAL_PNP = PnPOptions(angle_deg=0.2, min_inliers=1, min_iterations=0,
-                          max_iterations=10000, success_prob=0.95, trials_mult=1.0,
-                          min_matches=3, loss="TRIVIAL")
+OFFICIAL_PNP = PnPOptions(
+    angle_deg=0.2,
+    min_inliers=1,
+    min_iterations=0,
+    max_iterations=10000,
+    success_prob=0.95,
+    trials_mult=1.0,
+    min_matches=3,
+    loss="TRIVIAL",
+)
 
 
 @dataclass
@@ -220,9 +236,14 @@ class PoseEstimate:
     reason: str | None = None
 
 
-def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, width: int, height: int,
-                  options: PnPOptions = PnPOptions(),
-                  K: np.ndarray | None = None) -> PoseEstimate:
+def estimate_pose(
+    points2d: np.ndarray,
+    points3d: np.ndarray,
+    width: int,
+    height: int,
+    options: PnPOptions = PnPOptions(),
+    K: np.ndarray | None = None,
+) -> PoseEstimate:
     """Robust absolute pose (LO-RANSAC P3P + refinement, PoseLib) of a query.
 
     Args:
@@ -240,29 +261,41 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, width: int, height
     if n != p3.shape[0]:
         raise ValueError(f"{n} 2D points but {p3.shape[0]} 3D points")
     if n < options.min_matches:
-        return PoseEstimate(None, 0, none, f"{n} 2D-3D matches; PnP needs at least "
-                                           f"{options.min_matches}")
+        return PoseEstimate(
+            None, 0, none, f"{n} 2D-3D matches; PnP needs at least {options.min_matches}"
+        )
     K = query_intrinsics(width, height) if K is None else np.asarray(K, dtype=np.float64)
-    camera = {"model": "PINHOLE", "width": int(width), "height": int(height),
-              "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+    camera = {
+        "model": "PINHOLE",
+        "width": int(width),
+        "height": int(height),
+        "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+    }
     thr = options.threshold(width, height)
-    ransac = {"max_reproj_error": thr, "seed": options.seed,
-              "min_iterations": options.min_iterations,
-              "max_iterations": options.max_iterations,
-              "success_prob": options.success_prob,
-              "dyn_num_trials_mult": options.trials_mult}
+    ransac = {
+        "max_reproj_error": thr,
+        "seed": options.seed,
+        "min_iterations": options.min_iterations,
+        "max_iterations": options.max_iterations,
+        "success_prob": options.success_prob,
+        "dyn_num_trials_mult": options.trials_mult,
+    }
     bundle = {"loss_type": options.loss, "loss_scale": 0.5 * thr}
     pose, info = poselib.estimate_absolute_pose(p2, p3, camera, ransac, bundle)
     inliers = np.asarray(info.get("inliers", none), dtype=bool).reshape(-1)
     if inliers.shape[0] != n:
         inliers = none
     count = int(inliers.sum())
-    P = np.hstack([np.asarray(pose.R, dtype=np.float64),
-                   np.asarray(pose.t, dtype=np.float64).reshape(3, 1)])
+    P = np.hstack(
+        [np.asarray(pose.R, dtype=np.float64), np.asarray(pose.t, dtype=np.float64).reshape(3, 1)]
+    )
     if count < options.min_inliers or not np.all(np.isfinite(P)):
-        return PoseEstimate(None, count, inliers,
-                            f"{count} PnP inliers of {n}; at least {options.min_inliers} "
-                            f"needed")
+        return PoseEstimate(
+            None,
+            count,
+            inliers,
+            f"{count} PnP inliers of {n}; at least {options.min_inliers} needed",
+        )
     return PoseEstimate(P, count, inliers)
 
 

@@ -43,8 +43,9 @@ def x_factor(native_hw: tuple[int, int], resolution: int) -> float:
     return (H / h) / (W / w)
 
 
-def apply_protocol(protocol: str, keypoints: np.ndarray, native_hw: tuple[int, int],
-                   resolution: int) -> np.ndarray:
+def apply_protocol(
+    protocol: str, keypoints: np.ndarray, native_hw: tuple[int, int], resolution: int
+) -> np.ndarray:
     """Keypoints (N, 2) of one image, native pixels per ``xres``, as ``protocol`` has them."""
     keypoints = np.asarray(keypoints, dtype=np.float64).reshape(-1, 2)
     if check_protocol(protocol) == "xres":

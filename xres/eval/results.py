@@ -35,14 +35,21 @@ from xres.eval.completeness import expected_pairs
 from xres.eval.metrics import SPLITS, optimal_homography, optimal_resolution, summarise
 from xres.store import PairRow
 
-AS_GOOD_TEST = (f"one-sided paired bootstrap test: r is as good as X when the one-sided "
-                f"{1 - ALPHA:.0%} bootstrap interval of area(X) - area(r) includes 0, i.e. its "
-                f"{ALPHA:.0%} quantile is <= 0, i.e. area(X) - area(r) <= 0 in at least "
-                f"{ALPHA:.0%} of the resamples")
+AS_GOOD_TEST = (
+    f"one-sided paired bootstrap test: r is as good as X when the one-sided "
+    f"{1 - ALPHA:.0%} bootstrap interval of area(X) - area(r) includes 0, i.e. its "
+    f"{ALPHA:.0%} quantile is <= 0, i.e. area(X) - area(r) <= 0 in at least "
+    f"{ALPHA:.0%} of the resamples"
+)
 
 
-def run_results(rows: Sequence[PairRow], manifest: Mapping, common_pairs: bool = False,
-                bootstrap: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> dict:
+def run_results(
+    rows: Sequence[PairRow],
+    manifest: Mapping,
+    common_pairs: bool = False,
+    bootstrap: int = DEFAULT_RESAMPLES,
+    seed: int = DEFAULT_SEED,
+) -> dict:
     """Summary, X, completeness and (``bootstrap`` > 0 resamples) the paired bootstrap."""
     rows = list(rows)
     expected, source = expected_pairs(manifest, rows)
@@ -51,8 +58,13 @@ def run_results(rows: Sequence[PairRow], manifest: Mapping, common_pairs: bool =
     over = None
     if common_pairs:
         over, constraining, left_out = find_common_pairs(rows, expected, resolutions)
-        common = {"n": len(over), **_split_counts(over), "of": len(expected),
-                  "resolutions": constraining, "left_out": left_out}
+        common = {
+            "n": len(over),
+            **_split_counts(over),
+            "of": len(expected),
+            "resolutions": constraining,
+            "left_out": left_out,
+        }
     protocol = str(manifest.get("protocol") or "xres")  # runs of an older xres: xres
     summary = summarise(rows, expected, resolutions, over, protocol)
     optimal = optimal_resolution(summary)
@@ -68,20 +80,35 @@ def run_results(rows: Sequence[PairRow], manifest: Mapping, common_pairs: bool =
         "bootstrap": None,
     }
     # a NaN area (protocol official: a pair without matches) is never ranked, as in X
-    ranked = [s["resolution"] for s in summary if s["comparable"] and s["n_used"]
-              and s["area"]["overall"] == s["area"]["overall"]]
+    ranked = [
+        s["resolution"]
+        for s in summary
+        if s["comparable"] and s["n_used"] and s["area"]["overall"] == s["area"]["overall"]
+    ]
     if bootstrap and ranked and optimal["overall"] is not None:
         pairs = over if over is not None else expected
         names = list(pairs)
-        boot = paired_bootstrap(curves_array(rows, names, ranked),
-                                [pairs[p] for p in names], ranked, bootstrap, seed,
-                                x=optimal["overall"])
+        boot = paired_bootstrap(
+            curves_array(rows, names, ranked),
+            [pairs[p] for p in names],
+            ranked,
+            bootstrap,
+            seed,
+            x=optimal["overall"],
+        )
         _attach(summary, boot)
         results["bootstrap"] = {
-            "resamples": boot.resamples, "seed": boot.seed, "level": LEVEL, "alpha": ALPHA,
-            "stratified_by": "split", "pairs": dict(boot.n_pairs),
-            "resolutions": list(boot.resolutions), "x": boot.x,
-            "cheapest_as_good": boot.cheapest, "test": AS_GOOD_TEST}
+            "resamples": boot.resamples,
+            "seed": boot.seed,
+            "level": LEVEL,
+            "alpha": ALPHA,
+            "stratified_by": "split",
+            "pairs": dict(boot.n_pairs),
+            "resolutions": list(boot.resolutions),
+            "x": boot.x,
+            "cheapest_as_good": boot.cheapest,
+            "test": AS_GOOD_TEST,
+        }
     return results
 
 
@@ -97,5 +124,8 @@ def _attach(summary: list[dict], boot) -> None:
         j = boot.at(s["resolution"])
         s["area_ci"] = {k: [float(v) for v in boot.interval[k][j]] for k in SPLITS}
         s["p_best"] = float(boot.p_best[j])
-        s["vs_x"] = {"p_not_below": float(boot.p_not_below[j]),
-                     "diff_q05": float(boot.diff_q05[j]), "as_good": bool(boot.as_good[j])}
+        s["vs_x"] = {
+            "p_not_below": float(boot.p_not_below[j]),
+            "diff_q05": float(boot.diff_q05[j]),
+            "as_good": bool(boot.as_good[j]),
+        }

@@ -48,16 +48,20 @@ CPU_RESOLUTIONS = (320, 480, 640)
 GPU_RANGE = (720, 3840, 200)
 PEAK_MEMORY_DOC = {
     "cuda": "torch.cuda.max_memory_allocated during the pair (includes the model), summed "
-            "over the process's CUDA devices",
+    "over the process's CUDA devices",
     "cpu": "growth of the process RSS during the pair over its value before it "
-           "(sampled every 2 ms from /proc/self/statm)",
+    "(sampled every 2 ms from /proc/self/statm)",
 }
 
 
 # -- resolutions -------------------------------------------------------------------------
-def parse_resolutions(minimum: int | None = None, maximum: int | None = None,
-                      step: int | None = None, resolutions: str | Sequence[int] | None = None,
-                      device: str = "cpu") -> tuple[list[int], list[str]]:
+def parse_resolutions(
+    minimum: int | None = None,
+    maximum: int | None = None,
+    step: int | None = None,
+    resolutions: str | Sequence[int] | None = None,
+    device: str = "cpu",
+) -> tuple[list[int], list[str]]:
     """The sorted, de-duplicated resolutions (multiples of 16) to sweep, and notes.
 
     ``resolutions`` (``"1600,3000"`` or a list) or a ``minimum..maximum`` range by ``step``.
@@ -71,8 +75,10 @@ def parse_resolutions(minimum: int | None = None, maximum: int | None = None,
             try:
                 wanted = [int(r) for r in resolutions.replace(" ", "").split(",") if r]
             except ValueError:
-                raise XresError(f"--resolutions must be integers separated by commas, like "
-                                f"1600,3000; got {resolutions!r}") from None
+                raise XresError(
+                    f"--resolutions must be integers separated by commas, like "
+                    f"1600,3000; got {resolutions!r}"
+                ) from None
         else:
             wanted = [int(r) for r in resolutions]
         if not wanted:
@@ -95,12 +101,16 @@ def parse_resolutions(minimum: int | None = None, maximum: int | None = None,
     rounded = [r // STRIDE * STRIDE for r in wanted]
     changed = [f"{a}->{b}" for a, b in zip(wanted, rounded) if a != b]
     if changed:
-        notes.append(f"resolutions are multiples of {STRIDE} (the resize floors each side): "
-                     f"{', '.join(changed)}")
+        notes.append(
+            f"resolutions are multiples of {STRIDE} (the resize floors each side): "
+            f"{', '.join(changed)}"
+        )
     out = sorted(set(rounded))
     if len(out) < len(rounded):
-        notes.append(f"duplicate resolutions after rounding were dropped: sweeping "
-                     f"{', '.join(map(str, out))}")
+        notes.append(
+            f"duplicate resolutions after rounding were dropped: sweeping "
+            f"{', '.join(map(str, out))}"
+        )
     return out, notes
 
 
@@ -113,12 +123,16 @@ def parse_retry(spec: str | None) -> tuple[str, ...]:
         return ()
     wanted = [s.strip().lower() for s in str(spec).split(",") if s.strip()]
     if "ok" in wanted:
-        raise XresError("--retry recomputes rows that have no result (oom, failed); ok rows "
-                        "are results: to recompute them start a new run with --run NEWNAME")
+        raise XresError(
+            "--retry recomputes rows that have no result (oom, failed); ok rows "
+            "are results: to recompute them start a new run with --run NEWNAME"
+        )
     bad = [s for s in wanted if s not in RETRY_STATUSES]
     if bad or not wanted:
-        raise XresError(f"--retry takes oom and/or failed separated by commas, like "
-                        f"--retry oom,failed; got {spec!r}")
+        raise XresError(
+            f"--retry takes oom and/or failed separated by commas, like "
+            f"--retry oom,failed; got {spec!r}"
+        )
     return tuple(dict.fromkeys(wanted))
 
 
@@ -202,8 +216,9 @@ def is_oom(exc: BaseException) -> bool:
     text = str(exc).lower()
     if type(exc).__name__ == "error" and "insufficient memory" in text:  # cv2.error
         return True
-    return isinstance(exc, RuntimeError) and ("out of memory" in text
-                                              or "can't allocate memory" in text)
+    return isinstance(exc, RuntimeError) and (
+        "out of memory" in text or "can't allocate memory" in text
+    )
 
 
 def _free_memory(device: str) -> None:
@@ -222,8 +237,15 @@ def matches_relpath(resolution: int, pair_name: str) -> str:
     return f"matches/{resolution}/{pair_name}.npz"
 
 
-def evaluate_pair(method, pair: Pair, resolution: int, top: int, device: str,
-                  run_folder: Path | None = None, protocol: str = DEFAULT_PROTOCOL) -> PairRow:
+def evaluate_pair(
+    method,
+    pair: Pair,
+    resolution: int,
+    top: int,
+    device: str,
+    run_folder: Path | None = None,
+    protocol: str = DEFAULT_PROTOCOL,
+) -> PairRow:
     """Match and score one pair at one resolution; load/method errors become ``failed``.
 
     Out-of-memory errors propagate (the caller decides for the whole resolution).
@@ -255,11 +277,23 @@ def evaluate_pair(method, pair: Pair, resolution: int, top: int, device: str,
         path = run_folder / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez(tmp, keypoints_A=kA, keypoints_B=kB,
-                 scores=np.asarray(matches.scores, dtype=np.float64)[:top])
+        np.savez(
+            tmp,
+            keypoints_A=kA,
+            keypoints_B=kB,
+            scores=np.asarray(matches.scores, dtype=np.float64)[:top],
+        )
         os.replace(tmp, path)
-    return PairRow(**base, status="ok", n_matches=len(kA), correct=correct_counts(kA, kB, H),
-                   seconds=seconds, peak_mem_bytes=peak[0], matches_path=rel, h_error=h_error)
+    return PairRow(
+        **base,
+        status="ok",
+        n_matches=len(kA),
+        correct=correct_counts(kA, kB, H),
+        seconds=seconds,
+        peak_mem_bytes=peak[0],
+        matches_path=rel,
+        h_error=h_error,
+    )
 
 
 def _reason(exc: BaseException) -> str:
@@ -279,8 +313,10 @@ def warm_up(method, note: Callable[[str], None] | None = None) -> None:
         method.warm_up()
     except Exception as exc:  # noqa: BLE001 - the pairs record the error as theirs
         if note is not None:
-            note(f"the untimed warm-up match failed ({_reason(exc)}); the first pair's time "
-                 f"includes the start-up")
+            note(
+                f"the untimed warm-up match failed ({_reason(exc)}); the first pair's time "
+                f"includes the start-up"
+            )
         return
     try:
         method._xres_warmed = True
@@ -288,13 +324,20 @@ def warm_up(method, note: Callable[[str], None] | None = None) -> None:
         pass
 
 
-def run_sweep(store: RunStore, method, pairs: Sequence[Pair], resolutions: Sequence[int],
-              top: int, device: str = "cpu", save_matches: bool = False,
-              advance: Callable[..., None] | None = None,
-              note: Callable[[str], None] | None = None,
-              only: Collection[tuple[int, str]] | None = None,
-              matches_folder: Path | None = None,
-              protocol: str = DEFAULT_PROTOCOL) -> dict:
+def run_sweep(
+    store: RunStore,
+    method,
+    pairs: Sequence[Pair],
+    resolutions: Sequence[int],
+    top: int,
+    device: str = "cpu",
+    save_matches: bool = False,
+    advance: Callable[..., None] | None = None,
+    note: Callable[[str], None] | None = None,
+    only: Collection[tuple[int, str]] | None = None,
+    matches_folder: Path | None = None,
+    protocol: str = DEFAULT_PROTOCOL,
+) -> dict:
     """Run the missing (resolution, pair) keys into ``store``.
 
     Args:
@@ -313,8 +356,7 @@ def run_sweep(store: RunStore, method, pairs: Sequence[Pair], resolutions: Seque
     note = note or (lambda message: None)
     done = store.done_keys()
     counts = {"skipped": 0, "ok": 0, "failed": 0, "oom": 0}
-    wanted = {r: [p for p in pairs if only is None or (r, p.name) in only]
-              for r in resolutions}
+    wanted = {r: [p for p in pairs if only is None or (r, p.name) in only] for r in resolutions}
     skipped = sum((r, p.name) in done for r in resolutions for p in wanted[r])
     if skipped:
         counts["skipped"] = skipped
@@ -333,15 +375,30 @@ def run_sweep(store: RunStore, method, pairs: Sequence[Pair], resolutions: Seque
                     raise
                 _free_memory(device)
                 reason = _reason(exc)
-                note(f"{resolution} px: out of memory at {pair.name}; the remaining "
-                     f"{len(todo) - index - 1} pair(s) of this resolution are recorded as "
-                     f"'oom' and the sweep goes on")
-                store.add_row(PairRow(resolution=resolution, pair=pair.name, split=pair.split,
-                                      status="oom", reason=reason))
-                for rest in todo[index + 1:]:
-                    store.add_row(PairRow(resolution=resolution, pair=rest.name,
-                                          split=rest.split, status="oom",
-                                          reason=f"not tried: out of memory at {pair.name}"))
+                note(
+                    f"{resolution} px: out of memory at {pair.name}; the remaining "
+                    f"{len(todo) - index - 1} pair(s) of this resolution are recorded as "
+                    f"'oom' and the sweep goes on"
+                )
+                store.add_row(
+                    PairRow(
+                        resolution=resolution,
+                        pair=pair.name,
+                        split=pair.split,
+                        status="oom",
+                        reason=reason,
+                    )
+                )
+                for rest in todo[index + 1 :]:
+                    store.add_row(
+                        PairRow(
+                            resolution=resolution,
+                            pair=rest.name,
+                            split=rest.split,
+                            status="oom",
+                            reason=f"not tried: out of memory at {pair.name}",
+                        )
+                    )
                 counts["oom"] += len(todo) - index
                 advance(len(todo) - index, label)
                 break
@@ -371,8 +428,9 @@ def recorded_device(devices: str | Sequence[str]) -> str:
     -> ``cpu``; a model split over both kinds (``cpu,cuda:0``) -> ``cpu+cuda``. So a
     default single-GPU run resumes under torchrun, with ``--devices``, or on another GPU."""
     items = devices.split(",") if isinstance(devices, str) else [str(d) for d in devices]
-    kinds = sorted({item.strip().lower().split(":")[0].split("#")[0] for item in items
-                    if item.strip()})
+    kinds = sorted(
+        {item.strip().lower().split(":")[0].split("#")[0] for item in items if item.strip()}
+    )
     return "+".join(kinds) or "cpu"
 
 
@@ -383,15 +441,24 @@ def open_sweep_dataset(params: dict):
     name = params["dataset"]
     if name == "hpatches":
         if params.get("root") is None:
-            raise XresError("--dataset hpatches needs --root (the hpatches-sequences-release "
-                            "folder or its parent)")
-        return open_dataset("hpatches", root=params["root"],
-                            sequences=params.get("sequences") or None,
-                            image_list=params.get("image_list"))
+            raise XresError(
+                "--dataset hpatches needs --root (the hpatches-sequences-release "
+                "folder or its parent)"
+            )
+        return open_dataset(
+            "hpatches",
+            root=params["root"],
+            sequences=params.get("sequences") or None,
+            image_list=params.get("image_list"),
+        )
     if name == "synthetic":
-        return open_dataset("synthetic", root=params.get("root"),
-                            sequences=params.get("synth_sequences", 6),
-                            seed=params.get("seed", 0), size=params.get("synth_size", 640))
+        return open_dataset(
+            "synthetic",
+            root=params.get("root"),
+            sequences=params.get("synth_sequences", 6),
+            seed=params.get("seed", 0),
+            size=params.get("synth_size", 640),
+        )
     return open_dataset(name, root=params.get("root"))
 
 
@@ -403,8 +470,13 @@ def evaluation_settings(dataset: str) -> dict:
         from xres.eval.inloc_sweep import SHORTLIST_TOP
         from xres.eval.pose import FOCAL_FULL, FULL_WIDTH
 
-        return {"inloc": {"cutouts_per_query": SHORTLIST_TOP,
-                          "query_focal_px": FOCAL_FULL, "query_full_width_px": FULL_WIDTH}}
+        return {
+            "inloc": {
+                "cutouts_per_query": SHORTLIST_TOP,
+                "query_focal_px": FOCAL_FULL,
+                "query_full_width_px": FULL_WIDTH,
+            }
+        }
     from xres.eval.homography import RANSAC
 
     return {"homography": dict(RANSAC)}
@@ -413,18 +485,32 @@ def evaluation_settings(dataset: str) -> dict:
 # What runs made before these identity keys existed were made with (the settings of that
 # time, written out: a later change of the settings must not make old runs look alike).
 _LEGACY_EVALUATION = {
-    "inloc": {"inloc": {"pnp": {"max_error_full": 12.0, "min_inliers": 12, "seed": 0,
-                                "min_iterations": 1000, "max_iterations": 100000},
-                        "cutouts_per_query": 10, "query_focal_px": 3136.0,
-                        "query_full_width_px": 4032,
-                        "lift": "XYZcut bilinear, points without depth dropped"}},
+    "inloc": {
+        "inloc": {
+            "pnp": {
+                "max_error_full": 12.0,
+                "min_inliers": 12,
+                "seed": 0,
+                "min_iterations": 1000,
+                "max_iterations": 100000,
+            },
+            "cutouts_per_query": 10,
+            "query_focal_px": 3136.0,
+            "query_full_width_px": 4032,
+            "lift": "XYZcut bilinear, points without depth dropped",
+        }
+    },
     # homography errors were not computed then; the rows it adds to such a run are computed
     # with these settings (the resolutions whose old rows lack them show no homography metric)
-    "other": {"homography": {"estimator": "cv2.findHomography RANSAC",
-                             "reproj_threshold_px": 3.0, "max_iters": 10000,
-                             "confidence": 0.999,
-                             "corners": "(0,0) (W,0) (W,H) (0,H) of image 1, mean distance "
-                                        "in image k"}},
+    "other": {
+        "homography": {
+            "estimator": "cv2.findHomography RANSAC",
+            "reproj_threshold_px": 3.0,
+            "max_iters": 10000,
+            "confidence": 0.999,
+            "corners": "(0,0) (W,0) (W,H) (0,H) of image 1, mean distance in image k",
+        }
+    },
 }
 
 
@@ -434,10 +520,19 @@ def legacy_identity(dataset: str) -> dict:
     return {"protocol": DEFAULT_PROTOCOL, "evaluation": evaluation}
 
 
-def build_manifest(method, dataset: str, fingerprint: str, dataset_info: dict,
-                   resolutions: Sequence[int], top: int, device: str, options: dict,
-                   save_matches: bool = False, pairs: Sequence[Pair] = (),
-                   protocol: str = DEFAULT_PROTOCOL) -> dict:
+def build_manifest(
+    method,
+    dataset: str,
+    fingerprint: str,
+    dataset_info: dict,
+    resolutions: Sequence[int],
+    top: int,
+    device: str,
+    options: dict,
+    save_matches: bool = False,
+    pairs: Sequence[Pair] = (),
+    protocol: str = DEFAULT_PROTOCOL,
+) -> dict:
     """The run manifest (see :mod:`xres.store`). The checkpoint's path is left out of
     ``method_config`` when its sha256 is there (the same file elsewhere is the same run).
     ``pairs``: the selected pairs, stored as ``[[name, split], ...]`` (what a complete
@@ -458,15 +553,23 @@ def build_manifest(method, dataset: str, fingerprint: str, dataset_info: dict,
     except metadata.PackageNotFoundError:
         torch_version = None
     manifest = {
-        "method": method.name, "method_config": config, "dataset": dataset,
-        "dataset_fingerprint": fingerprint, "dataset_info": dataset_info,
-        "resolutions": [int(r) for r in resolutions], "top": int(top), "device": device,
-        "xres_version": xres.__version__, "torch_version": torch_version,
+        "method": method.name,
+        "method_config": config,
+        "dataset": dataset,
+        "dataset_fingerprint": fingerprint,
+        "dataset_info": dataset_info,
+        "resolutions": [int(r) for r in resolutions],
+        "top": int(top),
+        "device": device,
+        "xres_version": xres.__version__,
+        "torch_version": torch_version,
         "created": datetime.datetime.now().isoformat(timespec="seconds"),
         "peak_memory": PEAK_MEMORY_DOC["cuda" if "cuda" in device else "cpu"],
-        "save_matches": bool(save_matches), "options": options,
+        "save_matches": bool(save_matches),
+        "options": options,
         "pairs": [[p.name, p.split] for p in pairs],
-        "protocol": protocol, "evaluation": evaluation_settings(dataset),
+        "protocol": protocol,
+        "evaluation": evaluation_settings(dataset),
     }
     if hasattr(method, "half"):
         from xres.devices import precision_settings
@@ -486,10 +589,17 @@ def default_run_name(manifest: dict) -> str:
     from xres.store import IDENTITY_KEYS
 
     legacy = legacy_identity(str(manifest.get("dataset")))
-    key = json.dumps({k: manifest.get(k) for k in IDENTITY_KEYS
-                      if k not in legacy or manifest.get(k, legacy[k]) != legacy[k]},
-                     sort_keys=True)
-    return f"{manifest['dataset']}-{manifest['method']}-{hashlib.sha256(key.encode()).hexdigest()[:6]}"
+    key = json.dumps(
+        {
+            k: manifest.get(k)
+            for k in IDENTITY_KEYS
+            if k not in legacy or manifest.get(k, legacy[k]) != legacy[k]
+        },
+        sort_keys=True,
+    )
+    return (
+        f"{manifest['dataset']}-{manifest['method']}-{hashlib.sha256(key.encode()).hexdigest()[:6]}"
+    )
 
 
 def _inloc_module():
@@ -498,9 +608,11 @@ def _inloc_module():
     except ImportError as exc:
         if getattr(exc, "name", "") not in ("xres.eval.inloc_sweep",):
             raise
-        raise XresError("--dataset inloc is not available in this installation "
-                        "(xres.eval.inloc_sweep is missing); use --dataset hpatches or "
-                        "synthetic") from None
+        raise XresError(
+            "--dataset inloc is not available in this installation "
+            "(xres.eval.inloc_sweep is missing); use --dataset hpatches or "
+            "synthetic"
+        ) from None
     return inloc_sweep
 
 
@@ -511,11 +623,11 @@ def inloc_fingerprint(root, shortlist=None) -> tuple[str, dict, str]:
 
     module = _inloc_module()
     if root is None:
-        raise XresError("--dataset inloc needs --root (the InLoc folder with query/ and "
-                        "database/)")
+        raise XresError("--dataset inloc needs --root (the InLoc folder with query/ and database/)")
     if shortlist is None:
-        raise XresError("--dataset inloc needs --shortlist FILE (the ImgList .mat of each "
-                        "query's cutouts)")
+        raise XresError(
+            "--dataset inloc needs --shortlist FILE (the ImgList .mat of each query's cutouts)"
+        )
     root, shortlist = Path(root).expanduser(), Path(shortlist).expanduser()
     if not root.is_dir():
         raise FileNotFoundError(f"dataset folder not found: {root}")
@@ -523,11 +635,15 @@ def inloc_fingerprint(root, shortlist=None) -> tuple[str, dict, str]:
         raise FileNotFoundError(f"shortlist not found: {shortlist}")
     extra = f"inloc\t{shortlist.name}\t{shortlist.stat().st_size}"
     if hasattr(module, "dataset_fingerprint"):
-        fingerprint = module.dataset_fingerprint(root) + "-" + fingerprint_files(
-            shortlist.parent, [shortlist], extra=extra)
+        fingerprint = (
+            module.dataset_fingerprint(root)
+            + "-"
+            + fingerprint_files(shortlist.parent, [shortlist], extra=extra)
+        )
     else:
-        fingerprint = fingerprint_files(root, [p for p in root.rglob("*") if p.is_file()],
-                                        extra=extra)
+        fingerprint = fingerprint_files(
+            root, [p for p in root.rglob("*") if p.is_file()], extra=extra
+        )
     return fingerprint, {"name": "inloc", "root": str(root), "shortlist": str(shortlist)}, "inloc"
 
 
@@ -568,17 +684,24 @@ def print_inloc_result(result, console, store=None) -> None:
             table.add_row(*head, *([""] * (1 + len(first.thresholds) if first else 0)))
             continue
         for k, floor in enumerate(floors):
-            cells = [f"{p:.1f}{'*' if best.get((floor, t)) == res else ''}"
-                     for t, p in zip(first.thresholds, scores[res].percent[floor])]
-            table.add_row(*(head if k == 0 else ["", ""]), floor, *cells,
-                          end_section=k == len(floors) - 1)
+            cells = [
+                f"{p:.1f}{'*' if best.get((floor, t)) == res else ''}"
+                for t, p in zip(first.thresholds, scores[res].percent[floor])
+            ]
+            table.add_row(
+                *(head if k == 0 else ["", ""]), floor, *cells, end_section=k == len(floors) - 1
+            )
     console.print(table)
     if scores:
-        console.print("(% of queries within the distance and 10 deg; * best resolution per "
-                      "floor and distance)")
+        console.print(
+            "(% of queries within the distance and 10 deg; * best resolution per "
+            "floor and distance)"
+        )
     if getattr(result, "note", None):
         console.print(result.note)
     if store is not None and result.rows:
         paths = _inloc_module().export_results(store, Path(store.folder) / "inloc")
-        console.print(f"results in the official ImgList .mat and benchmark .txt formats: "
-                      f"{Path(store.folder) / 'inloc'} ({len(paths)} files)")
+        console.print(
+            f"results in the official ImgList .mat and benchmark .txt formats: "
+            f"{Path(store.folder) / 'inloc'} ({len(paths)} files)"
+        )

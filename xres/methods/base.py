@@ -63,8 +63,9 @@ class Matches:
         """Write the export format of the official scripts, to exactly ``path`` (numpy
         would add ``.npz`` to a name without it)."""
         with open(path, "wb") as f:
-            np.savez(f, keypoints_A=self.keypoints_A, keypoints_B=self.keypoints_B,
-                     scores=self.scores)
+            np.savez(
+                f, keypoints_A=self.keypoints_A, keypoints_B=self.keypoints_B, scores=self.scores
+            )
 
 
 class Method(Protocol):
@@ -72,5 +73,6 @@ class Method(Protocol):
 
     def describe(self) -> dict: ...
 
-    def match(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int,
-              top: int) -> Matches: ...
+    def match(
+        self, image_A: np.ndarray, image_B: np.ndarray, resolution: int, top: int
+    ) -> Matches: ...

@@ -50,7 +50,7 @@ def lightglue_names(state: dict, n_layers: int) -> dict:
             for i in range(n_layers):
                 old = f"{kind}.{i}."
                 if key.startswith(old):
-                    key = f"transformers.{i}.{kind}." + key[len(old):]
+                    key = f"transformers.{i}.{kind}." + key[len(old) :]
                     break
         renamed[key] = value
     return renamed
@@ -61,9 +61,14 @@ class DiskLightGlueMethod:
 
     name = "disk-lightglue"
 
-    def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
-                 max_keypoints: int = MAX_KEYPOINTS,
-                 filter_threshold: float = FILTER_THRESHOLD, **_):
+    def __init__(
+        self,
+        checkpoint: str | Path | None = None,
+        device: str = "cpu",
+        max_keypoints: int = MAX_KEYPOINTS,
+        filter_threshold: float = FILTER_THRESHOLD,
+        **_,
+    ):
         import torch
 
         kornia = import_kornia()
@@ -73,15 +78,20 @@ class DiskLightGlueMethod:
         self.max_keypoints = int(max_keypoints)
         self.disk = seeded(lambda: feature.DISK(desc_dim=DESCRIPTOR_DIM))
         # features=None: no download; the "disk" configuration is its input_dim
-        self.glue = seeded(lambda: feature.LightGlue(features=None, input_dim=DESCRIPTOR_DIM,
-                                                        filter_threshold=float(filter_threshold)))
+        self.glue = seeded(
+            lambda: feature.LightGlue(
+                features=None, input_dim=DESCRIPTOR_DIM, filter_threshold=float(filter_threshold)
+            )
+        )
         self.weights_sha256 = None
         if checkpoint is not None:
             path = Path(checkpoint)
             obj, self.weights_sha256 = load_weights(path)
             if not {"disk", "lightglue"} <= set(obj):
-                raise XresError(f"{path} must hold {{'disk': ..., 'lightglue': ...}} (see the "
-                                f"README, kornia methods); it has {', '.join(map(str, obj))}")
+                raise XresError(
+                    f"{path} must hold {{'disk': ..., 'lightglue': ...}} (see the "
+                    f"README, kornia methods); it has {', '.join(map(str, obj))}"
+                )
             disk = obj["disk"].get("extractor", obj["disk"])
             fit(self.disk, disk, path, "kornia's DISK ('disk')")
             glue = lightglue_names(obj["lightglue"], self.glue.conf.n_layers)
@@ -96,40 +106,52 @@ class DiskLightGlueMethod:
 
     def describe(self) -> dict:
         c = self.glue.conf
-        return {"method": self.name, "kornia": self.kornia_version,
-                "weights_sha256": self.weights_sha256,
-                "weights": "file" if self.weights_sha256 else f"random (seed {RANDOM_SEED})",
-                "resize": f"longer side = resolution, each side floored to a multiple of "
-                          f"{MULTIPLE}, bilinear, RGB",
-                "max_keypoints": self.max_keypoints, "nms_window": 5,
-                "lightglue": {"filter_threshold": c.filter_threshold,
-                              "depth_confidence": c.depth_confidence,
-                              "width_confidence": c.width_confidence, "n_layers": c.n_layers},
-                "score": "LightGlue matching score"}
+        return {
+            "method": self.name,
+            "kornia": self.kornia_version,
+            "weights_sha256": self.weights_sha256,
+            "weights": "file" if self.weights_sha256 else f"random (seed {RANDOM_SEED})",
+            "resize": f"longer side = resolution, each side floored to a multiple of "
+            f"{MULTIPLE}, bilinear, RGB",
+            "max_keypoints": self.max_keypoints,
+            "nms_window": 5,
+            "lightglue": {
+                "filter_threshold": c.filter_threshold,
+                "depth_confidence": c.depth_confidence,
+                "width_confidence": c.width_confidence,
+                "n_layers": c.n_layers,
+            },
+            "score": "LightGlue matching score",
+        }
 
     def _features(self, image: np.ndarray, resolution: int):
         import torch
 
         shape = resized_shape(*image.shape[:2], resolution, MULTIPLE)
         with torch.inference_mode():
-            (feats,) = self.disk(to_tensor(image, shape, self.device, grey=False),
-                                 n=self.max_keypoints, window_size=5, score_threshold=0.0)
+            (feats,) = self.disk(
+                to_tensor(image, shape, self.device, grey=False),
+                n=self.max_keypoints,
+                window_size=5,
+                score_threshold=0.0,
+            )
         return feats, shape
 
-    def match(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int,
-              top: int) -> Matches:
+    def match(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int, top: int) -> Matches:
         import torch
 
-        (fa, shape_A), (fb, shape_B) = (self._features(im, resolution)
-                                        for im in (image_A, image_B))
+        (fa, shape_A), (fb, shape_B) = (self._features(im, resolution) for im in (image_A, image_B))
         empty = Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
         if fa.keypoints.shape[0] == 0 or fb.keypoints.shape[0] == 0:
             return empty
 
         def side(f, shape):
             size = torch.tensor([[shape[1], shape[0]]], device=f.keypoints.device)
-            return {"keypoints": f.keypoints[None], "descriptors": f.descriptors[None],
-                    "image_size": size}
+            return {
+                "keypoints": f.keypoints[None],
+                "descriptors": f.descriptors[None],
+                "image_size": size,
+            }
 
         with torch.inference_mode():
             out = self.glue({"image0": side(fa, shape_A), "image1": side(fb, shape_B)})
@@ -140,5 +162,8 @@ class DiskLightGlueMethod:
         order = np.argsort(-scores, kind="stable")[:top]
         kp_A = fa.keypoints.double().cpu().numpy()[pairs[order, 0]]
         kp_B = fb.keypoints.double().cpu().numpy()[pairs[order, 1]]
-        return Matches(to_native(kp_A, image_A.shape[:2], shape_A),
-                       to_native(kp_B, image_B.shape[:2], shape_B), scores[order])
+        return Matches(
+            to_native(kp_A, image_A.shape[:2], shape_A),
+            to_native(kp_B, image_B.shape[:2], shape_B),
+            scores[order],
+        )

@@ -37,7 +37,7 @@ def to_tensor(image: np.ndarray, shape: tuple[int, int], device: str, grey: bool
     t = torch.from_numpy(np.ascontiguousarray(image)).to(device).permute(2, 0, 1)[None]
     t = F.interpolate(t.float() / 255.0, size=shape, mode="bilinear", align_corners=False)
     if grey:  # ITU-R 601 luma, as cv2 and kornia's rgb_to_grayscale
-        t = (0.299 * t[:, 0:1] + 0.587 * t[:, 1:2] + 0.114 * t[:, 2:3])
+        t = 0.299 * t[:, 0:1] + 0.587 * t[:, 1:2] + 0.114 * t[:, 2:3]
     return t
 
 
@@ -67,8 +67,10 @@ def load_weights(path: str | Path) -> tuple[dict, str]:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a file that is not its own
-        raise XresError(f"{path} is not a torch weights file ({type(exc).__name__}: "
-                        f"{' '.join(str(exc).split())[:160]})") from None
+        raise XresError(
+            f"{path} is not a torch weights file ({type(exc).__name__}: "
+            f"{' '.join(str(exc).split())[:160]})"
+        ) from None
     if not isinstance(obj, dict):
         raise XresError(f"{path} holds a {type(obj).__name__}, not a dict of weights")
     return obj, sha256(path)

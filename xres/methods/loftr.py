@@ -40,8 +40,13 @@ class LoFTRMethod:
 
     name = "loftr"
 
-    def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
-                 threshold: float = THRESHOLD, **_):
+    def __init__(
+        self,
+        checkpoint: str | Path | None = None,
+        device: str = "cpu",
+        threshold: float = THRESHOLD,
+        **_,
+    ):
         import copy
 
         import torch
@@ -63,26 +68,34 @@ class LoFTRMethod:
         self.model.eval().to(torch.device(self.device))
 
     def describe(self) -> dict:
-        return {"method": self.name, "kornia": self.kornia_version,
-                "weights_sha256": self.weights_sha256,
-                "weights": "file" if self.weights_sha256 else f"random (seed {RANDOM_SEED})",
-                "resize": f"longer side = resolution, each side floored to a multiple of "
-                          f"{MULTIPLE}, bilinear, grey",
-                "coarse_threshold": self.threshold, "score": "LoFTR confidence",
-                "keypoint_frame": "kornia LoFTR output - 0.5 (pixel centres at integers)"}
+        return {
+            "method": self.name,
+            "kornia": self.kornia_version,
+            "weights_sha256": self.weights_sha256,
+            "weights": "file" if self.weights_sha256 else f"random (seed {RANDOM_SEED})",
+            "resize": f"longer side = resolution, each side floored to a multiple of "
+            f"{MULTIPLE}, bilinear, grey",
+            "coarse_threshold": self.threshold,
+            "score": "LoFTR confidence",
+            "keypoint_frame": "kornia LoFTR output - 0.5 (pixel centres at integers)",
+        }
 
-    def match(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int,
-              top: int) -> Matches:
+    def match(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int, top: int) -> Matches:
         import torch
 
         shapes = [resized_shape(*im.shape[:2], resolution, MULTIPLE) for im in (image_A, image_B)]
-        batch = {"image0": to_tensor(image_A, shapes[0], self.device, grey=True),
-                 "image1": to_tensor(image_B, shapes[1], self.device, grey=True)}
+        batch = {
+            "image0": to_tensor(image_A, shapes[0], self.device, grey=True),
+            "image1": to_tensor(image_B, shapes[1], self.device, grey=True),
+        }
         with torch.inference_mode():
             out = self.model(batch)
         kp_A = out["keypoints0"].double().cpu().numpy() - 0.5
         kp_B = out["keypoints1"].double().cpu().numpy() - 0.5
         scores = out["confidence"].double().cpu().numpy()
         order = np.argsort(-scores, kind="stable")[:top]
-        return Matches(to_native(kp_A[order], image_A.shape[:2], shapes[0]),
-                       to_native(kp_B[order], image_B.shape[:2], shapes[1]), scores[order])
+        return Matches(
+            to_native(kp_A[order], image_A.shape[:2], shapes[0]),
+            to_native(kp_B[order], image_B.shape[:2], shapes[1]),
+            scores[order],
+        )

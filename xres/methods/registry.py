@@ -57,8 +57,12 @@ def _disk_lightglue(checkpoint=None, device="cpu", config=None, **kw):
 
 # name -> factory(checkpoint=None, device="cpu", config=None, **kw) -> method
 # (loftr, disk-lightglue: kornia, pip install 'xres[kornia]'; checkpoint = --weights FILE)
-FACTORIES: dict[str, Callable] = {"xrcnet": _xrcnet, "sift": _sift, "loftr": _loftr,
-                                  "disk-lightglue": _disk_lightglue}
+FACTORIES: dict[str, Callable] = {
+    "xrcnet": _xrcnet,
+    "sift": _sift,
+    "loftr": _loftr,
+    "disk-lightglue": _disk_lightglue,
+}
 NEEDS_CHECKPOINT = {"xrcnet"}
 
 
@@ -95,8 +99,10 @@ def check_method_name(name: str) -> None:
     if is_plugin_path(name) or name in entry_points():
         load_plugin(name)
         return
-    raise XresError(f"unknown method {name!r}; expected one of {', '.join(method_names())}, "
-                    f"or module:Class (a plugin, see 'Method plugins' in the README)")
+    raise XresError(
+        f"unknown method {name!r}; expected one of {', '.join(method_names())}, "
+        f"or module:Class (a plugin, see 'Method plugins' in the README)"
+    )
 
 
 def load_plugin(name: str) -> Callable:
@@ -106,8 +112,10 @@ def load_plugin(name: str) -> Callable:
         try:
             module = importlib.import_module(module_name)
         except ImportError as exc:
-            raise XresError(f"--method {name}: cannot import {module_name!r} ({exc}); is it "
-                            f"installed or on PYTHONPATH?") from None
+            raise XresError(
+                f"--method {name}: cannot import {module_name!r} ({exc}); is it "
+                f"installed or on PYTHONPATH?"
+            ) from None
         target = module
         for part in attr.split("."):
             target = getattr(target, part, None)
@@ -120,24 +128,31 @@ def load_plugin(name: str) -> Callable:
     try:
         return point.load()
     except (ImportError, AttributeError) as exc:
-        raise XresError(f"method {name!r}: its entry point {point.value!r} (group "
-                        f"{ENTRY_POINT_GROUP}) does not load: {exc}") from None
+        raise XresError(
+            f"method {name!r}: its entry point {point.value!r} (group "
+            f"{ENTRY_POINT_GROUP}) does not load: {exc}"
+        ) from None
 
 
 def check_method(method, source: str):
     """The plugin's object if it follows :mod:`xres.methods.base`; else XresError."""
     name = getattr(method, "name", None)
     if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
-        raise XresError(f"method {source}: 'name' must be a short identifier (letters, digits, "
-                        f". _ -), got {name!r}")
+        raise XresError(
+            f"method {source}: 'name' must be a short identifier (letters, digits, "
+            f". _ -), got {name!r}"
+        )
     for attr in ("describe", "match"):
         if not callable(getattr(method, attr, None)):
-            raise XresError(f"method {source}: it has no {attr}() (see the plugin contract "
-                            f"in xres/methods/base.py)")
+            raise XresError(
+                f"method {source}: it has no {attr}() (see the plugin contract "
+                f"in xres/methods/base.py)"
+            )
     described = method.describe()
     if not isinstance(described, dict):
-        raise XresError(f"method {source}: describe() must return a dict, got "
-                        f"{type(described).__name__}")
+        raise XresError(
+            f"method {source}: describe() must return a dict, got {type(described).__name__}"
+        )
     import json
 
     try:
@@ -147,8 +162,13 @@ def check_method(method, source: str):
     return method
 
 
-def build_method(name: str, checkpoint: str | Path | None = None, device: str = "cpu",
-                 config: str | Path | None = None, **kw):
+def build_method(
+    name: str,
+    checkpoint: str | Path | None = None,
+    device: str = "cpu",
+    config: str | Path | None = None,
+    **kw,
+):
     """A method object (see :mod:`xres.methods.base`) by name, entry point or module:Class.
 
     ``xrcnet`` needs a checkpoint (default: the shipped one); ``sift`` takes none. A plugin is
@@ -164,7 +184,9 @@ def build_method(name: str, checkpoint: str | Path | None = None, device: str = 
     except TypeError as exc:
         if "devices" in kw and "devices" in str(exc):
             raise  # the sweep turns this into its --devices message
-        raise XresError(f"method {name}: cannot be built with {', '.join(args)} ({exc}); "
-                        f"a plugin takes device= and, when given, checkpoint= and config= "
-                        f"(accept **kwargs to ignore them)") from None
+        raise XresError(
+            f"method {name}: cannot be built with {', '.join(args)} ({exc}); "
+            f"a plugin takes device= and, when given, checkpoint= and config= "
+            f"(accept **kwargs to ignore them)"
+        ) from None
     return check_method(method, name)

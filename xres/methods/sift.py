@@ -27,9 +27,14 @@ class SiftMethod:
     def describe(self) -> dict:
         import cv2
 
-        return {"method": self.name, "opencv": cv2.__version__, "n_features": self.n_features,
-                "contrast_threshold": self.contrast_threshold, "matching": "mutual NN (L2)",
-                "score": "1 - d1/d2"}
+        return {
+            "method": self.name,
+            "opencv": cv2.__version__,
+            "n_features": self.n_features,
+            "contrast_threshold": self.contrast_threshold,
+            "matching": "mutual NN (L2)",
+            "score": "1 - d1/d2",
+        }
 
     def _features(self, image: np.ndarray, resolution: int):
         import cv2
@@ -38,15 +43,13 @@ class SiftMethod:
         h, w = resized_shape(height, width, resolution)
         interp = cv2.INTER_AREA if w < width else cv2.INTER_LINEAR
         grey = cv2.cvtColor(cv2.resize(image, (w, h), interpolation=interp), cv2.COLOR_RGB2GRAY)
-        sift = cv2.SIFT_create(nfeatures=self.n_features,
-                               contrastThreshold=self.contrast_threshold)
+        sift = cv2.SIFT_create(nfeatures=self.n_features, contrastThreshold=self.contrast_threshold)
         kps, desc = sift.detectAndCompute(grey, None)
         xy = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
         xy = (xy + 0.5) * np.array([width / w, height / h]) - 0.5
         return xy, (desc if desc is not None else np.zeros((0, 128), np.float32))
 
-    def match(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int,
-              top: int) -> Matches:
+    def match(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int, top: int) -> Matches:
         import cv2
 
         xy_A, d_A = self._features(image_A, resolution)

@@ -28,10 +28,16 @@ class XRCNetMethod:
 
     name = "xrcnet"
 
-    def __init__(self, checkpoint: str | Path, device: str | torch.device = "cpu",
-                 config: str | Path | None = None, selection: str = "partial",
-                 devices: str | list | None = None, memory_budget: int | None = None,
-                 path: str = "fast"):
+    def __init__(
+        self,
+        checkpoint: str | Path,
+        device: str | torch.device = "cpu",
+        config: str | Path | None = None,
+        selection: str = "partial",
+        devices: str | list | None = None,
+        memory_budget: int | None = None,
+        path: str = "fast",
+    ):
         from xres.devices import half_correlation, parse_device, parse_slots
 
         if isinstance(devices, (list, tuple)):
@@ -41,8 +47,9 @@ class XRCNetMethod:
         self.loaded: LoadedCheckpoint = load_checkpoint(checkpoint, config)
         self.model = self.loaded.model.to(self.device)
         # one rule for one device and a split: fp16 correlation when every device is CUDA
-        self.half = half_correlation([s.device for s in self.slots] if self.slots
-                                     else [self.device])
+        self.half = half_correlation(
+            [s.device for s in self.slots] if self.slots else [self.device]
+        )
         if self.half and self.model.NeighConsensus is not None:
             self.model.NeighConsensus.half()  # fp16 correlation path, as the official code
         self.selection = selection
@@ -54,9 +61,14 @@ class XRCNetMethod:
     def describe(self) -> dict:
         """What defines the results (not the path or the device split: they give the same)."""
         precision = "fp16 correlation" if self.half else "fp32"
-        return {"method": self.name, "checkpoint": str(self.loaded.path),
-                "checkpoint_sha256": self.loaded.sha256, "config": self.loaded.config.to_dict(),
-                "selection": self.selection, "precision": precision}
+        return {
+            "method": self.name,
+            "checkpoint": str(self.loaded.path),
+            "checkpoint_sha256": self.loaded.sha256,
+            "config": self.loaded.config.to_dict(),
+            "selection": self.selection,
+            "precision": precision,
+        }
 
     def placement_for(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int):
         from xres.devices import plan_placement, stage_memory
@@ -75,20 +87,38 @@ class XRCNetMethod:
         in a process pays for CUDA's context, cuBLAS/cuDNN handles and first-use kernel
         choices (``xres.eval.sweep`` calls it before the first timed pair)."""
         rng = np.random.default_rng(0)
-        image = rng.integers(0, 256, (self.WARM_UP_PX * 3 // 4, self.WARM_UP_PX, 3),
-                             dtype=np.uint8)
+        image = rng.integers(0, 256, (self.WARM_UP_PX * 3 // 4, self.WARM_UP_PX, 3), dtype=np.uint8)
         placement = self.placement_for(image, image, self.WARM_UP_PX)
-        match_pair(self.model, image, image[:, ::-1].copy(), self.WARM_UP_PX, 10,
-                   self.selection, self.device, half=self.half, path=self.path,
-                   memory_budget=self.memory_budget, placement=placement)
+        match_pair(
+            self.model,
+            image,
+            image[:, ::-1].copy(),
+            self.WARM_UP_PX,
+            10,
+            self.selection,
+            self.device,
+            half=self.half,
+            path=self.path,
+            memory_budget=self.memory_budget,
+            placement=placement,
+        )
 
-    def match(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int,
-              top: int) -> Matches:
+    def match(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int, top: int) -> Matches:
         placement = self.placement_for(image_A, image_B, resolution)
         self.last_timings = {}
-        result = match_pair(self.model, image_A, image_B, resolution, top, self.selection,
-                            self.device, half=self.half, path=self.path,
-                            memory_budget=self.memory_budget,
-                            timings=self.last_timings, placement=placement)
+        result = match_pair(
+            self.model,
+            image_A,
+            image_B,
+            resolution,
+            top,
+            self.selection,
+            self.device,
+            half=self.half,
+            path=self.path,
+            memory_budget=self.memory_budget,
+            timings=self.last_timings,
+            placement=placement,
+        )
         self.last_placement = placement
         return result.to_native()

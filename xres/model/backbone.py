@@ -68,8 +68,9 @@ class Bottleneck(nn.Module):
 def _downsample(inplanes: int, outplanes: int, stride: int) -> nn.Module | None:
     if stride == 1 and inplanes == outplanes:
         return None
-    return nn.Sequential(nn.Conv2d(inplanes, outplanes, 1, stride, bias=False),
-                         nn.BatchNorm2d(outplanes))
+    return nn.Sequential(
+        nn.Conv2d(inplanes, outplanes, 1, stride, bias=False), nn.BatchNorm2d(outplanes)
+    )
 
 
 def _layer(block, inplanes: int, planes: int, blocks: int, stride: int) -> nn.Sequential:
@@ -96,14 +97,20 @@ class FeatureExtraction(nn.Module):
         block, blocks, out_ch, layout = BACKBONES[backbone]
         self.backbone = backbone
         self.layout = layout
-        stem = [nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64), nn.ReLU(inplace=True),
-                nn.MaxPool2d(3, 2, 1)]
+        stem = [
+            nn.Conv2d(3, 64, 7, 2, 3, bias=False),
+            nn.BatchNorm2d(64),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(3, 2, 1),
+        ]
         widths = [64 * block.expansion, 128 * block.expansion, 256 * block.expansion]
-        self.extractor_list = nn.ModuleList([
-            nn.Sequential(*stem, _layer(block, 64, 64, blocks[0], 1)),
-            nn.Sequential(_layer(block, widths[0], 128, blocks[1], 2)),
-            nn.Sequential(_layer(block, widths[1], 256, blocks[2], 2)),
-        ])
+        self.extractor_list = nn.ModuleList(
+            [
+                nn.Sequential(*stem, _layer(block, 64, 64, blocks[0], 1)),
+                nn.Sequential(_layer(block, widths[0], 128, blocks[1], 2)),
+                nn.Sequential(_layer(block, widths[1], 256, blocks[2], 2)),
+            ]
+        )
         top_down = widths[::-1]  # layer3, layer2, layer1
         if layout == "fine_coarse":
             self.inner_block_list = nn.ModuleList(nn.Conv2d(c, out_ch, 1) for c in top_down)
@@ -152,7 +159,7 @@ def conv_in_bands(conv: nn.Conv2d, x: torch.Tensor, band_bytes: int = BAND_BYTES
     for r0 in range(0, h, rows):
         r1 = min(h, r0 + rows)
         lo, hi = r0 - pad_h, r1 + pad_h
-        band = x[:, :, max(lo, 0):min(hi, h)]
+        band = x[:, :, max(lo, 0) : min(hi, h)]
         if lo < 0 or hi > h:
             band = F.pad(band, (0, 0, max(0, -lo), max(0, hi - h)))
         out[:, :, r0:r1] = F.conv2d(band, conv.weight, conv.bias, padding=(0, pad_w))
@@ -170,6 +177,7 @@ def _merge(lateral: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
     step = BAND_BYTES // max(1, size[0] * size[1] * lateral.element_size())
     step = max(64, step // 64 * 64)
     for c0 in range(0, lateral.shape[1], step):
-        lateral[:, c0:c0 + step].add_(F.interpolate(upper[:, c0:c0 + step], size=size,
-                                                    mode="bilinear", align_corners=True))
+        lateral[:, c0 : c0 + step].add_(
+            F.interpolate(upper[:, c0 : c0 + step], size=size, mode="bilinear", align_corners=True)
+        )
     return lateral

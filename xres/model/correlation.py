@@ -5,8 +5,7 @@ from __future__ import annotations
 import torch
 
 
-def l2_normalise(features: torch.Tensor, eps: float = 1e-6, inplace: bool = False
-                 ) -> torch.Tensor:
+def l2_normalise(features: torch.Tensor, eps: float = 1e-6, inplace: bool = False) -> torch.Tensor:
     """Unit-norm feature vectors per position: (B, C, H, W) / sqrt(sum_c f^2 + eps).
 
     ``inplace`` divides ``features`` itself (the same numbers, one full-size map less)."""
@@ -24,6 +23,7 @@ def correlation_4d(features_A: torch.Tensor, features_B: torch.Tensor) -> torch.
     """
     b, c, ha, wa = features_A.shape
     _, _, hb, wb = features_B.shape
-    corr = torch.bmm(features_A.reshape(b, c, ha * wa).transpose(1, 2),
-                     features_B.reshape(b, c, hb * wb))
+    corr = torch.bmm(
+        features_A.reshape(b, c, ha * wa).transpose(1, 2), features_B.reshape(b, c, hb * wb)
+    )
     return corr.view(b, 1, ha, wa, hb, wb)

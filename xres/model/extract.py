@@ -24,9 +24,13 @@ PARTIAL_FRACTION = 0.5
 SELECTIONS = ("partial", "full")
 
 
-def select_queries(corr: torch.Tensor, fine_shape_A: tuple[int, int], ratio: int,
-                   selection: str = "partial", coarse_max: torch.Tensor | None = None
-                   ) -> torch.Tensor:
+def select_queries(
+    corr: torch.Tensor,
+    fine_shape_A: tuple[int, int],
+    ratio: int,
+    selection: str = "partial",
+    coarse_max: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Fine-grid query cells of image A, (N, 2) long x y, in the official order.
 
     ``coarse_max`` (hA * wA,) may be passed when the caller already knows the maximum of each
@@ -47,15 +51,22 @@ def select_queries(corr: torch.Tensor, fine_shape_A: tuple[int, int], ratio: int
     # stable: fp16 maxima tie a lot, and the cut at count must not depend on tie order
     order = torch.sort(coarse_max.float(), descending=True, stable=True).indices[:count].cpu()
     cx, cy = order % wa, order // wa
-    cells = [torch.stack([cx * ratio + dx, cy * ratio + dy], dim=1)
-             for dy in range(ratio) for dx in range(ratio)]
+    cells = [
+        torch.stack([cx * ratio + dx, cy * ratio + dy], dim=1)
+        for dy in range(ratio)
+        for dx in range(ratio)
+    ]
     return torch.cat(cells)
 
 
-def mutual_matches(best: BestMatches, queries: torch.Tensor, top: int, ratio: int,
-                   pair_bound: PairBound | None = None,
-                   staged: Callable[[torch.Tensor], Any] | None = None
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
+def mutual_matches(
+    best: BestMatches,
+    queries: torch.Tensor,
+    top: int,
+    ratio: int,
+    pair_bound: PairBound | None = None,
+    staged: Callable[[torch.Tensor], Any] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Bidirectional matching with a mutual check.
 
     Args:
@@ -79,11 +90,13 @@ def mutual_matches(best: BestMatches, queries: torch.Tensor, top: int, ratio: in
         mutual = (back_to_A == queries).all(dim=1)
     elif staged is None:
         to_B, score_AB = best(queries, True)
-        mutual, score_BA, _ = _pruned_backward(best, queries, to_B, score_AB,
-                                               pair_bound(queries, to_B, score_AB), top)
+        mutual, score_BA, _ = _pruned_backward(
+            best, queries, to_B, score_AB, pair_bound(queries, to_B, score_AB), top
+        )
     else:
-        to_B, score_AB, mutual, score_BA = _staged_mutual(best, queries, top, pair_bound,
-                                                          staged(queries))
+        to_B, score_AB, mutual, score_BA = _staged_mutual(
+            best, queries, top, pair_bound, staged(queries)
+        )
     pairs = torch.cat([queries, to_B], dim=1)[mutual].float()
     scores = (score_BA + score_AB)[mutual]
     # stable: dropping pairs that cannot reach the top leaves the others' order as it was
@@ -106,29 +119,41 @@ def _staged_mutual(best: BestMatches, queries, top: int, pair_bound: PairBound, 
     to_B, score_AB, open_ = search.first()
     if open_.sum() < STAGED_SHARE * queries.shape[0]:  # little to leave out: one pass each
         to_B, score_AB, _ = search.finish()
-        mutual, score_BA, _ = _pruned_backward(best, queries, to_B, score_AB,
-                                               pair_bound(queries, to_B, score_AB), top)
+        mutual, score_BA, _ = _pruned_backward(
+            best, queries, to_B, score_AB, pair_bound(queries, to_B, score_AB), top
+        )
         return to_B, score_AB, mutual, score_BA
     mutual = torch.zeros(queries.shape[0], dtype=torch.bool, device=queries.device)
     score_BA = torch.zeros_like(score_AB)
     settled = (~open_).nonzero().squeeze(1)
-    m, s, found = _pruned_backward(best, queries[settled], to_B[settled], score_AB[settled],
-                                   pair_bound(queries[settled], to_B[settled],
-                                              score_AB[settled]), top)
+    m, s, found = _pruned_backward(
+        best,
+        queries[settled],
+        to_B[settled],
+        score_AB[settled],
+        pair_bound(queries[settled], to_B[settled], score_AB[settled]),
+        top,
+    )
     mutual[settled], score_BA[settled] = m, s
     threshold = found.topk(top).values[-1] if found.numel() >= top else None
     to_B, score_AB, dropped = search.finish(None if threshold is None else float(threshold))
     rest = (open_ & ~dropped).nonzero().squeeze(1)
-    m, s, _ = _pruned_backward(best, queries[rest], to_B[rest], score_AB[rest],
-                               pair_bound(queries[rest], to_B[rest], score_AB[rest]), top,
-                               found)
+    m, s, _ = _pruned_backward(
+        best,
+        queries[rest],
+        to_B[rest],
+        score_AB[rest],
+        pair_bound(queries[rest], to_B[rest], score_AB[rest]),
+        top,
+        found,
+    )
     mutual[rest], score_BA[rest] = m, s
     return to_B, score_AB, mutual, score_BA
 
 
-def _pruned_backward(best: BestMatches, queries, to_B, score_AB, upper, top: int,
-                     found: torch.Tensor | None = None
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _pruned_backward(
+    best: BestMatches, queries, to_B, score_AB, upper, top: int, found: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The mutual check and backward scores of the pairs that can reach the top ``top``.
 
     ``upper`` bounds each pair's final score if it is mutual. The pairs are searched by

@@ -62,7 +62,7 @@ BOUND_MARGIN = 1e-5  # relative; far above float32 rounding of the bounds
 # C2 = C0 (C0 / max) (C0 / max) rounds about 5 times, and two computations of one entry
 # (a tile's and a rebuilt one) may each round the other way
 MARGIN_UNITS = 16
-TF32_UNIT = 2.0 ** -11  # unit roundoff of TF32's 10-bit mantissa
+TF32_UNIT = 2.0**-11  # unit roundoff of TF32's 10-bit mantissa
 DEFAULT_TILE_BYTES = 32 << 20  # temporaries per tile
 # fine cosines come from matrix products of at least this many rows: products of fewer rows
 # take another kernel, whose last bits differ from the reference's (which breaks near-ties)
@@ -96,21 +96,28 @@ class CoarseStats:
     info: dict = field(default_factory=dict)
 
     def to(self, device: torch.device) -> CoarseStats:
-        moved = {k: (v.to(device) if isinstance(v, torch.Tensor) else v)
-                 for k, v in self.__dict__.items()}
+        moved = {
+            k: (v.to(device) if isinstance(v, torch.Tensor) else v)
+            for k, v in self.__dict__.items()
+        }
         return CoarseStats(**moved)
 
     def nbytes(self) -> int:
-        return sum(v.numel() * v.element_size() for v in self.__dict__.values()
-                   if isinstance(v, torch.Tensor))
+        return sum(
+            v.numel() * v.element_size()
+            for v in self.__dict__.values()
+            if isinstance(v, torch.Tensor)
+        )
 
 
 def unit_roundoff(*tensors: torch.Tensor) -> float:
     """The largest unit roundoff of products of these tensors: their dtype's (fp16 2^-11,
     bf16 2^-8, fp32 2^-24), or TF32's where fp32 CUDA products may use it."""
     unit = max(torch.finfo(t.dtype).eps / 2 for t in tensors)
-    if (any(t.is_cuda and t.dtype == torch.float32 for t in tensors)
-            and torch.backends.cuda.matmul.allow_tf32):
+    if (
+        any(t.is_cuda and t.dtype == torch.float32 for t in tensors)
+        and torch.backends.cuda.matmul.allow_tf32
+    ):
         unit = max(unit, TF32_UNIT)
     return unit
 
@@ -137,9 +144,14 @@ def _flat(features: torch.Tensor) -> torch.Tensor:
     return features[0].reshape(features.shape[1], -1).t().contiguous()
 
 
-def coarse_stats(coarse_A: torch.Tensor, coarse_B: torch.Tensor, budget_bytes: int,
-                 tile_bytes: int = DEFAULT_TILE_BYTES, filtered: torch.Tensor | None = None,
-                 top_k: int | None = None) -> CoarseStats:
+def coarse_stats(
+    coarse_A: torch.Tensor,
+    coarse_B: torch.Tensor,
+    budget_bytes: int,
+    tile_bytes: int = DEFAULT_TILE_BYTES,
+    filtered: torch.Tensor | None = None,
+    top_k: int | None = None,
+) -> CoarseStats:
     """Statistics of ``C2 = MM(MM(coarse_A . coarse_B))`` within a memory budget.
 
     Args:
@@ -185,8 +197,7 @@ def coarse_stats(coarse_A: torch.Tensor, coarse_B: torch.Tensor, budget_bytes: i
             setattr(stats, f"max{level}_row", max_row)
             setattr(stats, f"max{level}_col", max_col)
     _summaries(stats, rows_per_tile, k)
-    stats.info.update(cells_A=la, cells_B=lb, tile_rows=rows_per_tile,
-                      bytes=stats.nbytes())
+    stats.info.update(cells_A=la, cells_B=lb, tile_rows=rows_per_tile, bytes=stats.nbytes())
     return stats
 
 
@@ -202,8 +213,9 @@ def rows_block(stats: CoarseStats, r0: int, r1: int, level: int = 2) -> torch.Te
     return block
 
 
-def c2_block(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor,
-             source_is_A: bool = True) -> torch.Tensor:
+def c2_block(
+    stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor, source_is_A: bool = True
+) -> torch.Tensor:
     """C2 between each query's corner cells (nq, 4) and its target cells (nq, m): (nq, 4, m).
 
     With ``source_is_A`` corners are A cells and targets B cells, else the reverse. Rebuilt
@@ -230,8 +242,9 @@ def c2_block(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor,
     return c
 
 
-def c2_shared(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor,
-              source_is_A: bool = True) -> torch.Tensor:
+def c2_shared(
+    stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor, source_is_A: bool = True
+) -> torch.Tensor:
     """C2 between groups' corner cells (ng, 4) and the same target cells (m,) for all:
     (ng, 4, m). Neighbouring groups share corners, so with C2 kept whole each distinct corner
     is read once (the reads are scattered over a large tensor: they are the cost)."""
@@ -289,13 +302,15 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
             stats.row_bound[r0:r1] = vals[:, k]
         stats.row_strip[r0:r1] = strip_max(mag, 1)
         # the tile's rows by strips of A; its first rows may end a strip the previous tile began
-        _merge_strips(col_strip, r0 // STRIP, strip_max(mag[:min(-r0 % STRIP, r1 - r0)], 0))
-        _merge_strips(col_strip, -(-r0 // STRIP), strip_max(mag[-r0 % STRIP:], 0))
+        _merge_strips(col_strip, r0 // STRIP, strip_max(mag[: min(-r0 % STRIP, r1 - r0)], 0))
+        _merge_strips(col_strip, -(-r0 // STRIP), strip_max(mag[-r0 % STRIP :], 0))
         col_sum += block.sum(dim=0, dtype=torch.float64)
         tv, ti = mag.topk(min(k + 1, r1 - r0), dim=0)
         ti = ti + r0
         if col_vals is not None:
-            tv, pos = torch.cat([col_vals, tv]).topk(min(k + 1, col_vals.shape[0] + tv.shape[0]), dim=0)
+            tv, pos = torch.cat([col_vals, tv]).topk(
+                min(k + 1, col_vals.shape[0] + tv.shape[0]), dim=0
+            )
             ti = torch.gather(torch.cat([col_idx, ti]), 0, pos)
         col_vals, col_idx = tv, ti
     stats.col_sum = col_sum
@@ -321,7 +336,7 @@ def strip_max(mag: torch.Tensor, dim: int) -> torch.Tensor:
 def _merge_strips(strips: torch.Tensor, first: int, part: torch.Tensor) -> None:
     """strips[:, first:first + k] = max(strips[:, first:...], part.t()) for part (k, m)."""
     if part.shape[0]:
-        done = strips[:, first:first + part.shape[0]]
+        done = strips[:, first : first + part.shape[0]]
         torch.maximum(done, part.t(), out=done)
 
 
@@ -343,7 +358,8 @@ class FineGrid:
         self.no_cell = self.h * self.w
         self.cells = features.new_zeros(self.no_cell + 1, ratio * ratio, c)
         self.cells[:-1].view(self.h, self.w, ratio, ratio, c).copy_(
-            features[0].view(c, self.h, ratio, self.w, ratio).permute(1, 3, 2, 4, 0))
+            features[0].view(c, self.h, ratio, self.w, ratio).permute(1, 3, 2, 4, 0)
+        )
         # (r*r,) flat offsets of a cell's positions from its origin, row-major
         positions = torch.arange(ratio, device=features.device)
         self.offsets = positions.repeat_interleave(ratio) * wf + positions.repeat(ratio)
@@ -351,8 +367,12 @@ class FineGrid:
 
     def to(self, device: torch.device) -> FineGrid:
         moved = object.__new__(FineGrid)
-        moved.__dict__.update(self.__dict__, cells=self.cells.to(device),
-                              offsets=self.offsets.to(device), _bounds=None)
+        moved.__dict__.update(
+            self.__dict__,
+            cells=self.cells.to(device),
+            offsets=self.offsets.to(device),
+            _bounds=None,
+        )
         return moved
 
     def nbytes(self) -> int:
@@ -370,7 +390,7 @@ class FineGrid:
         """The fine features of coarse cells (n, m) -> (n, m * r * r, C)."""
         n, m = cells.shape
         flat = self.cells.view(self.cells.shape[0], -1)
-        return torch.index_select(flat, 0, cells.reshape(-1)).view(n, m * self.ratio ** 2, -1)
+        return torch.index_select(flat, 0, cells.reshape(-1)).view(n, m * self.ratio**2, -1)
 
     def flat_indices(self, cells: torch.Tensor) -> torch.Tensor:
         """Row-major flat fine indices of the r x r positions of cells (n, m) -> (n, m*r*r)."""
@@ -399,9 +419,15 @@ class FineGrid:
         return self._bounds
 
 
-def fast_best_matches(stats: CoarseStats, features_S, features_T, queries_fine: torch.Tensor,
-                      ratio: int, source_is_A: bool = True, counters: dict | None = None
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
+def fast_best_matches(
+    stats: CoarseStats,
+    features_S,
+    features_T,
+    queries_fine: torch.Tensor,
+    ratio: int,
+    source_is_A: bool = True,
+    counters: dict | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Exact argmax and score of the DualRC map for each query, with pruning.
 
     Same contract as ``reweight.dense_best_matches``: matches (N, 2) long x y in the target
@@ -412,8 +438,7 @@ def fast_best_matches(stats: CoarseStats, features_S, features_T, queries_fine: 
     Steps (module docstring): 1. ``_group_search``, 2. ``_full_search`` for the queries
     step 1 left open (``StagedSearch``, which can also hold step 2 back).
     """
-    search = StagedSearch(stats, features_S, features_T, queries_fine, ratio, source_is_A,
-                          counters)
+    search = StagedSearch(stats, features_S, features_T, queries_fine, ratio, source_is_A, counters)
     search.first()
     matches, scores, _ = search.finish()
     return matches, scores
@@ -430,8 +455,16 @@ class StagedSearch:
     similar numbers of queries.
     """
 
-    def __init__(self, stats: CoarseStats, features_S, features_T, queries_fine: torch.Tensor,
-                 ratio: int, source_is_A: bool = True, counters: dict | None = None):
+    def __init__(
+        self,
+        stats: CoarseStats,
+        features_S,
+        features_T,
+        queries_fine: torch.Tensor,
+        ratio: int,
+        source_is_A: bool = True,
+        counters: dict | None = None,
+    ):
         source, target = FineGrid.of(features_S, ratio), FineGrid.of(features_T, ratio)
         self.target, self.ratio = target, ratio
         dev = target.device
@@ -440,8 +473,10 @@ class StagedSearch:
         uniq, inverse = _unique_by_cell(queries_fine.to(dev), ratio, source.w)
         # fullest cells first, so a batch's groups have similar sizes (uniq is sorted by cell)
         _, cell_of, per_cell = torch.unique_consecutive(
-            (uniq[:, 1] // ratio) * source.w + uniq[:, 0] // ratio, return_inverse=True,
-            return_counts=True)
+            (uniq[:, 1] // ratio) * source.w + uniq[:, 0] // ratio,
+            return_inverse=True,
+            return_counts=True,
+        )
         by_fill = torch.argsort(-per_cell[cell_of], stable=True)
         self.uniq, self.inverse = uniq[by_fill], torch.argsort(by_fill)[inverse]
         self.best_idx = torch.empty(uniq.shape[0], dtype=torch.long, device=dev)
@@ -451,8 +486,9 @@ class StagedSearch:
         self.pending = []  # per batch: (open queries' positions in uniq, weights, total)
 
     def _answers(self, mask: torch.Tensor):
-        matches = torch.stack([self.best_idx % self.target.wf, self.best_idx // self.target.wf],
-                              dim=1)
+        matches = torch.stack(
+            [self.best_idx % self.target.wf, self.best_idx // self.target.wf], dim=1
+        )
         return matches[self.inverse], self.best_val[self.inverse], mask[self.inverse]
 
     def first(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -460,7 +496,7 @@ class StagedSearch:
         (match and score are then the best found so far)."""
         side, count, source = self.side, self.count, self.side.source
         for start in range(0, self.uniq.shape[0], QUERY_BATCH):
-            q = self.uniq[start:start + QUERY_BATCH]
+            q = self.uniq[start : start + QUERY_BATCH]
             weights, corners = bilinear_corners(q, self.ratio, source.h, source.w)  # (nq, 4)
             total = _map_totals(weights, side.sums[corners])
             tick = time.perf_counter()
@@ -468,26 +504,37 @@ class StagedSearch:
             todo = (~settled).nonzero().squeeze(1)
             count["group"] = count.get("group", 0) + q.shape[0] - todo.numel()
             count["t_group"] = count.get("t_group", 0.0) + time.perf_counter() - tick
-            self.best_val[start:start + q.shape[0]] = val
-            self.best_idx[start:start + q.shape[0]] = idx
+            self.best_val[start : start + q.shape[0]] = val
+            self.best_idx[start : start + q.shape[0]] = idx
             if todo.numel():
                 self.open[start + todo] = True
                 self.pending.append((start + todo, weights[todo], total[todo]))
         return self._answers(self.open)
 
-    def finish(self, threshold: float | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def finish(
+        self, threshold: float | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Step 2 for the open queries. Returns matches, scores (exact) and dropped (N,):
         True for the queries left out because their pair cannot reach ``threshold``
         (their match and score are then not the argmax's)."""
         side, count = self.side, self.count
-        relevance = (_Relevance(side, threshold)  # its tables only where step 2 has work
-                     if threshold is not None and self.pending else None)
+        relevance = (
+            _Relevance(side, threshold)  # its tables only where step 2 has work
+            if threshold is not None and self.pending
+            else None
+        )
         tick = time.perf_counter()
         for pos, weights, total in self.pending:
             count["full"] = count.get("full", 0) + int(pos.numel())
-            val, idx, dropped = _full_search(side, self.uniq[pos], weights, total,
-                                             self.best_val[pos], self.best_idx[pos], relevance)
+            val, idx, dropped = _full_search(
+                side,
+                self.uniq[pos],
+                weights,
+                total,
+                self.best_val[pos],
+                self.best_idx[pos],
+                relevance,
+            )
             self.best_val[pos], self.best_idx[pos], self.dropped[pos] = val, idx, dropped
         self.pending = []
         count["dropped"] = count.get("dropped", 0) + int(self.dropped.sum())
@@ -510,26 +557,34 @@ class _Relevance:
         stats, t, r = side.stats, side.target, side.ratio
         self.ratio = r
         sums = stats.col_sum if side.source_is_A else stats.row_sum
-        ys, xs = torch.meshgrid(torch.arange(t.h * r, device=t.device),
-                                torch.arange(t.w * r, device=t.device), indexing="ij")
+        ys, xs = torch.meshgrid(
+            torch.arange(t.h * r, device=t.device),
+            torch.arange(t.w * r, device=t.device),
+            indexing="ij",
+        )
         fine = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1)
         weights, corners = bilinear_corners(fine, r, t.h, t.w)
         total = _map_totals(weights, sums.to(t.device)[corners])
         cell = (fine[:, 1] // r) * t.w + fine[:, 0] // r
         self.beta = torch.zeros(t.no_cell, device=t.device).scatter_reduce(
-            0, cell, weights.sum(dim=1) / total.abs(), "amax")
-        cx, cy = torch.arange(t.no_cell, device=t.device) % t.w, torch.arange(
-            t.no_cell, device=t.device) // t.w
+            0, cell, weights.sum(dim=1) / total.abs(), "amax"
+        )
+        cx, cy = (
+            torch.arange(t.no_cell, device=t.device) % t.w,
+            torch.arange(t.no_cell, device=t.device) // t.w,
+        )
         x1, y1 = (cx + 1).clamp(max=t.w - 1), (cy + 1).clamp(max=t.h - 1)
-        self.corners = torch.stack([cy * t.w + cx, cy * t.w + x1, y1 * t.w + cx, y1 * t.w + x1],
-                                   dim=1)  # (L, 4)
+        self.corners = torch.stack(
+            [cy * t.w + cx, cy * t.w + x1, y1 * t.w + cx, y1 * t.w + x1], dim=1
+        )  # (L, 4)
 
     def reverse(self, side: _Side, own: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         """(ng, m): the bound on b's map at each group's own cell ``own`` (ng,), for b in
         each of ``cells`` (m,)."""
         m = cells.shape[0]
-        values = c2_shared(side.stats, own.unsqueeze(1), self.corners[cells].reshape(-1),
-                           side.source_is_A).float()  # (ng, 1, 4 m)
+        values = c2_shared(
+            side.stats, own.unsqueeze(1), self.corners[cells].reshape(-1), side.source_is_A
+        ).float()  # (ng, 1, 4 m)
         return values.abs().view(-1, m, 4).amax(dim=2).mul_(self.beta[cells])
 
     def reachable(self, side: _Side, maps, reverse, need, val, idx, own) -> torch.Tensor:
@@ -540,17 +595,29 @@ class _Relevance:
         no cell is answered: it is kept."""
         t = side.target
         best_cell = ((idx // t.wf // self.ratio) * t.w + (idx % t.wf) // self.ratio).clamp(
-            max=t.no_cell - 1)  # (a query with no best yet has val -inf)
-        at_best = c2_block(side.stats, own.unsqueeze(1), self.corners[best_cell],
-                           side.source_is_A).float().abs().amax(dim=2).squeeze(1)
+            max=t.no_cell - 1
+        )  # (a query with no best yet has val -inf)
+        at_best = (
+            c2_block(side.stats, own.unsqueeze(1), self.corners[best_cell], side.source_is_A)
+            .float()
+            .abs()
+            .amax(dim=2)
+            .squeeze(1)
+        )
         bound = (maps.abs() + reverse).masked_fill_(~need, float("-inf")).amax(dim=1)
         bound = torch.maximum(bound, val + at_best * self.beta[best_cell])
         margin = max(1e-4, side.margin)
         return (bound + bound.abs() * margin + 1e-30 >= self.threshold) | ~need.any(dim=1)
 
 
-def pair_bounds(stats: CoarseStats, queries: torch.Tensor, to_B: torch.Tensor,
-                score_AB: torch.Tensor, ratio: int, grid) -> torch.Tensor:
+def pair_bounds(
+    stats: CoarseStats,
+    queries: torch.Tensor,
+    to_B: torch.Tensor,
+    score_AB: torch.Tensor,
+    ratio: int,
+    grid,
+) -> torch.Tensor:
     """An upper bound on the final score of each pair (a, b) (forward + backward score)
     should it be mutual (N,); for ``extract.mutual_matches``.
 
@@ -571,20 +638,25 @@ def pair_bounds(stats: CoarseStats, queries: torch.Tensor, to_B: torch.Tensor,
     sums_a = stats.row_sum.to(dev)[corners_a]
     sums_b = stats.col_sum.to(dev)[corners_b]
     coarse_unit = 2 * unit_roundoff(stats.coarse_A)  # an fp16 C2 entry's own rounding
-    map_a, err_a = _map_value(c2_block(stats, corners_a, cell_b[:, None])[:, :, 0],
-                              weights_a, sums_a, coarse_unit)
-    map_b, err_b = _map_value(c2_block(stats, cell_a[:, None], corners_b)[:, 0, :],
-                              weights_b, sums_b, coarse_unit)
+    map_a, err_a = _map_value(
+        c2_block(stats, corners_a, cell_b[:, None])[:, :, 0], weights_a, sums_a, coarse_unit
+    )
+    map_b, err_b = _map_value(
+        c2_block(stats, cell_a[:, None], corners_b)[:, 0, :], weights_b, sums_b, coarse_unit
+    )
     cells = grid.cells if isinstance(grid, FineGrid) else grid
     channels = cells.shape[-1] if isinstance(grid, FineGrid) else cells.shape[1]
-    unit = max(torch.finfo(torch.promote_types(torch.float32, cells.dtype)).eps,
-               2 * unit_roundoff(cells))
+    unit = max(
+        torch.finfo(torch.promote_types(torch.float32, cells.dtype)).eps, 2 * unit_roundoff(cells)
+    )
     cos_error = 2 * channels * unit  # two float dot products of unit vectors
     reliable = map_a.abs() > 2 * err_a
-    cosine = torch.where(reliable, score_AB.abs() / (map_a.abs() - err_a).clamp(min=1e-30),
-                         torch.ones_like(score_AB))
-    cosine = (cosine * (1 + 4 * unit) + cos_error).clamp(max=1 + bound_margin(
-        stats.coarse_A, cells))
+    cosine = torch.where(
+        reliable, score_AB.abs() / (map_a.abs() - err_a).clamp(min=1e-30), torch.ones_like(score_AB)
+    )
+    cosine = (cosine * (1 + 4 * unit) + cos_error).clamp(
+        max=1 + bound_margin(stats.coarse_A, cells)
+    )
     return score_AB + (map_b.abs() + err_b) * (1 + 4 * unit) * cosine
 
 
@@ -595,8 +667,9 @@ def _map_totals(weights: torch.Tensor, sums: torch.Tensor) -> torch.Tensor:
     return ((weights.double() * sums).sum(dim=1) + ROW_EPS).float()
 
 
-def _map_value(rows: torch.Tensor, weights: torch.Tensor, sums: torch.Tensor,
-               entry_unit: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+def _map_value(
+    rows: torch.Tensor, weights: torch.Tensor, sums: torch.Tensor, entry_unit: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """A coarse map's value from its four C2 entries (N, 4), bilinear weights (N, 4) and the
     corner rows' sums (N, 4) (as ``_Groups.maps``), and a bound on its rounding error
     (``entry_unit``: the relative rounding of the entries themselves, e.g. fp16's)."""
@@ -613,8 +686,9 @@ def _score_dtype(grid: FineGrid) -> torch.dtype:
     return torch.promote_types(torch.float32, grid.cells.dtype)
 
 
-def _unique_by_cell(queries: torch.Tensor, ratio: int, width: int
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
+def _unique_by_cell(
+    queries: torch.Tensor, ratio: int, width: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Distinct queries ordered by source coarse cell, then position in it, and the inverse.
 
     The order keeps each cell's queries together, so a batch holds whole groups; a key on one
@@ -625,13 +699,13 @@ def _unique_by_cell(queries: torch.Tensor, ratio: int, width: int
     key = ((y // ratio) * width + x // ratio) * (ratio * ratio) + (y % ratio) * ratio + x % ratio
     keys, inverse = torch.unique(key, return_inverse=True)
     cell, slot = keys // (ratio * ratio), keys % (ratio * ratio)
-    uniq = torch.stack([(cell % width) * ratio + slot % ratio,
-                        (cell // width) * ratio + slot // ratio], dim=1)
+    uniq = torch.stack(
+        [(cell % width) * ratio + slot % ratio, (cell // width) * ratio + slot // ratio], dim=1
+    )
     return uniq, inverse
 
 
-def _beats(value: torch.Tensor, bound: torch.Tensor, margin: float = BOUND_MARGIN
-           ) -> torch.Tensor:
+def _beats(value: torch.Tensor, bound: torch.Tensor, margin: float = BOUND_MARGIN) -> torch.Tensor:
     """value > bound with a relative margin (``bound_margin``): a product that only ties a
     bound (up to rounding) is not settled, so exact ties with unvisited cells are resolved
     like the dense argmax."""
@@ -641,8 +715,9 @@ def _beats(value: torch.Tensor, bound: torch.Tensor, margin: float = BOUND_MARGI
 class _Side:
     """One search direction: which statistics and grids play source and target."""
 
-    def __init__(self, stats: CoarseStats, source_is_A: bool, ratio: int, source: FineGrid,
-                 target: FineGrid):
+    def __init__(
+        self, stats: CoarseStats, source_is_A: bool, ratio: int, source: FineGrid, target: FineGrid
+    ):
         self.stats, self.source_is_A, self.ratio = stats, source_is_A, ratio
         self.source, self.target = source, target
         self.top = stats.row_top if source_is_A else stats.col_top
@@ -662,8 +737,7 @@ class _Groups:
     def __init__(self, side: _Side, q, weights, total):
         r, src = side.ratio, side.source
         gid = (q[:, 1] // r) * src.w + q[:, 0] // r
-        self.ids, self.inverse, counts = torch.unique(gid, return_inverse=True,
-                                                      return_counts=True)
+        self.ids, self.inverse, counts = torch.unique(gid, return_inverse=True, return_counts=True)
         self.count, self.slots = self.ids.shape[0], int(counts.max())
         order = torch.argsort(self.inverse, stable=True)
         first = torch.cumsum(counts, 0) - counts
@@ -672,8 +746,9 @@ class _Groups:
         gx, gy = self.ids % src.w, self.ids // src.w
         gx1, gy1 = (gx + 1).clamp(max=src.w - 1), (gy + 1).clamp(max=src.h - 1)
         # a query's own corners are these, or repeat one of them where its weight is 0
-        self.corners = torch.stack([gy * src.w + gx, gy * src.w + gx1,
-                                    gy1 * src.w + gx, gy1 * src.w + gx1], 1)
+        self.corners = torch.stack(
+            [gy * src.w + gx, gy * src.w + gx1, gy1 * src.w + gx, gy1 * src.w + gx1], 1
+        )
         self.present = self.padded(torch.ones_like(self.slot, dtype=torch.bool), False)
         self.weights = self.padded(weights, 0.0)  # (ng, slots, 4)
         self.total = self.padded(total, 1.0)  # (ng, slots)
@@ -716,8 +791,7 @@ def _group_search(side: _Side, q, weights, corners, total):
     query (in the order of ``q``)."""
     groups = _Groups(side, q, weights, total)
     cand = _compact_unique(side.top[groups.corners].reshape(groups.count, -1), side.no_cell)
-    rows = c2_block(side.stats, groups.corners, cand.clamp(max=side.no_cell - 1),
-                    side.source_is_A)
+    rows = c2_block(side.stats, groups.corners, cand.clamp(max=side.no_cell - 1), side.source_is_A)
     w = groups.maps(rows)  # (ng, slots, U)
     keep = (cand < side.no_cell).unsqueeze(1) & groups.present.unsqueeze(2)
     mag = w.abs().masked_fill(~keep, -1.0)
@@ -728,8 +802,9 @@ def _group_search(side: _Side, q, weights, corners, total):
     return groups.per_query(val), groups.per_query(idx), groups.per_query(settled)
 
 
-def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rounds: int,
-            per_round: int) -> torch.Tensor:
+def _rounds(
+    side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rounds: int, per_round: int
+) -> torch.Tensor:
     """Step 1's scoring loop, updating ``val`` and ``idx`` (ng, slots) in place.
 
     cand (ng, U) candidate cells of each group; w, bound (ng, slots, U) each query's map value
@@ -740,7 +815,7 @@ def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rou
     against those cells'. Returns settled (ng, slots): nothing needed any more and the best
     beats ``outside``.
     """
-    slots, r2, u = groups.slots, side.ratio ** 2, cand.shape[1]
+    slots, r2, u = groups.slots, side.ratio**2, cand.shape[1]
     dev = cand.device
     # reach = bound with the margin of ``_beats``: a candidate is needed while
     # reach >= best; it is < 0 for non-candidates, and scored cells get -1
@@ -751,8 +826,13 @@ def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rou
     slot_ix = torch.arange(slots, device=dev).view(1, -1, 1)
     for round_ in range(rounds + 1):
         if live.numel() < held.numel() // 2:  # compact, so the bookkeeping shrinks too
-            held, feats, cands, ws, reach = (held[live], feats[live], cands[live], ws[live],
-                                             reach[live])
+            held, feats, cands, ws, reach = (
+                held[live],
+                feats[live],
+                cands[live],
+                ws[live],
+                reach[live],
+            )
             live = torch.arange(held.numel(), device=dev)
         g = held[live]
         r = reach if live.numel() == held.numel() else reach[live]
@@ -778,8 +858,13 @@ def _rounds(side: _Side, groups: _Groups, cand, w, bound, outside, val, idx, rou
         cos = torch.bmm(f, side.target.gather(cells).transpose(1, 2))
         cos = cos[:, :slots].contiguous() if cos.shape[1] > slots else cos
         origins = side.target.origins(cells).repeat_interleave(slots, dim=0)
-        v, i = _best(cos.view(-1, m, r2), w_pick.view(-1, m), ignore.view(-1, m), origins,
-                     side.target.offsets)
+        v, i = _best(
+            cos.view(-1, m, r2),
+            w_pick.view(-1, m),
+            ignore.view(-1, m),
+            origins,
+            side.target.offsets,
+        )
         val[g], idx[g] = _better(v.view(-1, slots), i.view(-1, slots), val[g], idx[g])
     return _beats(val, outside, side.margin)  # no candidate is needed any more
 
@@ -808,7 +893,7 @@ def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance
         part = groups.subset(slice(g0, g0 + step))
         beta = (part.weights.sum(dim=2) / part.total.abs()).amax(dim=1)  # (ng,)
         beta = (beta * (1 + side.margin)).unsqueeze(1)
-        lowest = val[g0:g0 + step].masked_fill(~part.present, float("inf")).amin(dim=1)
+        lowest = val[g0 : g0 + step].masked_fill(~part.present, float("inf")).amin(dim=1)
         lowest = lowest.unsqueeze(1)
         strips = side.strips[part.corners].amax(dim=1).mul_(beta)  # (ng, strips)
         cells = strip_cells(_kept(lowest, strips, side.margin), lt)
@@ -829,8 +914,9 @@ def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance
         need = ~_beats(v.unsqueeze(1), bound, side.margin) & kept
         if relevance is not None:
             own = part.corners[:, 0]  # each group's own source cell
-            reach = relevance.reachable(side, w, relevance.reverse(side, own, cells)[g], need,
-                                        v, i, own[g])
+            reach = relevance.reachable(
+                side, w, relevance.reverse(side, own, cells)[g], need, v, i, own[g]
+            )
             need &= reach.unsqueeze(1)
             dropped[g0 + g, s] = ~reach
         feats, qmean = part.features[g, s], None
@@ -841,9 +927,18 @@ def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance
             need &= ~_beats(v.unsqueeze(1), bound, side.margin)
         for b0 in range(0, g.numel(), NEEDED_BLOCK):  # neighbours share most needed cells
             b = slice(b0, b0 + NEEDED_BLOCK)
-            v[b], i[b] = _needed_cells(w[b], bound[b], need[b], cells, feats[b], v[b], i[b],
-                                       grid, None if qmean is None else qmean[b],
-                                       side.margin)
+            v[b], i[b] = _needed_cells(
+                w[b],
+                bound[b],
+                need[b],
+                cells,
+                feats[b],
+                v[b],
+                i[b],
+                grid,
+                None if qmean is None else qmean[b],
+                side.margin,
+            )
         val[g0 + g, s], idx[g0 + g, s] = v, i
     return groups.per_query(val), groups.per_query(idx), groups.per_query(dropped)
 
@@ -855,8 +950,7 @@ def _gemm_rows(features: torch.Tensor) -> torch.Tensor:
     return features if n >= GEMM_ROWS else F.pad(features, (0, 0, 0, GEMM_ROWS - n))
 
 
-def _kept(lowest: torch.Tensor, bounds: torch.Tensor, margin: float = BOUND_MARGIN
-          ) -> torch.Tensor:
+def _kept(lowest: torch.Tensor, bounds: torch.Tensor, margin: float = BOUND_MARGIN) -> torch.Tensor:
     """Indices of the columns of bounds (ng, m) that some group's lowest best (ng, 1) does
     not beat."""
     return (~_beats(lowest, bounds, margin)).any(dim=0).nonzero().squeeze(1)
@@ -888,7 +982,8 @@ def _best(cos, weight, ignore, origins, offsets):
         cell_best.masked_fill_(ignore, float("-inf"))
     v = cell_best.amax(dim=1)
     query, cell = ((cell_best == v.unsqueeze(1)) & (v > float("-inf")).unsqueeze(1)).nonzero(
-        as_tuple=True)
+        as_tuple=True
+    )
     position = (products[query, cell] == v[query].unsqueeze(1)).byte().argmax(dim=1)
     flat = origins.expand_as(cell_best)[query, cell] + offsets[position]
     i = torch.full_like(v, 1 << 62, dtype=torch.long)
@@ -902,8 +997,18 @@ def _better(v, i, val, idx):
     return torch.where(better, v, val), torch.where(better, i, idx)
 
 
-def _needed_cells(maps, bound, need, cells, qfeat, val, idx, grid: FineGrid, qmean=None,
-                  margin: float = BOUND_MARGIN):
+def _needed_cells(
+    maps,
+    bound,
+    need,
+    cells,
+    qfeat,
+    val,
+    idx,
+    grid: FineGrid,
+    qmean=None,
+    margin: float = BOUND_MARGIN,
+):
     """Score, for queries (n,), every one of ``cells`` (m,) that they ``need`` (n, m): whose
     bound (n, m) their best so far does not beat (``maps`` (n, m) are their map values
     there), in one matrix product over the union of those cells (a plain dense product where
@@ -940,7 +1045,7 @@ def _score_cells(rows, n, ids, maps, grid: FineGrid):
     values ``maps`` (n, m); the lowest flat index among equal products (``_best``). A cell
     that the query did not need may be among them: its bound is beaten by the query's best,
     so it cannot win the merge."""
-    r2, m = grid.ratio ** 2, ids.shape[0]
+    r2, m = grid.ratio**2, ids.shape[0]
     panel = grid.cells.view(grid.cells.shape[0], -1).index_select(0, ids)
     cos = (rows @ panel.view(m * r2, -1).t())[:n].view(n, m, r2)
     return _best(cos, maps, None, grid.origins(ids), grid.offsets)

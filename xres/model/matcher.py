@@ -44,11 +44,20 @@ PATHS = ("fast", "dense")
 
 @torch.no_grad()
 @exact_precision()
-def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resolution: int,
-               top: int = 2000, selection: str = "partial",
-               device: torch.device | str = "cpu", half: bool | None = None,
-               path: str = "fast", memory_budget: int | None = None,
-               timings: dict | None = None, placement=None) -> PairMatches:
+def match_pair(
+    model: XRCNet,
+    image_A: np.ndarray,
+    image_B: np.ndarray,
+    resolution: int,
+    top: int = 2000,
+    selection: str = "partial",
+    device: torch.device | str = "cpu",
+    half: bool | None = None,
+    path: str = "fast",
+    memory_budget: int | None = None,
+    timings: dict | None = None,
+    placement=None,
+) -> PairMatches:
     """Match two uint8 RGB images at ``resolution`` (longer side).
 
     Args:
@@ -89,9 +98,11 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
         fine, coarse = model.features(x)
         if not (bool(torch.isfinite(coarse).all()) and bool(torch.isfinite(fine).all())):
             # NaN/inf would make every later argmax meaningless (or an IndexError)
-            raise XresError(f"the network gave non-finite (NaN or infinite) features at "
-                            f"{resolution} px; the checkpoint's weights are damaged or do "
-                            f"not fit this input")
+            raise XresError(
+                f"the network gave non-finite (NaN or infinite) features at "
+                f"{resolution} px; the checkpoint's weights are damaged or do "
+                f"not fit this input"
+            )
         if path == "fast":  # laid out cell by cell now, so the raw map is freed at once
             fine = fast.FineGrid(fine, cfg.fine_coarse_ratio)
         return fine, coarse
@@ -113,8 +124,9 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
 
         def best(queries, source_is_A):
             s, t = (fine_A, fine_B) if source_is_A else (fine_B, fine_A)
-            return reweight.dense_best_matches(corr, s, t, queries.to(device),
-                                               cfg.fine_coarse_ratio, source_is_A)
+            return reweight.dense_best_matches(
+                corr, s, t, queries.to(device), cfg.fine_coarse_ratio, source_is_A
+            )
 
         queries = extract.select_queries(corr, fine_shape, cfg.fine_coarse_ratio, selection)
     else:
@@ -129,24 +141,32 @@ def match_pair(model: XRCNet, image_A: np.ndarray, image_B: np.ndarray, resoluti
 
         def best(queries, source_is_A):
             s, t = (fine_A, fine_B) if source_is_A else (fine_B, fine_A)
-            return fast.fast_best_matches(stats, s, t, queries.to(device),
-                                          cfg.fine_coarse_ratio, source_is_A)
+            return fast.fast_best_matches(
+                stats, s, t, queries.to(device), cfg.fine_coarse_ratio, source_is_A
+            )
 
         def staged(queries):  # the forward search, its step 2 held back
-            return fast.StagedSearch(stats, fine_A, fine_B, queries.to(device),
-                                     cfg.fine_coarse_ratio, True)
+            return fast.StagedSearch(
+                stats, fine_A, fine_B, queries.to(device), cfg.fine_coarse_ratio, True
+            )
 
         def pair_bound(queries, to_B, score_AB):
-            return fast.pair_bounds(stats, queries, to_B, score_AB, cfg.fine_coarse_ratio,
-                                    fine_A)
+            return fast.pair_bounds(stats, queries, to_B, score_AB, cfg.fine_coarse_ratio, fine_A)
 
-        queries = extract.select_queries(None, fine_shape, cfg.fine_coarse_ratio, selection,
-                                         coarse_max=stats.max2_row)
-    matches, scores = extract.mutual_matches(best, queries.to(device), top, cfg.fine_stride,
-                                             pair_bound, staged)
-    result = PairMatches(matches.cpu().numpy().astype(np.float32), scores.float().cpu().numpy(),
-                         tuple(x_A.shape[-2:]), tuple(x_B.shape[-2:]),
-                         tuple(image_A.shape[:2]), tuple(image_B.shape[:2]))
+        queries = extract.select_queries(
+            None, fine_shape, cfg.fine_coarse_ratio, selection, coarse_max=stats.max2_row
+        )
+    matches, scores = extract.mutual_matches(
+        best, queries.to(device), top, cfg.fine_stride, pair_bound, staged
+    )
+    result = PairMatches(
+        matches.cpu().numpy().astype(np.float32),
+        scores.float().cpu().numpy(),
+        tuple(x_A.shape[-2:]),
+        tuple(x_B.shape[-2:]),
+        tuple(image_A.shape[:2]),
+        tuple(image_B.shape[:2]),
+    )
     clock.lap("fine")
     return result
 

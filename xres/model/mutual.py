@@ -46,8 +46,8 @@ class Conv4d(nn.Module):
         self.kernel_size = k
         self.weight = nn.Parameter(torch.empty(k, out_channels, in_channels, k, k, k))
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
-        fan_in = in_channels * k ** 4
-        nn.init.uniform_(self.weight, -fan_in ** -0.5, fan_in ** -0.5)
+        fan_in = in_channels * k**4
+        nn.init.uniform_(self.weight, -(fan_in**-0.5), fan_in**-0.5)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, c, h, w, d, t = x.shape
@@ -57,9 +57,8 @@ class Conv4d(nn.Module):
         out = None
         for p in range(k):
             # slices i+p of the padded axis, all i at once, as a batch of 3D volumes
-            part = padded[:, :, p:p + h].permute(0, 2, 1, 3, 4, 5).reshape(b * h, c, w, d, t)
-            y = F.conv3d(part, self.weight[p], bias=self.bias if p == pad else None,
-                         padding=pad)
+            part = padded[:, :, p : p + h].permute(0, 2, 1, 3, 4, 5).reshape(b * h, c, w, d, t)
+            y = F.conv3d(part, self.weight[p], bias=self.bias if p == pad else None, padding=pad)
             out = y if out is None else out + y
         return out.view(b, h, -1, w, d, t).permute(0, 2, 1, 3, 4, 5)
 

@@ -17,8 +17,9 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-def resized_shape(height: int, width: int, resolution: int,
-                  multiple: int = STRIDE) -> tuple[int, int]:
+def resized_shape(
+    height: int, width: int, resolution: int, multiple: int = STRIDE
+) -> tuple[int, int]:
     """(height, width) after resizing the longer side to ``resolution``, each side floored to
     a multiple of ``multiple`` (16, the coarse stride, for XRCNet and SIFT; other matchers
     have their own)."""
@@ -29,7 +30,8 @@ def resized_shape(height: int, width: int, resolution: int,
         raise XresError(
             f"resolution {resolution} is too small for a {width}x{height} image: each side "
             f"must reach at least {multiple} px after resizing (try "
-            f"{min_resolution(height, width, multiple)} or more)")
+            f"{min_resolution(height, width, multiple)} or more)"
+        )
     return h, w
 
 
@@ -43,8 +45,9 @@ def round_resolution(resolution: int) -> int:
     return int(resolution) // STRIDE * STRIDE
 
 
-def to_network_input(image: np.ndarray, resolution: int, device: torch.device | str = "cpu"
-                     ) -> torch.Tensor:
+def to_network_input(
+    image: np.ndarray, resolution: int, device: torch.device | str = "cpu"
+) -> torch.Tensor:
     """uint8 RGB (H, W, 3) -> normalised, resized float32 tensor (1, 3, h, w)."""
     height, width = image.shape[:2]
     h, w = resized_shape(height, width, resolution)

@@ -21,8 +21,9 @@ import torch
 ROW_EPS = 1e-15
 
 
-def coarse_maps(corr: torch.Tensor, queries_fine: torch.Tensor, ratio: int,
-                source_is_A: bool = True) -> torch.Tensor:
+def coarse_maps(
+    corr: torch.Tensor, queries_fine: torch.Tensor, ratio: int, source_is_A: bool = True
+) -> torch.Tensor:
     """Bilinear coarse maps of fine-grid queries, row-normalised.
 
     Args:
@@ -46,8 +47,9 @@ def coarse_maps(corr: torch.Tensor, queries_fine: torch.Tensor, ratio: int,
     return normalise_rows(maps).view(-1, ht, wt)
 
 
-def bilinear_corners(queries_fine: torch.Tensor, ratio: int, height: int, width: int
-                     ) -> tuple[torch.Tensor, torch.Tensor]:
+def bilinear_corners(
+    queries_fine: torch.Tensor, ratio: int, height: int, width: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Corner cells and weights of the official bilinear sampler at ``q / ratio``.
 
     Returns:
@@ -65,8 +67,9 @@ def bilinear_corners(queries_fine: torch.Tensor, ratio: int, height: int, width:
     wx0, wy0 = 1 - wx1, 1 - wy1
     weights = torch.stack([wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1], dim=1)
     damping = (pos > 1e-10).float().mean(dim=1, keepdim=True)
-    cells = torch.stack([y0 * width + x0, y0 * width + x1, y1 * width + x0, y1 * width + x1],
-                        dim=1).long()
+    cells = torch.stack(
+        [y0 * width + x0, y0 * width + x1, y1 * width + x0, y1 * width + x1], dim=1
+    ).long()
     return weights * damping, cells
 
 
@@ -75,8 +78,9 @@ def normalise_rows(maps: torch.Tensor) -> torch.Tensor:
     return maps / (maps.sum(dim=1, keepdim=True) + ROW_EPS)
 
 
-def fine_correlation(features_S: torch.Tensor, features_T: torch.Tensor,
-                     queries_fine: torch.Tensor) -> torch.Tensor:
+def fine_correlation(
+    features_S: torch.Tensor, features_T: torch.Tensor, queries_fine: torch.Tensor
+) -> torch.Tensor:
     """Cosine similarity of each query's fine feature with every target fine feature.
 
     Args:
@@ -92,9 +96,14 @@ def fine_correlation(features_S: torch.Tensor, features_T: torch.Tensor,
     return query_features.t() @ features_T.reshape(c, -1)
 
 
-def reweighted_correlation(corr: torch.Tensor, features_S: torch.Tensor,
-                           features_T: torch.Tensor, queries_fine: torch.Tensor, ratio: int,
-                           source_is_A: bool = True) -> torch.Tensor:
+def reweighted_correlation(
+    corr: torch.Tensor,
+    features_S: torch.Tensor,
+    features_T: torch.Tensor,
+    queries_fine: torch.Tensor,
+    ratio: int,
+    source_is_A: bool = True,
+) -> torch.Tensor:
     """The final DualRC map of each query over the target fine grid: (N, HT, WT)."""
     maps = coarse_maps(corr, queries_fine, ratio, source_is_A)
     up = maps.repeat_interleave(ratio, dim=1).repeat_interleave(ratio, dim=2)
@@ -104,9 +113,15 @@ def reweighted_correlation(corr: torch.Tensor, features_S: torch.Tensor,
     return up * fine
 
 
-def dense_best_matches(corr: torch.Tensor, features_S: torch.Tensor, features_T: torch.Tensor,
-                       queries_fine: torch.Tensor, ratio: int, source_is_A: bool = True,
-                       chunk: int = 1000) -> tuple[torch.Tensor, torch.Tensor]:
+def dense_best_matches(
+    corr: torch.Tensor,
+    features_S: torch.Tensor,
+    features_T: torch.Tensor,
+    queries_fine: torch.Tensor,
+    ratio: int,
+    source_is_A: bool = True,
+    chunk: int = 1000,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Argmax of the re-weighted map for each query (dense reference).
 
     Returns:
@@ -115,7 +130,7 @@ def dense_best_matches(corr: torch.Tensor, features_S: torch.Tensor, features_T:
     wt = features_T.shape[3]
     matches, scores = [], []
     for start in range(0, queries_fine.shape[0], chunk):
-        q = queries_fine[start:start + chunk]
+        q = queries_fine[start : start + chunk]
         product = reweighted_correlation(corr, features_S, features_T, q, ratio, source_is_A)
         score, index = product.reshape(q.shape[0], -1).max(dim=1)
         matches.append(torch.stack([index % wt, index // wt], dim=1))

@@ -94,15 +94,19 @@ class RunData:
     def at(self, resolution: int) -> dict:
         """The summary of one resolution (XresError listing the run's resolutions)."""
         if resolution is None:  # the run's X was asked for, and it has none
-            raise XresError(f"run {self.name} has no optimal X: no resolution has every "
-                            f"selected pair ok; name a resolution (one of "
-                            f"{_listing(self.finished())}); 'xres report {self.folder} "
-                            f"--common-pairs' gives the X of the pairs every resolution has")
+            raise XresError(
+                f"run {self.name} has no optimal X: no resolution has every "
+                f"selected pair ok; name a resolution (one of "
+                f"{_listing(self.finished())}); 'xres report {self.folder} "
+                f"--common-pairs' gives the X of the pairs every resolution has"
+            )
         for s in self.summary:
             if s["resolution"] == int(resolution):
                 return s
-        raise XresError(f"resolution {resolution} is not in run {self.name}; it has "
-                        f"{_listing(self.resolutions)}")
+        raise XresError(
+            f"resolution {resolution} is not in run {self.name}; it has "
+            f"{_listing(self.resolutions)}"
+        )
 
     def finished(self) -> list[int]:
         """Resolutions with at least one ok pair."""
@@ -113,22 +117,31 @@ class RunData:
         for r in self.rows:
             if r.resolution == int(resolution) and r.pair == pair:
                 return r
-        raise XresError(f"pair {pair!r} is not in run {self.name} at {resolution} px; it has "
-                        f"{_listing(sorted({r.pair for r in self.rows if r.resolution == int(resolution)}))}")
+        raise XresError(
+            f"pair {pair!r} is not in run {self.name} at {resolution} px; it has "
+            f"{_listing(sorted({r.pair for r in self.rows if r.resolution == int(resolution)}))}"
+        )
 
 
 def has_inloc_rows(store: RunStore) -> bool:
     try:
-        found = store.conn.execute("SELECT name FROM sqlite_master WHERE type='table' AND "
-                                   "name=?", (INLOC_TABLE,)).fetchone()
-        return bool(found) and store.conn.execute(
-            f"SELECT COUNT(*) FROM {INLOC_TABLE}").fetchone()[0] > 0
+        found = store.conn.execute(
+            "SELECT name FROM sqlite_master WHERE type='table' AND name=?", (INLOC_TABLE,)
+        ).fetchone()
+        return (
+            bool(found)
+            and store.conn.execute(f"SELECT COUNT(*) FROM {INLOC_TABLE}").fetchone()[0] > 0
+        )
     except sqlite3.Error:
         return False
 
 
-def run_from_store(store: RunStore, common_pairs: bool = False,
-                   bootstrap: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> RunData:
+def run_from_store(
+    store: RunStore,
+    common_pairs: bool = False,
+    bootstrap: int = DEFAULT_RESAMPLES,
+    seed: int = DEFAULT_SEED,
+) -> RunData:
     """The RunData of an open store (XresError when it has no finished pair); areas over
     the common pairs with ``common_pairs``, ``bootstrap`` resamples (0: none)."""
     rows = store.rows()
@@ -138,23 +151,32 @@ def run_from_store(store: RunStore, common_pairs: bool = False,
         counts = {s: sum(r.status == s for r in rows) for s in ("failed", "oom")}
         if rows:
             reasons = sorted({(r.reason or r.status)[:60] for r in rows})
-            detail = (f"{len(rows)} row(s): {counts['failed']} failed, {counts['oom']} out of "
-                      f"memory (e.g. {reasons[0]!r})")
+            detail = (
+                f"{len(rows)} row(s): {counts['failed']} failed, {counts['oom']} out of "
+                f"memory (e.g. {reasons[0]!r})"
+            )
             statuses = ",".join(s for s in ("oom", "failed") if counts[s])
-            how = (f"a plain resume keeps these rows: compute them again with 'xres sweep "
-                   f"--resume {store.folder} --retry {statuses}'")
+            how = (
+                f"a plain resume keeps these rows: compute them again with 'xres sweep "
+                f"--resume {store.folder} --retry {statuses}'"
+            )
         else:
             detail = "no rows at all"
             how = f"resume it with 'xres sweep --resume {store.folder}'"
         raise XresError(f"run {name} ({store.folder}) has no finished pair: {detail}; {how}")
     manifest = store.manifest
     results = run_results(rows, manifest, common_pairs, bootstrap, seed)
-    return RunData(name, store.folder, manifest, rows, results["resolutions"],
-                   results["optimal"], results)
+    return RunData(
+        name, store.folder, manifest, rows, results["resolutions"], results["optimal"], results
+    )
 
 
-def load_run(path: str | Path, common_pairs: bool = False,
-             bootstrap: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> RunData:
+def load_run(
+    path: str | Path,
+    common_pairs: bool = False,
+    bootstrap: int = DEFAULT_RESAMPLES,
+    seed: int = DEFAULT_SEED,
+) -> RunData:
     """Read a run (folder or results.sqlite) for the HPatches figures."""
     with RunStore.open(path, readonly=True) as store:
         return run_from_store(store, common_pairs, bootstrap, seed)
@@ -202,8 +224,10 @@ def inloc_gt_path(store: RunStore, gt: str | Path | None) -> Path:
     if stored and Path(stored).is_file():
         return Path(stored)
     where = f" (its sweep named {stored}, which is not there)" if stored else ""
-    raise XresError(f"InLoc run {store.folder.name} cannot be scored without a ground "
-                    f"truth{where}; pass --inloc-gt GT.mat (DUC1_RefList / DUC2_RefList)")
+    raise XresError(
+        f"InLoc run {store.folder.name} cannot be scored without a ground "
+        f"truth{where}; pass --inloc-gt GT.mat (DUC1_RefList / DUC2_RefList)"
+    )
 
 
 def inloc_from_store(store: RunStore, gt: str | Path | None) -> InLocRunData:
@@ -213,16 +237,20 @@ def inloc_from_store(store: RunStore, gt: str | Path | None) -> InLocRunData:
     rows = inloc_sweep.read_rows(store)
     if not any(r.status == "ok" for r in rows):
         counts = {s: sum(r.status == s for r in rows) for s in ("failed", "oom")}
-        raise XresError(f"InLoc run {store.folder.name} has no finished query: {len(rows)} "
-                        f"row(s), {counts['failed']} failed, {counts['oom']} out of memory; "
-                        + (f"a plain resume keeps these rows: compute them again with 'xres "
-                           f"sweep --resume {store.folder} --retry oom,failed'" if rows else
-                           f"resume it with 'xres sweep --resume {store.folder}'"))
+        raise XresError(
+            f"InLoc run {store.folder.name} has no finished query: {len(rows)} "
+            f"row(s), {counts['failed']} failed, {counts['oom']} out of memory; "
+            + (
+                f"a plain resume keeps these rows: compute them again with 'xres "
+                f"sweep --resume {store.folder} --retry oom,failed'"
+                if rows
+                else f"resume it with 'xres sweep --resume {store.folder}'"
+            )
+        )
     gt_path = inloc_gt_path(store, gt)
     scores = inloc_sweep.score_store(store, gt_path)
     n_stored = {r: sum(x.resolution == r for x in rows) for r in scores}
-    return InLocRunData(store.folder.name, store.folder, store.manifest, scores, gt_path,
-                        n_stored)
+    return InLocRunData(store.folder.name, store.folder, store.manifest, scores, gt_path, n_stored)
 
 
 def load_inloc_run(path: str | Path, gt: str | Path | None = None) -> InLocRunData:
@@ -250,9 +278,11 @@ def parse_labelled(spec: str) -> tuple[Path, str]:
     return path, path.stem
 
 
-def baseline_files(specs: Iterable[str], dirs: Iterable[str | Path] = (),
-                   suffixes: Sequence[str] = BASELINE_SUFFIXES
-                   ) -> tuple[list[tuple[Path, str]], list[Path]]:
+def baseline_files(
+    specs: Iterable[str],
+    dirs: Iterable[str | Path] = (),
+    suffixes: Sequence[str] = BASELINE_SUFFIXES,
+) -> tuple[list[tuple[Path, str]], list[Path]]:
     """The (path, label) of every ``--baseline`` and of every file of each folder with one
     of ``suffixes``; also the folder files left out (other suffixes)."""
     chosen = [parse_labelled(s) for s in specs]
@@ -264,20 +294,24 @@ def baseline_files(specs: Iterable[str], dirs: Iterable[str | Path] = (),
         files = sorted(p for p in d.iterdir() if p.is_file() and not p.name.startswith("."))
         found = [(p, p.stem) for p in files if p.suffix in suffixes]
         if not found:
-            raise XresError(f"baseline folder {d} has no {' or '.join(suffixes)} file; give "
-                            f"the cache-top folder of the official release")
+            raise XresError(
+                f"baseline folder {d} has no {' or '.join(suffixes)} file; give "
+                f"the cache-top folder of the official release"
+            )
         chosen += found
         skipped += [p for p in files if p.suffix not in suffixes]
     labels = [label for _, label in chosen]
     twice = sorted({lb for lb in labels if labels.count(lb) > 1})
     if twice:
-        raise XresError(f"baseline label(s) {', '.join(twice)} given twice; name them with "
-                        f"FILE:LABEL")
+        raise XresError(
+            f"baseline label(s) {', '.join(twice)} given twice; name them with FILE:LABEL"
+        )
     return chosen, skipped
 
 
-def load_baselines(specs: Iterable[str], dirs: Iterable[str | Path] = ()
-                   ) -> tuple[list[Baseline], list[Path]]:
+def load_baselines(
+    specs: Iterable[str], dirs: Iterable[str | Path] = ()
+) -> tuple[list[Baseline], list[Path]]:
     """Published HPatches MMA curves (``xres.eval.baselines.read_baseline``), and the
     folder files that were left out."""
     from xres.eval.baselines import read_baseline
@@ -301,8 +335,10 @@ def pick_resolutions(run: RunData, wanted: Sequence[int] | None) -> list[int]:
     if wanted:
         for r in wanted:
             if not run.at(r)["n_ok"]:
-                raise XresError(f"resolution {r} of run {run.name} has no finished pair; "
-                                f"finished: {_listing(run.finished())}")
+                raise XresError(
+                    f"resolution {r} of run {run.name} has no finished pair; "
+                    f"finished: {_listing(run.finished())}"
+                )
         return [int(r) for r in wanted]
     finished = run.finished()
     chosen = [finished[0]]
@@ -317,8 +353,9 @@ def parse_ints(spec: str, option: str = "--resolutions") -> list[int]:
     try:
         values = [int(v) for v in str(spec).replace(" ", "").split(",") if v]
     except ValueError:
-        raise XresError(f"{option} must be integers separated by commas, like 1600,3000; "
-                        f"got {spec!r}") from None
+        raise XresError(
+            f"{option} must be integers separated by commas, like 1600,3000; got {spec!r}"
+        ) from None
     if not values:
         raise XresError(f"{option} is empty; give e.g. {option} 1600,3000")
     return values
@@ -336,8 +373,7 @@ def pair_images(run: RunData, pair: str):
     info = run.manifest.get("dataset_info") or {}
     root = info.get("root") or (run.manifest.get("options") or {}).get("root")
     if not root:
-        raise XresError(f"run {run.name} does not record its dataset folder; cannot draw "
-                        f"{pair}")
+        raise XresError(f"run {run.name} does not record its dataset folder; cannot draw {pair}")
     seq = pair.split("/")[0]
     try:
         found = [p for p in HPatches(root, sequences=[seq]).pairs() if p.name == pair]
@@ -351,9 +387,11 @@ def pair_images(run: RunData, pair: str):
 def load_matches(run: RunData, row: PairRow) -> tuple[np.ndarray, np.ndarray]:
     """(keypoints_A, keypoints_B) a sweep saved with ``--save-matches``."""
     if not row.matches_path:
-        raise XresError(f"run {run.name} has no saved matches for {row.pair} at "
-                        f"{row.resolution} px (status {row.status}); rerun the sweep with "
-                        f"--save-matches to draw them")
+        raise XresError(
+            f"run {run.name} has no saved matches for {row.pair} at "
+            f"{row.resolution} px (status {row.status}); rerun the sweep with "
+            f"--save-matches to draw them"
+        )
     path = resolve_run(run.folder) / row.matches_path
     if not path.is_file():
         raise FileNotFoundError(f"saved matches not found: {path}")
@@ -362,9 +400,12 @@ def load_matches(run: RunData, row: PairRow) -> tuple[np.ndarray, np.ndarray]:
             kA = np.asarray(data["keypoints_A"], float).reshape(-1, 2)
             kB = np.asarray(data["keypoints_B"], float).reshape(-1, 2)
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-        raise XresError(f"saved matches {path} are damaged ({type(exc).__name__}); rerun the "
-                        f"sweep with --save-matches into a new run") from None
+        raise XresError(
+            f"saved matches {path} are damaged ({type(exc).__name__}); rerun the "
+            f"sweep with --save-matches into a new run"
+        ) from None
     if len(kA) != len(kB) or not (np.isfinite(kA).all() and np.isfinite(kB).all()):
-        raise XresError(f"saved matches {path} are damaged (unequal lengths or non-finite "
-                        f"coordinates)")
+        raise XresError(
+            f"saved matches {path} are damaged (unequal lengths or non-finite coordinates)"
+        )
     return kA, kB

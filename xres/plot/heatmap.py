@@ -35,9 +35,13 @@ class QueryMap:
     peak_value: float
 
 
-def query_cell(point: Sequence[float], native_hw: tuple[int, int],
-               resized_hw: tuple[int, int], fine_hw: tuple[int, int], stride: int
-               ) -> tuple[int, int]:
+def query_cell(
+    point: Sequence[float],
+    native_hw: tuple[int, int],
+    resized_hw: tuple[int, int],
+    fine_hw: tuple[int, int],
+    stride: int,
+) -> tuple[int, int]:
     """The fine cell (x, y) of A that holds ``point`` (native x, y), clamped to the grid."""
     sx = resized_hw[1] / native_hw[1]
     sy = resized_hw[0] / native_hw[0]
@@ -46,15 +50,17 @@ def query_cell(point: Sequence[float], native_hw: tuple[int, int],
     return min(max(cx, 0), fine_hw[1] - 1), min(max(cy, 0), fine_hw[0] - 1)
 
 
-def cell_centre_native(cell: Sequence[int], native_hw: tuple[int, int],
-                       resized_hw: tuple[int, int], stride: int) -> tuple[float, float]:
+def cell_centre_native(
+    cell: Sequence[int], native_hw: tuple[int, int], resized_hw: tuple[int, int], stride: int
+) -> tuple[float, float]:
     """Centre of fine cell (x, y) in native pixels."""
-    return ((cell[0] + 0.5) * stride * native_hw[1] / resized_hw[1],
-            (cell[1] + 0.5) * stride * native_hw[0] / resized_hw[0])
+    return (
+        (cell[0] + 0.5) * stride * native_hw[1] / resized_hw[1],
+        (cell[1] + 0.5) * stride * native_hw[0] / resized_hw[0],
+    )
 
 
-def query_map(corner_rows, corner_weights, fine_S, fine_T, query_fine, ratio: int
-              ) -> np.ndarray:
+def query_map(corner_rows, corner_weights, fine_S, fine_T, query_fine, ratio: int) -> np.ndarray:
     """The re-weighted correlation of one query over the target fine grid.
 
     Args:
@@ -91,10 +97,16 @@ def peak(map_: np.ndarray) -> tuple[tuple[int, int], float]:
     return (x, y), float(map_[y, x])
 
 
-def heatmap_figure(image_A: np.ndarray, image_B: np.ndarray, point: Sequence[float],
-                   maps: Sequence[QueryMap], gt_point: Sequence[float] | None = None,
-                   heading: str = "", palette: Palette | None = None,
-                   stem: str = "heatmap") -> Plotted:
+def heatmap_figure(
+    image_A: np.ndarray,
+    image_B: np.ndarray,
+    point: Sequence[float],
+    maps: Sequence[QueryMap],
+    gt_point: Sequence[float] | None = None,
+    heading: str = "",
+    palette: Palette | None = None,
+    stem: str = "heatmap",
+) -> Plotted:
     """Image A with the query point, then image B with each resolution's map overlaid,
     its peak (x) and the ground truth (o, when given)."""
     plt = pyplot()
@@ -105,41 +117,89 @@ def heatmap_figure(image_A: np.ndarray, image_B: np.ndarray, point: Sequence[flo
     cols = min(n, 4)
     rows = int(np.ceil(n / cols))
     hb, wb = image_B.shape[:2]
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.2 * rows * hb / wb + 1.2),
-                             squeeze=False, layout="constrained")
+    fig, axes = plt.subplots(
+        rows,
+        cols,
+        figsize=(4.2 * cols, 4.2 * rows * hb / wb + 1.2),
+        squeeze=False,
+        layout="constrained",
+    )
     axes = axes.ravel()
     ha, wa = image_A.shape[:2]
     ax = axes[0]
     ax.imshow(image_A, extent=(0, wa, ha, 0))
-    ax.plot([point[0]], [point[1]], marker="+", ms=16, mew=2.5, color="cyan", ls="none",
-            gid="query")
+    ax.plot(
+        [point[0]], [point[1]], marker="+", ms=16, mew=2.5, color="cyan", ls="none", gid="query"
+    )
     ax.set_title(f"query ({point[0]:g}, {point[1]:g}) in A", fontsize=9)
-    table = Table(["resolution", "query_cell_x", "query_cell_y", "peak_x", "peak_y",
-                   "peak_value", "gt_x", "gt_y", "error_px"])
+    table = Table(
+        [
+            "resolution",
+            "query_cell_x",
+            "query_cell_y",
+            "peak_x",
+            "peak_y",
+            "peak_value",
+            "gt_x",
+            "gt_y",
+            "error_px",
+        ]
+    )
     for ax, m in zip(axes[1:], maps):
         ax.imshow(image_B, extent=(0, wb, hb, 0))
         vmax = max(float(np.max(m.map)), 1e-12)
-        ax.imshow(m.map, cmap="inferno", alpha=0.6, extent=(0, wb, hb, 0),
-                  interpolation="nearest", norm=PowerNorm(0.5, vmin=0.0, vmax=vmax, clip=True),
-                  gid=f"heatmap:{m.resolution}")
-        ax.plot([m.peak_native[0]], [m.peak_native[1]], marker="x", ms=12, mew=2.5,
-                color="cyan", ls="none", gid=f"peak:{m.resolution}")
+        ax.imshow(
+            m.map,
+            cmap="inferno",
+            alpha=0.6,
+            extent=(0, wb, hb, 0),
+            interpolation="nearest",
+            norm=PowerNorm(0.5, vmin=0.0, vmax=vmax, clip=True),
+            gid=f"heatmap:{m.resolution}",
+        )
+        ax.plot(
+            [m.peak_native[0]],
+            [m.peak_native[1]],
+            marker="x",
+            ms=12,
+            mew=2.5,
+            color="cyan",
+            ls="none",
+            gid=f"peak:{m.resolution}",
+        )
         text = f"{m.resolution} px (grid {m.map.shape[1]}x{m.map.shape[0]})"
         error = None
         if gt_point is not None:
-            ax.plot([gt_point[0]], [gt_point[1]], marker="o", ms=13, mfc="none", mew=2,
-                    color="lime", ls="none", gid=f"gt:{m.resolution}")
-            error = float(np.hypot(m.peak_native[0] - gt_point[0],
-                                   m.peak_native[1] - gt_point[1]))
+            ax.plot(
+                [gt_point[0]],
+                [gt_point[1]],
+                marker="o",
+                ms=13,
+                mfc="none",
+                mew=2,
+                color="lime",
+                ls="none",
+                gid=f"gt:{m.resolution}",
+            )
+            error = float(np.hypot(m.peak_native[0] - gt_point[0], m.peak_native[1] - gt_point[1]))
             text += f"\npeak {error:.1f} px from ground truth"
         ax.set_title(text, fontsize=9, color=palette.resolution(m.resolution))
-        table.add(m.resolution, m.query_cell[0], m.query_cell[1], m.peak_native[0],
-                  m.peak_native[1], m.peak_value,
-                  None if gt_point is None else float(gt_point[0]),
-                  None if gt_point is None else float(gt_point[1]), error)
+        table.add(
+            m.resolution,
+            m.query_cell[0],
+            m.query_cell[1],
+            m.peak_native[0],
+            m.peak_native[1],
+            m.peak_value,
+            None if gt_point is None else float(gt_point[0]),
+            None if gt_point is None else float(gt_point[1]),
+            error,
+        )
     for ax in axes:
         ax.set_axis_off()
-    fig.suptitle((heading + "\n" if heading else "") + "final re-weighted correlation of the "
-                 "query over B (x peak" + (", o ground truth)" if gt_point is not None else ")"),
-                 fontsize=10)
+    fig.suptitle(
+        (heading + "\n" if heading else "") + "final re-weighted correlation of the "
+        "query over B (x peak" + (", o ground truth)" if gt_point is not None else ")"),
+        fontsize=10,
+    )
     return Plotted(fig, table, stem)

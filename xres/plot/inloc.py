@@ -51,17 +51,25 @@ def _floor_title(floor: str, run: InLocRunData) -> str:
 
 
 def _title(runs: Sequence[InLocRunData], what: str) -> str:
-    return f"{what}\n" + title_line([r.dataset for r in runs], [r.checkpoint for r in runs],
-                                    [r.n_queries for r in runs], unit="queries")
+    return f"{what}\n" + title_line(
+        [r.dataset for r in runs],
+        [r.checkpoint for r in runs],
+        [r.n_queries for r in runs],
+        unit="queries",
+    )
 
 
-def inloc_curve_figure(runs: Sequence[InLocRunData], baselines: Sequence[Baseline] = (),
-                       palette: Palette | None = None,
-                       thresholds: np.ndarray = CURVE_THRESHOLDS_M) -> Plotted:
+def inloc_curve_figure(
+    runs: Sequence[InLocRunData],
+    baselines: Sequence[Baseline] = (),
+    palette: Palette | None = None,
+    thresholds: np.ndarray = CURVE_THRESHOLDS_M,
+) -> Plotted:
     """Percentage localised (orientation within the score's angle) vs distance threshold."""
     plt = pyplot()
-    palette = palette or Palette([r for run in runs for r in run.resolutions],
-                                 [b.label for b in baselines])
+    palette = palette or Palette(
+        [r for run in runs for r in run.resolutions], [b.label for b in baselines]
+    )
     floors = _floors(runs)
     fig, axes = plt.subplots(1, len(floors), figsize=(4.6 * len(floors), 4.3), sharey=True)
     axes = np.atleast_1d(axes)
@@ -69,8 +77,15 @@ def inloc_curve_figure(runs: Sequence[InLocRunData], baselines: Sequence[Baselin
     for b in baselines:
         for ax, floor in zip(axes, floors):
             t, y = b.data.curve(floor, thresholds)
-            ax.plot(t, y, "-", color=palette.method(b.label), lw=1.4,
-                    label=f"{b.label}", gid=f"inloc-baseline:{b.label}:{floor}")
+            ax.plot(
+                t,
+                y,
+                "-",
+                color=palette.method(b.label),
+                lw=1.4,
+                label=f"{b.label}",
+                gid=f"inloc-baseline:{b.label}:{floor}",
+            )
             for ti, v in zip(t, y):
                 table.add(b.label, "", floor, float(ti), float(v))
     for k, run in enumerate(runs):
@@ -80,8 +95,15 @@ def inloc_curve_figure(runs: Sequence[InLocRunData], baselines: Sequence[Baselin
                 t, y = score.curve(floor, thresholds)
                 name = f"{run.name} {res} px" if len(runs) > 1 else f"{res} px"
                 name += f" ({pipeline_label(run.manifest)})"
-                ax.plot(t, y, run_style(k), color=palette.resolution(res), lw=2.2, label=name,
-                        gid=f"inloc:{run.name}:{res}:{floor}")
+                ax.plot(
+                    t,
+                    y,
+                    run_style(k),
+                    color=palette.resolution(res),
+                    lw=2.2,
+                    label=name,
+                    gid=f"inloc:{run.name}:{res}:{floor}",
+                )
                 for ti, v in zip(t, y):
                     table.add(run.name, res, floor, float(ti), float(v))
     for ax, floor in zip(axes, floors):
@@ -95,14 +117,15 @@ def inloc_curve_figure(runs: Sequence[InLocRunData], baselines: Sequence[Baselin
     axes[0].set_ylabel("correctly localised queries (%)")
     axes[-1].legend(fontsize=7, loc="lower right")
     angle = next(iter(runs[0].scores.values())).max_angle_deg
-    fig.suptitle(_title(runs, f"InLoc: queries localised within the distance (and "
-                              f"{angle:g} deg)"), fontsize=10)
+    fig.suptitle(
+        _title(runs, f"InLoc: queries localised within the distance (and {angle:g} deg)"),
+        fontsize=10,
+    )
     fig.tight_layout()
     return Plotted(fig, table, "inloc_curves")
 
 
-def inloc_bands_figure(runs: Sequence[InLocRunData], palette: Palette | None = None
-                       ) -> Plotted:
+def inloc_bands_figure(runs: Sequence[InLocRunData], palette: Palette | None = None) -> Plotted:
     """The three accuracy bands (percent below 0.25 / 0.5 / 1 m) against resolution; the
     best resolution of each band starred."""
     plt = pyplot()
@@ -116,20 +139,33 @@ def inloc_bands_figure(runs: Sequence[InLocRunData], palette: Palette | None = N
             res, bands = bands_by_resolution(run.scores, floor)
             for j, (t, values) in enumerate(bands.items()):
                 prefix = f"{run.name}: " if len(runs) > 1 else ""
-                ax.plot(res, values, run_style(k), marker="o",
-                        color=BAND_COLOURS[j % len(BAND_COLOURS)], lw=1.8,
-                        label=f"{prefix}< {t:g} m", gid=f"band:{run.name}:{t:g}:{floor}")
+                ax.plot(
+                    res,
+                    values,
+                    run_style(k),
+                    marker="o",
+                    color=BAND_COLOURS[j % len(BAND_COLOURS)],
+                    lw=1.8,
+                    label=f"{prefix}< {t:g} m",
+                    gid=f"band:{run.name}:{t:g}:{floor}",
+                )
                 best = int(np.argmax(values))
-                ax.plot([res[best]], [values[best]], marker="*", ms=12, ls="none",
-                        color=BAND_COLOURS[j % len(BAND_COLOURS)], markeredgecolor="black",
-                        gid=f"band-best:{run.name}:{t:g}:{floor}")
+                ax.plot(
+                    [res[best]],
+                    [values[best]],
+                    marker="*",
+                    ms=12,
+                    ls="none",
+                    color=BAND_COLOURS[j % len(BAND_COLOURS)],
+                    markeredgecolor="black",
+                    gid=f"band-best:{run.name}:{t:g}:{floor}",
+                )
                 for i, (r, v) in enumerate(zip(res, values)):
                     table.add(run.name, int(r), floor, float(t), float(v), i == best)
     for ax, floor in zip(axes, floors):
         ax.set_title(_floor_title(floor, runs[0]))
         ax.set_xlabel("test resolution (px)")
-        ax.set_xticks(all_res, [str(r) for r in all_res],
-                      rotation=45 if len(all_res) > 8 else 0)
+        ax.set_xticks(all_res, [str(r) for r in all_res], rotation=45 if len(all_res) > 8 else 0)
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("correctly localised queries (%)")

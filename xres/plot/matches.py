@@ -13,9 +13,15 @@ from pathlib import Path
 import numpy as np
 
 
-def matches_figure(image_A: np.ndarray, image_B: np.ndarray, keypoints_A: np.ndarray,
-                   keypoints_B: np.ndarray, correct: np.ndarray | None = None,
-                   title: str | None = None, max_lines: int = 300):
+def matches_figure(
+    image_A: np.ndarray,
+    image_B: np.ndarray,
+    keypoints_A: np.ndarray,
+    keypoints_B: np.ndarray,
+    correct: np.ndarray | None = None,
+    title: str | None = None,
+    max_lines: int = 300,
+):
     """A matplotlib Figure: A left, B right, one line per match (a spread subset if many).
 
     ``correct`` (N,) bool colours lines green (correct) / red (wrong); else one colour.
@@ -39,8 +45,15 @@ def matches_figure(image_A: np.ndarray, image_B: np.ndarray, keypoints_A: np.nda
     for i in shown:
         colour = "tab:cyan" if correct is None else ("lime" if correct[i] else "red")
         state = "" if correct is None else (":ok" if correct[i] else ":wrong")
-        ax.plot([keypoints_A[i, 0], keypoints_B[i, 0] + wa], [keypoints_A[i, 1], keypoints_B[i, 1]],
-                "-", color=colour, linewidth=0.6, alpha=0.8, gid=f"match:{i}{state}")
+        ax.plot(
+            [keypoints_A[i, 0], keypoints_B[i, 0] + wa],
+            [keypoints_A[i, 1], keypoints_B[i, 1]],
+            "-",
+            color=colour,
+            linewidth=0.6,
+            alpha=0.8,
+            gid=f"match:{i}{state}",
+        )
     if title:
         ax.set_title(title, fontsize=10)
     fig.tight_layout()
@@ -62,8 +75,9 @@ def draw_matches(image_A, image_B, keypoints_A, keypoints_B, out: str | Path, **
 CORRECT_PX = 3.0
 
 
-def correct_mask(keypoints_A: np.ndarray, keypoints_B: np.ndarray, H: np.ndarray,
-                 threshold: float = CORRECT_PX) -> tuple[np.ndarray, np.ndarray]:
+def correct_mask(
+    keypoints_A: np.ndarray, keypoints_B: np.ndarray, H: np.ndarray, threshold: float = CORRECT_PX
+) -> tuple[np.ndarray, np.ndarray]:
     """(errors (N,), correct (N,) bool): reprojection error through ``H`` and error <= t
     (a projection that is not finite is wrong)."""
     from xres.eval.metrics import reprojection_errors
@@ -72,9 +86,17 @@ def correct_mask(keypoints_A: np.ndarray, keypoints_B: np.ndarray, H: np.ndarray
     return err, np.isfinite(err) & (err <= threshold)
 
 
-def pair_figure(image_A: np.ndarray, image_B: np.ndarray, keypoints_A: np.ndarray,
-                keypoints_B: np.ndarray, H: np.ndarray, heading: str = "",
-                threshold: float = CORRECT_PX, max_lines: int = 300, stem: str = "matches"):
+def pair_figure(
+    image_A: np.ndarray,
+    image_B: np.ndarray,
+    keypoints_A: np.ndarray,
+    keypoints_B: np.ndarray,
+    H: np.ndarray,
+    heading: str = "",
+    threshold: float = CORRECT_PX,
+    max_lines: int = 300,
+    stem: str = "matches",
+):
     """A pair's matches, correct ones (<= ``threshold`` px) green, wrong ones red; the
     ratio of correct matches in the title. Returns a :class:`xres.plot.style.Plotted`
     whose table lists every match with its error."""
@@ -87,9 +109,9 @@ def pair_figure(image_A: np.ndarray, image_B: np.ndarray, keypoints_A: np.ndarra
     ratio = n_ok / n if n else 0.0
     shown = f" ({min(n, max_lines)} drawn)" if n > max_lines else ""
     title = (f"{heading}\n" if heading else "") + (
-        f"{n_ok}/{n} correct (<= {threshold:g} px): {100 * ratio:.1f}%{shown}")
-    fig = matches_figure(image_A, image_B, kA, kB, correct=ok, title=title,
-                         max_lines=max_lines)
+        f"{n_ok}/{n} correct (<= {threshold:g} px): {100 * ratio:.1f}%{shown}"
+    )
+    fig = matches_figure(image_A, image_B, kA, kB, correct=ok, title=title, max_lines=max_lines)
     table = Table(["index", "xA", "yA", "xB", "yB", "error_px", "correct"])
     for i in range(n):
         table.add(i, kA[i, 0], kA[i, 1], kB[i, 0], kB[i, 1], float(err[i]), bool(ok[i]))

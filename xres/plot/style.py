@@ -31,17 +31,44 @@ RESOLUTION_CMAP = "viridis"
 CMAP_RANGE = (0.0, 0.85)  # viridis without its pale yellow end
 # (substring of a lower-cased label, colour): the first that matches, most specific first
 FAMILY_COLOURS = (
-    ("xrcnet", "tab:red"), ("dualrc", "tab:blue"), ("sp_sg", "tab:green"),
-    ("superglue", "tab:green"), ("d2-net", "tab:orange"), ("d2net", "tab:orange"),
-    ("sparsencnet", "tab:purple"), ("ncnet", "tab:brown"), ("r2d2", "tab:pink"),
-    ("superpoint", "tab:olive"), ("delf", "tab:cyan"), ("hesaffnet", "tab:gray"),
-    ("hesaff", "black"), ("sift", "darkgoldenrod"),
+    ("xrcnet", "tab:red"),
+    ("dualrc", "tab:blue"),
+    ("sp_sg", "tab:green"),
+    ("superglue", "tab:green"),
+    ("d2-net", "tab:orange"),
+    ("d2net", "tab:orange"),
+    ("sparsencnet", "tab:purple"),
+    ("ncnet", "tab:brown"),
+    ("r2d2", "tab:pink"),
+    ("superpoint", "tab:olive"),
+    ("delf", "tab:cyan"),
+    ("hesaffnet", "tab:gray"),
+    ("hesaff", "black"),
+    ("sift", "darkgoldenrod"),
 )
 # for other labels: colours no family uses first, then the families' own
-SPARE_COLOURS = ("navy", "teal", "maroon", "indigo", "peru", "slategray", "deepskyblue",
-                 "yellowgreen", "tab:blue", "tab:green", "tab:orange", "tab:purple",
-                 "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray", "black",
-                 "darkgoldenrod", "tab:red")
+SPARE_COLOURS = (
+    "navy",
+    "teal",
+    "maroon",
+    "indigo",
+    "peru",
+    "slategray",
+    "deepskyblue",
+    "yellowgreen",
+    "tab:blue",
+    "tab:green",
+    "tab:orange",
+    "tab:purple",
+    "tab:brown",
+    "tab:pink",
+    "tab:olive",
+    "tab:cyan",
+    "tab:gray",
+    "black",
+    "darkgoldenrod",
+    "tab:red",
+)
 SPLIT_TITLES = {"i": "Illumination", "v": "Viewpoint", "overall": "Overall"}
 
 
@@ -73,8 +100,9 @@ class Palette:
         if self.high <= self.low:
             t = 0.5
         else:
-            t = (math.log(resolution) - math.log(self.low)) / (math.log(self.high)
-                                                               - math.log(self.low))
+            t = (math.log(resolution) - math.log(self.low)) / (
+                math.log(self.high) - math.log(self.low)
+            )
             t = min(1.0, max(0.0, t))
         lo, hi = CMAP_RANGE
         return tuple(float(c) for c in colormaps[RESOLUTION_CMAP](lo + (hi - lo) * t))
@@ -107,8 +135,10 @@ def parse_formats(spec: str) -> tuple[str, ...]:
     wanted = [f.strip().lower().lstrip(".") for f in str(spec).split(",") if f.strip()]
     bad = [f for f in wanted if f not in FORMATS]
     if not wanted or bad:
-        raise XresError(f"--format {spec!r}: {', '.join(bad) or 'empty'} not in "
-                        f"{{{', '.join(FORMATS)}}}; e.g. --format png,pdf")
+        raise XresError(
+            f"--format {spec!r}: {', '.join(bad) or 'empty'} not in "
+            f"{{{', '.join(FORMATS)}}}; e.g. --format png,pdf"
+        )
     return tuple(dict.fromkeys(wanted))
 
 
@@ -148,15 +178,21 @@ class Plotted:
     stem: str  # file name without suffix
 
 
-def save(plotted: Plotted, out_dir: str | Path, formats: Sequence[str] = ("png",),
-         csv: bool = False, close: bool = True) -> list[Path]:
+def save(
+    plotted: Plotted,
+    out_dir: str | Path,
+    formats: Sequence[str] = ("png",),
+    csv: bool = False,
+    close: bool = True,
+) -> list[Path]:
     """Write ``out_dir/<stem>.<format>`` for each format (and ``<stem>.csv``)."""
     out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise PermissionError(f"cannot write figures to {out_dir}: {exc}; choose another "
-                              f"folder with --out DIR") from None
+        raise PermissionError(
+            f"cannot write figures to {out_dir}: {exc}; choose another folder with --out DIR"
+        ) from None
     paths = []
     for fmt in formats:
         path = out_dir / f"{plotted.stem}.{fmt}"
@@ -169,8 +205,9 @@ def save(plotted: Plotted, out_dir: str | Path, formats: Sequence[str] = ("png",
     return paths
 
 
-def title_line(datasets: Iterable[str], checkpoints: Iterable[str], counts: Iterable[int],
-               unit: str = "pairs") -> str:
+def title_line(
+    datasets: Iterable[str], checkpoints: Iterable[str], counts: Iterable[int], unit: str = "pairs"
+) -> str:
     """``hpatches | xres_demo.pt | 540 pairs`` (values joined when the runs differ)."""
 
     def join(values):

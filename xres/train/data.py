@@ -97,8 +97,12 @@ def _frame(size: int) -> np.ndarray:
 
 
 def _inside(quad: np.ndarray, ws: int, hs: int) -> bool:
-    return bool(quad[:, 0].min() >= 0 and quad[:, 1].min() >= 0
-                and quad[:, 0].max() <= ws - 1 and quad[:, 1].max() <= hs - 1)
+    return bool(
+        quad[:, 0].min() >= 0
+        and quad[:, 1].min() >= 0
+        and quad[:, 0].max() <= ws - 1
+        and quad[:, 1].max() <= hs - 1
+    )
 
 
 def _convex(quad: np.ndarray) -> bool:
@@ -113,7 +117,7 @@ def _quads(rng: np.random.Generator, ws: int, hs: int) -> tuple[np.ndarray, np.n
     pair in four) the same square, for illumination-only pairs."""
     m = min(ws, hs)
     for attempt in range(200):
-        shrink = 0.99 ** attempt
+        shrink = 0.99**attempt
         half = rng.uniform(0.25, 0.45) * m * shrink
         cx = rng.uniform(half, ws - 1 - half)
         cy = rng.uniform(half, hs - 1 - half)
@@ -140,9 +144,13 @@ def _quads(rng: np.random.Generator, ws: int, hs: int) -> tuple[np.ndarray, np.n
 def _warp(photo: np.ndarray, frame_to_photo: np.ndarray, size: int) -> np.ndarray:
     import cv2
 
-    return cv2.warpPerspective(photo, frame_to_photo, (size, size),
-                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                               borderMode=cv2.BORDER_REFLECT)
+    return cv2.warpPerspective(
+        photo,
+        frame_to_photo,
+        (size, size),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REFLECT,
+    )
 
 
 def photometric(image: np.ndarray, rng: np.random.Generator, strength: float) -> np.ndarray:
@@ -176,8 +184,9 @@ def cell_centres(size: int) -> np.ndarray:
     return np.stack([xs.ravel(), ys.ravel()], axis=1)
 
 
-def exact_correspondences(H_ST: np.ndarray, size: int, num_key: int,
-                          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def exact_correspondences(
+    H_ST: np.ndarray, size: int, num_key: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Up to ``num_key`` source fine-cell centres and their images under ``H_ST`` that fall
     inside the target image."""
     src = cell_centres(size)
@@ -188,8 +197,9 @@ def exact_correspondences(H_ST: np.ndarray, size: int, num_key: int,
     return src[idx], dst[idx]
 
 
-def synthetic_pair(photo: np.ndarray, rng: np.random.Generator, size: int,
-                   num_key: int) -> TrainPair | None:
+def synthetic_pair(
+    photo: np.ndarray, rng: np.random.Generator, size: int, num_key: int
+) -> TrainPair | None:
     """One pair from a photograph, or None when too few correspondences survive."""
     import cv2
 
@@ -230,8 +240,9 @@ def read_pairs_file(path: str | Path) -> list[PairLine]:
     try:
         text = path.read_text()
     except UnicodeDecodeError:
-        raise XresError(f"pairs file {path} is not text (expected lines "
-                        f"'image1 image2 x1 y1 x2 y2 ...')") from None
+        raise XresError(
+            f"pairs file {path} is not text (expected lines 'image1 image2 x1 y1 x2 y2 ...')"
+        ) from None
     pairs = []
     for number, raw in enumerate(text.splitlines(), start=1):
         fields = raw.split()
@@ -239,24 +250,30 @@ def read_pairs_file(path: str | Path) -> list[PairLine]:
             continue
         where = f"{path}:{number}"
         if len(fields) < 6:
-            raise XresError(f"{where}: expected 'image1 image2' then x1 y1 x2 y2 quadruples, "
-                            f"got {len(fields)} field(s)")
+            raise XresError(
+                f"{where}: expected 'image1 image2' then x1 y1 x2 y2 quadruples, "
+                f"got {len(fields)} field(s)"
+            )
         values = fields[2:]
         if len(values) % 4:
-            raise XresError(f"{where}: {len(values)} numbers after the image names, expected "
-                            f"a multiple of 4 (x1 y1 x2 y2 per correspondence)")
+            raise XresError(
+                f"{where}: {len(values)} numbers after the image names, expected "
+                f"a multiple of 4 (x1 y1 x2 y2 per correspondence)"
+            )
         try:
             points = np.array(values, dtype=np.float64).reshape(-1, 4)
         except ValueError:
             bad = next(v for v in values if not _is_number(v))
-            raise XresError(f"{where}: {bad!r} is not a number (expected x1 y1 x2 y2 "
-                            f"quadruples in pixels)") from None
+            raise XresError(
+                f"{where}: {bad!r} is not a number (expected x1 y1 x2 y2 quadruples in pixels)"
+            ) from None
         if not np.isfinite(points).all():
             raise XresError(f"{where}: coordinates must be finite numbers")
         pairs.append(PairLine(number, fields[0], fields[1], points))
     if not pairs:
-        raise XresError(f"pairs file {path} has no pairs (expected lines "
-                        f"'image1 image2 x1 y1 x2 y2 ...')")
+        raise XresError(
+            f"pairs file {path} has no pairs (expected lines 'image1 image2 x1 y1 x2 y2 ...')"
+        )
     return pairs
 
 
@@ -271,12 +288,20 @@ def _is_number(text: str) -> bool:
 class MegaDepthPairs:
     """Pairs from a MegaDepth-format file, images under ``images`` resized to ``size``^2."""
 
-    def __init__(self, pairs_file: str | Path, images: str | Path, size: int,
-                 num_key: int = 128, lines: list[PairLine] | None = None):
+    def __init__(
+        self,
+        pairs_file: str | Path,
+        images: str | Path,
+        size: int,
+        num_key: int = 128,
+        lines: list[PairLine] | None = None,
+    ):
         images = Path(images)
         if not images.exists():
-            raise FileNotFoundError(f"images folder not found: {images} (pass --images DIR, "
-                                    f"the folder the pairs file's image paths are relative to)")
+            raise FileNotFoundError(
+                f"images folder not found: {images} (pass --images DIR, "
+                f"the folder the pairs file's image paths are relative to)"
+            )
         if not images.is_dir():
             raise NotADirectoryError(f"--images expects a folder, got a file: {images}")
         self.lines = lines if lines is not None else read_pairs_file(pairs_file)
@@ -284,13 +309,18 @@ class MegaDepthPairs:
         self.images = images
         self.size = check_size(size)
         self.num_key = int(num_key)
-        missing = [(p.line, name) for p in self.lines for name in (p.image_1, p.image_2)
-                   if not (images / name).is_file()]
+        missing = [
+            (p.line, name)
+            for p in self.lines
+            for name in (p.image_1, p.image_2)
+            if not (images / name).is_file()
+        ]
         if missing:
             line, name = missing[0]
             more = f" ({len(missing) - 1} more missing)" if len(missing) > 1 else ""
-            raise FileNotFoundError(f"{self.pairs_file}:{line}: image {name} not found under "
-                                    f"{images}{more}")
+            raise FileNotFoundError(
+                f"{self.pairs_file}:{line}: image {name} not found under {images}{more}"
+            )
 
     def __len__(self) -> int:
         return len(self.lines)
@@ -302,8 +332,11 @@ class MegaDepthPairs:
 
         image = read_image(self.images / name)
         h, w = image.shape[:2]
-        resized = cv2.resize(image, (self.size, self.size), interpolation=cv2.INTER_AREA
-                             if max(h, w) > self.size else cv2.INTER_LINEAR)
+        resized = cv2.resize(
+            image,
+            (self.size, self.size),
+            interpolation=cv2.INTER_AREA if max(h, w) > self.size else cv2.INTER_LINEAR,
+        )
         return resized, (h, w)
 
     def get(self, index: int, rng: np.random.Generator) -> TrainPair:
@@ -315,9 +348,11 @@ class MegaDepthPairs:
         ok = ((pts >= 0) & (pts < s)).all(axis=1)
         pts = pts[ok]
         if len(pts) == 0:
-            raise XresError(f"{self.pairs_file}:{p.line}: no correspondence inside both images "
-                            f"({p.image_1} is {wa}x{ha}, {p.image_2} is {wb}x{hb})")
-        pts = pts[rng.permutation(len(pts))[:self.num_key]]
+            raise XresError(
+                f"{self.pairs_file}:{p.line}: no correspondence inside both images "
+                f"({p.image_1} is {wa}x{ha}, {p.image_2} is {wb}x{hb})"
+            )
+        pts = pts[rng.permutation(len(pts))[: self.num_key]]
         return TrainPair(image_A, image_B, pts[:, :2], pts[:, 2:], pts[:, 2:], pts[:, :2])
 
     def sample(self, rng: np.random.Generator) -> TrainPair:

@@ -35,7 +35,7 @@ from xres.train import data as tdata
 from xres.train.loss import strong_loss
 
 OPTIMISERS = ("sgd", "adam")
-VAL_SEED = 10 ** 6
+VAL_SEED = 10**6
 
 
 @dataclass(frozen=True)
@@ -65,15 +65,17 @@ class TrainConfig:
 
     def validate(self) -> TrainConfig:
         if self.backbone not in BACKBONES:
-            raise XresError(f"unknown backbone {self.backbone!r}: not in "
-                            f"{{{', '.join(BACKBONES)}}}")
+            raise XresError(
+                f"unknown backbone {self.backbone!r}: not in {{{', '.join(BACKBONES)}}}"
+            )
         tdata.check_size(self.image_size)
         if self.optimizer not in OPTIMISERS:
             raise XresError(f"unknown optimiser {self.optimizer!r}: not in {{sgd, adam}}")
         for name in ("num_key", "batch_size", "epochs", "iterations", "val_pairs"):
             if getattr(self, name) < 1:
-                raise XresError(f"{name.replace('_', '-')} must be at least 1, got "
-                                f"{getattr(self, name)}")
+                raise XresError(
+                    f"{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}"
+                )
         if not self.lr > 0:
             raise XresError(f"lr must be positive, got {self.lr}")
         if self.dataset not in ("synthetic", "megadepth"):
@@ -93,25 +95,34 @@ class TrainConfig:
         known = {f.name for f in fields(cls)} - {"extra"}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise XresError(f"unknown training setting(s) {', '.join(unknown)}; known: "
-                            f"{', '.join(sorted(known))}")
+            raise XresError(
+                f"unknown training setting(s) {', '.join(unknown)}; known: "
+                f"{', '.join(sorted(known))}"
+            )
         d = dict(d)
         if "milestones" in d:
             values = d["milestones"]
-            if not isinstance(values, (list, tuple)) or not all(
-                    _is_type(m, int) for m in values):
-                raise XresError(f"training setting milestones must be a list of epoch "
-                                f"numbers like [5, 10, 15], got {values!r}")
+            if not isinstance(values, (list, tuple)) or not all(_is_type(m, int) for m in values):
+                raise XresError(
+                    f"training setting milestones must be a list of epoch "
+                    f"numbers like [5, 10, 15], got {values!r}"
+                )
             d["milestones"] = tuple(int(m) for m in values)
         for f in fields(cls):
             if f.name in d and f.name != "milestones" and not _is_type(d[f.name], f.type):
-                raise XresError(f"training setting {f.name} must be {_TYPE_WORDS[f.type]}, "
-                                f"got {d[f.name]!r}")
+                raise XresError(
+                    f"training setting {f.name} must be {_TYPE_WORDS[f.type]}, got {d[f.name]!r}"
+                )
         return cls(**d)
 
 
-_TYPE_WORDS = {"int": "an integer", "float": "a number", "bool": "true or false",
-               "str": "a text", "str | None": "a text or null"}
+_TYPE_WORDS = {
+    "int": "an integer",
+    "float": "a number",
+    "bool": "true or false",
+    "str": "a text",
+    "str | None": "a text or null",
+}
 
 
 def _is_type(value, kind) -> bool:
@@ -147,16 +158,17 @@ def config_from_file(path: str | Path) -> dict:
         return raw
     for section in ("training", "optimizer", "NCNet"):
         if section in raw and not isinstance(raw[section], dict):
-            raise XresError(f"config {path}: {section} must be a JSON object, got "
-                            f"{raw[section]!r}")
+            raise XresError(f"config {path}: {section} must be a JSON object, got {raw[section]!r}")
     out: dict = {}
-    for src, dst in (("backbone", "backbone"), ("image_size", "image_size"),
-                     ("numKey", "num_key")):
+    for src, dst in (("backbone", "backbone"), ("image_size", "image_size"), ("numKey", "num_key")):
         if src in raw:
             out[dst] = raw[src]
     training = raw.get("training", {})
-    for src, dst in (("num_epochs", "epochs"), ("batch_size", "batch_size"),
-                     ("iterations", "iterations")):
+    for src, dst in (
+        ("num_epochs", "epochs"),
+        ("batch_size", "batch_size"),
+        ("iterations", "iterations"),
+    ):
         if src in training:
             out[dst] = training[src]
     opt = raw.get("optimizer", {})
@@ -170,8 +182,10 @@ def config_from_file(path: str | Path) -> dict:
     elif "scheduler_milestone" in opt:
         out["milestones"] = opt["scheduler_milestone"]
     if raw.get("NCNet", {}).get("learned", False):
-        raise XresError(f"{path}: learned neighbourhood consensus (NCNet.learned) is not "
-                        f"trained by xres; set it to false (the XRCNet setting)")
+        raise XresError(
+            f"{path}: learned neighbourhood consensus (NCNet.learned) is not "
+            f"trained by xres; set it to false (the XRCNet setting)"
+        )
     if raw.get("gauss_size", 3) != 3:
         raise XresError(f"{path}: gauss_size {raw['gauss_size']!r} not supported (only 3)")
     try:
@@ -186,14 +200,19 @@ def map_torchvision_resnet(state: dict) -> dict:
     """torchvision ResNet keys -> ``FeatureExtraction.extractor_list`` keys (layer4 and fc
     dropped). ``conv1``/``bn1`` -> ``0.0``/``0.1``, ``layer1`` -> ``0.4``, ``layer2`` ->
     ``1.0``, ``layer3`` -> ``2.0``."""
-    prefixes = {"conv1.": "0.0.", "bn1.": "0.1.", "layer1.": "0.4.", "layer2.": "1.0.",
-                "layer3.": "2.0."}
+    prefixes = {
+        "conv1.": "0.0.",
+        "bn1.": "0.1.",
+        "layer1.": "0.4.",
+        "layer2.": "1.0.",
+        "layer3.": "2.0.",
+    }
     out = {}
     for key, value in state.items():
         key = key.removeprefix("module.")
         for src, dst in prefixes.items():
             if key.startswith(src):
-                out["FeatureExtraction.extractor_list." + dst + key[len(src):]] = value
+                out["FeatureExtraction.extractor_list." + dst + key[len(src) :]] = value
                 break
     return out
 
@@ -211,23 +230,34 @@ def load_backbone_weights(model: XRCNet, path: str | Path) -> int:
     if isinstance(obj, dict) and isinstance(obj.get("state_dict"), dict):
         obj = obj["state_dict"]
     if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
-        raise XresError(f"{path} does not hold a state dict of tensors (torchvision ResNet "
-                        f"layout: conv1.weight, bn1.*, layer1.0.conv1.weight, ...)")
+        raise XresError(
+            f"{path} does not hold a state dict of tensors (torchvision ResNet "
+            f"layout: conv1.weight, bn1.*, layer1.0.conv1.weight, ...)"
+        )
     mapped = map_torchvision_resnet(obj)
-    expected = {k: v for k, v in model.state_dict().items()
-                if k.startswith("FeatureExtraction.extractor_list.")}
+    expected = {
+        k: v
+        for k, v in model.state_dict().items()
+        if k.startswith("FeatureExtraction.extractor_list.")
+    }
     missing = [k for k in expected if k not in mapped and not k.endswith("num_batches_tracked")]
     if missing:
-        raise XresError(f"{path} does not fit the {model.config.backbone} backbone: missing "
-                        f"{len(missing)} weights (e.g. {_torchvision_name(missing[0])})")
+        raise XresError(
+            f"{path} does not fit the {model.config.backbone} backbone: missing "
+            f"{len(missing)} weights (e.g. {_torchvision_name(missing[0])})"
+        )
     for key, value in mapped.items():
         if key not in expected:
-            raise XresError(f"{path}: {_torchvision_name(key)} has no place in the "
-                            f"{model.config.backbone} backbone")
+            raise XresError(
+                f"{path}: {_torchvision_name(key)} has no place in the "
+                f"{model.config.backbone} backbone"
+            )
         if tuple(value.shape) != tuple(expected[key].shape):
-            raise XresError(f"{path}: {_torchvision_name(key)} has shape {tuple(value.shape)}, "
-                            f"the {model.config.backbone} backbone expects "
-                            f"{tuple(expected[key].shape)}")
+            raise XresError(
+                f"{path}: {_torchvision_name(key)} has shape {tuple(value.shape)}, "
+                f"the {model.config.backbone} backbone expects "
+                f"{tuple(expected[key].shape)}"
+            )
     with torch.no_grad():
         state = model.state_dict()
         for key, value in mapped.items():
@@ -236,11 +266,16 @@ def load_backbone_weights(model: XRCNet, path: str | Path) -> int:
 
 
 def _torchvision_name(key: str) -> str:
-    rest = key[len("FeatureExtraction.extractor_list."):]
-    for src, dst in {"0.0.": "conv1.", "0.1.": "bn1.", "0.4.": "layer1.", "1.0.": "layer2.",
-                     "2.0.": "layer3."}.items():
+    rest = key[len("FeatureExtraction.extractor_list.") :]
+    for src, dst in {
+        "0.0.": "conv1.",
+        "0.1.": "bn1.",
+        "0.4.": "layer1.",
+        "1.0.": "layer2.",
+        "2.0.": "layer3.",
+    }.items():
         if rest.startswith(src):
-            return dst + rest[len(src):]
+            return dst + rest[len(src) :]
     return key
 
 
@@ -277,8 +312,9 @@ def build_optimiser(model: XRCNet, cfg: TrainConfig):
         opt = torch.optim.Adam(params, lr=cfg.lr)
     else:
         opt = torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum)
-    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones),
-                                                 gamma=cfg.gamma)
+    sched = torch.optim.lr_scheduler.MultiStepLR(
+        opt, milestones=list(cfg.milestones), gamma=cfg.gamma
+    )
     return opt, sched
 
 
@@ -292,20 +328,22 @@ class Sources:
             self.val = tdata.SyntheticPairs(val_photos, cfg.image_size, cfg.num_key)
             self.iterations = cfg.iterations
             self.val_count = cfg.val_pairs
-            self.describe = (f"synthetic pairs from {', '.join(train_photos)} (validation: "
-                             f"{', '.join(val_photos)})")
+            self.describe = (
+                f"synthetic pairs from {', '.join(train_photos)} (validation: "
+                f"{', '.join(val_photos)})"
+            )
             return
         lines = tdata.read_pairs_file(cfg.pairs)
         if cfg.val_pairs_file:
             val_lines = tdata.read_pairs_file(cfg.val_pairs_file)
         else:  # hold out the last tenth (at least one pair) when no validation file is given
             n_val = max(1, len(lines) // 10) if len(lines) > 1 else 0
-            val_lines = lines[len(lines) - n_val:] if n_val else lines
-            lines = lines[:len(lines) - n_val] if n_val else lines
-        self.train = tdata.MegaDepthPairs(cfg.pairs, cfg.images, cfg.image_size, cfg.num_key,
-                                          lines)
-        self.val = tdata.MegaDepthPairs(cfg.val_pairs_file or cfg.pairs, cfg.images,
-                                        cfg.image_size, cfg.num_key, val_lines)
+            val_lines = lines[len(lines) - n_val :] if n_val else lines
+            lines = lines[: len(lines) - n_val] if n_val else lines
+        self.train = tdata.MegaDepthPairs(cfg.pairs, cfg.images, cfg.image_size, cfg.num_key, lines)
+        self.val = tdata.MegaDepthPairs(
+            cfg.val_pairs_file or cfg.pairs, cfg.images, cfg.image_size, cfg.num_key, val_lines
+        )
         self.iterations = max(1, math.ceil(len(self.train) / cfg.batch_size))
         self.val_count = len(self.val)
         self.describe = f"{len(self.train)} training / {len(self.val)} validation pairs"
@@ -314,7 +352,7 @@ class Sources:
         rng = np.random.default_rng([cfg.seed, epoch, iteration])
         if isinstance(self.train, tdata.MegaDepthPairs):  # each pair once per epoch
             order = np.random.default_rng([cfg.seed, epoch]).permutation(len(self.train))
-            idx = order[iteration * cfg.batch_size:(iteration + 1) * cfg.batch_size]
+            idx = order[iteration * cfg.batch_size : (iteration + 1) * cfg.batch_size]
             return [self.train.get(int(i), rng) for i in idx]
         return [self.train.sample(rng) for _ in range(cfg.batch_size)]
 
@@ -325,8 +363,7 @@ class Sources:
         return self.val.sample(rng)
 
 
-def batch_loss(model: XRCNet, pairs: list[tdata.TrainPair], device: torch.device
-               ) -> torch.Tensor:
+def batch_loss(model: XRCNet, pairs: list[tdata.TrainPair], device: torch.device) -> torch.Tensor:
     image_A = tdata.to_batch([p.image_A for p in pairs], device)
     image_B = tdata.to_batch([p.image_B for p in pairs], device)
     corr, fine_A, fine_B = model(image_A, image_B)
@@ -340,13 +377,16 @@ def batch_loss(model: XRCNet, pairs: list[tdata.TrainPair], device: torch.device
 
 
 @torch.no_grad()
-def validation_loss(model: XRCNet, sources: Sources, cfg: TrainConfig,
-                    device: torch.device) -> float:
+def validation_loss(
+    model: XRCNet, sources: Sources, cfg: TrainConfig, device: torch.device
+) -> float:
     model.eval()
     total, n = 0.0, 0
     for start in range(0, sources.val_count, cfg.batch_size):
-        pairs = [sources.val_pair(cfg, i)
-                 for i in range(start, min(start + cfg.batch_size, sources.val_count))]
+        pairs = [
+            sources.val_pair(cfg, i)
+            for i in range(start, min(start + cfg.batch_size, sources.val_count))
+        ]
         total += float(batch_loss(model, pairs, device)) * len(pairs)
         n += len(pairs)
     return total / max(n, 1)
@@ -360,15 +400,18 @@ class RunState:
 
 
 def write_run_config(out: Path, cfg: TrainConfig, command: str) -> None:
-    (out / "train.json").write_text(json.dumps({"config": cfg.to_dict(), "command": command},
-                                               indent=1))
+    (out / "train.json").write_text(
+        json.dumps({"config": cfg.to_dict(), "command": command}, indent=1)
+    )
 
 
 def read_run_config(out: Path) -> tuple[TrainConfig, str]:
     path = out / "train.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{out} is not an xres training run (no train.json); "
-                                f"--resume takes the --out folder of an earlier 'xres train'")
+        raise FileNotFoundError(
+            f"{out} is not an xres training run (no train.json); "
+            f"--resume takes the --out folder of an earlier 'xres train'"
+        )
     try:
         raw = json.loads(path.read_text())
         return TrainConfig.from_dict(raw["config"]), raw.get("command", "")
@@ -380,8 +423,9 @@ def _load_state(path: Path, model, opt, sched, device) -> RunState:
     """The model, optimiser and schedule of ``state.pt`` (read without running anything);
     a truncated or foreign file is one XresError."""
     if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: the run has no finished epoch to resume; "
-                                f"start a new run with --out")
+        raise FileNotFoundError(
+            f"{path} not found: the run has no finished epoch to resume; start a new run with --out"
+        )
     saved = torch_load(path, "a training state written by 'xres train'", map_location=device)
     try:
         model.load_state_dict(saved["model"])
@@ -390,13 +434,23 @@ def _load_state(path: Path, model, opt, sched, device) -> RunState:
         return RunState(int(saved["epoch"]), float(saved["best"]), list(saved["history"]))
     except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError) as exc:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
-        raise XresError(f"{path} is not a training state written by 'xres train' ({first}); "
-                        f"start a new run with --out") from None
+        raise XresError(
+            f"{path} is not a training state written by 'xres train' ({first}); "
+            f"start a new run with --out"
+        ) from None
 
 
-def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, command: str = "",
-          device: torch.device | str = "cpu", progress=None, log=None,
-          epochs: int | None = None) -> RunState:
+def train(
+    cfg: TrainConfig,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    command: str = "",
+    device: torch.device | str = "cpu",
+    progress=None,
+    log=None,
+    epochs: int | None = None,
+) -> RunState:
     """Train (or continue training) into ``out``; returns the run's state.
 
     Args:
@@ -419,8 +473,11 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, command: s
         out.mkdir(parents=True, exist_ok=True)
         write_run_config(out, cfg, command)
         trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
-        _append(out / "log.txt", f"# xres train: {command}\n# data: {sources.describe}\n"
-                f"# trainable parameters: {trainable}\n")
+        _append(
+            out / "log.txt",
+            f"# xres train: {command}\n# data: {sources.describe}\n"
+            f"# trainable parameters: {trainable}\n",
+        )
     last = cfg.epochs if epochs is None else min(epochs, cfg.epochs)
     for epoch in range(state.epoch + 1, last + 1):
         start = time.perf_counter()
@@ -443,19 +500,34 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, command: s
         is_best = val_loss < state.best
         state.best = min(state.best, val_loss)
         state.epoch = epoch
-        record = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr,
-                  "seconds": round(seconds, 1)}
+        record = {
+            "epoch": epoch,
+            "train_loss": train_loss,
+            "val_loss": val_loss,
+            "lr": lr,
+            "seconds": round(seconds, 1),
+        }
         state.history.append(record)
         meta = {"trained_by": "xres train", **record, "train_config": cfg.to_dict()}
         save_xres_checkpoint(out / f"epoch_{epoch:03d}.pt", model, meta)
         if is_best:
             save_xres_checkpoint(out / "best.pt", model, meta)
-        torch.save({"epoch": epoch, "best": state.best, "history": state.history,
-                    "model": model.state_dict(), "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict()}, out / "state.pt.tmp")
+        torch.save(
+            {
+                "epoch": epoch,
+                "best": state.best,
+                "history": state.history,
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+            },
+            out / "state.pt.tmp",
+        )
         (out / "state.pt.tmp").replace(out / "state.pt")
-        line = (f"epoch {epoch} train_loss {train_loss:.6f} val_loss {val_loss:.6f} lr {lr:.3g} "
-                f"seconds {seconds:.1f}{' best' if is_best else ''}")
+        line = (
+            f"epoch {epoch} train_loss {train_loss:.6f} val_loss {val_loss:.6f} lr {lr:.3g} "
+            f"seconds {seconds:.1f}{' best' if is_best else ''}"
+        )
         _append(out / "log.txt", line + "\n")
         if log:
             log(line)
@@ -486,8 +558,9 @@ def resume_config(out: str | Path, epochs: int | None = None) -> tuple[TrainConf
         raise FileNotFoundError(f"run folder not found: {out}")
     cfg, command = read_run_config(out)
     if not (out / "state.pt").is_file():
-        raise XresError(f"{out} has no finished epoch to resume from (no state.pt); start "
-                        f"it again with --out")
+        raise XresError(
+            f"{out} has no finished epoch to resume from (no state.pt); start it again with --out"
+        )
     if epochs is not None:
         cfg = replace(cfg, epochs=epochs)
     return cfg, command

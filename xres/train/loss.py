@@ -29,8 +29,7 @@ from xres.model.reweight import reweighted_correlation
 GAUSS_3 = torch.tensor([[1.0, 2.0, 1.0], [2.0, 4.0, 2.0], [1.0, 2.0, 1.0]]) / 16.0
 
 
-def bilinear_target(points: torch.Tensor, height: int, width: int, stride: int = 4
-                    ) -> torch.Tensor:
+def bilinear_target(points: torch.Tensor, height: int, width: int, stride: int = 4) -> torch.Tensor:
     """4-nearest-cell bilinear weights of target pixels on the fine grid.
 
     Args:
@@ -55,8 +54,9 @@ def bilinear_target(points: torch.Tensor, height: int, width: int, stride: int =
     return maps.view(-1, height, width)
 
 
-def target_distribution(points: torch.Tensor, height: int, width: int, stride: int = 4,
-                        gauss: bool = True) -> torch.Tensor:
+def target_distribution(
+    points: torch.Tensor, height: int, width: int, stride: int = 4, gauss: bool = True
+) -> torch.Tensor:
     """The supervision of each query: bilinear 4-NN, then the 3x3 Gaussian. (N, H, W)."""
     maps = bilinear_target(points, height, width, stride)
     if not gauss:
@@ -65,8 +65,7 @@ def target_distribution(points: torch.Tensor, height: int, width: int, stride: i
     return F.conv2d(maps.unsqueeze(1), kernel, padding=1).squeeze(1)
 
 
-def query_cells(points: torch.Tensor, height: int, width: int, stride: int = 4
-                ) -> torch.Tensor:
+def query_cells(points: torch.Tensor, height: int, width: int, stride: int = 4) -> torch.Tensor:
     """The fine cell containing each source pixel, (N, 2) long x y, clamped to the grid."""
     cells = torch.floor(points.float() / stride).long()
     cells[:, 0] = cells[:, 0].clamp(0, width - 1)
@@ -74,9 +73,16 @@ def query_cells(points: torch.Tensor, height: int, width: int, stride: int = 4
     return cells
 
 
-def direction_loss(corr: torch.Tensor, fine_S: torch.Tensor, fine_T: torch.Tensor,
-                   queries: torch.Tensor, targets: torch.Tensor, ratio: int, stride: int,
-                   source_is_A: bool) -> torch.Tensor:
+def direction_loss(
+    corr: torch.Tensor,
+    fine_S: torch.Tensor,
+    fine_T: torch.Tensor,
+    queries: torch.Tensor,
+    targets: torch.Tensor,
+    ratio: int,
+    stride: int,
+    source_is_A: bool,
+) -> torch.Tensor:
     """Mean F-norm between prediction and target over one pair's queries, one direction.
 
     Args:
@@ -91,9 +97,14 @@ def direction_loss(corr: torch.Tensor, fine_S: torch.Tensor, fine_T: torch.Tenso
     return (pred - target).reshape(pred.shape[0], -1).norm(dim=1).mean()
 
 
-def strong_loss(corr: torch.Tensor, fine_A: torch.Tensor, fine_B: torch.Tensor,
-                correspondences: list[tuple[torch.Tensor, ...]], ratio: int = 4,
-                stride: int = 4) -> torch.Tensor:
+def strong_loss(
+    corr: torch.Tensor,
+    fine_A: torch.Tensor,
+    fine_B: torch.Tensor,
+    correspondences: list[tuple[torch.Tensor, ...]],
+    ratio: int = 4,
+    stride: int = 4,
+) -> torch.Tensor:
     """Both directions, mean over the batch.
 
     Args:
@@ -102,8 +113,10 @@ def strong_loss(corr: torch.Tensor, fine_A: torch.Tensor, fine_B: torch.Tensor,
     """
     losses = []
     for b, (qA, tB, qB, tA) in enumerate(correspondences):
-        c = corr[b:b + 1]
-        fa, fb = fine_A[b:b + 1], fine_B[b:b + 1]
-        losses.append(direction_loss(c, fa, fb, qA, tB, ratio, stride, True)
-                      + direction_loss(c, fb, fa, qB, tA, ratio, stride, False))
+        c = corr[b : b + 1]
+        fa, fb = fine_A[b : b + 1], fine_B[b : b + 1]
+        losses.append(
+            direction_loss(c, fa, fb, qA, tB, ratio, stride, True)
+            + direction_loss(c, fb, fa, qB, tA, ratio, stride, False)
+        )
     return torch.stack(losses).mean()

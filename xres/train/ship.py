@@ -18,8 +18,10 @@ from xres.model.checkpoint import file_sha256, load_checkpoint, save_xres_checkp
 from xres.train.loop import read_run_config
 
 MAX_BYTES = 20 * 1024 * 1024
-NOTE = ("small demo model trained on CPU by 'xres train' on synthetic homography pairs of "
-        "scikit-image photographs; not the paper's weights")
+NOTE = (
+    "small demo model trained on CPU by 'xres train' on synthetic homography pairs of "
+    "scikit-image photographs; not the paper's weights"
+)
 
 
 def ship(run: str | Path, assets: str | Path, epoch: int | None = None) -> Path:
@@ -33,21 +35,32 @@ def ship(run: str | Path, assets: str | Path, epoch: int | None = None) -> Path:
     save_xres_checkpoint(target, loaded.model, meta, half=True)
     if target.stat().st_size > MAX_BYTES:
         raise RuntimeError(f"{target} is {target.stat().st_size} bytes, over 20 MB")
-    info = {"note": NOTE, "command": command, "train_config": cfg.to_dict(),
-            "model_config": loaded.config.to_dict(), "epoch": meta.get("epoch"),
-            "train_loss": meta.get("train_loss"), "val_loss": meta.get("val_loss"),
-            "epochs_run": len(_epoch_lines(run)),
-            "train_seconds": round(sum(float(line.split("seconds ")[1].split()[0])
-                                       for line in _epoch_lines(run)), 1),
-            "storage": "fp16", "sha256": file_sha256(target)}
+    info = {
+        "note": NOTE,
+        "command": command,
+        "train_config": cfg.to_dict(),
+        "model_config": loaded.config.to_dict(),
+        "epoch": meta.get("epoch"),
+        "train_loss": meta.get("train_loss"),
+        "val_loss": meta.get("val_loss"),
+        "epochs_run": len(_epoch_lines(run)),
+        "train_seconds": round(
+            sum(float(line.split("seconds ")[1].split()[0]) for line in _epoch_lines(run)), 1
+        ),
+        "storage": "fp16",
+        "sha256": file_sha256(target),
+    }
     (assets / "xres_demo.json").write_text(json.dumps(info, indent=1) + "\n")
     shutil.copyfile(run / "log.txt", assets / "xres_demo_log.txt")
     return target
 
 
 def _epoch_lines(run: Path) -> list[str]:
-    return [line for line in (run / "log.txt").read_text().splitlines()
-            if line.startswith("epoch ") and "seconds " in line]
+    return [
+        line
+        for line in (run / "log.txt").read_text().splitlines()
+        if line.startswith("epoch ") and "seconds " in line
+    ]
 
 
 def main() -> None:
