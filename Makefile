@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 
 SUDO ?= $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: setup test demo vlfeat
+.PHONY: setup test lint demo vlfeat
 
 $(BIN)/xres: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -17,6 +17,11 @@ setup: $(BIN)/xres
 
 test: setup
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+
+# the rule set and line length are pyproject.toml's [tool.ruff]
+lint: setup
+	$(BIN)/ruff check xres tests benchmarks
+	$(BIN)/ruff format --check xres tests benchmarks
 
 demo: setup
 	$(BIN)/xres sweep

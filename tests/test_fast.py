@@ -324,7 +324,9 @@ def test_equal_scores_keep_query_order():
     def best(queries, source_is_A):
         return queries, values[queries[:, 0]]
 
-    bound = lambda queries, to_B, score_AB: score_AB + 2.0
+    def bound(queries, to_B, score_AB):
+        return score_AB + 2.0
+
     for backward in (None, bound):
         matches, scores = extract.mutual_matches(best, q, 150, 4, backward)
         x = (matches[:, 0] / 4 - 0.5).long()

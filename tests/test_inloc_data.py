@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.io
-
 from conftest import require_shared
+
 from xres.data import inloc
 from xres.data.inloc import GroundTruthPose, ImgListEntry
 from xres.errors import XresError

@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from conftest import require_shared
+
 from xres.cli import cli
 from xres.data.inloc import (
     GroundTruthPose,

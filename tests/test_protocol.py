@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from xres.errors import XresError
 from xres.eval.metrics import summarise
 from xres.eval.protocol import apply_protocol, max_x_shift, x_factor
 from xres.eval.sweep import (
@@ -23,7 +25,6 @@ from xres.eval.sweep import (
 from xres.methods import registry
 from xres.methods.base import Matches
 from xres.model.resize import resized_shape
-from xres.errors import XresError
 from xres.store import PairRow, RunStore
 
 sys.path.insert(0, str(Path(__file__).parent))

@@ -122,7 +122,8 @@ def command(
     maps = compute_maps(model, img_a, img_b, xy, res_list, dev, note=lambda m: note(f"note: {m}"))
     if not maps:
         raise XresError(
-            f"no resolution could be computed: out of memory at each of {res_list}; try smaller --resolutions"
+            f"no resolution could be computed: out of memory at each of {res_list}; "
+            "try smaller --resolutions"
         )
     heading = (
         f"{Path(image_a).name} -> {Path(image_b).name} | {Path(checkpoint).name} | "

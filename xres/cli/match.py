@@ -95,14 +95,14 @@ def command(
     """Match IMAGE_A with IMAGE_B and write the matches in native pixels."""
     import time
 
-    from xres.console import note, out as stdout
+    from xres.console import note
+    from xres.console import out as stdout
     from xres.data.images import read_image
     from xres.devices import parse_device
-    from xres.methods.xrcnet import XRCNetMethod
-    from xres.model.resize import resized_shape
-
     from xres.errors import XresError
     from xres.eval.sweep import is_oom
+    from xres.methods.xrcnet import XRCNetMethod
+    from xres.model.resize import resized_shape
 
     dev = parse_device(device)
     check_output_path(out, "--out")

@@ -125,11 +125,10 @@ def command(
     under --runs-dir) as PNG / PDF."""
     from xres import console
     from xres.errors import XresError
+    from xres.eval.bootstrap import check_resamples
     from xres.plot import data as D
     from xres.plot.style import Palette, parse_formats, save
     from xres.store import RunStore
-
-    from xres.eval.bootstrap import check_resamples
 
     fmts = parse_formats(formats)
     if not runs:

@@ -60,8 +60,8 @@ def command(run, runs_dir, json_path, fmt, common_pairs, bootstrap, bootstrap_se
     with --common-pairs from the pairs every resolution has ok.
     """
     from xres.cli.runs import most_recent
-    from xres.eval.bootstrap import check_resamples
     from xres.errors import XresError
+    from xres.eval.bootstrap import check_resamples
     from xres.report import print_table, render, run_summary, write_json
     from xres.store import RunStore
 

@@ -482,7 +482,7 @@ def make_inloc_scene(
     qi = 1000
     queries, poses, floors, gts, shortlists = [], {}, {}, [], {}
     step = max(4, W // 40)
-    for fi, floor in enumerate(FLOORS):
+    for floor in FLOORS:
         planes, textures = scenes[floor]
         for k in range(queries_per_floor):
             scan, centre = scans[floor][k % len(scans[floor])]

@@ -16,8 +16,9 @@ from xres.model.mutual import NeighConsensus, mutual_matching
 
 
 class XRCNet(nn.Module):
-    def __init__(self, config: ModelConfig = ModelConfig()):
+    def __init__(self, config: ModelConfig | None = None):
         super().__init__()
+        config = ModelConfig() if config is None else config
         self.config = config
         self.FeatureExtraction = FeatureExtraction(config.backbone)
         if config.nc_learned:

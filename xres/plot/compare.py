@@ -1,7 +1,7 @@
 """The figure of ``xres compare``: one panel per tau+, N(tau-; tau+) against tau- both ways.
 
-Takes a :class:`xres.eval.compare.Comparison`. ``gid`` of the bars (each Rectangle): ``criterion:<tau+>:AB``
-(A over B, A's colour) and ``criterion:<tau+>:BA``.
+Takes a :class:`xres.eval.compare.Comparison`. ``gid`` of the bars (each Rectangle):
+``criterion:<tau+>:AB`` (A over B, A's colour) and ``criterion:<tau+>:BA``.
 """
 
 from __future__ import annotations
