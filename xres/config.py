@@ -159,3 +159,100 @@ def known_config(name: str) -> dict:
             f"({', '.join(KNOWN_CONFIGS)}); pass --config FILE"
         )
     return json.loads(resources.files("xres").joinpath("configs", base).read_text())
+
+
+# the options of xres sweep that only an InLoc run records (they change nothing elsewhere)
+INLOC_OPTIONS = ("inloc_lifting", "inloc_pnp", "inloc_rank", "dsift")
+
+
+@dataclass(frozen=True)
+class SweepSettings:
+    """What a sweep runs: the user's options (resolved: absolute paths, the checkpoint
+    found) and what follows from them (resolutions, devices). The run's manifest, and with
+    it the store's identity, is computed from these (:func:`xres.eval.runner.prepare`), so
+    identical settings give identical identity values and a run resumes.
+
+    Attributes:
+        dataset .. protocol: the ``xres sweep`` options of the same names.
+        devices: the ``--devices`` spec (None: ``--device``).
+        preset: what ``--preset`` set and what was given beside it (None: no preset).
+        resolutions: the sorted resolutions to sweep (multiples of 16).
+        compute_device: the device the method is built on (the first of a split).
+        used_devices: the devices this process matches on, comma-separated (peak memory).
+        device_kind: what the run records as its device (an identity key: ``cpu``,
+            ``cuda``, ``cpu+cuda``), not its spelling.
+        rank_devices: this process's devices of a model split (``--devices``), or ().
+        save_matches: write each pair's matches as npz.
+        scan_cache_gb: InLoc DensePV's scan cache (changes no number).
+    """
+
+    dataset: str = "synthetic"
+    root: Path | None = None
+    sequences: tuple[str, ...] = ()
+    image_list: Path | None = None
+    synth_sequences: int = 6
+    seed: int = 0
+    synth_size: int = 640
+    shortlist: Path | None = None
+    gt: Path | None = None
+    method: str = "xrcnet"
+    checkpoint: Path | None = None
+    config: Path | None = None
+    top: int = 2000
+    device: str = "auto"
+    inloc_lifting: str = "official"
+    inloc_pnp: str = "official"
+    inloc_rank: str = "densepv"
+    dsift: str = "auto"
+    protocol: str = "xres"
+    devices: str | None = None
+    preset: dict | None = field(default=None, hash=False)
+    resolutions: tuple[int, ...] = ()
+    compute_device: str = "cpu"
+    used_devices: str = "cpu"
+    device_kind: str = "cpu"
+    rank_devices: tuple[str, ...] = ()
+    save_matches: bool = False
+    scan_cache_gb: float = 4.0
+
+    # the options a run stores (its manifest's ``options``), in the order xres sweep has them
+    OPTION_KEYS = (
+        "dataset",
+        "root",
+        "sequences",
+        "image_list",
+        "synth_sequences",
+        "seed",
+        "synth_size",
+        "shortlist",
+        "gt",
+        "method",
+        "checkpoint",
+        "config",
+        "top",
+        "device",
+        *INLOC_OPTIONS,
+        "protocol",
+    )
+
+    @property
+    def inloc(self) -> bool:
+        return self.dataset == "inloc"
+
+    def params(self) -> dict:
+        """The options as a dict (paths as ``Path``): what datasets and pipelines read."""
+        out = {k: getattr(self, k) for k in self.OPTION_KEYS}
+        out["sequences"] = list(self.sequences)
+        out["devices"] = self.devices
+        if self.preset is not None:
+            out["preset"] = self.preset
+        return out
+
+    def options(self) -> dict:
+        """The manifest's ``options`` (JSON: paths as text; InLoc's own options only in an
+        InLoc run; ``devices`` only when given)."""
+        return {
+            k: (str(v) if isinstance(v, Path) else v)
+            for k, v in self.params().items()
+            if (k != "devices" or v is not None) and (k not in INLOC_OPTIONS or self.inloc)
+        }

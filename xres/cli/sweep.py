@@ -8,7 +8,9 @@ so that the resume computes them again. The closing table is :func:`xres.report.
 (``--common-pairs``, ``--bootstrap N``, ``--bootstrap-seed``).
 
 Under ``torchrun`` (``WORLD_SIZE`` > 1) the same command runs as one rank of a group that shares
-the jobs and the run (:mod:`xres.distributed`); ``--launcher torchrun`` prints that command.
+the jobs and the run (:func:`xres.eval.runner.run_distributed`); ``--launcher torchrun`` prints
+that command. This module only parses the options into a :class:`xres.config.SweepSettings`
+and prints; the engine (:mod:`xres.eval.runner`, :mod:`xres.eval.sweep`) does the rest.
 """
 
 from __future__ import annotations
@@ -19,33 +21,13 @@ import click
 
 from xres.cli._errors import one_line_errors
 from xres.cli._options import results_options
+from xres.config import SweepSettings
 from xres.presets import PRESETS
 from xres.presets import help_text as preset_help
 
 DATASETS = ("synthetic", "hpatches", "inloc")
 # options restored from the manifest by --resume when not given on the command line
-RESUMABLE = (
-    "dataset",
-    "root",
-    "sequences",
-    "image_list",
-    "synth_sequences",
-    "seed",
-    "synth_size",
-    "shortlist",
-    "gt",
-    "method",
-    "checkpoint",
-    "config",
-    "top",
-    "device",
-    "inloc_lifting",
-    "inloc_pnp",
-    "inloc_rank",
-    "dsift",
-    "protocol",
-)
-INLOC_OPTIONS = ("inloc_lifting", "inloc_pnp", "inloc_rank", "dsift")
+RESUMABLE = SweepSettings.OPTION_KEYS
 # options of --launcher torchrun, left out of the command it prints
 LAUNCH_OPTIONS = ("launcher", "nproc_per_node", "nnodes", "rdzv_endpoint", "max_restarts")
 NPROC_WORDS = ("gpu", "cpu", "auto")
@@ -388,37 +370,16 @@ def _sweep(ctx: click.Context, group) -> None:
     torchrun group."""
     from xres import console, distributed
     from xres.errors import XresError
+    from xres.eval import runner
     from xres.eval import sweep as engine
     from xres.eval.bootstrap import check_resamples
+    from xres.eval.runner import RunTarget
     from xres.store import RunStore
 
     o = ctx.params
     info = None if group is None else group.info
     main = group is None or group.is_main
-    params = {
-        k: o[k]
-        for k in (
-            "dataset",
-            "root",
-            "sequences",
-            "image_list",
-            "synth_sequences",
-            "seed",
-            "synth_size",
-            "shortlist",
-            "gt",
-            "method",
-            "checkpoint",
-            "config",
-            "top",
-            "device",
-            "inloc_lifting",
-            "inloc_pnp",
-            "inloc_rank",
-            "dsift",
-            "protocol",
-        )
-    }
+    params = {k: o[k] for k in SweepSettings.OPTION_KEYS}
     given = {k for k in params if _given(ctx, k)}
     range_given = any(_given(ctx, k) for k in ("minimum", "maximum", "step", "resolutions"))
     minimum, maximum, step, resolutions = (o["minimum"], o["maximum"], o["step"], o["resolutions"])
@@ -512,40 +473,45 @@ def _sweep(ctx: click.Context, group) -> None:
     dev, manifest_dev, rank_devs, res_list, used = (
         checks() if group is None else group.agree(checks)
     )
-    params["devices"] = devices
+    settings = SweepSettings(
+        **{k: params[k] for k in SweepSettings.OPTION_KEYS if k != "sequences"},
+        sequences=tuple(params["sequences"]),
+        devices=devices,
+        preset=params.get("preset"),
+        resolutions=tuple(res_list),
+        compute_device=dev,
+        used_devices=used,
+        device_kind=manifest_dev,
+        rank_devices=tuple(rank_devs or ()),
+        save_matches=o["save_matches"],
+        scan_cache_gb=o["scan_cache_gb"],
+    )
     setup = {
-        "params": params,
-        "dev": dev,
-        "used": used,
-        "manifest_dev": manifest_dev,
-        "rank_devs": rank_devs,
-        "res_list": res_list,
-        "save_matches": o["save_matches"],
-        "resumed": resumed,
-        "run_name": run_name,
-        "runs_dir": runs_dir,
+        "settings": settings,
+        "target": RunTarget(runs_dir, run_name, resumed, retry_statuses),
         "json_path": o["json_path"],
-        "retry": retry_statuses,
-        "scan_cache_gb": o["scan_cache_gb"],
         "table": {
             "common_pairs": o["common_pairs"],
             "bootstrap": bootstrap,
             "seed": o["bootstrap_seed"],
         },
+        # what the run will record as its options and device (for messages)
+        "params": settings.params(),
+        "manifest_dev": settings.device_kind,
     }
     if group is not None:
         _run_distributed(group, setup)
         return
 
     # 2. dataset and method
-    pairs, matcher, manifest = _dataset_and_method(setup)
+    prepared = _dataset_and_method(setup)
 
     # 3. the store: new, resumed, or refused
-    store = _open_store(setup, manifest)
+    store = runner.open_run(settings, setup["target"], prepared, console.note)
 
     # 4. the sweep (the store, and with it the run's lock, closed on every way out)
     try:
-        _sweep_into(store, setup, pairs, matcher)
+        _sweep_into(store, setup, prepared.pairs, prepared.method)
     finally:
         store.close()
 
@@ -553,13 +519,14 @@ def _sweep(ctx: click.Context, group) -> None:
 def _sweep_into(store, setup: dict, pairs, matcher) -> None:
     """Run the sweep into the open ``store``, then print the summary."""
     from xres import console
+    from xres.eval import runner
     from xres.eval import sweep as engine
 
-    params, res_list = setup["params"], setup["res_list"]
-    save_matches, json_path = setup["save_matches"], setup["json_path"]
+    settings = setup["settings"]
+    res_list = list(settings.resolutions)
     try:
-        if params["dataset"] == "inloc":
-            pipe = _inloc_pipeline(params)
+        if settings.inloc:
+            pipe = runner.inloc_pipeline(settings)
             console.note(
                 f"InLoc pipeline: {pipe.name} (lifting {pipe.lifting}, PnP "
                 f"{pipe.pnp}, ranked by {pipe.rank}"
@@ -569,13 +536,13 @@ def _sweep_into(store, setup: dict, pairs, matcher) -> None:
                 store=store,
                 method=matcher,
                 resolutions=res_list,
-                root=params["root"],
-                shortlist=params["shortlist"],
-                gt=params["gt"],
-                top=params["top"],
+                root=settings.root,
+                shortlist=settings.shortlist,
+                gt=settings.gt,
+                top=settings.top,
                 progress=console.progress,
                 pipeline=pipe,
-                scan_cache_gb=setup["scan_cache_gb"],
+                scan_cache_gb=settings.scan_cache_gb,
             )
             engine.print_inloc_result(result, console.out, store)
             return
@@ -586,12 +553,12 @@ def _sweep_into(store, setup: dict, pairs, matcher) -> None:
                 matcher,
                 pairs,
                 res_list,
-                params["top"],
-                setup["used"],
-                save_matches,
+                settings.top,
+                settings.used_devices,
+                settings.save_matches,
                 advance=advance,
                 note=lambda m: console.note(f"note: {m}"),
-                protocol=params["protocol"],
+                protocol=settings.protocol,
             )
     except KeyboardInterrupt:
         kept = len(store.done_keys())
@@ -608,8 +575,8 @@ def _sweep_into(store, setup: dict, pairs, matcher) -> None:
             f"a plain resume keeps them, 'xres sweep --resume {store.folder} --retry "
             f"oom,failed' computes them again"
         )
-    _print_summary(store, json_path, setup["table"])
-    if params["dataset"] == "synthetic":
+    _print_summary(store, setup["json_path"], setup["table"])
+    if settings.dataset == "synthetic":
         console.note(HPATCHES_HINT)
 
 
@@ -620,143 +587,12 @@ HPATCHES_HINT = (
 )
 
 
-def _dataset_and_method(setup: dict, first=None):
-    """(pairs, method, manifest) of the sweep options; ``first``: a context manager the
-    dataset is opened in (rank 0 first, under torchrun)."""
-    from contextlib import nullcontext
-
+def _dataset_and_method(setup: dict):
+    """The engine's dataset, method and manifest of the settings, its notes on stderr."""
     from xres import console
-    from xres.errors import XresError
-    from xres.eval import sweep as engine
-    from xres.methods.registry import build_method
+    from xres.eval import runner
 
-    params = setup["params"]
-    with first or nullcontext():
-        if params["dataset"] != "inloc":
-            ds = engine.open_sweep_dataset(params)
-            for message in ds.notes:
-                console.note(message)
-            pairs = ds.pairs()
-            fingerprint, ds_info, ds_name = ds.fingerprint(), ds.info(), ds.name
-            setup["content"] = ds.content_files()
-        else:
-            fingerprint, ds_info, ds_name = engine.inloc_fingerprint(
-                params["root"], params["shortlist"]
-            )
-            from xres.data.inloc import read_shortlist
-
-            read_shortlist(params["shortlist"])  # a bad one is refused before a run is made
-            engine._inloc_module().check_scan_folder(params["root"], _inloc_pipeline(params))
-            pairs = []
-    extra = {"devices": setup["rank_devs"]} if setup["rank_devs"] else {}
-    try:
-        matcher = build_method(
-            params["method"],
-            checkpoint=params["checkpoint"],
-            device=setup["dev"],
-            config=params["config"],
-            **extra,
-        )
-    except TypeError as exc:
-        if not extra or "devices" not in str(exc):
-            raise
-        raise XresError(
-            f"method {params['method']!r} does not take several devices (--devices); use --device"
-        ) from None
-    options = {
-        k: (str(v) if isinstance(v, Path) else v)
-        for k, v in params.items()
-        if (k != "devices" or v is not None)
-        and (k not in INLOC_OPTIONS or params["dataset"] == "inloc")
-    }
-    manifest = engine.build_manifest(
-        matcher,
-        ds_name,
-        fingerprint,
-        ds_info,
-        setup["res_list"],
-        params["top"],
-        setup["manifest_dev"],
-        options,
-        setup["save_matches"],
-        pairs,
-        params["protocol"],
-    )
-    if params["dataset"] == "inloc":  # the pipeline makes the numbers: part of the identity
-        manifest["method_config"] = {
-            **manifest["method_config"],
-            "inloc_pipeline": _inloc_pipeline(params).describe(),
-        }
-    return pairs, matcher, manifest
-
-
-def _inloc_pipeline(params: dict):
-    """The InLoc pipeline of the sweep's options (dense SIFT backend resolved)."""
-    from xres.eval import sweep as engine
-
-    return engine._inloc_module().pipeline_from_options(params)
-
-
-def _open_store(setup: dict, manifest: dict):
-    """The run's store (new, resumed, or refused), with the rows of shards left by a killed
-    torchrun sweep merged into it."""
-    from xres import console, distributed
-    from xres.eval import sweep as engine
-    from xres.store import RunStore
-
-    resumed, options = setup["resumed"], manifest["options"]
-    if resumed is not None:
-        store = resumed
-        try:
-            store.lock()
-        except BaseException:
-            store.close()
-            raise
-    else:
-        name = setup["run_name"] or engine.default_run_name(manifest)
-        folder = setup["runs_dir"] / name
-        store, created = RunStore.open_for_writing(folder, manifest)
-        if created:
-            console.note(f"run: {folder} (new)")
-    legacy = engine.legacy_identity(manifest["dataset"])
-    try:
-        store.check_compatible(manifest, legacy=legacy)
-        if setup.get("content") is not None:
-            store.check_files(*setup["content"])
-        stored = store.manifest
-        for key in legacy:  # a run of an older xres: record what it was made with
-            if key not in stored:
-                store.set_manifest(key, legacy[key])
-        if stored.get("options") != options:
-            store.set_manifest("options", options)
-        if manifest.get("pairs") and not store.manifest.get("pairs"):
-            store.set_manifest("pairs", manifest["pairs"])  # a run made before pairs were stored
-        merged = distributed.merge_shards(store)
-    except BaseException:
-        store.close()
-        raise
-    if merged:
-        console.note(
-            f"run: merged {merged} row(s) from the shards of an interrupted torchrun sweep"
-        )
-    if setup["retry"]:
-        table = "inloc_rows" if setup["params"]["dataset"] == "inloc" else "pair_rows"
-        deleted = store.delete_rows(setup["retry"], table)
-        detail = ", ".join(f"{n} {status}" for status, n in deleted.items())
-        console.note(
-            f"run: --retry {','.join(setup['retry'])}: {sum(deleted.values())} "
-            f"row(s) deleted to be computed again ({detail})"
-        )
-    n_stored = len(store.done_keys())
-    if setup["params"]["dataset"] == "inloc":
-        n_stored = len(engine._inloc_module().done_keys(store))
-    if n_stored and resumed is None:
-        console.note(f"run: {store.folder} (resuming: {n_stored} row(s) stored)")
-    elif resumed is not None:
-        console.note(
-            f"run: {store.folder} (resuming with its stored settings: {n_stored} row(s) stored)"
-        )
-    return store
+    return runner.prepare(setup["settings"], note=console.note)
 
 
 def _print_summary(store, json_path, table: dict) -> None:
@@ -770,142 +606,33 @@ def _print_summary(store, json_path, table: dict) -> None:
 
 
 def _run_distributed(group, setup: dict) -> None:
-    """This rank's part of a torchrun sweep (see :mod:`xres.distributed`)."""
-    import uuid
-
-    from xres import console, distributed
-    from xres.errors import XresError
+    """This rank's part of a torchrun sweep (:func:`xres.eval.runner.run_distributed`);
+    rank 0 then prints the table."""
+    from xres import console
+    from xres.eval import runner
     from xres.eval import sweep as engine
 
-    params, res_list = setup["params"], setup["res_list"]
-    inloc = params["dataset"] == "inloc"
-    group.device = setup["used"]  # for its log (the group itself needs no device)
-    pairs, matcher, manifest = _dataset_and_method(setup, first=group.main_first())
-    matcher = distributed.with_test_hook(matcher, group.rank)
-
-    # 3. rank 0: the store, leftover shards merged, and the plan; broadcast to every rank
-    store = None
-
-    def plan():
-        nonlocal store
-        store = _open_store(setup, manifest)
-        if inloc:
-            from xres.data.inloc import read_shortlist
-
-            module = engine._inloc_module()
-            names = list(read_shortlist(params["shortlist"], top=module.SHORTLIST_TOP))
-            done, table = module.done_keys(store), module.TABLE
-        else:
-            names, done, table = [p.name for p in pairs], store.done_keys(), "pair_rows"
-        keys = [(r, n) for r in res_list for n in names]
-        jobs = [k for k in keys if k not in done]
-        costs = distributed.expected_costs(
-            res_list, distributed.measured_seconds(store.conn, table)
-        )
-        token = uuid.uuid4().hex[:12]
-        distributed.write_marker(store.folder, token)  # every rank must see it (below)
-        return {
-            "folder": str(store.folder),
-            "total": len(keys),
-            "done": len(keys) - len(jobs),
-            "names": names,
-            "plan": distributed.assign_jobs(jobs, group.world_size, costs),
-            "token": token,
-        }
-
-    payload = group.from_main(plan)
-    group.token = payload["token"]
-    folder = Path(payload["folder"])
-    try:  # before any rank writes into the folder: is it the one rank 0 sees?
-        distributed.check_shared_folder(group, folder, payload["token"])
-    except XresError:
-        if store is not None:
-            store.close()
-        raise
-    log_path = group.open_log(folder)
-    share = [tuple(k) for k in payload["plan"][group.rank]]
-
-    def run(shard, only, advance):
-        if inloc:
-            return engine.run_inloc(
-                store=shard,
-                method=matcher,
-                resolutions=res_list,
-                root=params["root"],
-                shortlist=params["shortlist"],
-                gt=None,
-                top=params["top"],
-                only=only,
-                progress=distributed.progress_factory(advance),
-                pipeline=_inloc_pipeline(params),
-                scan_cache_gb=setup["scan_cache_gb"],
-            )
-        return engine.run_sweep(
-            shard,
-            matcher,
-            pairs,
-            res_list,
-            params["top"],
-            setup["used"],
-            setup["save_matches"],
-            advance=advance,
-            note=lambda m: console.note(f"note: rank {group.rank}: {m}"),
-            only=only,
-            matches_folder=folder,
-            protocol=params["protocol"],
-        )
-
-    # 4. every rank its share; rank 0 shows the group's progress, then merges the shards
     try:
-        if not group.is_main:
-            distributed.run_share(group, folder, manifest, share, run)
-            return
-        label = f"{'InLoc' if inloc else 'sweep'} ({group.world_size} ranks)"
-        console.note(
-            f"run: {group.world_size} ranks share {payload['total'] - payload['done']}"
-            f" job(s); rank logs in {log_path.parent}"
+        finished = runner.run_distributed(
+            group, setup["settings"], setup["target"], console.note, console.progress
         )
-        with console.progress(payload["total"], label) as bar:
-            if payload["done"]:
-                bar(payload["done"], f"resuming: {payload['done']} stored")
-            poll = distributed.global_bar(group, bar, payload["done"], label)
-            distributed.run_share(group, folder, manifest, share, run, on_progress=poll)
-            group.wait_finished(poll)
-    except KeyboardInterrupt:
-        if store is not None:
-            store.close()
+    except runner.Interrupted as stop:
         if group.is_main:
             console.fail(
-                f"interrupted; the rows stored so far are kept in {folder} (and its "
+                f"interrupted; the rows stored so far are kept in {stop.folder} (and its "
                 f"shards); rerun the same command to continue",
                 code=130,
             )
         raise SystemExit(130) from None
-    merged = distributed.merge_shards(store)
-    written = group.add("rows", 0)
-    keys = [(r, n) for r in res_list for n in payload["names"]]
-    done = engine._inloc_module().done_keys(store) if inloc else store.done_keys()
-    missing = distributed.missing_rows(done, keys)
-    if missing:  # no table and no X from a part of the run
-        store.close()
-        raise XresError(
-            f"{len(missing)} of {len(keys)} job(s) are missing from {folder} "
-            f"after the merge (the ranks stored {written} row(s), {merged} "
-            f"reached it); rerun the same command to compute them"
-        )
-    if inloc:
-        from xres.data.inloc import read_ground_truth
-
-        module = engine._inloc_module()
-        lists = dict.fromkeys(payload["names"])
-        gt_map = read_ground_truth(params["gt"]) if params["gt"] is not None else None
-        result = module.collect_result(
-            store, res_list, lists, gt_map, computed=merged, skipped=payload["done"]
-        )
-        engine.print_inloc_result(result, console.out, store)
-    else:
-        _print_summary(store, setup["json_path"], setup["table"])
-    store.close()
+    if finished is None:  # not rank 0
+        return
+    try:
+        if finished.inloc_result is not None:
+            engine.print_inloc_result(finished.inloc_result, console.out, finished.store)
+        else:
+            _print_summary(finished.store, setup["json_path"], setup["table"])
+    finally:
+        finished.store.close()
 
 
 def _torchrun_line(
