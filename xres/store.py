@@ -22,6 +22,8 @@ API::
     store.add_row(PairRow(...))               # inserts and COMMITS this one row
     store.delete_rows(("oom", "failed"))      # deletes rows of these statuses (--retry)
     store.rows(resolution=None)               # [PairRow], ordered by resolution, pair
+    store.add_cost(resolution, load_wait_s)   # the sweep's loader wait, summed per resolution
+    store.costs()                             # {resolution: {"load_wait_s": s}}
     store.resolutions()                       # sorted resolutions that have rows
     store.conn                                # the sqlite3.Connection: other tables may be
                                               # added to the same file (e.g. ``inloc_rows``)
@@ -131,6 +133,13 @@ CREATE TABLE IF NOT EXISTS pair_rows (
 );
 """
 LOCK_NAME = ".lock"
+COSTS_TABLE = "sweep_costs"
+_COSTS_SCHEMA = f"""
+CREATE TABLE IF NOT EXISTS {COSTS_TABLE} (
+    resolution  INTEGER PRIMARY KEY,
+    load_wait_s REAL NOT NULL       -- seconds the sweep waited for its loader, all calls
+);
+"""
 FILES_TABLE = "dataset_files"
 _FILES_SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS {FILES_TABLE} (
@@ -503,6 +512,31 @@ class RunStore:
         except sqlite3.Error as exc:
             raise XresError(explain_sqlite_error(exc, self.db_path)) from None
         return counts
+
+    # -- costs ---------------------------------------------------------------------------
+    def add_cost(self, resolution: int, load_wait_s: float) -> None:
+        """Add the seconds one sweep call waited for its loader at ``resolution`` (a resume
+        adds its own) and commit."""
+        try:
+            with self.conn:
+                self.conn.execute(_COSTS_SCHEMA)
+                self.conn.execute(
+                    f"INSERT INTO {COSTS_TABLE} (resolution, load_wait_s) VALUES (?, ?) "
+                    f"ON CONFLICT(resolution) DO UPDATE SET "
+                    f"load_wait_s = load_wait_s + excluded.load_wait_s",
+                    (int(resolution), float(load_wait_s)),
+                )
+        except sqlite3.Error as exc:
+            raise XresError(explain_sqlite_error(exc, self.db_path)) from None
+
+    def costs(self) -> dict[int, dict]:
+        """``{resolution: {"load_wait_s": seconds}}`` (empty for a run made before them)."""
+        if COSTS_TABLE not in _tables(self.conn):
+            return {}
+        return {
+            int(r): {"load_wait_s": float(w)}
+            for r, w in self.conn.execute(f"SELECT resolution, load_wait_s FROM {COSTS_TABLE}")
+        }
 
     def rows(self, resolution: int | None = None) -> list[PairRow]:
         # a store opened read-only before its migration has no h_error column: NULL

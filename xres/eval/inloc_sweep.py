@@ -560,6 +560,8 @@ def localise_query(
         row.status, row.reason = "failed", f"query: {_short(exc)}"
         row.cutouts = [CutoutResult(n, reason="query not read") for n in cutouts]
         return row
+    # the query's features once for its cutouts (a method that reuses_features)
+    reuse = {"reuse_A": f"query:{query}"} if getattr(method, "reuses_features", False) else {}
     height, width = image_q.shape[:2]
     K = (official_query_intrinsics if official else query_intrinsics)(width, height)
     for name in cutouts:
@@ -571,7 +573,7 @@ def localise_query(
             res.reason = _short(exc)
             continue
         try:
-            matches = method.match(image_q, cut.image, int(resolution), int(top))
+            matches = method.match(image_q, cut.image, int(resolution), int(top), **reuse)
         except Exception as exc:  # out of memory is recorded and stops the query
             if _is_oom(exc):
                 res.reason = f"out of memory: {_short(exc)}"

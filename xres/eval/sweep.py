@@ -40,6 +40,7 @@ from xres.data.base import Pair
 from xres.errors import XresError
 from xres.eval.homography import homography_error
 from xres.eval.metrics import correct_counts
+from xres.eval.prefetch import Loaded, Prefetcher
 from xres.eval.protocol import DEFAULT_PROTOCOL, apply_protocol
 from xres.store import PairRow, RunStore
 
@@ -250,17 +251,54 @@ def evaluate_pair(
 
     Out-of-memory errors propagate (the caller decides for the whole resolution).
     """
-    base = {"resolution": resolution, "pair": pair.name, "split": pair.split}
     try:
-        image_A, image_B, H = pair.load()
+        loaded = Loaded(value=load_pair(method, pair, resolution))
     except Exception as exc:  # noqa: BLE001 - any error of one pair is that pair's row
-        if is_oom(exc):
-            raise
-        return PairRow(**base, status="failed", reason=_reason(exc))
+        loaded = Loaded(error=exc)
+    return score_pair(method, pair, loaded, resolution, top, device, run_folder, protocol)
+
+
+def load_pair(method, pair: Pair, resolution: int) -> tuple:
+    """What the loader thread does for a pair: read it (images and homography) and, for a
+    method with ``prepare_inputs``, make its network inputs (the resize)."""
+    image_A, image_B, H = pair.load()
+    prepare = getattr(method, "prepare_inputs", None)
+    prepared = prepare(image_A, image_B, resolution) if prepare is not None else None
+    return image_A, image_B, H, prepared
+
+
+def score_pair(
+    method,
+    pair: Pair,
+    loaded: Loaded,
+    resolution: int,
+    top: int,
+    device: str,
+    run_folder: Path | None = None,
+    protocol: str = DEFAULT_PROTOCOL,
+    reuse: bool = False,
+) -> PairRow:
+    """Match and score one loaded pair (:func:`load_pair`'s outcome: an error in loading is
+    the pair's ``failed`` row). ``reuse``: image A's features are kept for the next pair
+    of the same image 1, for a method that ``reuses_features``.
+
+    Out-of-memory errors propagate (the caller decides for the whole resolution).
+    """
+    base = {"resolution": resolution, "pair": pair.name, "split": pair.split}
+    if loaded.error is not None:
+        if is_oom(loaded.error) or not isinstance(loaded.error, Exception):
+            raise loaded.error
+        return PairRow(**base, status="failed", reason=_reason(loaded.error))
+    image_A, image_B, H, prepared = loaded.value
+    extra = {}
+    if prepared is not None:
+        extra["prepared"] = prepared
+    if reuse and getattr(method, "reuses_features", False):
+        extra["reuse_A"] = _reference(pair)
     try:
         with measure_peak(device) as peak:
             start = time.perf_counter()
-            matches = method.match(image_A, image_B, resolution, top)
+            matches = method.match(image_A, image_B, resolution, top, **extra)
             seconds = time.perf_counter() - start
     except Exception as exc:  # noqa: BLE001 - any error of one pair is that pair's row
         if is_oom(exc):
@@ -294,6 +332,22 @@ def evaluate_pair(
         matches_path=rel,
         h_error=h_error,
     )
+
+
+def _reference(pair) -> str:
+    """What names a pair's image 1 (its path; a pair without one: its own name)."""
+    path = getattr(pair, "path_A", None)
+    return f"path:{path}" if path is not None else f"pair:{pair.name}"
+
+
+def by_reference(pairs: Sequence[Pair]) -> list[Pair]:
+    """The pairs grouped by image 1 (in the order each image 1 first comes), each group in
+    its own order: consecutive pairs share image 1, so its features are computed once. The
+    rows stored do not depend on the order (one row per key)."""
+    groups: dict[str, list[Pair]] = {}
+    for pair in pairs:
+        groups.setdefault(_reference(pair), []).append(pair)
+    return [pair for group in groups.values() for pair in group]
 
 
 def _reason(exc: BaseException) -> str:
@@ -337,8 +391,15 @@ def run_sweep(
     only: Collection[tuple[int, str]] | None = None,
     matches_folder: Path | None = None,
     protocol: str = DEFAULT_PROTOCOL,
+    reuse_features: bool = True,
 ) -> dict:
     """Run the missing (resolution, pair) keys into ``store``.
+
+    Each resolution's pairs are grouped by image 1 (:func:`by_reference`) and loaded one
+    ahead by a thread (:class:`xres.eval.prefetch.Prefetcher`); the seconds spent waiting for
+    it are added to the store's costs (``store.add_cost``). ``reuse_features`` (default):
+    image 1's features are computed once per group, for a method that ``reuses_features``
+    (the same rows as without).
 
     Args:
         protocol: ``xres`` or ``official`` (:mod:`xres.eval.protocol`).
@@ -366,46 +427,91 @@ def run_sweep(
         warm_up(method, note)
     for resolution in resolutions:
         todo = [p for p in wanted[resolution] if (resolution, p.name) not in done]
-        for index, pair in enumerate(todo):
-            label = f"{resolution} px {pair.name}"
-            try:
-                row = evaluate_pair(method, pair, resolution, top, device, folder, protocol)
-            except Exception as exc:  # only out-of-memory is handled here; others re-raised
-                if not is_oom(exc):
-                    raise
-                _free_memory(device)
-                reason = _reason(exc)
-                note(
-                    f"{resolution} px: out of memory at {pair.name}; the remaining "
-                    f"{len(todo) - index - 1} pair(s) of this resolution are recorded as "
-                    f"'oom' and the sweep goes on"
+        if reuse_features:
+            todo = by_reference(todo)
+        if not todo:
+            continue
+        loader = Prefetcher(todo, lambda pair, r=resolution: load_pair(method, pair, r))
+        try:
+            with loader:
+                _run_resolution(
+                    store,
+                    method,
+                    loader,
+                    todo,
+                    resolution,
+                    top,
+                    device,
+                    folder,
+                    protocol,
+                    reuse_features,
+                    counts,
+                    advance,
+                    note,
                 )
+        finally:
+            forget = getattr(method, "forget_features", None)
+            if forget is not None:
+                forget()
+        store.add_cost(resolution, load_wait_s=loader.waited)
+    return counts
+
+
+def _run_resolution(
+    store,
+    method,
+    loader,
+    todo,
+    resolution,
+    top,
+    device,
+    folder,
+    protocol,
+    reuse,
+    counts,
+    advance,
+    note,
+) -> None:
+    """The pairs ``todo`` of one resolution, loaded one ahead by ``loader``, into ``store``."""
+    for index, (pair, loaded, _) in enumerate(loader):
+        label = f"{resolution} px {pair.name}"
+        try:
+            row = score_pair(method, pair, loaded, resolution, top, device, folder, protocol, reuse)
+        except Exception as exc:  # only out-of-memory is handled here; others re-raised
+            if not is_oom(exc):
+                raise
+            _free_memory(device)
+            reason = _reason(exc)
+            note(
+                f"{resolution} px: out of memory at {pair.name}; the remaining "
+                f"{len(todo) - index - 1} pair(s) of this resolution are recorded as "
+                f"'oom' and the sweep goes on"
+            )
+            store.add_row(
+                PairRow(
+                    resolution=resolution,
+                    pair=pair.name,
+                    split=pair.split,
+                    status="oom",
+                    reason=reason,
+                )
+            )
+            for rest in todo[index + 1 :]:
                 store.add_row(
                     PairRow(
                         resolution=resolution,
-                        pair=pair.name,
-                        split=pair.split,
+                        pair=rest.name,
+                        split=rest.split,
                         status="oom",
-                        reason=reason,
+                        reason=f"not tried: out of memory at {pair.name}",
                     )
                 )
-                for rest in todo[index + 1 :]:
-                    store.add_row(
-                        PairRow(
-                            resolution=resolution,
-                            pair=rest.name,
-                            split=rest.split,
-                            status="oom",
-                            reason=f"not tried: out of memory at {pair.name}",
-                        )
-                    )
-                counts["oom"] += len(todo) - index
-                advance(len(todo) - index, label)
-                break
-            store.add_row(row)
-            counts[row.status] += 1
-            advance(1, label)
-    return counts
+            counts["oom"] += len(todo) - index
+            advance(len(todo) - index, label)
+            return
+        store.add_row(row)
+        counts[row.status] += 1
+        advance(1, label)
 
 
 # -- setting a sweep up (used by ``xres sweep``) ----------------------------------------------

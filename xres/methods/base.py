@@ -32,6 +32,15 @@ The plugin contract (``--method module:Class`` or an entry point of group ``xres
   pair, its message stored as the reason; ``MemoryError`` or a ``RuntimeError`` saying "out
   of memory" records it (and the rest of its resolution) as ``oom``; any other exception
   stops the sweep (the rows stored so far are kept).
+
+Optional, for a cheaper sweep (:mod:`xres.eval.sweep`; XRCNet has both):
+
+- ``reuses_features = True`` with ``match(..., reuse_A=KEY)``: KEY names image A (its path);
+  the method may keep A's features for the next call with the same KEY (image 1 of an
+  HPatches sequence is in five pairs) and must return the same matches as without;
+  ``forget_features()`` drops what it kept (the sweep calls it after each resolution);
+- ``prepare_inputs(image_A, image_B, resolution) -> object`` with ``match(..., prepared=obj)``:
+  the resize and other input work, run by the sweep's loader thread one pair ahead.
 """
 
 from __future__ import annotations

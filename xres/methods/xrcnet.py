@@ -9,8 +9,8 @@ import torch
 
 from xres.methods.base import Matches
 from xres.model.checkpoint import LoadedCheckpoint, load_checkpoint
-from xres.model.matcher import match_pair
-from xres.model.resize import resized_shape
+from xres.model.matcher import extract_features, match_pair
+from xres.model.resize import resized_shape, to_network_input
 
 
 class XRCNetMethod:
@@ -57,6 +57,10 @@ class XRCNetMethod:
         self.path = path
         self.last_placement = None
         self.last_timings: dict = {}
+        self._kept = None  # (key, ImageFeatures) of the last image matched with reuse_A
+
+    # match(..., reuse_A=KEY) keeps image A's features for the next pair with the same KEY
+    reuses_features = True
 
     def describe(self) -> dict:
         """What defines the results (not the path or the device split: they give the same)."""
@@ -103,9 +107,48 @@ class XRCNetMethod:
             placement=placement,
         )
 
-    def match(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int, top: int) -> Matches:
+    def prepare_inputs(self, image_A: np.ndarray, image_B: np.ndarray, resolution: int) -> dict:
+        """The CPU-side work of a match, done ahead (a sweep's loader thread): the device
+        plan and both network inputs, made on the backbone's device as ``match`` would."""
         placement = self.placement_for(image_A, image_B, resolution)
+        device = placement.device("backbone") if placement is not None else self.device
+        return {
+            "placement": placement,
+            "inputs": (
+                to_network_input(image_A, resolution, device),
+                to_network_input(image_B, resolution, device),
+            ),
+        }
+
+    def forget_features(self) -> None:
+        """Drop the features kept for ``reuse_A`` (the end of a sweep's resolution)."""
+        self._kept = None
+
+    def match(
+        self,
+        image_A: np.ndarray,
+        image_B: np.ndarray,
+        resolution: int,
+        top: int,
+        reuse_A=None,
+        prepared: dict | None = None,
+    ) -> Matches:
+        """Matches in native pixels. ``reuse_A``: a key naming image A (its path): the
+        features of the last image A matched with the same key and resolution are used
+        again instead of running the backbone on it (same matches). ``prepared``: what
+        :meth:`prepare_inputs` returned for these images."""
+        prepared = prepared or {}
+        placement = (
+            prepared["placement"]
+            if "placement" in prepared
+            else self.placement_for(image_A, image_B, resolution)
+        )
         self.last_timings = {}
+        features_A = features_B = None  # None: match_pair runs the backbone on the image
+        if reuse_A is not None or "inputs" in prepared:
+            features_A, features_B = self._features(
+                *prepared.get("inputs", (image_A, image_B)), resolution, placement, reuse_A
+            )
         result = match_pair(
             self.model,
             image_A,
@@ -119,6 +162,28 @@ class XRCNetMethod:
             memory_budget=self.memory_budget,
             timings=self.last_timings,
             placement=placement,
+            features_A=features_A,
+            features_B=features_B,
         )
         self.last_placement = placement
         return result.to_native()
+
+    def _features(self, x_A, x_B, resolution: int, placement, reuse_A):
+        """Both images' features (A's kept ones where ``reuse_A`` names the last A), timed
+        into ``last_timings["backbone"]`` (match_pair adds what is still running on CUDA)."""
+        import time
+
+        device = placement.device("backbone") if placement is not None else self.device
+        start = time.perf_counter()
+        self.model.FeatureExtraction.to(device)
+        key = (reuse_A, int(resolution), str(device))
+        if reuse_A is not None and self._kept is not None and self._kept[0] == key:
+            features_A = self._kept[1]
+        else:
+            self._kept = None  # freed before the next image's features are made
+            features_A = extract_features(self.model, x_A, resolution, device, self.path)
+            if reuse_A is not None:
+                self._kept = (key, features_A)
+        features_B = extract_features(self.model, x_B, resolution, device, self.path)
+        self.last_timings["backbone"] = time.perf_counter() - start
+        return features_A, features_B

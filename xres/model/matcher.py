@@ -42,6 +42,59 @@ class PairMatches:
 PATHS = ("fast", "dense")
 
 
+@dataclass
+class ImageFeatures:
+    """One image's network features at one resolution, computed once and used in every pair
+    the image is in (HPatches: image 1 of a sequence in five pairs).
+
+    ``fine``: (1, C, H/4, W/4), laid out cell by cell (``fast.FineGrid``) for the fast path;
+    ``coarse``: (1, C, H/16, W/16); ``resized``: (height, width) of the network input."""
+
+    fine: object
+    coarse: torch.Tensor
+    resized: tuple[int, int]
+    resolution: int
+    path: str
+
+    def check(self, resolution: int, path: str) -> None:
+        if (self.resolution, self.path) != (resolution, path):
+            raise ValueError(
+                f"features of {self.resolution} px ({self.path} path) given to a match at "
+                f"{resolution} px ({path} path); extract them at the match's settings"
+            )
+
+
+@torch.no_grad()
+@exact_precision()
+def extract_features(
+    model: XRCNet,
+    image: np.ndarray | torch.Tensor,
+    resolution: int,
+    device: torch.device | str = "cpu",
+    path: str = "fast",
+) -> ImageFeatures:
+    """The backbone's features of one uint8 RGB image at ``resolution`` (longer side), on
+    ``device``, laid out for ``path``: what :func:`match_pair` computes for each image.
+    ``image`` may also be its network input already (``to_network_input(image, resolution,
+    device)``, e.g. made by a loader thread).
+
+    Raises:
+        XresError: the network gave non-finite features (damaged weights).
+    """
+    x = image if isinstance(image, torch.Tensor) else to_network_input(image, resolution, device)
+    fine, coarse = model.features(x)
+    if not (bool(torch.isfinite(coarse).all()) and bool(torch.isfinite(fine).all())):
+        # NaN/inf would make every later argmax meaningless (or an IndexError)
+        raise XresError(
+            f"the network gave non-finite (NaN or infinite) features at "
+            f"{resolution} px; the checkpoint's weights are damaged or do "
+            f"not fit this input"
+        )
+    if path == "fast":  # laid out cell by cell now, so the raw map is freed at once
+        fine = fast.FineGrid(fine, model.config.fine_coarse_ratio)
+    return ImageFeatures(fine, coarse, tuple(x.shape[-2:]), int(resolution), path)
+
+
 @torch.no_grad()
 @exact_precision()
 def match_pair(
@@ -57,6 +110,8 @@ def match_pair(
     memory_budget: int | None = None,
     timings: dict | None = None,
     placement=None,
+    features_A: ImageFeatures | None = None,
+    features_B: ImageFeatures | None = None,
 ) -> PairMatches:
     """Match two uint8 RGB images at ``resolution`` (longer side).
 
@@ -71,6 +126,9 @@ def match_pair(
         placement: a ``xres.devices.Placement`` putting the stages on several devices (fast
             path); its ``moves`` list records what crossed between them. Default: all on
             ``device``.
+        features_A, features_B: an image's features from :func:`extract_features` (same
+            model, resolution and path), reused for each pair it is in; computed here when
+            not given. The matches are the same either way.
     """
     from xres.devices import Placement, Slot
 
@@ -91,24 +149,14 @@ def match_pair(
     cfg = model.config
     clock = _Clock({s.device for s in placement.stages.values()}, timings)
     model.FeatureExtraction.to(dev_backbone)
-    x_A = to_network_input(image_A, resolution, dev_backbone)
-    x_B = to_network_input(image_B, resolution, dev_backbone)
-
-    def features(x):
-        fine, coarse = model.features(x)
-        if not (bool(torch.isfinite(coarse).all()) and bool(torch.isfinite(fine).all())):
-            # NaN/inf would make every later argmax meaningless (or an IndexError)
-            raise XresError(
-                f"the network gave non-finite (NaN or infinite) features at "
-                f"{resolution} px; the checkpoint's weights are damaged or do "
-                f"not fit this input"
-            )
-        if path == "fast":  # laid out cell by cell now, so the raw map is freed at once
-            fine = fast.FineGrid(fine, cfg.fine_coarse_ratio)
-        return fine, coarse
-
-    fine_A, coarse_A = features(x_A)
-    fine_B, coarse_B = features(x_B)
+    if features_A is None:
+        features_A = extract_features(model, image_A, resolution, dev_backbone, path)
+    if features_B is None:
+        features_B = extract_features(model, image_B, resolution, dev_backbone, path)
+    for given in (features_A, features_B):
+        given.check(resolution, path)
+    fine_A, coarse_A = features_A.fine, features_A.coarse
+    fine_B, coarse_B = features_B.fine, features_B.coarse
     clock.lap("backbone")
     coarse_A = placement.move("coarse features A", coarse_A, "backbone", "coarse")
     coarse_B = placement.move("coarse features B", coarse_B, "backbone", "coarse")
@@ -162,8 +210,8 @@ def match_pair(
     result = PairMatches(
         matches.cpu().numpy().astype(np.float32),
         scores.float().cpu().numpy(),
-        tuple(x_A.shape[-2:]),
-        tuple(x_B.shape[-2:]),
+        features_A.resized,
+        features_B.resized,
         tuple(image_A.shape[:2]),
         tuple(image_B.shape[:2]),
     )
