@@ -53,8 +53,118 @@ def run_summary(
                 for r in rows
                 if r.status != "ok"
             ],
+            "cost": cost_summary(store, rows),
         }
     )
+
+
+def cost_summary(store: RunStore, rows) -> list[dict] | None:
+    """Per resolution, the predicted cost stored by the sweep (``estimate``) beside the
+    actual one (seconds per ok pair of ``method.match``, the largest peak memory), and the
+    seconds the sweep waited for its loader; None for a run that has neither."""
+    predicted = (store.manifest.get("estimate") or {}).get("resolutions") or {}
+    waits = store.costs()
+    if not predicted and not waits:
+        return None
+    out = []
+    for res in sorted({r.resolution for r in rows} | {int(k) for k in predicted} | set(waits)):
+        ok = [r for r in rows if r.resolution == res and r.status == "ok"]
+        est = predicted.get(str(res)) or {}
+        actual = sum(r.seconds for r in ok) / len(ok) if ok else None
+        guess = est["match_s"] / est["pairs"] if est.get("pairs") else None
+        peaks = [r.peak_mem_bytes for r in ok if r.peak_mem_bytes is not None]
+        out.append(
+            {
+                "resolution": res,
+                "predicted_s_per_pair": guess,
+                "actual_s_per_pair": actual,
+                "actual_over_predicted": actual / guess if actual and guess else None,
+                "predicted_peak_bytes": est.get("peak_bytes"),
+                "actual_peak_bytes": max(peaks) if peaks else None,
+                "load_wait_s": (waits.get(res) or {}).get("load_wait_s"),
+            }
+        )
+    return out
+
+
+def print_cost(cost: list[dict], console) -> None:
+    """The cost table: predicted against actual seconds per pair and peak memory, and the
+    seconds the sweep waited for its loader (``wait s``, all pairs), per resolution."""
+    from rich import box
+    from rich.table import Table
+
+    table = Table(
+        title="cost per pair (predicted before the sweep; actual: ok pairs)",
+        box=box.SIMPLE_HEAD,
+        pad_edge=False,
+        padding=(0, 1),
+    )
+    for name in ("px", "s pred", "s actual", "actual/pred", "mem pred", "mem actual", "wait s"):
+        table.add_column(name, justify="right", no_wrap=True)
+    for c in cost:
+        table.add_row(
+            str(c["resolution"]),
+            _fmt(c["predicted_s_per_pair"], 2),
+            _fmt(c["actual_s_per_pair"], 2),
+            _fmt(c["actual_over_predicted"], 2),
+            format_bytes(c["predicted_peak_bytes"]),
+            format_bytes(c["actual_peak_bytes"]),
+            _fmt(c["load_wait_s"], 2),
+        )
+    console.print(table)
+
+
+def print_estimate(record: dict, console=None) -> None:
+    """``xres sweep --estimate``: predicted seconds and peak memory per resolution and in
+    all, and the time on N processes (GPUs) sharing the jobs."""
+    from rich import box
+    from rich.table import Table
+
+    if console is None:
+        from xres.console import out as console
+    per = record["resolutions"]
+    table = Table(
+        title=f"estimate, {record['device']}, calibrated at "
+        f"{'/'.join(map(str, record['calibration_px']))} px",
+        box=box.SIMPLE_HEAD,
+        pad_edge=False,
+        padding=(0, 1),
+    )
+    for name in ("px", "pairs", "s/pair", "seconds", "peak mem"):
+        table.add_column(name, justify="right", no_wrap=True)
+    total = 0.0
+    for key in sorted(per, key=int):
+        e = per[key]
+        total += e["seconds"]
+        table.add_row(
+            key,
+            str(e["pairs"]),
+            _fmt(e["seconds"] / max(e["pairs"], 1), 2),
+            _fmt(e["seconds"], 1),
+            format_bytes(e["peak_bytes"]),
+        )
+    table.add_row("all", str(sum(e["pairs"] for e in per.values())), "", _fmt(total, 1), "")
+    console.print(table)
+    split = ", ".join(
+        f"{n}: {format_duration(s)}"
+        for n, s in sorted(record["split"].items(), key=lambda x: int(x[0]))
+    )
+    console.print(f"in all: {format_duration(total)}; over N processes (GPUs alike) {split}")
+    console.print(
+        "(extrapolated per stage from one pair at the two calibration resolutions: backbone "
+        "and fine ~ pixels, coarse ~ pixels^2; feature reuse "
+        + ("on" if record.get("reuse") else "off")
+        + "; nothing was stored)"
+    )
+
+
+def format_duration(seconds: float) -> str:
+    """``42 s``, ``12.5 min``, ``3.1 h``."""
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 def run_protocol(manifest: dict) -> str:
@@ -326,6 +436,8 @@ def print_table(summary: dict, console=None) -> None:
             f"! incomplete {why}: {listed}; finish with 'xres sweep --resume {run}', "
             f"recompute failed and oom pairs with --retry oom,failed{hint}"
         )
+    if summary.get("cost"):
+        print_cost(summary["cost"], console)
     n_bad = len(summary.get("failures", []))
     if n_bad:
         console.print(

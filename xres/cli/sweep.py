@@ -250,6 +250,13 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
 )
 @click.option("--save-matches", is_flag=True, help="Write each pair's matches as npz.")
 @click.option(
+    "--estimate",
+    is_flag=True,
+    help="Print the predicted seconds and peak memory per resolution and in all, and over "
+    "N processes, calibrated on one pair at two small resolutions; compute and store "
+    "nothing else.",
+)
+@click.option(
     "--json",
     "json_path",
     type=click.Path(path_type=Path),
@@ -330,6 +337,7 @@ def command(
     bootstrap,
     bootstrap_seed,
     save_matches,
+    estimate,
     json_path,
     devices,
     launcher,
@@ -358,6 +366,8 @@ def command(
     info = distributed.env_info()
     if info is None:
         return _sweep(ctx, None)
+    if estimate:
+        raise XresError("--estimate runs in one process: leave out torchrun")
     if not info.is_main:
         distributed.hold_messages()  # rank > 0: messages go to its log file
     # the group first (gloo: no device needed), so that rank 0 alone opens the run's store
@@ -486,6 +496,11 @@ def _sweep(ctx: click.Context, group) -> None:
         save_matches=o["save_matches"],
         scan_cache_gb=o["scan_cache_gb"],
     )
+    if o["estimate"] and settings.inloc:
+        raise XresError(
+            "--estimate predicts sweeps of image pairs (--dataset hpatches or synthetic); "
+            "InLoc sweeps are not estimated"
+        )
     setup = {
         "settings": settings,
         "target": RunTarget(runs_dir, run_name, resumed, retry_statuses),
@@ -505,12 +520,18 @@ def _sweep(ctx: click.Context, group) -> None:
 
     # 2. dataset and method
     prepared = _dataset_and_method(setup)
+    if o["estimate"]:  # the prediction alone: no store, no run
+        from xres.report import print_estimate
+
+        print_estimate(runner.estimate(settings, prepared))
+        return
 
     # 3. the store: new, resumed, or refused
     store = runner.open_run(settings, setup["target"], prepared, console.note)
 
     # 4. the sweep (the store, and with it the run's lock, closed on every way out)
     try:
+        runner.record_estimate(store, settings, prepared)
         _sweep_into(store, setup, prepared.pairs, prepared.method)
     finally:
         store.close()

@@ -348,3 +348,65 @@ def run_distributed(
         store, res_list, lists, gt_map, computed=merged, skipped=payload["done"]
     )
     return Finished(store, result)
+
+
+# -- what it will cost ------------------------------------------------------------------------
+SPLIT_PROCESSES = (1, 2, 4, 8)
+
+
+def estimate(settings: SweepSettings, prepared: Prepared, repeats: int = 2) -> dict:
+    """The predicted cost of the sweep (:mod:`xres.eval.estimate`), calibrated on its first
+    pair: the record a run stores (``estimate``), with ``split``: the seconds of the longest
+    share on each of ``SPLIT_PROCESSES`` processes (GPUs).
+
+    Raises:
+        XresError: an InLoc sweep (not estimated), or the calibration pair failed.
+    """
+    from xres.eval import estimate as cost
+
+    if settings.inloc or not prepared.pairs:
+        raise XresError(
+            "--estimate predicts sweeps of image pairs (--dataset hpatches or synthetic); "
+            "InLoc sweeps are not estimated"
+        )
+    pairs = prepared.pairs
+    method = prepared.method
+    cal = cost.calibrate(
+        method,
+        pairs[0],
+        settings.resolutions,
+        settings.used_devices,
+        settings.top,
+        repeats,
+    )
+    n_images_A = len({engine._reference(p) for p in pairs})
+    reuse = bool(getattr(method, "reuses_features", False))
+    estimates = cost.predict(cal, settings.resolutions, len(pairs), n_images_A, reuse)
+    record = cost.to_record(estimates, cal)
+    record["reuse"] = reuse
+    record["split"] = {str(n): cost.split_over(estimates, n) for n in SPLIT_PROCESSES}
+    return record
+
+
+def record_estimate(store, settings: SweepSettings, prepared: Prepared) -> dict | None:
+    """Store the sweep's predicted cost in the run (``estimate``, shown by ``xres report``
+    beside the actual one) when there is work left and the run has none for these
+    resolutions; only for a method that times its stages (its cost model is known). A
+    calibration that fails stores nothing and stops nothing (the pairs record their own
+    errors). Returns what was stored, or None."""
+    if settings.inloc or not prepared.pairs or not hasattr(prepared.method, "last_timings"):
+        return None
+    done = store.done_keys()
+    if all((r, p.name) in done for r in settings.resolutions for p in prepared.pairs):
+        return None
+    stored = store.manifest.get("estimate") or {}
+    if sorted(stored.get("resolutions", {})) == sorted(map(str, settings.resolutions)):
+        return None
+    try:
+        record = estimate(settings, prepared, repeats=1)
+    except Exception as exc:  # noqa: BLE001 - an estimate never stops a sweep
+        if engine.is_oom(exc):
+            engine._free_memory(settings.used_devices)
+        return None
+    store.set_manifest("estimate", record)
+    return record

@@ -1,0 +1,132 @@
+"""``xres.eval.estimate``: the extrapolation maths on synthetic stage timings (exact), the
+split over processes, and ``xres sweep --estimate`` (prints, stores nothing)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from xres.cli import cli
+from xres.eval import estimate as cost
+
+sys.path.insert(0, str(Path(__file__).parent))
+from cli_helpers import one_line_error
+from test_hpatches import make_tree
+
+
+@pytest.mark.parametrize(
+    "p1, t1, p2, t2, k, expected",
+    [
+        (100, 3.0, 300, 7.0, 1.0, (1.0, 0.02)),  # a + b P through both points
+        (10, 2.0 + 100 * 0.5, 20, 2.0 + 400 * 0.5, 2.0, (2.0, 0.5)),  # a + b P^2
+        (100, 5.0, 200, 4.0, 1.0, (4.0, 0.0)),  # shrinking: a fixed cost (the larger point)
+        (100, 1.0, 200, 4.0, 1.0, (0.0, 0.02)),  # a < 0: through 0 and the larger point
+    ],
+    ids=["linear", "quadratic", "no growth", "no fixed cost"],
+)
+def test_fit_stage(p1, t1, p2, t2, k, expected):
+    fit = cost.fit_stage(p1, t1, p2, t2, k)
+    assert (fit.a, fit.b) == pytest.approx(expected, rel=1e-12, abs=1e-12)
+    assert fit.exponent == k
+
+
+@pytest.mark.parametrize("p1, p2", [(0, 10), (10, 10), (20, 10)])
+def test_fit_stage_needs_two_increasing_points(p1, p2):
+    with pytest.raises(ValueError, match="0 < p1 < p2"):
+        cost.fit_stage(p1, 1.0, p2, 2.0, 1.0)
+
+
+def synthetic_calibration() -> cost.Calibration:
+    """A 'pair' of two 100x100 images at 64 and 96 px whose stages follow exactly
+    backbone 0.1 + 1e-5 P, coarse 1e-9 P^2, fine 2e-6 P, other 0.01, outside 0.005."""
+    cal = cost.Calibration((100, 100), (100, 100))
+    for r in (64, 96):
+        p = cost.pair_pixels((100, 100), (100, 100), r)
+        cal.points[r] = {
+            "pixels": p,
+            "stages": {
+                "backbone": 0.1 + 1e-5 * p,
+                "coarse": 1e-9 * p**2,
+                "fine": 2e-6 * p,
+                "other": 0.01,
+            },
+            "outside": 0.005,
+            "peak_bytes": 1000 + 4 * p,
+        }
+    return cal
+
+
+def test_predict_extrapolates_each_stage_with_its_scaling():
+    (e,) = cost.predict(synthetic_calibration(), [400], n_pairs=5, reuse=False)
+    p = 2 * 400 * 400
+    assert cost.pair_pixels((100, 100), (100, 100), 400) == p
+    stages = {
+        "backbone": 5 * (0.1 + 1e-5 * p),
+        "coarse": 5 * 1e-9 * p**2,
+        "fine": 5 * 2e-6 * p,
+        "other": 5 * 0.01,
+        "outside": 5 * 0.005,
+    }
+    assert e.stages == pytest.approx(stages, rel=1e-9)
+    assert e.match_s == pytest.approx(sum(stages.values()) - stages["outside"], rel=1e-9)
+    assert e.seconds == pytest.approx(sum(stages.values()), rel=1e-9)
+    assert e.peak_bytes == 1000 + 4 * p
+
+
+def test_reuse_runs_the_backbone_once_per_image():
+    """A sequence of 5 pairs of one image 1: 6 backbone passes instead of 10."""
+    cal = synthetic_calibration()
+    (without,) = cost.predict(cal, [400], n_pairs=5, n_images_A=1, reuse=False)
+    (with_,) = cost.predict(cal, [400], n_pairs=5, n_images_A=1, reuse=True)
+    assert with_.stages["backbone"] == pytest.approx(without.stages["backbone"] * 6 / 10)
+    assert with_.stages["coarse"] == without.stages["coarse"]
+
+
+def test_split_over_processes_is_the_longest_share():
+    estimates = [
+        cost.ResolutionEstimate(64, 4, 4.0, 4.0, None, {}),  # 1 s per job
+        cost.ResolutionEstimate(96, 2, 6.0, 6.0, None, {}),  # 3 s per job
+    ]
+    assert cost.split_over(estimates, 1) == pytest.approx(10.0)
+    assert cost.split_over(estimates, 2) == pytest.approx(5.0)  # 3+1+1 | 3+1+1
+    assert cost.split_over(estimates, 8) == pytest.approx(3.0)  # one 96 px job
+
+
+@pytest.mark.parametrize(
+    "resolutions, expected",
+    [([720, 3840], (160, 320)), ([320, 960], (160, 320)), ([160], (80, 160)), ([64], (32, 64))],
+)
+def test_calibration_resolutions_are_small(resolutions, expected):
+    assert cost.calibration_resolutions(resolutions) == expected
+
+
+def test_sweep_estimate_prints_and_stores_nothing(tmp_path):
+    root = make_tree(tmp_path / "hp")
+    runs = tmp_path / "runs"
+    args = ["sweep", "--dataset", "hpatches", "--root", str(root), "--sequences", "v_tiny"]
+    args += ["--resolutions", "64,96", "--top", "50", "--runs-dir", str(runs), "--device", "cpu"]
+    result = CliRunner().invoke(cli, [*args, "--estimate"])
+    assert result.exit_code == 0, result.output
+    assert "estimate, cpu, calibrated at 32/64 px" in result.output
+    assert "over N processes" in result.output
+    assert not runs.exists()
+
+
+@pytest.mark.parametrize(
+    "extra, env, needle",
+    [
+        (["--dataset", "inloc", "--root", "{tmp}", "--shortlist", "{tmp}/list.mat"], {}, "InLoc"),
+        ([], {"WORLD_SIZE": "2", "RANK": "0", "LOCAL_RANK": "0"}, "one process"),
+    ],
+    ids=["inloc", "torchrun"],
+)
+def test_sweep_estimate_refused_is_one_line(tmp_path, monkeypatch, extra, env, needle):
+    (tmp_path / "list.mat").write_bytes(b"")
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    args = [a.format(tmp=tmp_path) for a in extra]
+    result = CliRunner().invoke(cli, ["sweep", *args, "--device", "cpu", "--estimate"])
+    one_line_error(result, "--estimate", needle)
