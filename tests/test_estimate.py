@@ -130,3 +130,27 @@ def test_sweep_estimate_refused_is_one_line(tmp_path, monkeypatch, extra, env, n
     args = [a.format(tmp=tmp_path) for a in extra]
     result = CliRunner().invoke(cli, ["sweep", *args, "--device", "cpu", "--estimate"])
     one_line_error(result, "--estimate", needle)
+
+
+def test_a_sweep_stores_its_prediction_and_report_shows_it_beside_the_actual(tmp_path):
+    import json
+
+    from xres.store import RunStore
+
+    root = make_tree(tmp_path / "hp")
+    runs = tmp_path / "runs"
+    args = ["sweep", "--dataset", "hpatches", "--root", str(root), "--sequences", "v_tiny"]
+    args += ["--resolutions", "64", "--top", "50", "--runs-dir", str(runs), "--device", "cpu"]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    assert "cost per pair" in result.output
+    (folder,) = runs.iterdir()
+    with RunStore.open(folder) as store:
+        stored = store.manifest["estimate"]
+    assert stored["calibration_px"] == [32, 64] and stored["resolutions"]["64"]["pairs"] == 5
+    report = CliRunner().invoke(cli, ["report", str(folder), "--json", "-"])
+    (row,) = json.loads(report.stdout)["cost"]
+    assert row["resolution"] == 64 and row["load_wait_s"] >= 0
+    assert row["actual_over_predicted"] == pytest.approx(
+        row["actual_s_per_pair"] / row["predicted_s_per_pair"]
+    )
