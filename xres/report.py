@@ -18,6 +18,8 @@ with ``*``; an incomplete resolution is marked as such and is never X or a best.
 Beside MMA, the homography accuracy (:mod:`xres.eval.homography`): the fraction of pairs
 whose corner error is within 1/3/5 px and the AUC up to 1/3/5 px, with its own X (largest
 overall AUC@3 px, marked ``H``), which can differ from MMA's.
+
+:func:`print_inloc_result` prints an InLoc sweep's table (and writes its official files).
 """
 
 from __future__ import annotations
@@ -372,6 +374,63 @@ def _bootstrap_table(summary: dict, Table, box):
 
 
 # -- the summary as files a paper or a spreadsheet reads (xres report --format) ------------
+# -- InLoc --------------------------------------------------------------------------------
+def print_inloc_result(result, console, store=None) -> None:
+    """The InLoc table: per resolution, queries ok/failed and, with a ground truth, the
+    percentage localised within each threshold (10 deg) for every floor and both, the best
+    resolution of each column marked ``*``. With ``store``, also writes the official ImgList
+    ``.mat`` and the online-benchmark ``.txt`` of every resolution into ``<run>/inloc/``."""
+    from rich import box
+    from rich.table import Table
+
+    scores = getattr(result, "scores", None) or {}
+    first = next(iter(scores.values()), None)
+    floors = list(first.percent) if first is not None else []
+    floors = [f for f in floors if f != "both"] + (["both"] if "both" in floors else [])
+    best = {}
+    if scores:
+        from xres.eval.inloc_score import best_resolutions
+
+        best = best_resolutions(scores)
+    table = Table(title="InLoc", box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1))
+    table.add_column("px", justify="right")
+    table.add_column("ok/failed", justify="right")
+    if first is not None:
+        table.add_column("floor")
+        for t in first.thresholds:
+            table.add_column(f"<= {t:g} m %", justify="right")
+    for res, rows in sorted(result.rows.items()):
+        ok = sum(r.status == "ok" for r in rows)
+        head = [str(res), f"{ok}/{len(rows) - ok}"]
+        if res not in scores:
+            table.add_row(*head, *([""] * (1 + len(first.thresholds) if first else 0)))
+            continue
+        for k, floor in enumerate(floors):
+            cells = [
+                f"{p:.1f}{'*' if best.get((floor, t)) == res else ''}"
+                for t, p in zip(first.thresholds, scores[res].percent[floor])
+            ]
+            table.add_row(
+                *(head if k == 0 else ["", ""]), floor, *cells, end_section=k == len(floors) - 1
+            )
+    console.print(table)
+    if scores:
+        console.print(
+            "(% of queries within the distance and 10 deg; * best resolution per "
+            "floor and distance)"
+        )
+    if getattr(result, "note", None):
+        console.print(result.note)
+    if store is not None and result.rows:
+        from xres.eval.inloc_sweep import export_results
+
+        paths = export_results(store, Path(store.folder) / "inloc")
+        console.print(
+            f"results in the official ImgList .mat and benchmark .txt formats: "
+            f"{Path(store.folder) / 'inloc'} ({len(paths)} files)"
+        )
+
+
 FORMATS = ("table", "csv", "json", "markdown", "latex")
 CSV_COLUMNS = (
     "resolution",

@@ -91,13 +91,9 @@ def _report_inloc(store, json_path) -> None:
     from types import SimpleNamespace
 
     from xres.console import out
-    from xres.eval.sweep import _inloc_module, print_inloc_result
-    from xres.report import write_json
+    from xres.eval import inloc_sweep as module
+    from xres.report import print_inloc_result, write_json
 
-    module = _inloc_module()
-    if hasattr(module, "report_inloc"):
-        module.report_inloc(store, json_path)
-        return
     rows = {r: module.read_rows(store, r) for r in module.stored_resolutions(store)}
     gt = store.manifest.get("options", {}).get("gt")
     scores = module.score_store(store, gt) if gt and Path(gt).is_file() else None

@@ -554,6 +554,7 @@ def _sweep_into(store, setup: dict, pairs, matcher) -> None:
     """Run the sweep into the open ``store``, then print the summary."""
     from xres import console
     from xres.eval import sweep as engine
+    from xres.report import print_inloc_result
 
     params, res_list = setup["params"], setup["res_list"]
     save_matches, json_path = setup["save_matches"], setup["json_path"]
@@ -577,7 +578,7 @@ def _sweep_into(store, setup: dict, pairs, matcher) -> None:
                 pipeline=pipe,
                 scan_cache_gb=setup["scan_cache_gb"],
             )
-            engine.print_inloc_result(result, console.out, store)
+            print_inloc_result(result, console.out, store)
             return
         total = len(res_list) * len(pairs)
         with console.progress(total, "sweep") as advance:
@@ -895,6 +896,7 @@ def _run_distributed(group, setup: dict) -> None:
         )
     if inloc:
         from xres.data.inloc import read_ground_truth
+        from xres.report import print_inloc_result
 
         module = engine._inloc_module()
         lists = dict.fromkeys(payload["names"])
@@ -902,7 +904,7 @@ def _run_distributed(group, setup: dict) -> None:
         result = module.collect_result(
             store, res_list, lists, gt_map, computed=merged, skipped=payload["done"]
         )
-        engine.print_inloc_result(result, console.out, store)
+        print_inloc_result(result, console.out, store)
     else:
         _print_summary(store, setup["json_path"], setup["table"])
     store.close()

@@ -25,6 +25,9 @@ Conventions (stated once):
   (1 x k cell of poses; ``P{1}`` is the one that counts). A shortlist may lack the last two.
 - The ground truth holds one ``<floor>_RefList`` struct array per floor (``DUC1_RefList``,
   ``DUC2_RefList``) with ``queryname``, ``reldbname``, ``P``, ``label``, ``med_reproj_err``.
+- The query camera (iPhone 7): a pinhole with focal length ``4032 * 28 / 36`` px at the full
+  4032-px size, scaled with the image (``max(W, H) * 28 / 36``), square pixels, principal
+  point at the image centre ``((W - 1) / 2, (H - 1) / 2)`` (:func:`query_intrinsics`).
 """
 
 from __future__ import annotations
@@ -45,6 +48,22 @@ P_AFTER_LINES = (7, 8, 9, 10)  # zero-based line numbers of P_after in an alignm
 NAN_POSE = np.full((3, 4), np.nan)
 _QUERY_GLOB = ("IMG_*.JPG", "IMG_*.jpg")
 _REFLIST = re.compile(r"^(?P<floor>.+)_RefList$")
+FULL_WIDTH = 4032  # the queries' native width
+FOCAL_FULL = FULL_WIDTH * 28.0 / 36.0  # 3136 px at 4032 x 3024
+
+
+# -- the query camera ----------------------------------------------------------------------
+def query_intrinsics(width: int, height: int) -> np.ndarray:
+    """K (3, 3) of an InLoc query image of ``width`` x ``height`` native pixels."""
+    f = FOCAL_FULL * max(width, height) / FULL_WIDTH
+    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+def official_query_intrinsics(width: int, height: int) -> np.ndarray:
+    """K (3, 3) of the official pipeline: the same f, principal point ``(W / 2, H / 2)``."""
+    K = query_intrinsics(width, height)
+    K[:2, 2] = [width / 2.0, height / 2.0]
+    return K
 
 
 # -- names and paths ---------------------------------------------------------------------

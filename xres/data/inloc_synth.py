@@ -6,7 +6,7 @@ mosaics of scikit-image's shipped photographs (disjoint sets per floor). Each fl
 scan positions; each scan has its own frame (``P_after`` takes it to the floor's world frame)
 and cutouts rendered every ``yaw_step`` degrees (pitch 0, 60 degrees horizontal field of
 view), with their exact ``XYZcut`` in the scan frame. Queries are rendered from other poses
-with the InLoc query camera (:func:`xres.eval.pose.query_intrinsics`).
+with the InLoc query camera (:func:`xres.data.inloc.query_intrinsics`).
 
 Written under ``out_dir`` (the ``--root`` of the sweep)::
 
@@ -40,6 +40,7 @@ from xres.data.inloc import (
     GroundTruthPose,
     ImgListEntry,
     alignment_path,
+    query_intrinsics,
     scan_path,
     write_alignment,
     write_ground_truth,
@@ -47,8 +48,7 @@ from xres.data.inloc import (
     write_scan,
 )
 from xres.errors import XresError
-from xres.eval.pose import query_intrinsics
-from xres.methods.base import Matches
+from xres.matches import Matches
 
 FLOORS = ("DUC1", "DUC2")
 BUILDING = "DUC"

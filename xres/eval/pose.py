@@ -4,9 +4,9 @@ Conventions: keypoints are (x, y) native pixels with pixel centres at integer co
 3D points are in the floor's world frame; a pose is ``P = [R | t]`` (3, 4), world to camera
 (x right, y down, z forward), so a world point X is seen at ``K (R X + t)``.
 
-Query camera: a pinhole with focal length ``4032 * 28 / 36`` px at the full 4032-px size,
-scaled with the image (``max(W, H) * 28 / 36``), square pixels, principal point at the image
-centre ``((W - 1) / 2, (H - 1) / 2)``.
+Query camera: :func:`xres.data.inloc.query_intrinsics` (a fact of the dataset, re-exported
+here), a pinhole with focal length ``max(W, H) * 28 / 36`` px and principal point at the
+image centre ``((W - 1) / 2, (H - 1) / 2)``.
 
 PnP solver: PoseLib (``poselib``, Larsson and contributors), the solver library of the field
 behind many visual-localisation pipelines. Both candidates install here as wheels and give
@@ -37,21 +37,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-FULL_WIDTH = 4032
-FOCAL_FULL = FULL_WIDTH * 28.0 / 36.0  # 3136 px at 4032 x 3024
-
-
-def query_intrinsics(width: int, height: int) -> np.ndarray:
-    """K (3, 3) of an InLoc query image of ``width`` x ``height`` native pixels."""
-    f = FOCAL_FULL * max(width, height) / FULL_WIDTH
-    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
-
-
-def official_query_intrinsics(width: int, height: int) -> np.ndarray:
-    """K (3, 3) of the official pipeline: the same f, principal point ``(W / 2, H / 2)``."""
-    K = query_intrinsics(width, height)
-    K[:2, 2] = [width / 2.0, height / 2.0]
-    return K
+from xres.data.inloc import (  # the query camera is the dataset's; re-exported here
+    FOCAL_FULL,
+    FULL_WIDTH,
+    query_intrinsics,
+)
+from xres.data.inloc import official_query_intrinsics as official_query_intrinsics
 
 
 def bilinear_xyz(xyz: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -206,13 +206,10 @@ def is_oom(exc: BaseException) -> bool:
     """Whether ``exc`` is an out-of-memory error (CPU or CUDA)."""
     if isinstance(exc, MemoryError):
         return True
-    try:
-        import torch
+    import torch
 
-        if isinstance(exc, torch.cuda.OutOfMemoryError):
-            return True
-    except (ImportError, AttributeError):
-        pass
+    if isinstance(exc, torch.cuda.OutOfMemoryError):
+        return True
     text = str(exc).lower()
     if type(exc).__name__ == "error" and "insufficient memory" in text:  # cv2.error
         return True
@@ -603,25 +600,20 @@ def default_run_name(manifest: dict) -> str:
 
 
 def _inloc_module():
-    try:
-        from xres.eval import inloc_sweep
-    except ImportError as exc:
-        if getattr(exc, "name", "") not in ("xres.eval.inloc_sweep",):
-            raise
-        raise XresError(
-            "--dataset inloc is not available in this installation "
-            "(xres.eval.inloc_sweep is missing); use --dataset hpatches or "
-            "synthetic"
-        ) from None
+    """:mod:`xres.eval.inloc_sweep`, which always ships (``xres sweep`` still reaches it
+    through this name)."""
+    from xres.eval import inloc_sweep
+
     return inloc_sweep
 
 
 def inloc_fingerprint(root, shortlist=None) -> tuple[str, dict, str]:
     """(fingerprint, info, name) of an InLoc root and shortlist: a hash of the file names and
-    sizes (``xres.eval.inloc_sweep.dataset_fingerprint(root)`` is used when it exists)."""
+    sizes (:func:`xres.eval.inloc_sweep.dataset_fingerprint` of the root, then the
+    shortlist's)."""
     from xres.data.base import fingerprint_files
+    from xres.eval import inloc_sweep
 
-    module = _inloc_module()
     if root is None:
         raise XresError("--dataset inloc needs --root (the InLoc folder with query/ and database/)")
     if shortlist is None:
@@ -634,74 +626,17 @@ def inloc_fingerprint(root, shortlist=None) -> tuple[str, dict, str]:
     if not shortlist.is_file():
         raise FileNotFoundError(f"shortlist not found: {shortlist}")
     extra = f"inloc\t{shortlist.name}\t{shortlist.stat().st_size}"
-    if hasattr(module, "dataset_fingerprint"):
-        fingerprint = (
-            module.dataset_fingerprint(root)
-            + "-"
-            + fingerprint_files(shortlist.parent, [shortlist], extra=extra)
-        )
-    else:
-        fingerprint = fingerprint_files(
-            root, [p for p in root.rglob("*") if p.is_file()], extra=extra
-        )
+    fingerprint = (
+        inloc_sweep.dataset_fingerprint(root)
+        + "-"
+        + fingerprint_files(shortlist.parent, [shortlist], extra=extra)
+    )
     return fingerprint, {"name": "inloc", "root": str(root), "shortlist": str(shortlist)}, "inloc"
 
 
 def run_inloc(**kwargs):
     """Hand an InLoc sweep to ``xres.eval.inloc_sweep.run_inloc_sweep(**kwargs)`` (store,
     method, resolutions, root, shortlist, gt, top, progress)."""
-    return _inloc_module().run_inloc_sweep(**kwargs)
+    from xres.eval import inloc_sweep
 
-
-def print_inloc_result(result, console, store=None) -> None:
-    """The InLoc table: per resolution, queries ok/failed and, with a ground truth, the
-    percentage localised within each threshold (10 deg) for every floor and both, the best
-    resolution of each column marked ``*``. With ``store``, also writes the official ImgList
-    ``.mat`` and the online-benchmark ``.txt`` of every resolution into ``<run>/inloc/``."""
-    from rich import box
-    from rich.table import Table
-
-    scores = getattr(result, "scores", None) or {}
-    first = next(iter(scores.values()), None)
-    floors = list(first.percent) if first is not None else []
-    floors = [f for f in floors if f != "both"] + (["both"] if "both" in floors else [])
-    best = {}
-    if scores:
-        from xres.eval.inloc_score import best_resolutions
-
-        best = best_resolutions(scores)
-    table = Table(title="InLoc", box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1))
-    table.add_column("px", justify="right")
-    table.add_column("ok/failed", justify="right")
-    if first is not None:
-        table.add_column("floor")
-        for t in first.thresholds:
-            table.add_column(f"<= {t:g} m %", justify="right")
-    for res, rows in sorted(result.rows.items()):
-        ok = sum(r.status == "ok" for r in rows)
-        head = [str(res), f"{ok}/{len(rows) - ok}"]
-        if res not in scores:
-            table.add_row(*head, *([""] * (1 + len(first.thresholds) if first else 0)))
-            continue
-        for k, floor in enumerate(floors):
-            cells = [
-                f"{p:.1f}{'*' if best.get((floor, t)) == res else ''}"
-                for t, p in zip(first.thresholds, scores[res].percent[floor])
-            ]
-            table.add_row(
-                *(head if k == 0 else ["", ""]), floor, *cells, end_section=k == len(floors) - 1
-            )
-    console.print(table)
-    if scores:
-        console.print(
-            "(% of queries within the distance and 10 deg; * best resolution per "
-            "floor and distance)"
-        )
-    if getattr(result, "note", None):
-        console.print(result.note)
-    if store is not None and result.rows:
-        paths = _inloc_module().export_results(store, Path(store.folder) / "inloc")
-        console.print(
-            f"results in the official ImgList .mat and benchmark .txt formats: "
-            f"{Path(store.folder) / 'inloc'} ({len(paths)} files)"
-        )
+    return inloc_sweep.run_inloc_sweep(**kwargs)

@@ -36,36 +36,13 @@ The plugin contract (``--method module:Class`` or an entry point of group ``xres
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
+from xres.matches import Matches
 
-@dataclass
-class Matches:
-    """Matches in native pixels, best first.
-
-    Attributes:
-        keypoints_A: (N, 2) float64, x y in image A.
-        keypoints_B: (N, 2) float64, x y in image B.
-        scores: (N,) float64, higher is better.
-    """
-
-    keypoints_A: np.ndarray
-    keypoints_B: np.ndarray
-    scores: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.scores.shape[0])
-
-    def save_npz(self, path) -> None:
-        """Write the export format of the official scripts, to exactly ``path`` (numpy
-        would add ``.npz`` to a name without it)."""
-        with open(path, "wb") as f:
-            np.savez(
-                f, keypoints_A=self.keypoints_A, keypoints_B=self.keypoints_B, scores=self.scores
-            )
+__all__ = ["Matches", "Method"]
 
 
 class Method(Protocol):

@@ -13,7 +13,7 @@ import torch
 
 from xres.devices import exact_precision
 from xres.errors import XresError
-from xres.methods.base import Matches
+from xres.matches import Matches
 from xres.model import extract, fast, reweight
 from xres.model.correlation import correlation_4d
 from xres.model.resize import to_network_input
