@@ -1,7 +1,17 @@
 """Two images -> matches, with an XRCNet model: the whole forward path for one pair.
 
-images (native) -> resize -> features -> coarse 4D correlation -> mutual matching ->
-queries -> DualRC re-weighting both ways -> mutual check -> top-N -> native pixels.
+:func:`match_pair` reads as its five stages:
+
+1. features: resize, backbone: fine (1/4) and coarse (1/16) features (:mod:`.features`);
+2. coarse: the 4D correlation of the coarse features filtered by mutual matching (and
+   learned consensus), whole (dense) or as tiled statistics (fast);
+3. queries: the fine cells of A to match (:func:`.extract.select_queries`);
+4. mutual: the DualRC re-weighted fine search both ways, mutual check, top-N
+   (:func:`.extract.mutual_matches`);
+5. native: resized pixels -> native pixels (:meth:`PairMatches.to_native`).
+
+Stages 2 to 4 are a search's (:mod:`.searches`): :class:`~.searches.DenseSearch`, the
+reference, or :class:`~.searches.FastSearch`, the default; both give the same matches.
 """
 
 from __future__ import annotations
@@ -11,12 +21,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from xres.devices import exact_precision
-from xres.errors import XresError
+from xres.devices import Placement, Slot, exact_precision, half_correlation
 from xres.matches import Matches
-from xres.model import extract, fast, reweight
-from xres.model.correlation import correlation_4d
-from xres.model.resize import to_network_input
+from xres.model import extract
+from xres.model.features import PairFeatures, pair_features
+from xres.model.searches import SEARCHES
+from xres.model.searches import default_budget as default_budget
 from xres.model.xrcnet import XRCNet
 
 
@@ -39,7 +49,7 @@ class PairMatches:
         return Matches(m[:, :2] * sa, m[:, 2:] * sb, self.scores.astype(np.float64))
 
 
-PATHS = ("fast", "dense")
+PATHS = tuple(SEARCHES)  # ("fast", "dense")
 
 
 @torch.no_grad()
@@ -56,7 +66,7 @@ def match_pair(
     path: str = "fast",
     memory_budget: int | None = None,
     timings: dict | None = None,
-    placement=None,
+    placement: Placement | None = None,
 ) -> PairMatches:
     """Match two uint8 RGB images at ``resolution`` (longer side).
 
@@ -72,98 +82,40 @@ def match_pair(
             path); its ``moves`` list records what crossed between them. Default: all on
             ``device``.
     """
-    from xres.devices import Placement, Slot
-
-    if placement is None:
-        device = torch.device(device)
-        slot = Slot(str(device), device)
-        placement = Placement({"backbone": slot, "coarse": slot, "fine": slot})
+    placement = single_device(device) if placement is None else placement
     if path not in PATHS:
         raise ValueError(f"unknown path {path!r}: not in {PATHS}")
-    if path == "dense" and len({s.name for s in placement.stages.values()}) > 1:
-        raise ValueError("the dense reference path runs on one device")
-    dev_backbone, dev_coarse = placement.device("backbone"), placement.device("coarse")
-    device = placement.device("fine")
+    search = SEARCHES[path](model, placement, memory_budget=memory_budget)
     if half is None:
-        from xres.devices import half_correlation
-
         half = half_correlation([s.device for s in placement.stages.values()])
-    cfg = model.config
     clock = _Clock({s.device for s in placement.stages.values()}, timings)
-    model.FeatureExtraction.to(dev_backbone)
-    x_A = to_network_input(image_A, resolution, dev_backbone)
-    x_B = to_network_input(image_B, resolution, dev_backbone)
 
-    def features(x):
-        fine, coarse = model.features(x)
-        if not (bool(torch.isfinite(coarse).all()) and bool(torch.isfinite(fine).all())):
-            # NaN/inf would make every later argmax meaningless (or an IndexError)
-            raise XresError(
-                f"the network gave non-finite (NaN or infinite) features at "
-                f"{resolution} px; the checkpoint's weights are damaged or do "
-                f"not fit this input"
-            )
-        if path == "fast":  # laid out cell by cell now, so the raw map is freed at once
-            fine = fast.FineGrid(fine, cfg.fine_coarse_ratio)
-        return fine, coarse
-
-    fine_A, coarse_A = features(x_A)
-    fine_B, coarse_B = features(x_B)
-    clock.lap("backbone")
-    coarse_A = placement.move("coarse features A", coarse_A, "backbone", "coarse")
-    coarse_B = placement.move("coarse features B", coarse_B, "backbone", "coarse")
-    fine_A = placement.move("fine features A", fine_A, "backbone", "fine")
-    fine_B = placement.move("fine features B", fine_B, "backbone", "fine")
-    if half:
-        coarse_A, coarse_B = coarse_A.half(), coarse_B.half()
-    fine_shape = (fine_A.hf, fine_A.wf) if path == "fast" else tuple(fine_A.shape[-2:])
-    pair_bound = staged = None  # the dense reference runs both passes whole
-    if path == "dense":
-        corr = model.filter_correlation(correlation_4d(coarse_A, coarse_B))
-        clock.lap("coarse")
-
-        def best(queries, source_is_A):
-            s, t = (fine_A, fine_B) if source_is_A else (fine_B, fine_A)
-            return reweight.dense_best_matches(
-                corr, s, t, queries.to(device), cfg.fine_coarse_ratio, source_is_A
-            )
-
-        queries = extract.select_queries(corr, fine_shape, cfg.fine_coarse_ratio, selection)
-    else:
-        budget = memory_budget if memory_budget is not None else default_budget(dev_coarse)
-        filtered = None
-        if model.NeighConsensus is not None:  # learned 4D convolutions need the whole tensor
-            model.NeighConsensus.to(dev_coarse)
-            filtered = model.filter_correlation(correlation_4d(coarse_A, coarse_B))
-        stats = fast.coarse_stats(coarse_A, coarse_B, budget, filtered=filtered)
-        clock.lap("coarse")
-        stats = placement.move("coarse statistics", stats, "coarse", "fine")
-
-        def best(queries, source_is_A):
-            s, t = (fine_A, fine_B) if source_is_A else (fine_B, fine_A)
-            return fast.fast_best_matches(
-                stats, s, t, queries.to(device), cfg.fine_coarse_ratio, source_is_A
-            )
-
-        def staged(queries):  # the forward search, its step 2 held back
-            return fast.StagedSearch(
-                stats, fine_A, fine_B, queries.to(device), cfg.fine_coarse_ratio, True
-            )
-
-        def pair_bound(queries, to_B, score_AB):
-            return fast.pair_bounds(stats, queries, to_B, score_AB, cfg.fine_coarse_ratio, fine_A)
-
-        queries = extract.select_queries(
-            None, fine_shape, cfg.fine_coarse_ratio, selection, coarse_max=stats.max2_row
-        )
-    matches, scores = extract.mutual_matches(
-        best, queries.to(device), top, cfg.fine_stride, pair_bound, staged
+    # 1. features: both images resized and through the backbone
+    features = pair_features(
+        model, image_A, image_B, resolution, placement.device("backbone"), search.layout
     )
+    clock.lap("backbone")
+    features = to_stages(features, placement, half)
+
+    # 2. coarse: the filtered coarse correlation (whole, or its statistics)
+    search.coarse(features)
+    clock.lap("coarse")
+    search.to_fine_stage()
+
+    # 3. queries: the fine cells of A, in the official order
+    queries = search.queries(selection).to(placement.device("fine"))
+
+    # 4. mutual: best match both ways, mutual check, top-N (resized pixels)
+    matches, scores = extract.mutual_matches(
+        search.best, queries, top, model.config.fine_stride, search.pair_bound, search.staged
+    )
+
+    # 5. native: the matches with both images' sizes, to scale them to native pixels
     result = PairMatches(
         matches.cpu().numpy().astype(np.float32),
         scores.float().cpu().numpy(),
-        tuple(x_A.shape[-2:]),
-        tuple(x_B.shape[-2:]),
+        features.resized_A,
+        features.resized_B,
         tuple(image_A.shape[:2]),
         tuple(image_B.shape[:2]),
     )
@@ -171,18 +123,23 @@ def match_pair(
     return result
 
 
-def default_budget(device: torch.device) -> int:
-    """Bytes of 4D correlation to hold at once: 40% of free memory (CPU RAM or GPU)."""
-    if device.type == "cuda":  # free memory, PyTorch's unused cache counted as free
-        from xres.devices import free_memory
+def single_device(device: torch.device | str) -> Placement:
+    """Every stage on ``device``."""
+    device = torch.device(device)
+    slot = Slot(str(device), device)
+    return Placement({"backbone": slot, "coarse": slot, "fine": slot})
 
-        return int(free_memory(device) * 0.4)
-    try:
-        with open("/proc/meminfo") as f:
-            info = {line.split(":")[0]: int(line.split()[1]) * 1024 for line in f}
-        return int(info.get("MemAvailable", 8 << 30) * 0.4)
-    except OSError:
-        return 4 << 30
+
+def to_stages(features: PairFeatures, placement: Placement, half: bool) -> PairFeatures:
+    """The backbone's features moved to the stages that use them (coarse features to the
+    ``coarse`` stage, fine ones to ``fine``), the coarse ones in fp16 when ``half``."""
+    coarse_A = placement.move("coarse features A", features.coarse_A, "backbone", "coarse")
+    coarse_B = placement.move("coarse features B", features.coarse_B, "backbone", "coarse")
+    fine_A = placement.move("fine features A", features.fine_A, "backbone", "fine")
+    fine_B = placement.move("fine features B", features.fine_B, "backbone", "fine")
+    if half:
+        coarse_A, coarse_B = coarse_A.half(), coarse_B.half()
+    return features.replace(fine_A=fine_A, fine_B=fine_B, coarse_A=coarse_A, coarse_B=coarse_B)
 
 
 class _Clock:
