@@ -6,11 +6,20 @@ here and drawn by :mod:`xres.plot.heatmap`, which takes arrays.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from xres.cli._errors import one_line_errors
+
+if TYPE_CHECKING:  # heavy imports stay inside the command, so --help is instant
+    import numpy as np
+    import torch
+
+    from xres.model.xrcnet import XRCNet
+    from xres.plot.heatmap import QueryMap
 
 
 @click.command("heatmap")
@@ -152,19 +161,28 @@ def _parse_point(spec: str, shape: tuple[int, int]) -> tuple[float, float]:
     return x, y
 
 
-def compute_maps(model, image_A, image_B, point, resolutions, device, note=print):
+def compute_maps(
+    model: XRCNet,
+    image_A: np.ndarray,
+    image_B: np.ndarray,
+    point: tuple[float, float],
+    resolutions: Sequence[int],
+    device: torch.device,
+    note: Callable[[str], None] = print,
+) -> list[QueryMap]:
     """One :class:`xres.plot.heatmap.QueryMap` per resolution (an out-of-memory resolution
-    is skipped with a note). The coarse correlation rows come from the same statistics as the
-    matcher's fast path (:func:`xres.model.fast.coarse_stats`), so a map's argmax is the
-    match of the query and no whole 4D tensor is held unless it fits the memory budget."""
+    is skipped with a note). The first stages are the matcher's own (features, then the fast
+    search's coarse statistics, :mod:`xres.model.searches`), so a map's argmax is the match
+    of the query and no whole 4D tensor is held unless it fits the memory budget."""
     import torch
 
+    from xres.devices import exact_precision, half_correlation
     from xres.eval.sweep import is_oom
     from xres.model import fast
-    from xres.model.correlation import correlation_4d
-    from xres.model.matcher import default_budget
-    from xres.model.resize import to_network_input
+    from xres.model.features import pair_features
+    from xres.model.matcher import single_device, to_stages
     from xres.model.reweight import bilinear_corners
+    from xres.model.searches import FastSearch
     from xres.plot.heatmap import (
         QueryMap,
         cell_centre_native,
@@ -174,34 +192,33 @@ def compute_maps(model, image_A, image_B, point, resolutions, device, note=print
     )
 
     cfg = model.config
+    placement = single_device(device)
+    half = half_correlation([device])  # fp16 correlation on CUDA, as the matcher
     maps = []
     for res in resolutions:
         try:
-            with torch.no_grad():
-                x_A = to_network_input(image_A, res, device)
-                x_B = to_network_input(image_B, res, device)
-                fine_A, coarse_A = model.features(x_A)
-                fine_B, coarse_B = model.features(x_B)
-                if device.type == "cuda":  # fp16 correlation, as the matcher
-                    coarse_A, coarse_B = coarse_A.half(), coarse_B.half()
-                filtered = None
-                if model.NeighConsensus is not None:
-                    filtered = model.filter_correlation(correlation_4d(coarse_A, coarse_B))
-                stats = fast.coarse_stats(
-                    coarse_A, coarse_B, default_budget(device), filtered=filtered
-                )
+            with torch.no_grad(), exact_precision():
+                # 1. features (raw fine maps: the map below reads them as they are)
+                features = pair_features(model, image_A, image_B, res, device)
+                features = to_stages(features, placement, half)
+                # 2. coarse: the fast search's statistics of the filtered correlation
+                search = FastSearch(model, placement)
+                search.coarse(features)
+                stats = search.stats
                 ha, wa, hb, wb = stats.shape
                 cell = query_cell(
                     point,
                     image_A.shape[:2],
-                    tuple(x_A.shape[-2:]),
-                    tuple(fine_A.shape[-2:]),
+                    features.resized_A,
+                    features.fine_shape_A,
                     cfg.fine_stride,
                 )
                 q = torch.tensor([cell], device=device)
                 weights, corners = bilinear_corners(q, cfg.fine_coarse_ratio, ha, wa)
                 rows = fast.c2_rows(stats, corners[0], True).reshape(4, hb, wb)
-                m = query_map(rows, weights[0], fine_A, fine_B, q[0], cfg.fine_coarse_ratio)
+                m = query_map(
+                    rows, weights[0], features.fine_A, features.fine_B, q[0], cfg.fine_coarse_ratio
+                )
         except Exception as exc:  # only out of memory is handled; the rest is re-raised
             if not is_oom(exc):
                 raise
@@ -214,7 +231,7 @@ def compute_maps(model, image_A, image_B, point, resolutions, device, note=print
                 m,
                 cell,
                 top,
-                cell_centre_native(top, image_B.shape[:2], tuple(x_B.shape[-2:]), cfg.fine_stride),
+                cell_centre_native(top, image_B.shape[:2], features.resized_B, cfg.fine_stride),
                 value,
             )
         )
