@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
@@ -60,8 +61,9 @@ def data(tmp_path_factory):
     return base, reference
 
 
-def torchrun(nproc, args, cwd, **env):
-    """``torchrun --standalone --nproc-per-node N -m xres ARGS`` on CPU; its CompletedProcess."""
+def torchrun(nproc, args, cwd, worker=("-m", "xres"), **env):
+    """``torchrun --standalone --nproc-per-node N -m xres ARGS`` on CPU; its CompletedProcess.
+    ``worker``: what each rank runs instead of ``-m xres`` (a script and its arguments)."""
     clean = {
         k: v
         for k, v in os.environ.items()
@@ -76,8 +78,7 @@ def torchrun(nproc, args, cwd, **env):
             "--standalone",
             "--nproc-per-node",
             str(nproc),
-            "-m",
-            "xres",
+            *worker,
             *args,
         ],
         cwd=cwd,
@@ -552,12 +553,62 @@ def test_group_sweep_equals_single_process(tmp_path, data, nproc):
     check_group_run(proc, tmp_path / "runs" / "g", reference, nproc)
 
 
+@pytest.fixture
+def crashing_torchrun():
+    """``crashing_torchrun(nproc, args, cwd, rank, at)``: torchrun of ``xres ARGS`` in which
+    rank ``rank`` leaves with os._exit(3) at its ``at``-th match (each rank runs
+    ``tests/crash_rank.py``, which sets ``xres.distributed.share.method_hook``)."""
+
+    def run(nproc, args, cwd, rank, at):
+        return torchrun(nproc, args, cwd, worker=(str(CRASH_RANK), str(rank), str(at)))
+
+    return run
+
+
+CRASH_RANK = Path(__file__).with_name("crash_rank.py")
+
+
+def test_the_method_hook_wraps_only_while_a_test_sets_it(monkeypatch):
+    from crash_rank import CrashAt, crash_hook
+
+    from xres.distributed import share
+
+    method = object()
+    assert distributed.with_test_hook(method, 1) is method  # production: unchanged
+    monkeypatch.setattr(share, "method_hook", lambda m, rank: ("wrapped", m, rank))
+    assert distributed.with_test_hook(method, 1) == ("wrapped", method, 1)
+    monkeypatch.setattr(share, "method_hook", crash_hook(rank=1, at=2))
+
+    class Method:
+        name = "m"
+
+        def match(self, *args):
+            return "matches"
+
+    assert distributed.with_test_hook(Method, 0) is Method  # another rank: unchanged
+    crashing = distributed.with_test_hook(Method(), 1)
+    assert isinstance(crashing, CrashAt)
+
+    def leave(code):
+        raise SystemExit(code)
+
+    monkeypatch.setattr(os, "_exit", leave)
+    assert crashing.match() == "matches"
+    with pytest.raises(SystemExit, match="3"):
+        crashing.match()
+
+
+def test_production_code_reads_no_crash_switch():
+    sources = Path(distributed.__file__).parents[1].rglob("*.py")  # all of xres
+    assert not [p.name for p in sources if "XRES_TEST_CRASH" in p.read_text()]
+
+
 @pytest.mark.slow
-def test_killed_rank_then_rerun_completes(tmp_path, data):
+def test_killed_rank_then_rerun_completes(tmp_path, data, crashing_torchrun):
     base, reference = data
     args = sweep_args(base / "syn", tmp_path / "runs", "k", "--run-name")
     folder = tmp_path / "runs" / "k"
-    crashed = torchrun(2, args, cwd=tmp_path, XRES_TEST_CRASH="1:2")  # rank 1, 2nd job
+    crashed = crashing_torchrun(2, args, cwd=tmp_path, rank=1, at=2)  # rank 1, 2nd job
     assert crashed.returncode != 0
     assert "exitcode  : 3" in crashed.stderr
     with RunStore.open(folder) as store:
