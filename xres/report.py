@@ -27,10 +27,16 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from xres.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED
 from xres.eval.results import run_results
 from xres.store import RunStore
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+    from xres.eval.inloc_sweep import InLocSweepResult
 
 SPLIT_NAMES = {"i": "illum", "v": "view", "overall": "all"}
 MMA_AT = (1, 3, 5, 10)
@@ -192,7 +198,7 @@ def _print_homography_x(summary: dict, console) -> None:
     )
 
 
-def print_table(summary: dict, console=None) -> None:
+def print_table(summary: dict, console: Console | None = None) -> None:
     """Print the per-resolution table, the bootstrap table and the optimal X (stdout by
     default)."""
     from rich import box
@@ -375,11 +381,15 @@ def _bootstrap_table(summary: dict, Table, box):
 
 # -- the summary as files a paper or a spreadsheet reads (xres report --format) ------------
 # -- InLoc --------------------------------------------------------------------------------
-def print_inloc_result(result, console, store=None) -> None:
-    """The InLoc table: per resolution, queries ok/failed and, with a ground truth, the
-    percentage localised within each threshold (10 deg) for every floor and both, the best
-    resolution of each column marked ``*``. With ``store``, also writes the official ImgList
-    ``.mat`` and the online-benchmark ``.txt`` of every resolution into ``<run>/inloc/``."""
+def print_inloc_result(
+    result: InLocSweepResult, console: Console, store: RunStore | None = None
+) -> None:
+    """The InLoc table of ``result`` (an ``InLocSweepResult``, or any object with its
+    ``rows``, ``scores`` and ``note``): per resolution, queries ok/failed and, with a ground
+    truth, the percentage localised within each threshold (10 deg) for every floor and both,
+    the best resolution of each column marked ``*``. With ``store``, also writes the official
+    ImgList ``.mat`` and the online-benchmark ``.txt`` of every resolution into
+    ``<run>/inloc/``."""
     from rich import box
     from rich.table import Table
 

@@ -410,7 +410,7 @@ class RunStore:
                 ) from None
         return out
 
-    def set_manifest(self, key: str, value) -> None:
+    def set_manifest(self, key: str, value: object) -> None:
         """Add or change one manifest entry (not an identity key of a run with rows)."""
         try:
             with self.conn:
@@ -483,7 +483,7 @@ class RunStore:
         except sqlite3.Error as exc:
             raise XresError(explain_sqlite_error(exc, self.db_path)) from None
 
-    def delete_rows(self, statuses, table: str = "pair_rows") -> dict[str, int]:
+    def delete_rows(self, statuses: Iterable[str], table: str = "pair_rows") -> dict[str, int]:
         """Delete (one transaction) the rows of ``table`` (``pair_rows``, or another table
         of this file with a ``status`` column, e.g. ``inloc_rows``) whose status is one of
         ``statuses``; returns the number deleted per status."""

@@ -83,18 +83,18 @@ if TYPE_CHECKING:  # heavy imports stay inside the command, so --help is instant
 )
 @one_line_errors
 def command(
-    image_a,
-    image_b,
-    point,
-    resolutions,
-    checkpoint,
-    config,
-    homography,
-    device,
-    out_dir,
-    formats,
-    write_csv,
-):
+    image_a: Path,
+    image_b: Path,
+    point: str,
+    resolutions: str,
+    checkpoint: Path | None,
+    config: Path | None,
+    homography: Path | None,
+    device: str,
+    out_dir: Path,
+    formats: str,
+    write_csv: bool,
+) -> None:
     """Heatmap of the re-weighted correlation of POINT of IMAGE_A over IMAGE_B."""
     from xres.cli.plot import _note as note
     from xres.console import out

@@ -4,12 +4,16 @@ the most recently changed run under ``--runs-dir`` (:func:`xres.runs.latest_run`
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from xres.cli._errors import one_line_errors
 from xres.cli._options import results_options
 from xres.runs import DEFAULT_RUNS_DIR
+
+if TYPE_CHECKING:
+    from xres.store import RunStore
 
 # xres.report.FORMATS (not imported here: numpy would load for --help)
 FORMATS = ("table", "csv", "json", "markdown", "latex")
@@ -52,7 +56,15 @@ FORMATS = ("table", "csv", "json", "markdown", "latex")
     ),
 )
 @one_line_errors
-def command(run, runs_dir, json_path, fmt, common_pairs, bootstrap, bootstrap_seed):
+def command(
+    run: Path | None,
+    runs_dir: Path,
+    json_path: Path | None,
+    fmt: str,
+    common_pairs: bool,
+    bootstrap: int,
+    bootstrap_seed: int,
+) -> None:
     """Print the results of RUN (a run folder or its results.sqlite; default: the most
     recent run under --runs-dir, named on stderr).
 
@@ -86,7 +98,7 @@ def command(run, runs_dir, json_path, fmt, common_pairs, bootstrap, bootstrap_se
         write_json(summary, json_path)
 
 
-def _report_inloc(store, json_path) -> None:
+def _report_inloc(store: RunStore, json_path: Path | str | None) -> None:
     """InLoc runs: rows per resolution (and scores when the run has a ground truth)."""
     from types import SimpleNamespace
 

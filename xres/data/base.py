@@ -22,6 +22,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -113,7 +114,7 @@ def fingerprint_files(root: Path, files: Iterable[Path], extra: str = "") -> str
     return h.hexdigest()[:16]
 
 
-def open_dataset(name: str, **options) -> Dataset:
+def open_dataset(name: str, **options: Any) -> Dataset:
     """Build a dataset by name (``hpatches``, ``synthetic``) with its keyword options."""
     if name not in DATASETS:
         raise XresError(f"unknown dataset {name!r}; expected one of {', '.join(DATASETS)}")

@@ -155,7 +155,9 @@ class InLocScene:
 
 
 # -- geometry ----------------------------------------------------------------------------
-def look(centre, yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:
+def look(
+    centre: np.ndarray, yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0
+) -> np.ndarray:
     """Pose [R | t] (world z up) of a camera at ``centre`` looking along ``yaw``/``pitch``."""
     y, p, r = np.radians([yaw_deg, pitch_deg, roll_deg])
     forward = np.array([np.cos(p) * np.cos(y), np.cos(p) * np.sin(y), np.sin(p)])

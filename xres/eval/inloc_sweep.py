@@ -41,6 +41,7 @@ from collections.abc import Callable, Collection, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -74,6 +75,10 @@ from xres.eval.pose import (
     official_query_intrinsics,
     query_intrinsics,
 )
+
+if TYPE_CHECKING:
+    from xres.methods.base import Method
+    from xres.store import RunStore
 
 TABLE = "inloc_rows"
 SHORTLIST_TOP = 10
@@ -311,17 +316,17 @@ def _conn(store) -> sqlite3.Connection:
     return conn
 
 
-def ensure_table(store) -> None:
+def ensure_table(store: RunStore | sqlite3.Connection) -> None:
     """Create ``inloc_rows`` in the run's database if it is not there."""
     _conn(store).executescript(_SCHEMA)
 
 
-def done_keys(store) -> set[tuple[int, str]]:
+def done_keys(store: RunStore | sqlite3.Connection) -> set[tuple[int, str]]:
     ensure_table(store)
     return {(int(r), q) for r, q in _conn(store).execute(f"SELECT resolution, query FROM {TABLE}")}
 
 
-def add_row(store, row: InLocRow) -> None:
+def add_row(store: RunStore | sqlite3.Connection, row: InLocRow) -> None:
     """Insert (or replace) one row and commit it."""
     if row.status not in STATUSES:
         raise ValueError(f"status must be one of {STATUSES}, got {row.status!r}")
@@ -343,7 +348,9 @@ def add_row(store, row: InLocRow) -> None:
         )
 
 
-def read_rows(store, resolution: int | None = None) -> list[InLocRow]:
+def read_rows(
+    store: RunStore | sqlite3.Connection, resolution: int | None = None
+) -> list[InLocRow]:
     """Stored rows, ordered by resolution then query."""
     ensure_table(store)
     sql = (
@@ -371,7 +378,7 @@ def read_rows(store, resolution: int | None = None) -> list[InLocRow]:
     ]
 
 
-def stored_resolutions(store) -> list[int]:
+def stored_resolutions(store: RunStore | sqlite3.Connection) -> list[int]:
     ensure_table(store)
     return [
         int(r[0])
@@ -530,7 +537,7 @@ def check_scan_folder(root: str | Path, pipeline: InLocPipeline) -> None:
 
 
 def localise_query(
-    method,
+    method: Method,
     root: Path,
     query: str,
     cutouts: Sequence[str],
@@ -632,8 +639,8 @@ def _no_progress(total: int, description: str):
 
 
 def run_inloc_sweep(
-    store,
-    method,
+    store: RunStore | sqlite3.Connection,
+    method: Method,
     resolutions: Sequence[int],
     root: str | Path,
     shortlist: str | Path,
@@ -699,7 +706,7 @@ def run_inloc_sweep(
 
 
 def collect_result(
-    store,
+    store: RunStore | sqlite3.Connection,
     resolutions: Sequence[int],
     lists: dict[str, list[str]],
     gt_map: dict | None,
@@ -717,7 +724,7 @@ def collect_result(
     return result
 
 
-def score_store(store, gt: str | Path) -> dict[int, InLocScore]:
+def score_store(store: RunStore | sqlite3.Connection, gt: str | Path) -> dict[int, InLocScore]:
     """Scores per stored resolution of a run against a ground-truth file."""
     gt_map = read_ground_truth(gt)
     return {
@@ -726,7 +733,9 @@ def score_store(store, gt: str | Path) -> dict[int, InLocScore]:
     }
 
 
-def export_results(store, out_dir: str | Path, prefix: str = "inloc") -> list[Path]:
+def export_results(
+    store: RunStore | sqlite3.Connection, out_dir: str | Path, prefix: str = "inloc"
+) -> list[Path]:
     """Write ``<prefix>_<res>.mat`` (official ImgList) and ``<prefix>_<res>.txt`` (online
     benchmark: ``name qw qx qy qz tx ty tz``) for each stored resolution."""
     out = Path(out_dir)

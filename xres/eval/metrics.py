@@ -16,8 +16,12 @@ All functions are pure (arrays in, arrays/dicts out).
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from xres.store import PairRow
 
 THRESHOLDS = np.arange(1, 11)
 AREA_THRESHOLDS = 6  # thresholds 1..6
@@ -99,7 +103,7 @@ def areas(curves: dict[str, np.ndarray]) -> dict[str, float]:
 
 
 def summarise(
-    rows,
+    rows: Iterable[PairRow],
     expected: Mapping[str, str] | None = None,
     resolutions: Iterable[int] = (),
     over: Mapping[str, str] | None = None,
@@ -171,7 +175,7 @@ def summarise(
     return summary
 
 
-def homography_summary(ok_rows) -> dict | None:
+def homography_summary(ok_rows: Iterable[PairRow]) -> dict | None:
     """Homography accuracy of one resolution's ok rows (:mod:`xres.eval.homography`).
 
     Returns None when a row has no ``h_error`` (made before xres computed it), else

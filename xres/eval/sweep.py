@@ -30,9 +30,10 @@ from __future__ import annotations
 import os
 import threading
 import time
-from collections.abc import Callable, Collection, Sequence
+from collections.abc import Callable, Collection, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -42,6 +43,11 @@ from xres.eval.homography import homography_error
 from xres.eval.metrics import correct_counts
 from xres.eval.protocol import DEFAULT_PROTOCOL, apply_protocol
 from xres.store import PairRow, RunStore
+
+if TYPE_CHECKING:
+    from xres.data.base import Dataset
+    from xres.eval.inloc_sweep import InLocSweepResult
+    from xres.methods.base import Method
 
 STRIDE = 16
 CPU_RESOLUTIONS = (320, 480, 640)
@@ -180,7 +186,7 @@ def _cuda_devices(device: str | Sequence[str]) -> list[str]:
 
 
 @contextmanager
-def measure_peak(device: str | Sequence[str]):
+def measure_peak(device: str | Sequence[str]) -> Iterator[list[int | None]]:
     """Yields a one-item list that holds the peak memory in bytes (or None) afterwards.
 
     ``device``: one device or several (``cuda:0,cuda:1``, a model split): with CUDA devices,
@@ -235,7 +241,7 @@ def matches_relpath(resolution: int, pair_name: str) -> str:
 
 
 def evaluate_pair(
-    method,
+    method: Method,
     pair: Pair,
     resolution: int,
     top: int,
@@ -297,7 +303,7 @@ def _reason(exc: BaseException) -> str:
     return " ".join(f"{type(exc).__name__}: {exc}".split())[:500]
 
 
-def warm_up(method, note: Callable[[str], None] | None = None) -> None:
+def warm_up(method: Method, note: Callable[[str], None] | None = None) -> None:
     """One untimed match of the method's own small pair (``method.warm_up()``, where it has
     one), so that no stored time includes the process's start-up on a device (CUDA context,
     cuBLAS/cuDNN handles, first-use kernel choice); once per process and method.
@@ -323,7 +329,7 @@ def warm_up(method, note: Callable[[str], None] | None = None) -> None:
 
 def run_sweep(
     store: RunStore,
-    method,
+    method: Method,
     pairs: Sequence[Pair],
     resolutions: Sequence[int],
     top: int,
@@ -431,7 +437,7 @@ def recorded_device(devices: str | Sequence[str]) -> str:
     return "+".join(kinds) or "cpu"
 
 
-def open_sweep_dataset(params: dict):
+def open_sweep_dataset(params: dict) -> Dataset:
     """The dataset of the sweep options (``dataset``, ``root``, ``sequences``, ...)."""
     from xres.data.base import open_dataset
 
@@ -518,7 +524,7 @@ def legacy_identity(dataset: str) -> dict:
 
 
 def build_manifest(
-    method,
+    method: Method,
     dataset: str,
     fingerprint: str,
     dataset_info: dict,
@@ -607,7 +613,9 @@ def _inloc_module():
     return inloc_sweep
 
 
-def inloc_fingerprint(root, shortlist=None) -> tuple[str, dict, str]:
+def inloc_fingerprint(
+    root: str | Path | None, shortlist: str | Path | None = None
+) -> tuple[str, dict, str]:
     """(fingerprint, info, name) of an InLoc root and shortlist: a hash of the file names and
     sizes (:func:`xres.eval.inloc_sweep.dataset_fingerprint` of the root, then the
     shortlist's)."""
@@ -634,7 +642,7 @@ def inloc_fingerprint(root, shortlist=None) -> tuple[str, dict, str]:
     return fingerprint, {"name": "inloc", "root": str(root), "shortlist": str(shortlist)}, "inloc"
 
 
-def run_inloc(**kwargs):
+def run_inloc(**kwargs: Any) -> InLocSweepResult:
     """Hand an InLoc sweep to ``xres.eval.inloc_sweep.run_inloc_sweep(**kwargs)`` (store,
     method, resolutions, root, shortlist, gt, top, progress)."""
     from xres.eval import inloc_sweep
