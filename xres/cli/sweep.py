@@ -542,6 +542,7 @@ def _sweep_into(store, setup: dict, pairs, matcher) -> None:
     from xres import console
     from xres.eval import runner
     from xres.eval import sweep as engine
+    from xres.report import print_inloc_result
 
     settings = setup["settings"]
     res_list = list(settings.resolutions)
@@ -565,7 +566,7 @@ def _sweep_into(store, setup: dict, pairs, matcher) -> None:
                 pipeline=pipe,
                 scan_cache_gb=settings.scan_cache_gb,
             )
-            engine.print_inloc_result(result, console.out, store)
+            print_inloc_result(result, console.out, store)
             return
         total = len(res_list) * len(pairs)
         with console.progress(total, "sweep") as advance:
@@ -631,7 +632,7 @@ def _run_distributed(group, setup: dict) -> None:
     rank 0 then prints the table."""
     from xres import console
     from xres.eval import runner
-    from xres.eval import sweep as engine
+    from xres.report import print_inloc_result
 
     try:
         finished = runner.run_distributed(
@@ -649,7 +650,7 @@ def _run_distributed(group, setup: dict) -> None:
         return
     try:
         if finished.inloc_result is not None:
-            engine.print_inloc_result(finished.inloc_result, console.out, finished.store)
+            print_inloc_result(finished.inloc_result, console.out, finished.store)
         else:
             _print_summary(finished.store, setup["json_path"], setup["table"])
     finally:
