@@ -29,7 +29,7 @@ def test_fast_equals_dense_on_random_inputs(seed, budget, device, dtype):
     coarse_A, coarse_B, fine_A, fine_B = _random_case(seed, dtype=dtype, device=device)
     corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
     stats = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=4 * 7 * 4 * 8 * 3)
-    assert stats.info["mode"].startswith("tiled" if budget == 0 else "whole")
+    assert (stats.mode is fast.CoarseMode.TILED) == (budget == 0)
     assert torch.allclose(
         stats.max2_row, corr.flatten(1, 3)[0].flatten(1).max(1).values.float(), rtol=1e-5
     )
@@ -495,3 +495,33 @@ def test_tiled_mode_on_the_demo_checkpoint_keeps_the_matches(official_dir):
     tiled = match_pair(model, a, b, 640, path="fast", memory_budget=64 << 10)
     assert_same_matches(tiled, dense)
     assert len(tiled.scores) == 2000
+
+
+# -- the package's structure: one copy of each C2 reader, knobs set on the package ----------
+@pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
+def test_transposed_statistics_read_the_columns_of_c2(budget):
+    coarse_A, coarse_B, _, _ = _random_case(1)
+    corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
+    table = corr.reshape(5 * 6, 4 * 7)  # (A cells, B cells)
+    stats = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=1024)
+    seen_from_B = stats.transposed()
+    corners = torch.tensor([[0, 1, 7, 8], [27, 27, 20, 3]])  # B cells
+    cells = torch.tensor([[0, 29, 5], [11, 12, 13]])  # A cells
+    expected = table.t()[corners.unsqueeze(2), cells.unsqueeze(1)]
+    assert torch.allclose(fast.c2_block(seen_from_B, corners, cells), expected, rtol=1e-5)
+    shared = fast.c2_shared(seen_from_B, corners, cells[0])
+    assert torch.allclose(shared, table.t()[corners.unsqueeze(2), cells[0]], rtol=1e-5)
+    assert torch.allclose(fast.c2_rows(stats, corners[0], False), table.t()[corners[0]], rtol=1e-5)
+    assert torch.equal(seen_from_B.row_sum, stats.col_sum)
+    assert seen_from_B.transposed().shape == stats.shape
+
+
+def test_a_knob_set_on_the_package_reaches_the_search(monkeypatch):
+    monkeypatch.setattr(fast, "GROUP_ROUNDS", 0)
+    assert fast.knobs.GROUP_ROUNDS == 0 and fast.GROUP_ROUNDS == 0
+    coarse_A, coarse_B, fine_A, fine_B = _random_case(2)
+    stats = fast.coarse_stats(coarse_A, coarse_B, 1 << 30)
+    q = torch.tensor([[5, 6], [9, 2], [13, 10]])
+    counts = fast.SearchCounts()
+    fast.fast_best_matches(stats, fine_A, fine_B, q, 4, True, counts)
+    assert (counts.group, counts.full) == (0, 3)  # no round of step 1: all go to step 2

@@ -151,6 +151,18 @@ def _staged_mutual(best: BestMatches, queries, top: int, pair_bound: PairBound, 
     return to_B, score_AB, mutual, score_BA
 
 
+# speed knobs of the backward pass's bands (they never change a result)
+BAND_MIN = 256  # fewest pairs per band: a band's queries share most of their target cells
+BAND_SLACK = 1.25  # a band: the pairs the mutual rate so far says are needed, and a quarter
+BAND_GROWTH = 2  # at most this times the last band (the rate varies along the order)
+ONE_PASS_SHARE = 1.5  # all the rest in one pass once, at the rate so far, all pairs would
+# give fewer than this times the mutual pairs still needed
+RATE_FLOOR = 1e-3  # the least mutual rate a band's size assumes (no division by zero)
+# safety margin: pairs whose bound is within this (relative) of the threshold are searched;
+# ``upper`` already allows for rounding (``fast.pair_bounds``), this is for the threshold's
+THRESHOLD_MARGIN = 1e-6
+
+
 def _pruned_backward(
     best: BestMatches, queries, to_B, score_AB, upper, top: int, found: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -179,16 +191,16 @@ def _pruned_backward(
         rate = (found.numel() - known) / max(start, 1)  # mutual pairs per pair searched
         if 0 < top <= found.numel():
             threshold = found.topk(top).values[-1]
-            level = threshold - threshold.abs() * 1e-6  # a margin
+            level = threshold - threshold.abs() * THRESHOLD_MARGIN
             end = start + int((upper[order[start:]] >= level).sum())  # sorted: a prefix
             last = True
-        elif start >= max(top, 256) and rate * n < 1.5 * (top - known):
+        elif start >= max(top, BAND_MIN) and rate * n < ONE_PASS_SHARE * (top - known):
             end = n  # at this rate of mutual pairs, about all will be needed: one pass
         else:
             if start:  # enough pairs at the rate of mutual ones so far (and a quarter more),
                 # at most twice the last band (the rate varies along the order)
-                need = 1.25 * (top - found.numel()) / max(rate, 1e-3)
-                band = max(256, min(2 * band, int(need)))
+                need = BAND_SLACK * (top - found.numel()) / max(rate, RATE_FLOOR)
+                band = max(BAND_MIN, min(BAND_GROWTH * band, int(need)))
             end = min(n, start + band)
         chunk = order[start:end]
         if chunk.numel():

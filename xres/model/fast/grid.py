@@ -1,0 +1,71 @@
+"""Fine features laid out cell by cell, so that a coarse cell's r x r features are one block."""
+
+from __future__ import annotations
+
+import torch
+
+from xres.model.fast import bounds
+
+
+class FineGrid:
+    """A fine feature map stored cell by cell: ``cells`` (L + 1, r*r, C), the r x r fine
+    features of each coarse cell one contiguous block (row-major inside the cell), and an
+    extra all-zero block standing for "no cell". Built once per image, used both ways."""
+
+    def __init__(self, features: torch.Tensor, ratio: int):
+        _, c, hf, wf = features.shape
+        self.ratio, self.hf, self.wf = ratio, hf, wf
+        self.h, self.w = hf // ratio, wf // ratio
+        self.no_cell = self.h * self.w
+        self.cells = features.new_zeros(self.no_cell + 1, ratio * ratio, c)
+        self.cells[:-1].view(self.h, self.w, ratio, ratio, c).copy_(
+            features[0].view(c, self.h, ratio, self.w, ratio).permute(1, 3, 2, 4, 0)
+        )
+        # (r*r,) flat offsets of a cell's positions from its origin, row-major
+        positions = torch.arange(ratio, device=features.device)
+        self.offsets = positions.repeat_interleave(ratio) * wf + positions.repeat(ratio)
+        self._bounds = None
+
+    def to(self, device: torch.device) -> FineGrid:
+        moved = object.__new__(FineGrid)
+        moved.__dict__.update(
+            self.__dict__,
+            cells=self.cells.to(device),
+            offsets=self.offsets.to(device),
+            _bounds=None,
+        )
+        return moved
+
+    def nbytes(self) -> int:
+        return self.cells.numel() * self.cells.element_size()
+
+    @classmethod
+    def of(cls, features, ratio: int) -> FineGrid:
+        return features if isinstance(features, cls) else cls(features, ratio)
+
+    @property
+    def device(self) -> torch.device:
+        return self.cells.device
+
+    def gather(self, cells: torch.Tensor) -> torch.Tensor:
+        """The fine features of coarse cells (n, m) -> (n, m * r * r, C)."""
+        n, m = cells.shape
+        flat = self.cells.view(self.cells.shape[0], -1)
+        return torch.index_select(flat, 0, cells.reshape(-1)).view(n, m * self.ratio**2, -1)
+
+    def flat_indices(self, cells: torch.Tensor) -> torch.Tensor:
+        """Row-major flat fine indices of the r x r positions of cells (n, m) -> (n, m*r*r)."""
+        return (self.origins(cells).unsqueeze(-1) + self.offsets).flatten(-2)
+
+    def origins(self, cells: torch.Tensor) -> torch.Tensor:
+        """Flat fine index of each cell's first (top-left) position, same shape as cells."""
+        r = self.ratio
+        return (cells // self.w) * (r * self.wf) + (cells % self.w) * r
+
+    def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean fine feature of each cell (L, C) and the largest distance of the cell's fine
+        features from it (L,): for a unit query q, ``|q . f| <= |q . mean| + radius``
+        (``bounds.cell_cosine_bounds``)."""
+        if self._bounds is None:
+            self._bounds = bounds.cell_cosine_bounds(self.cells[:-1])
+        return self._bounds

@@ -1,0 +1,29 @@
+"""Speed knobs of the fast path: each sets how work is split or ordered, never a result.
+
+Any positive value gives the same matches and scores (``tests/test_fast.py`` runs the
+search with extreme values: ``TOP_K = 1``, ``GROUP_ROUNDS = 0``, ``STRIP = 3``, ...); the
+values below are what measured fastest on the benchmark's pairs (``bench_matcher.py``).
+The margins that must exceed rounding are in ``bounds.py``, never here.
+
+The algorithm reads every knob as ``knobs.NAME`` when it runs, so setting one on the package
+(``monkeypatch.setattr(fast, "GROUP_ROUNDS", 0)``) takes effect (``fast/__init__.py``).
+"""
+
+from __future__ import annotations
+
+# -- coarse stage (coarse.py) -------------------------------------------------------------
+TOP_K = 32  # top cells kept per row / column of C2: step 1's candidate lists
+STRIP = 16  # consecutive target cells (flat order) whose max |C2| is kept per row / column
+DEFAULT_TILE_BYTES = 32 << 20  # temporaries per tile of the coarse passes
+
+# -- fine stage, step 1: the group search (search.py) ---------------------------------------
+QUERY_BATCH = 4096  # queries searched at once (whole source cells)
+GROUP_CELLS = 3  # candidate cells a group scores per round
+GROUP_ROUNDS = 8  # rounds before the open queries go to step 2 (full search)
+
+# -- fine stage, step 2: the full search (search.py) ----------------------------------------
+FULL_CHUNK_GROUPS = 8  # groups at a time (few: their cells' union stays small)
+TIGHTEN_SHARE = 1 / 8  # the cosine bound too when |weight| leaves more than this share
+NEEDED_BLOCK = 64  # queries scored together over the union of their needed cells
+PROBE_UNION = 512  # a union of more needed cells than this is first probed (flat maps)
+PROBE_CELLS = 4  # cells per query in that probe
