@@ -4,6 +4,7 @@
     python benchmarks/bench_matcher.py --device cuda         # GPU: 720 .. 3840 px
     python benchmarks/bench_matcher.py --resolutions 3840 --reference-max 0
     python benchmarks/bench_matcher.py --repeat 3             # medians of 3 runs each
+    python benchmarks/bench_matcher.py --resolutions 2400,3840 --reference-max 0 --memory-budget 2
 
 Each (resolution, path) runs in a fresh process so that its peak memory is its own; the
 process first runs one untimed 256 px match with the same path (inside the peak memory
@@ -84,6 +85,7 @@ def child(args) -> None:
     model = load_checkpoint(args.checkpoint).model.to(args.device)
     a, b = read_image(args.image_a), read_image(args.image_b)
     timings: dict = {}
+    budget = None if args.budget_bytes is None else int(args.budget_bytes)
     with measure_peak(args.device) as peak:
         # one small match first, untimed, so that the measured one does not pay one-off
         # start-up costs (kernel selection, first allocations), the same for both paths; it
@@ -92,24 +94,68 @@ def child(args) -> None:
         match_pair(model, a, b, WARM_UP, path=args.path, device=args.device)
         start = time.perf_counter()
         result = match_pair(
-            model, a, b, args.resolution, path=args.path, device=args.device, timings=timings
+            model,
+            a,
+            b,
+            args.resolution,
+            path=args.path,
+            device=args.device,
+            timings=timings,
+            memory_budget=budget,
         )
         total = time.perf_counter() - start
+    maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # before the floor's
     np.savez(args.out, matches=result.matches_resized, scores=result.scores)
+    floor = measure_floor(model, a, b, args.resolution, args.device) if args.floor else None
     print(
         json.dumps(
             {
                 "timings": timings,
                 "total": total,
                 "peak": peak[0],
-                "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+                "maxrss": maxrss,
                 "n": len(result.scores),
+                "floor": floor,
             }
         )
     )
 
 
-def run_child(args, path: str, resolution: int, out: Path) -> dict | None:
+def measure_floor(model, image_a, image_b, resolution: int, device: str) -> dict:
+    """What the hardware allows for one pair at ``resolution``, in this process: the
+    backbone + FPN of both images, and for the coarse stage one GEMM of the coarse
+    correlation into a preallocated (already touched) tensor plus one row-max read pass.
+    Seconds per part."""
+    import torch
+
+    from xres.model.resize import to_network_input
+
+    def synced():
+        if device.startswith("cuda"):
+            torch.cuda.synchronize(device)
+        return time.perf_counter()
+
+    with torch.no_grad():
+        x_a = to_network_input(image_a, resolution, device)
+        x_b = to_network_input(image_b, resolution, device)
+        start = synced()
+        _, coarse_a = model.features(x_a)
+        _, coarse_b = model.features(x_b)
+        backbone = synced() - start
+        fa = coarse_a[0].flatten(1).t().contiguous()
+        fb = coarse_b[0].flatten(1).t().contiguous()
+        corr = torch.zeros(fa.shape[0], fb.shape[0], dtype=fa.dtype, device=fa.device)
+        start = synced()
+        torch.mm(fa, fb.t(), out=corr)
+        gemm = synced() - start
+        corr.amax(dim=1)
+        read = synced() - start - gemm
+    return {"backbone": backbone, "gemm": gemm, "read": read}
+
+
+def run_child(
+    args, path: str, resolution: int, out: Path, budget: int | None = None, floor: bool = False
+) -> dict | None:
     cmd = [
         sys.executable,
         __file__,
@@ -131,6 +177,10 @@ def run_child(args, path: str, resolution: int, out: Path) -> dict | None:
     ]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
+    if budget is not None:
+        cmd += ["--budget-bytes", str(budget)]
+    if floor:
+        cmd += ["--floor"]
     p = subprocess.run(cmd, capture_output=True, text=True)
     if p.returncode != 0:
         tail = (p.stderr.strip().splitlines() or ["?"])[-1]
@@ -139,13 +189,16 @@ def run_child(args, path: str, resolution: int, out: Path) -> dict | None:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def run_repeated(args, path: str, resolution: int, out: Path) -> list[dict] | None:
+def run_repeated(
+    args, path: str, resolution: int, out: Path, budget: int | None = None, floor: bool = False
+) -> list[dict] | None:
     """``args.repeat`` runs in fresh processes; run k writes its matches to out (k = 0) or
-    out_k.npz. None if one failed."""
+    out_k.npz. None if one failed. ``budget``: the fast path's memory budget in bytes;
+    ``floor``: each run also measures the floor (``measure_floor``)."""
     runs = []
     for k in range(args.repeat):
         path_k = out if k == 0 else out.with_name(f"{out.stem}_{k}.npz")
-        r = run_child(args, path, resolution, path_k)
+        r = run_child(args, path, resolution, path_k, budget, floor)
         if r is None:
             return None
         runs.append({**r, "out": path_k})
@@ -157,7 +210,9 @@ def summarise(runs: list[dict]) -> dict:
     median = statistics.median
     shares = [r["timings"].get("fine", 0) / max(r["total"], 1e-9) for r in runs]
     peaks = [r["peak"] for r in runs if r["peak"] is not None]
+    floors = [r["floor"] for r in runs if r.get("floor")]
     return {
+        "floor": {k: median([f[k] for f in floors]) for k in floors[0]} if floors else None,
         "timings": {k: median([r["timings"][k] for r in runs]) for k in runs[0]["timings"]},
         "total": median([r["total"] for r in runs]),
         "peak": max(peaks) if peaks else None,
@@ -174,6 +229,71 @@ def same_matches(f: Path, d: Path) -> bool:
     return ka.keys() == kb.keys() and all(
         abs(ka[k] - kb[k]) <= 1e-5 * abs(kb[k]) + 1e-12 for k in ka
     )
+
+
+def floor_rows(
+    args, res: int, fast: dict, fast_runs: list[dict], tmp: Path, rows: list[dict]
+) -> list[dict]:
+    """The floor beside the fast path's stages (their ratios to it), and with
+    ``--memory-budget`` the memory-limited fast path's row; printed, returned as JSON rows
+    (the floor's ratios are added to the fast row already in ``rows``)."""
+    out = []
+    floor, t = fast["floor"], fast["timings"]
+    if floor is not None:
+        coarse_floor = floor["gemm"] + floor["read"]
+        whole_floor = floor["backbone"] + coarse_floor
+        ratios = {
+            "floor_backbone": floor["backbone"],
+            "floor_coarse": coarse_floor,
+            "floor_total": whole_floor,
+            "backbone_vs_floor": t.get("backbone", 0) / max(floor["backbone"], 1e-9),
+            "coarse_vs_floor": t.get("coarse", 0) / max(coarse_floor, 1e-9),
+            "total_vs_floor": fast["total"] / max(whole_floor, 1e-9),
+        }
+        for row in rows:
+            if (row["resolution"], row["path"]) == (res, "fast"):
+                row.update(ratios)
+        print(
+            f"{'':>6} {'floor':>6} {floor['backbone']:>9.2f} {coarse_floor:>8.2f} {'':>8}"
+            f" {whole_floor:>8.2f}   (coarse floor: GEMM {floor['gemm']:.2f} s"
+            f" + row-max read {floor['read']:.2f} s)"
+        )
+        print(
+            f"{'':>6} {'x':>6} {ratios['backbone_vs_floor']:>9.2f}"
+            f" {ratios['coarse_vs_floor']:>8.2f} {'':>8} {ratios['total_vs_floor']:>8.2f}"
+            "   (fast path / floor; targets: coarse <= 2, total <= 1.5)",
+            flush=True,
+        )
+    if args.memory_budget is not None:
+        budget = int(args.memory_budget * 2**30)
+        runs = run_repeated(args, "fast", res, tmp / f"fast_budget_{res}.npz", budget)
+        if runs:
+            limited = summarise(runs)
+            same = all(same_matches(r["out"], fast_runs[0]["out"]) for r in runs)
+            row = {
+                "resolution": res,
+                "path": "fast-budget",
+                "budget_gb": args.memory_budget,
+                **{k: round(v, 3) for k, v in limited["timings"].items()},
+                "total": round(limited["total"], 3),
+                "peak_mb": (limited["peak"] or 0) / 2**20,
+                "rss_mb": limited["maxrss"] / 2**20,
+                "matches": limited["n"],
+                "runs": args.repeat,
+                "time_vs_in_memory": limited["total"] / max(fast["total"], 1e-9),
+                "identical_to_in_memory": same,
+            }
+            out.append(row)
+            lt = limited["timings"]
+            print(
+                f"{res:>6} {'budget':>6} {lt.get('backbone', 0):>9.2f} {lt.get('coarse', 0):>8.2f}"
+                f" {lt.get('fine', 0):>8.2f} {limited['total']:>8.2f} {row['peak_mb']:>8.0f}"
+                f" {row['rss_mb']:>8.0f}   ({args.memory_budget:g} GB budget:"
+                f" {row['time_vs_in_memory']:.2f}x the in-memory time; targets <= 1.5x and"
+                f" RSS <= 4096 MB; identical: {same})",
+                flush=True,
+            )
+    return out
 
 
 def main() -> None:
@@ -194,6 +314,17 @@ def main() -> None:
         default=1,
         help="runs of each (resolution, path), each in a fresh process; medians are printed",
     )
+    parser.add_argument(
+        "--memory-budget",
+        type=float,
+        default=None,
+        metavar="GB",
+        help="also run the fast path with this memory budget (GB), e.g. 2: its time against "
+        "the in-memory fast path's and its peak RSS",
+    )
+    parser.add_argument(
+        "--no-floor", action="store_true", help="do not measure the floor (see the docstring)"
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
     # child mode
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -202,11 +333,15 @@ def main() -> None:
     parser.add_argument("--image-a", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--image-b", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--budget-bytes", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--floor", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         return child(args)
     if args.repeat < 1:
         parser.error("--repeat must be at least 1")
+    if args.memory_budget is not None and args.memory_budget <= 0:
+        parser.error("--memory-budget must be positive (GB)")
 
     gpu = args.device.startswith("cuda")
     default = "720,1200,1600,2400,3200,3840" if gpu else "400,720,1200,1600"
@@ -237,7 +372,9 @@ def main() -> None:
     )
     rows = []
     for res in resolutions:
-        fast_runs = run_repeated(args, "fast", res, tmp / f"fast_{res}.npz")
+        fast_runs = run_repeated(
+            args, "fast", res, tmp / f"fast_{res}.npz", floor=not args.no_floor
+        )
         dense_runs = (
             run_repeated(args, "dense", res, tmp / f"dense_{res}.npz")
             if res <= args.reference_max
@@ -289,6 +426,8 @@ def main() -> None:
                 ),
                 flush=True,
             )
+        if fast is not None:
+            rows += floor_rows(args, res, fast, fast_runs, tmp, rows)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
 
