@@ -525,3 +525,25 @@ def test_a_knob_set_on_the_package_reaches_the_search(monkeypatch):
     counts = fast.SearchCounts()
     fast.fast_best_matches(stats, fine_A, fine_B, q, 4, True, counts)
     assert (counts.group, counts.full) == (0, 3)  # no round of step 1: all go to step 2
+
+
+@pytest.mark.parametrize("strip", [16, 3])
+@pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
+def test_top_cells_and_bounds_searched_in_the_best_strips(monkeypatch, strip, budget):
+    # the top K of each row and column are searched only in its K+1 strips of largest max:
+    # the (K+1)-th value must be the whole row's, and no cell left out may exceed it
+    monkeypatch.setattr(fast, "STRIP", strip)
+    coarse_A, coarse_B, _, _ = _random_case(5, ha=6, wa=7, hb=5, wb=8)
+    corr = mutual_matching(mutual_matching(correlation_4d(coarse_A, coarse_B)))
+    table = corr.reshape(42, 40).abs()
+    stats = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=1024, top_k=4)
+    for top, bound, values in (
+        (stats.row_top, stats.row_bound, table),
+        (stats.col_top, stats.col_bound, table.t()),
+    ):
+        expected = values.topk(5, dim=1).values[:, 4]
+        assert torch.allclose(bound, expected, rtol=1e-5)
+        outside = values.clone()
+        outside.scatter_(1, top, -1.0)
+        assert torch.all(outside.amax(dim=1) <= bound * (1 + 1e-5))
+        assert torch.all(values.gather(1, top) >= bound.unsqueeze(1) * (1 - 1e-5))

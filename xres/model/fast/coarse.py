@@ -137,6 +137,13 @@ def coarse_stats(
 ) -> CoarseStats:
     """Statistics of ``C2 = MM(MM(coarse_A . coarse_B))`` within a memory budget.
 
+    Three passes over C0, C1, C2 in turn (each pass needs the previous one's maxima), each a
+    loop over tiles of rows of A that computes everything it can while the tile is in cache:
+    the row maxima and the column maxima together, then the mutual filter of the next level
+    (in place where C2 is kept whole), and in the last pass every summary of C2
+    (``_Summaries``). Where C2 is not kept whole, each pass recomputes its tiles from the
+    coarse features (one GEMM per pass).
+
     Args:
         coarse_A, coarse_B: (1, C, h, w) L2-normalised coarse features.
         budget_bytes: the most bytes of correlation to hold at once; the whole C2 is kept
@@ -155,36 +162,69 @@ def coarse_stats(
     elem = fa.element_size()
     rows_per_tile = max(1, min(la, tile_bytes // max(1, 4 * lb * elem)))
     stats.tile_rows = rows_per_tile
+    # the passes' own tiles: a few rows that stay in cache through all of a pass's work
+    cache_rows = knobs.CACHE_TILE_BYTES // max(1, lb * 4)
+    cache_rows = max(knobs.STRIP, cache_rows // knobs.STRIP * knobs.STRIP)
+    # (on a GPU a pass's cost is its kernel launches: the larger tiles there)
+    sub_rows = rows_per_tile if fa.is_cuda else max(1, min(rows_per_tile, cache_rows))
     k = min(top_k or knobs.TOP_K, lb, la)
     if filtered is not None:
         stats.full = filtered.reshape(la, lb)
         stats.mode = CoarseMode.GIVEN
-    elif la * lb * elem + 4 * rows_per_tile * lb * elem <= budget_bytes:
+        tiles = ((r0, stats.full[r0 : r0 + sub_rows]) for r0 in range(0, la, sub_rows))
+        _summaries(stats, tiles, k)
+        return stats
+    if la * lb * elem + 4 * rows_per_tile * lb * elem <= budget_bytes:
         full = torch.bmm(fa.unsqueeze(0), fb.t().unsqueeze(0))[0]  # as correlation_4d
-        for name in ("0", "1"):
-            max_row, max_col = full.max(dim=1).values, full.max(dim=0).values
-            setattr(stats, f"max{name}_row", max_row)
-            setattr(stats, f"max{name}_col", max_col)
-            for r0 in range(0, la, rows_per_tile):  # in place, one tile of temporaries
-                r1 = min(la, r0 + rows_per_tile)
-                full[r0:r1] = mm_block(full[r0:r1], max_row[r0:r1], max_col)
-        stats.full = full
         stats.mode = CoarseMode.IN_PLACE
     else:
+        full = None
         stats.mode = CoarseMode.TILED
-        for level in (0, 1):
-            max_row = fa.new_empty(la)
-            max_col = None
-            for r0 in range(0, la, rows_per_tile):
-                r1 = min(la, r0 + rows_per_tile)
-                block = rows_block(stats, r0, r1, level)
-                max_row[r0:r1] = block.max(dim=1).values
-                tile_col = block.max(dim=0).values
-                max_col = tile_col if max_col is None else torch.maximum(max_col, tile_col)
-            setattr(stats, f"max{level}_row", max_row)
-            setattr(stats, f"max{level}_col", max_col)
-    _summaries(stats, rows_per_tile, k)
+    for level in (0, 1):
+        max_row, max_col = fa.new_empty(la), fa.new_full((lb,), float("-inf"))
+        for r0, tile in _level_tiles(stats, full, level, rows_per_tile, sub_rows):
+            max_row[r0 : r0 + tile.shape[0]] = tile.amax(dim=1)
+            torch.maximum(max_col, tile.amax(dim=0), out=max_col)
+        setattr(stats, f"max{level}_row", max_row)
+        setattr(stats, f"max{level}_col", max_col)
+    stats.full = full
+    _summaries(stats, _level_tiles(stats, full, 2, rows_per_tile, sub_rows), k)
     return stats
+
+
+def _level_tiles(stats: CoarseStats, full, level: int, rows_per_tile: int, sub_rows: int):
+    """Tiles (first row, rows r0:r0+n of C_level) over every row of A, ``sub_rows`` rows at a
+    time. With the whole tensor ``full``, which holds C_{level-1}, each tile is filtered in
+    place by that level's maxima as it goes (C0 as it is); else recomputed from the coarse
+    features, ``rows_per_tile`` rows per GEMM."""
+    la = stats.coarse_A.shape[0]
+    if full is None:
+        for t0 in range(0, la, rows_per_tile):
+            block = rows_block(stats, t0, min(la, t0 + rows_per_tile), level)
+            for s0 in range(0, block.shape[0], sub_rows):
+                yield t0 + s0, block[s0 : s0 + sub_rows]
+        return
+    if level == 0:
+        for r0 in range(0, la, sub_rows):
+            yield r0, full[r0 : r0 + sub_rows]
+        return
+    max_row = getattr(stats, f"max{level - 1}_row")
+    col_eps = getattr(stats, f"max{level - 1}_col") + MUTUAL_EPS
+    ratio_a = full.new_empty(min(la, sub_rows), full.shape[1])
+    ratio_b = torch.empty_like(ratio_a)
+    for r0 in range(0, la, sub_rows):
+        tile = full[r0 : r0 + sub_rows]
+        n = tile.shape[0]
+        _mm_in_place(tile, max_row[r0 : r0 + n], col_eps, ratio_a[:n], ratio_b[:n])
+        yield r0, tile
+
+
+def _mm_in_place(tile, max_row, col_eps, ratio_a, ratio_b) -> None:
+    """``tile = mm_block(tile, max_row, col_eps - MUTUAL_EPS)`` in place, into the buffers
+    ``ratio_a``, ``ratio_b``: the same operations in the same order, hence the same bits."""
+    torch.div(tile, (max_row + MUTUAL_EPS).unsqueeze(-1), out=ratio_a)
+    torch.div(tile, col_eps, out=ratio_b)
+    tile.mul_(ratio_a.mul_(ratio_b))
 
 
 def rows_block(stats: CoarseStats, r0: int, r1: int, level: int = 2) -> torch.Tensor:
@@ -199,9 +239,11 @@ def rows_block(stats: CoarseStats, r0: int, r1: int, level: int = 2) -> torch.Te
     return block
 
 
-def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
-    """Row/column sums, top-k cells and (k+1)-th |value| bounds, strip maxima of |value|,
-    and the max per A cell."""
+def _summaries(stats: CoarseStats, tiles, k: int) -> None:
+    """Every summary of C2 from its tiles (first row, rows) while each is in cache: the max
+    per A cell, row and column sums, strip maxima of |C2| both ways, and per A cell the top
+    k cells and the (k+1)-th largest |C2| (a bound on the others); then the same top k per B
+    cell (``_column_tops``)."""
     la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
     dev = stats.coarse_A.device
     strip = knobs.STRIP
@@ -211,35 +253,102 @@ def _summaries(stats: CoarseStats, rows_per_tile: int, k: int) -> None:
     stats.row_top = torch.empty(la, k, dtype=torch.long, device=dev)
     stats.row_bound = torch.zeros(la, device=dev)
     stats.row_strip = torch.empty(la, -(-lb // strip), device=dev)
-    stats.col_strip = col_strip = torch.zeros(lb, -(-la // strip), device=dev)
+    col_strip = _StripRows(-(-la // strip), lb, dev)
     col_sum = torch.zeros(lb, dtype=torch.float64, device=dev)
-    col_vals = col_idx = None
-    for r0 in range(0, la, rows_per_tile):
-        r1 = min(la, r0 + rows_per_tile)
-        block = rows_block(stats, r0, r1).float()
-        stats.max2_row[r0:r1] = block.max(dim=1).values
-        stats.row_sum[r0:r1] = block.sum(dim=1, dtype=torch.float64)
-        mag = block.abs()
-        vals, idx = mag.topk(min(k + 1, lb), dim=1)
+    mag_buffer = None
+    for r0, tile in tiles:
+        r1 = r0 + tile.shape[0]
+        block = tile.float()
+        stats.max2_row[r0:r1] = block.amax(dim=1)
+        wide = block.double()  # one copy for both sums (the same bits as sum(dtype=...))
+        torch.sum(wide, dim=1, out=stats.row_sum[r0:r1])
+        col_sum += wide.sum(dim=0)
+        del wide
+        if mag_buffer is None or mag_buffer.shape[0] < block.shape[0]:
+            mag_buffer = torch.empty_like(block)
+        mag = torch.abs(block, out=mag_buffer[: block.shape[0]])
+        strips = strip_max(mag, 1)
+        stats.row_strip[r0:r1] = strips
+        vals, idx = _top_by_strips(mag, strips, k + 1)
         stats.row_top[r0:r1] = idx[:, :k]
         if lb > k:
             stats.row_bound[r0:r1] = vals[:, k]
-        stats.row_strip[r0:r1] = strip_max(mag, 1)
         # the tile's rows by strips of A; its first rows may end a strip the previous tile began
-        _merge_strips(col_strip, r0 // strip, strip_max(mag[: min(-r0 % strip, r1 - r0)], 0))
-        _merge_strips(col_strip, -(-r0 // strip), strip_max(mag[-r0 % strip :], 0))
-        col_sum += block.sum(dim=0, dtype=torch.float64)
-        tv, ti = mag.topk(min(k + 1, r1 - r0), dim=0)
-        ti = ti + r0
-        if col_vals is not None:
-            tv, pos = torch.cat([col_vals, tv]).topk(
-                min(k + 1, col_vals.shape[0] + tv.shape[0]), dim=0
-            )
-            ti = torch.gather(torch.cat([col_idx, ti]), 0, pos)
-        col_vals, col_idx = tv, ti
+        col_strip.merge(r0 // strip, strip_max(mag[: min(-r0 % strip, r1 - r0)], 0))
+        col_strip.merge(-(-r0 // strip), strip_max(mag[-r0 % strip :], 0))
     stats.col_sum = col_sum
-    stats.col_top = col_idx[:k].t().contiguous()
-    stats.col_bound = col_vals[k] if la > k else torch.zeros(lb, device=dev)
+    stats.col_strip = col_strip.transposed()
+    stats.col_top, stats.col_bound = _column_tops(stats, k)
+
+
+def _top_by_strips(mag: torch.Tensor, strips: torch.Tensor, count: int):
+    """The ``count`` largest values of each row of mag (n, m) and their columns, searched only
+    in the ``count`` strips of largest maximum (``strips`` (n, ceil(m / STRIP))): those strips
+    hold ``count`` values at least as large as every value outside them, so the values found
+    are the row's ``count`` largest (which of equal values is taken may differ from a full
+    ``topk``; every cell left out is at most the last value found)."""
+    m, strip = mag.shape[1], knobs.STRIP
+    count = min(count, m)
+    if strips.shape[1] <= count:
+        return mag.topk(count, dim=1)
+    _, chosen = strips.topk(count, dim=1)
+    cells = (chosen.unsqueeze(2) * strip + torch.arange(strip, device=mag.device)).flatten(1)
+    values = mag.gather(1, cells.clamp(max=m - 1)).masked_fill_(cells >= m, -1.0)
+    top, pos = values.topk(count, dim=1)
+    return top, cells.gather(1, pos)
+
+
+def _column_tops(stats: CoarseStats, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per B cell, the k A cells of largest |C2| and the (k+1)-th largest |C2| (0 where there
+    is none), searched in the k+1 strips of A of largest maximum (``_top_by_strips``'s
+    argument): their entries are read from the whole C2, or rebuilt strip by strip."""
+    la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
+    dev, strip = stats.coarse_A.device, knobs.STRIP
+    count = min(k + 1, la)
+    if stats.col_strip.shape[1] <= count:  # few A cells: every one is a candidate
+        chosen = torch.arange(stats.col_strip.shape[1], device=dev).expand(lb, -1)
+    else:
+        chosen = stats.col_strip.topk(count, dim=1).indices  # (lb, count) strips of A
+    cells = (chosen.unsqueeze(2) * strip + torch.arange(strip, device=dev)).flatten(1)
+    if stats.full is None:
+        values = _rebuilt_by_strip(stats, chosen).flatten(1).abs()
+    else:  # B cells a chunk at a time: neighbouring columns share the cache lines read
+        values = torch.empty(cells.shape, device=dev)
+        step = max(1, knobs.CACHE_TILE_BYTES // (4 * cells.shape[1]))
+        for b0 in range(0, lb, step):
+            part = cells[b0 : b0 + step].clamp(max=la - 1)
+            b = torch.arange(b0, b0 + part.shape[0], device=dev).unsqueeze(1)
+            values[b0 : b0 + step] = _entries(stats.full, part, b).abs()
+    values.masked_fill_(cells >= la, -1.0)
+    top, pos = values.topk(count, dim=1)
+    col_top = cells.gather(1, pos)[:, :k].contiguous()
+    col_bound = top[:, k] if la > k else torch.zeros(lb, device=dev)
+    return col_top, col_bound
+
+
+def _rebuilt_by_strip(stats: CoarseStats, chosen: torch.Tensor) -> torch.Tensor:
+    """C2 of every B cell b against the A cells of its chosen strips (lb, s): (lb, s, STRIP)
+    (0 beyond the last A cell), one small GEMM per strip of A over the B cells that chose
+    it."""
+    la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
+    strip, count = knobs.STRIP, chosen.shape[1]
+    out = stats.coarse_A.new_zeros(lb * count, strip, dtype=torch.float32)
+    flat = chosen.reshape(-1)
+    order = torch.argsort(flat, stable=True)
+    per_strip = torch.bincount(flat, minlength=-(-la // strip)).tolist()
+    start = 0
+    for s, n in enumerate(per_strip):
+        if n == 0:
+            continue
+        slots = order[start : start + n]  # positions in (lb, count) flat
+        start += n
+        b = slots // count
+        a0, a1 = s * strip, min(la, (s + 1) * strip)
+        c = stats.coarse_A[a0:a1] @ stats.coarse_B[b].t()  # (rows of the strip, n)
+        c = mm_block(c, stats.max0_row[a0:a1], stats.max0_col[b])
+        c = mm_block(c, stats.max1_row[a0:a1], stats.max1_col[b])
+        out[slots, : a1 - a0] = c.t().float()
+    return out.view(lb, count, strip)
 
 
 def strip_max(mag: torch.Tensor, dim: int) -> torch.Tensor:
@@ -257,11 +366,38 @@ def strip_max(mag: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.cat(parts, dim=dim) if len(parts) > 1 else parts[0]
 
 
-def _merge_strips(strips: torch.Tensor, first: int, part: torch.Tensor) -> None:
-    """strips[:, first:first + k] = max(strips[:, first:...], part.t()) for part (k, m)."""
-    if part.shape[0]:
-        done = strips[:, first : first + part.shape[0]]
-        torch.maximum(done, part.t(), out=done)
+class _StripRows:
+    """The strip maxima of A per B cell, built as rows (strips of A, B) while the passes go
+    over rows of A (contiguous writes), in chunks of rows, so that the (B, strips of A)
+    layout the search reads is made chunk by chunk, each chunk freed once copied (no second
+    whole copy at any time)."""
+
+    CHUNK = 64  # strips of A per chunk
+
+    def __init__(self, count: int, lb: int, device):
+        self.count, self.lb, self.device = count, lb, device
+        self.chunks = [
+            torch.zeros(min(self.CHUNK, count - c0), lb, device=device)
+            for c0 in range(0, count, self.CHUNK)
+        ]
+
+    def merge(self, first: int, part: torch.Tensor) -> None:
+        """rows[first:first + k] = max(rows[first:first + k], part) for part (k, lb)."""
+        done = 0
+        while done < part.shape[0]:
+            chunk, offset = divmod(first + done, self.CHUNK)
+            n = min(part.shape[0] - done, self.CHUNK - offset)
+            rows = self.chunks[chunk][offset : offset + n]
+            torch.maximum(rows, part[done : done + n], out=rows)
+            done += n
+
+    def transposed(self) -> torch.Tensor:
+        """(lb, count), the chunks freed as they are copied."""
+        out = torch.empty(self.lb, self.count, device=self.device)
+        for i, chunk in enumerate(self.chunks):
+            out[:, i * self.CHUNK : i * self.CHUNK + chunk.shape[0]] = chunk.t()
+            self.chunks[i] = None
+        return out
 
 
 def strip_cells(strips: torch.Tensor, count: int) -> torch.Tensor:
