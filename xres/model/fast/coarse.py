@@ -1,0 +1,453 @@
+"""Coarse stage: what the fine stage needs of ``C2 = MM(MM(C0))``, without holding it.
+
+Read in the order it runs:
+
+1. ``coarse_stats``: the maxima of every A cell over B and of every B cell over A for each
+   mutual-matching pass (C1's need C0's, C2's need C1's), tile by tile over rows of A, or the
+   whole C2 built and filtered in place when it fits the memory budget (always so with
+   learned consensus, whose 4D convolutions need the whole tensor);
+2. ``_summaries``: per A cell and per B cell, the row sum of C2, the ``TOP_K`` cells of
+   largest |C2|, the (K+1)-th largest |C2| (a bound on all the others) and the max |C2| over
+   each strip of ``STRIP`` consecutive cells of the other image;
+3. ``c2_block``, ``c2_shared``, ``c2_rows``: any entry of C2 on demand, read from the whole
+   tensor or rebuilt from the two coarse feature vectors and the stored maxima.
+
+Every function reads the statistics with A as the source side; a search from B reads
+``stats.transposed()``, a view with the roles of A and B swapped.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, fields
+
+import torch
+
+from xres.model.fast import knobs
+from xres.model.mutual import MUTUAL_EPS
+
+
+class CoarseMode(enum.Enum):
+    """How C2 was obtained."""
+
+    GIVEN = "whole (given)"  # filtered elsewhere (learned consensus), kept whole
+    IN_PLACE = "whole (in place)"  # built whole and filtered in place: it fit the budget
+    TILED = "tiled"  # never whole: maxima per tile, entries rebuilt on demand
+
+
+@dataclass
+class CoarseStats:
+    """What the fine stage needs of the final 4D correlation, (A cells) x (B cells).
+
+    Flat cell index = y * width + x. ``full`` is C2 (La, Lb) when it was kept whole.
+    """
+
+    coarse_A: torch.Tensor  # (La, C) normalised coarse features
+    coarse_B: torch.Tensor  # (Lb, C)
+    shape: tuple[int, int, int, int]  # hA, wA, hB, wB
+    max0_row: torch.Tensor | None = None  # per A cell: max over B of C0
+    max0_col: torch.Tensor | None = None  # per B cell: max over A of C0
+    max1_row: torch.Tensor | None = None  # the same of C1
+    max1_col: torch.Tensor | None = None
+    full: torch.Tensor | None = None
+    max2_row: torch.Tensor | None = None  # per A cell: max over B of C2 (partial selection)
+    row_sum: torch.Tensor | None = None  # (La,) float64
+    row_top: torch.Tensor | None = None  # (La, K) B cells, by decreasing |C2|
+    row_bound: torch.Tensor | None = None  # (La,) the (K+1)-th largest |C2|
+    col_sum: torch.Tensor | None = None
+    col_top: torch.Tensor | None = None  # (Lb, K) A cells
+    col_bound: torch.Tensor | None = None
+    row_strip: torch.Tensor | None = None  # (La, ceil(Lb / STRIP)) max |C2| per strip of B
+    col_strip: torch.Tensor | None = None  # (Lb, ceil(La / STRIP)) max |C2| per strip of A
+    mode: CoarseMode = CoarseMode.TILED
+    tile_rows: int = 0  # rows of A per tile of the coarse passes
+
+    @property
+    def info(self) -> dict:
+        """A summary for messages and benchmarks."""
+        return {
+            "mode": self.mode.value,
+            "cells_A": self.coarse_A.shape[0],
+            "cells_B": self.coarse_B.shape[0],
+            "tile_rows": self.tile_rows,
+            "bytes": self.nbytes(),
+        }
+
+    def to(self, device: torch.device) -> CoarseStats:
+        moved = {
+            f.name: (v.to(device) if isinstance(v, torch.Tensor) else v)
+            for f in fields(self)
+            for v in (getattr(self, f.name),)
+        }
+        return CoarseStats(**moved)
+
+    def nbytes(self) -> int:
+        return sum(
+            v.numel() * v.element_size()
+            for f in fields(self)
+            if isinstance(v := getattr(self, f.name), torch.Tensor)
+        )
+
+    def transposed(self) -> CoarseStats:
+        """The same statistics with the roles of A and B swapped (views, no copy): what a
+        search from B reads. ``max2_row`` has no counterpart (None)."""
+        ha, wa, hb, wb = self.shape
+        return CoarseStats(
+            coarse_A=self.coarse_B,
+            coarse_B=self.coarse_A,
+            shape=(hb, wb, ha, wa),
+            max0_row=self.max0_col,
+            max0_col=self.max0_row,
+            max1_row=self.max1_col,
+            max1_col=self.max1_row,
+            full=None if self.full is None else self.full.t(),
+            row_sum=self.col_sum,
+            row_top=self.col_top,
+            row_bound=self.col_bound,
+            col_sum=self.row_sum,
+            col_top=self.row_top,
+            col_bound=self.row_bound,
+            row_strip=self.col_strip,
+            col_strip=self.row_strip,
+            mode=self.mode,
+            tile_rows=self.tile_rows,
+        )
+
+
+def mm_block(c: torch.Tensor, max_row: torch.Tensor, max_col: torch.Tensor) -> torch.Tensor:
+    """Mutual matching of a block given the maxima of its rows (over B) and columns (over A);
+    the same operations, in the same order, as ``mutual_matching``."""
+    ratio_a = c / (max_row.unsqueeze(-1) + MUTUAL_EPS)
+    ratio_b = c / (max_col.unsqueeze(-2) + MUTUAL_EPS)
+    return c * (ratio_a * ratio_b)
+
+
+def _flat(features: torch.Tensor) -> torch.Tensor:
+    """(1, C, h, w) -> (h * w, C)."""
+    return features[0].reshape(features.shape[1], -1).t().contiguous()
+
+
+def coarse_stats(
+    coarse_A: torch.Tensor,
+    coarse_B: torch.Tensor,
+    budget_bytes: int,
+    tile_bytes: int | None = None,
+    filtered: torch.Tensor | None = None,
+    top_k: int | None = None,
+) -> CoarseStats:
+    """Statistics of ``C2 = MM(MM(coarse_A . coarse_B))`` within a memory budget.
+
+    Three passes over C0, C1, C2 in turn (each pass needs the previous one's maxima), each a
+    loop over tiles of rows of A that computes everything it can while the tile is in cache:
+    the row maxima and the column maxima together, then the mutual filter of the next level
+    (in place where C2 is kept whole), and in the last pass every summary of C2
+    (``_Summaries``). Where C2 is not kept whole, each pass recomputes its tiles from the
+    coarse features (one GEMM per pass).
+
+    Args:
+        coarse_A, coarse_B: (1, C, h, w) L2-normalised coarse features.
+        budget_bytes: the most bytes of correlation to hold at once; the whole C2 is kept
+            when it fits (with one tile of temporaries), else it is processed tile by tile.
+            The strip maxima (1/8 of C2's size in float32) are kept in either case.
+        tile_bytes: temporaries per tile (default ``knobs.DEFAULT_TILE_BYTES``).
+        filtered: an already filtered C2 (e.g. after learned consensus), kept whole.
+        top_k: cells kept per row and column (default ``knobs.TOP_K``).
+    """
+    tile_bytes = knobs.DEFAULT_TILE_BYTES if tile_bytes is None else tile_bytes
+    _, _, ha, wa = coarse_A.shape
+    _, _, hb, wb = coarse_B.shape
+    fa, fb = _flat(coarse_A), _flat(coarse_B)
+    la, lb = fa.shape[0], fb.shape[0]
+    stats = CoarseStats(fa, fb, (ha, wa, hb, wb))
+    elem = fa.element_size()
+    rows_per_tile = max(1, min(la, tile_bytes // max(1, 4 * lb * elem)))
+    stats.tile_rows = rows_per_tile
+    # the passes' own tiles: a few rows that stay in cache through all of a pass's work
+    cache_rows = knobs.CACHE_TILE_BYTES // max(1, lb * 4)
+    cache_rows = max(knobs.STRIP, cache_rows // knobs.STRIP * knobs.STRIP)
+    # (on a GPU a pass's cost is its kernel launches: the larger tiles there)
+    sub_rows = rows_per_tile if fa.is_cuda else max(1, min(rows_per_tile, cache_rows))
+    k = min(top_k or knobs.TOP_K, lb, la)
+    if filtered is not None:
+        stats.full = filtered.reshape(la, lb)
+        stats.mode = CoarseMode.GIVEN
+        tiles = ((r0, stats.full[r0 : r0 + sub_rows]) for r0 in range(0, la, sub_rows))
+        _summaries(stats, tiles, k)
+        return stats
+    if la * lb * elem + 4 * rows_per_tile * lb * elem <= budget_bytes:
+        full = torch.bmm(fa.unsqueeze(0), fb.t().unsqueeze(0))[0]  # as correlation_4d
+        stats.mode = CoarseMode.IN_PLACE
+    else:
+        full = None
+        stats.mode = CoarseMode.TILED
+    for level in (0, 1):
+        max_row, max_col = fa.new_empty(la), fa.new_full((lb,), float("-inf"))
+        for r0, tile in _level_tiles(stats, full, level, rows_per_tile, sub_rows):
+            max_row[r0 : r0 + tile.shape[0]] = tile.amax(dim=1)
+            torch.maximum(max_col, tile.amax(dim=0), out=max_col)
+        setattr(stats, f"max{level}_row", max_row)
+        setattr(stats, f"max{level}_col", max_col)
+    stats.full = full
+    _summaries(stats, _level_tiles(stats, full, 2, rows_per_tile, sub_rows), k)
+    return stats
+
+
+def _level_tiles(stats: CoarseStats, full, level: int, rows_per_tile: int, sub_rows: int):
+    """Tiles (first row, rows r0:r0+n of C_level) over every row of A, ``sub_rows`` rows at a
+    time. With the whole tensor ``full``, which holds C_{level-1}, each tile is filtered in
+    place by that level's maxima as it goes (C0 as it is); else recomputed from the coarse
+    features, ``rows_per_tile`` rows per GEMM."""
+    la = stats.coarse_A.shape[0]
+    if full is None:
+        for t0 in range(0, la, rows_per_tile):
+            block = rows_block(stats, t0, min(la, t0 + rows_per_tile), level)
+            for s0 in range(0, block.shape[0], sub_rows):
+                yield t0 + s0, block[s0 : s0 + sub_rows]
+        return
+    if level == 0:
+        for r0 in range(0, la, sub_rows):
+            yield r0, full[r0 : r0 + sub_rows]
+        return
+    max_row = getattr(stats, f"max{level - 1}_row")
+    col_eps = getattr(stats, f"max{level - 1}_col") + MUTUAL_EPS
+    ratio_a = full.new_empty(min(la, sub_rows), full.shape[1])
+    ratio_b = torch.empty_like(ratio_a)
+    for r0 in range(0, la, sub_rows):
+        tile = full[r0 : r0 + sub_rows]
+        n = tile.shape[0]
+        _mm_in_place(tile, max_row[r0 : r0 + n], col_eps, ratio_a[:n], ratio_b[:n])
+        yield r0, tile
+
+
+def _mm_in_place(tile, max_row, col_eps, ratio_a, ratio_b) -> None:
+    """``tile = mm_block(tile, max_row, col_eps - MUTUAL_EPS)`` in place, into the buffers
+    ``ratio_a``, ``ratio_b``: the same operations in the same order, hence the same bits."""
+    torch.div(tile, (max_row + MUTUAL_EPS).unsqueeze(-1), out=ratio_a)
+    torch.div(tile, col_eps, out=ratio_b)
+    tile.mul_(ratio_a.mul_(ratio_b))
+
+
+def rows_block(stats: CoarseStats, r0: int, r1: int, level: int = 2) -> torch.Tensor:
+    """Rows r0:r1 (A cells) of C0, C1 or C2 against every B cell."""
+    if stats.full is not None and level == 2:
+        return stats.full[r0:r1]
+    block = torch.mm(stats.coarse_A[r0:r1], stats.coarse_B.t())
+    if level >= 1:
+        block = mm_block(block, stats.max0_row[r0:r1], stats.max0_col)
+    if level >= 2:
+        block = mm_block(block, stats.max1_row[r0:r1], stats.max1_col)
+    return block
+
+
+def _summaries(stats: CoarseStats, tiles, k: int) -> None:
+    """Every summary of C2 from its tiles (first row, rows) while each is in cache: the max
+    per A cell, row and column sums, strip maxima of |C2| both ways, and per A cell the top
+    k cells and the (k+1)-th largest |C2| (a bound on the others); then the same top k per B
+    cell (``_column_tops``)."""
+    la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
+    dev = stats.coarse_A.device
+    strip = knobs.STRIP
+    stats.max2_row = torch.empty(la, device=dev)
+    # sums in float64: a map whose values nearly cancel is normalised by an accurate sum
+    stats.row_sum = torch.empty(la, dtype=torch.float64, device=dev)
+    stats.row_top = torch.empty(la, k, dtype=torch.long, device=dev)
+    stats.row_bound = torch.zeros(la, device=dev)
+    stats.row_strip = torch.empty(la, -(-lb // strip), device=dev)
+    col_strip = _StripRows(-(-la // strip), lb, dev)
+    col_sum = torch.zeros(lb, dtype=torch.float64, device=dev)
+    mag_buffer = None
+    for r0, tile in tiles:
+        r1 = r0 + tile.shape[0]
+        block = tile.float()
+        stats.max2_row[r0:r1] = block.amax(dim=1)
+        wide = block.double()  # one copy for both sums (the same bits as sum(dtype=...))
+        torch.sum(wide, dim=1, out=stats.row_sum[r0:r1])
+        col_sum += wide.sum(dim=0)
+        del wide
+        if mag_buffer is None or mag_buffer.shape[0] < block.shape[0]:
+            mag_buffer = torch.empty_like(block)
+        mag = torch.abs(block, out=mag_buffer[: block.shape[0]])
+        strips = strip_max(mag, 1)
+        stats.row_strip[r0:r1] = strips
+        vals, idx = _top_by_strips(mag, strips, k + 1)
+        stats.row_top[r0:r1] = idx[:, :k]
+        if lb > k:
+            stats.row_bound[r0:r1] = vals[:, k]
+        # the tile's rows by strips of A; its first rows may end a strip the previous tile began
+        col_strip.merge(r0 // strip, strip_max(mag[: min(-r0 % strip, r1 - r0)], 0))
+        col_strip.merge(-(-r0 // strip), strip_max(mag[-r0 % strip :], 0))
+    stats.col_sum = col_sum
+    stats.col_strip = col_strip.transposed()
+    stats.col_top, stats.col_bound = _column_tops(stats, k)
+
+
+def _top_by_strips(mag: torch.Tensor, strips: torch.Tensor, count: int):
+    """The ``count`` largest values of each row of mag (n, m) and their columns, searched only
+    in the ``count`` strips of largest maximum (``strips`` (n, ceil(m / STRIP))): those strips
+    hold ``count`` values at least as large as every value outside them, so the values found
+    are the row's ``count`` largest (which of equal values is taken may differ from a full
+    ``topk``; every cell left out is at most the last value found)."""
+    m, strip = mag.shape[1], knobs.STRIP
+    count = min(count, m)
+    if strips.shape[1] <= count:
+        return mag.topk(count, dim=1)
+    _, chosen = strips.topk(count, dim=1)
+    cells = (chosen.unsqueeze(2) * strip + torch.arange(strip, device=mag.device)).flatten(1)
+    values = mag.gather(1, cells.clamp(max=m - 1)).masked_fill_(cells >= m, -1.0)
+    top, pos = values.topk(count, dim=1)
+    return top, cells.gather(1, pos)
+
+
+def _column_tops(stats: CoarseStats, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per B cell, the k A cells of largest |C2| and the (k+1)-th largest |C2| (0 where there
+    is none), searched in the k+1 strips of A of largest maximum (``_top_by_strips``'s
+    argument): their entries are read from the whole C2, or rebuilt strip by strip."""
+    la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
+    dev, strip = stats.coarse_A.device, knobs.STRIP
+    count = min(k + 1, la)
+    if stats.col_strip.shape[1] <= count:  # few A cells: every one is a candidate
+        chosen = torch.arange(stats.col_strip.shape[1], device=dev).expand(lb, -1)
+    else:
+        chosen = stats.col_strip.topk(count, dim=1).indices  # (lb, count) strips of A
+    cells = (chosen.unsqueeze(2) * strip + torch.arange(strip, device=dev)).flatten(1)
+    if stats.full is None:
+        values = _rebuilt_by_strip(stats, chosen).flatten(1).abs()
+    else:  # B cells a chunk at a time: neighbouring columns share the cache lines read
+        values = torch.empty(cells.shape, device=dev)
+        step = max(1, knobs.CACHE_TILE_BYTES // (4 * cells.shape[1]))
+        for b0 in range(0, lb, step):
+            part = cells[b0 : b0 + step].clamp(max=la - 1)
+            b = torch.arange(b0, b0 + part.shape[0], device=dev).unsqueeze(1)
+            values[b0 : b0 + step] = _entries(stats.full, part, b).abs()
+    values.masked_fill_(cells >= la, -1.0)
+    top, pos = values.topk(count, dim=1)
+    col_top = cells.gather(1, pos)[:, :k].contiguous()
+    col_bound = top[:, k] if la > k else torch.zeros(lb, device=dev)
+    return col_top, col_bound
+
+
+def _rebuilt_by_strip(stats: CoarseStats, chosen: torch.Tensor) -> torch.Tensor:
+    """C2 of every B cell b against the A cells of its chosen strips (lb, s): (lb, s, STRIP)
+    (0 beyond the last A cell), one small GEMM per strip of A over the B cells that chose
+    it."""
+    la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
+    strip, count = knobs.STRIP, chosen.shape[1]
+    out = stats.coarse_A.new_zeros(lb * count, strip, dtype=torch.float32)
+    flat = chosen.reshape(-1)
+    order = torch.argsort(flat, stable=True)
+    per_strip = torch.bincount(flat, minlength=-(-la // strip)).tolist()
+    start = 0
+    for s, n in enumerate(per_strip):
+        if n == 0:
+            continue
+        slots = order[start : start + n]  # positions in (lb, count) flat
+        start += n
+        b = slots // count
+        a0, a1 = s * strip, min(la, (s + 1) * strip)
+        c = stats.coarse_A[a0:a1] @ stats.coarse_B[b].t()  # (rows of the strip, n)
+        c = mm_block(c, stats.max0_row[a0:a1], stats.max0_col[b])
+        c = mm_block(c, stats.max1_row[a0:a1], stats.max1_col[b])
+        out[slots, : a1 - a0] = c.t().float()
+    return out.view(lb, count, strip)
+
+
+def strip_max(mag: torch.Tensor, dim: int) -> torch.Tensor:
+    """Max of (n, m) values over consecutive runs of ``STRIP`` along ``dim`` (the last run may
+    be shorter); no copy of ``mag``."""
+    strip, size = knobs.STRIP, mag.shape[dim]
+    whole = size // strip * strip
+    parts = []
+    if whole:
+        parts.append(mag.narrow(dim, 0, whole).unflatten(dim, (-1, strip)).amax(dim=dim + 1))
+    if whole < size:
+        parts.append(mag.narrow(dim, whole, size - whole).amax(dim=dim, keepdim=True))
+    if not parts:  # no values: no strips
+        return mag.narrow(dim, 0, 0)
+    return torch.cat(parts, dim=dim) if len(parts) > 1 else parts[0]
+
+
+class _StripRows:
+    """The strip maxima of A per B cell, built as rows (strips of A, B) while the passes go
+    over rows of A (contiguous writes), in chunks of rows, so that the (B, strips of A)
+    layout the search reads is made chunk by chunk, each chunk freed once copied (no second
+    whole copy at any time)."""
+
+    CHUNK = 64  # strips of A per chunk
+
+    def __init__(self, count: int, lb: int, device):
+        self.count, self.lb, self.device = count, lb, device
+        self.chunks = [
+            torch.zeros(min(self.CHUNK, count - c0), lb, device=device)
+            for c0 in range(0, count, self.CHUNK)
+        ]
+
+    def merge(self, first: int, part: torch.Tensor) -> None:
+        """rows[first:first + k] = max(rows[first:first + k], part) for part (k, lb)."""
+        done = 0
+        while done < part.shape[0]:
+            chunk, offset = divmod(first + done, self.CHUNK)
+            n = min(part.shape[0] - done, self.CHUNK - offset)
+            rows = self.chunks[chunk][offset : offset + n]
+            torch.maximum(rows, part[done : done + n], out=rows)
+            done += n
+
+    def transposed(self) -> torch.Tensor:
+        """(lb, count), the chunks freed as they are copied."""
+        out = torch.empty(self.lb, self.count, device=self.device)
+        for i, chunk in enumerate(self.chunks):
+            out[:, i * self.CHUNK : i * self.CHUNK + chunk.shape[0]] = chunk.t()
+            self.chunks[i] = None
+        return out
+
+
+def strip_cells(strips: torch.Tensor, count: int) -> torch.Tensor:
+    """The cells (< count) of the given strips (m,), in order."""
+    strip = knobs.STRIP
+    cells = (strips.unsqueeze(1) * strip + torch.arange(strip, device=strips.device)).reshape(-1)
+    return cells[cells < count]
+
+
+# -- entries of C2 on demand, source cells (A) as rows --------------------------------------
+def _entries(full: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+    """full[rows, cols] for broadcastable index tensors, read through the storage's strides,
+    so that a transposed view (``CoarseStats.transposed``) is read as cheaply as C2 itself."""
+    s0, s1 = full.stride()
+    storage = full.as_strided((full.numel(),), (1,))
+    return storage.take(rows * s0 + cols * s1)
+
+
+def c2_block(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    """C2 between each query's corner cells (nq, 4) of A and its target cells (nq, m) of B:
+    (nq, 4, m). Rebuilt from the coarse features and the stored maxima when C2 is not kept
+    whole (for B -> A, pass ``stats.transposed()``)."""
+    if stats.full is not None:
+        return _entries(stats.full, corners.unsqueeze(2), cells.unsqueeze(1))
+    c = torch.bmm(stats.coarse_A[corners], stats.coarse_B[cells].transpose(1, 2))
+    for level in ("0", "1"):
+        max_row = getattr(stats, f"max{level}_row")[corners]  # (nq, 4)
+        max_col = getattr(stats, f"max{level}_col")[cells]  # (nq, m)
+        c = mm_block(c, max_row, max_col)
+    return c
+
+
+def c2_shared(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    """C2 between groups' corner cells (ng, 4) and the same target cells (m,) for all:
+    (ng, 4, m). Neighbouring groups share corners, so with C2 kept whole each distinct corner
+    is read once (the reads are scattered over a large tensor: they are the cost)."""
+    if stats.full is None:
+        return c2_block(stats, corners, cells.expand(corners.shape[0], -1))
+    distinct, inverse = torch.unique(corners, return_inverse=True)
+    return _entries(stats.full, distinct.unsqueeze(1), cells.unsqueeze(0))[inverse]
+
+
+def c2_rows(stats: CoarseStats, cells: torch.Tensor, source_is_A: bool = True) -> torch.Tensor:
+    """Whole C2 rows of the given A cells (over B), or with ``source_is_A=False`` the whole
+    columns of the given B cells (over A)."""
+    stats = stats if source_is_A else stats.transposed()
+    if stats.full is not None:
+        return stats.full[cells]
+    c = stats.coarse_A[cells] @ stats.coarse_B.t()
+    for level in ("0", "1"):
+        max_row, max_col = getattr(stats, f"max{level}_row"), getattr(stats, f"max{level}_col")
+        c = mm_block(c, max_row[cells], max_col)
+    return c
