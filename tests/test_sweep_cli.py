@@ -504,3 +504,45 @@ def test_synthetic_xrcnet_checkpoint_end_to_end(tmp_path, monkeypatch, official_
     assert manifest["method"] == "xrcnet"
     assert len(manifest["method_config"]["checkpoint_sha256"]) == 64
     assert len(key_rows(run)) == 10
+
+
+def _small_xrcnet_sweep(tmp_path, runs, *extra):
+    return sweep(
+        "--dataset",
+        "synthetic",
+        "--synth-sequences",
+        1,
+        "--synth-size",
+        128,
+        "--resolutions",
+        "96,128",
+        "--runs-dir",
+        runs,
+        *extra,
+    )
+
+
+def test_memory_budget_changes_no_row_and_no_identity(tmp_path, monkeypatch):
+    # budget 0: the coarse stage never holds the whole tensor (the tiled mode of 16 GB laptops)
+    monkeypatch.setenv("XRES_CACHE", str(tmp_path / "cache"))
+    whole = _small_xrcnet_sweep(tmp_path, tmp_path / "a")
+    tiled = _small_xrcnet_sweep(tmp_path, tmp_path / "b", "--memory-budget", 0)
+    assert whole.exit_code == 0 and tiled.exit_code == 0, tiled.output
+    (run_a,), (run_b,) = (tmp_path / "a").iterdir(), (tmp_path / "b").iterdir()
+    assert key_rows(run_a) == key_rows(run_b) and len(key_rows(run_a)) == 10
+    assert run_a.name == run_b.name  # same identity: a budget is not a setting of the result
+    again = _small_xrcnet_sweep(tmp_path, tmp_path / "a", "--memory-budget", 1)
+    assert again.exit_code == 0 and "resuming: 10 row(s) stored" in again.stderr
+
+
+@pytest.mark.parametrize(
+    "extra, fragment",
+    [
+        (("--method", "sift", "--memory-budget", 1), "--memory-budget is xrcnet's"),
+        (("--memory-budget", -1), "--memory-budget"),
+    ],
+)
+def test_memory_budget_refused_where_it_means_nothing(tmp_path, extra, fragment):
+    result = _small_xrcnet_sweep(tmp_path, tmp_path / "runs", *extra)
+    assert_one_line_error(result, fragment)
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())

@@ -184,6 +184,8 @@ class SweepSettings:
         rank_devices: this process's devices of a model split (``--devices``), or ().
         save_matches: write each pair's matches as npz.
         scan_cache_gb: InLoc DensePV's scan cache (changes no number).
+        memory_budget_gb: xrcnet's coarse-stage memory budget (None: 40% of free memory;
+            changes no number, so not part of the identity).
     """
 
     dataset: str = "synthetic"
@@ -214,6 +216,7 @@ class SweepSettings:
     rank_devices: tuple[str, ...] = ()
     save_matches: bool = False
     scan_cache_gb: float = 4.0
+    memory_budget_gb: float | None = None
 
     # the options a run stores (its manifest's ``options``), in the order xres sweep has them
     OPTION_KEYS = (

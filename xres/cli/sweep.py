@@ -139,6 +139,13 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
     "used go first; the numbers do not depend on it).",
 )
 @click.option(
+    "--memory-budget",
+    type=click.FloatRange(min=0),
+    default=None,
+    help="xrcnet: GB of 4D correlation the coarse stage may hold [default: 40% of free "
+    "memory]; lower it on a small machine (the matches do not depend on it).",
+)
+@click.option(
     "--method",
     default="xrcnet",
     show_default=True,
@@ -319,6 +326,7 @@ def command(
     inloc_rank,
     dsift,
     scan_cache_gb,
+    memory_budget,
     method,
     checkpoint,
     config,
@@ -495,6 +503,7 @@ def _sweep(ctx: click.Context, group) -> None:
         rank_devices=tuple(rank_devs or ()),
         save_matches=o["save_matches"],
         scan_cache_gb=o["scan_cache_gb"],
+        memory_budget_gb=o["memory_budget"],
     )
     if o["estimate"] and settings.inloc:
         raise XresError(

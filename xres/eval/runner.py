@@ -102,6 +102,13 @@ def prepare(settings: SweepSettings, first=None, note: Callable[[str], None] = _
             inloc_module().check_scan_folder(settings.root, inloc_pipeline(settings))
             pairs = []
     extra = {"devices": list(settings.rank_devices)} if settings.rank_devices else {}
+    if settings.memory_budget_gb is not None:
+        if settings.method != "xrcnet":
+            raise XresError(
+                f"--memory-budget is xrcnet's coarse-stage budget; method "
+                f"{settings.method!r} does not take it"
+            )
+        extra["memory_budget"] = int(settings.memory_budget_gb * (1 << 30))
     try:
         method = build_method(
             settings.method,
