@@ -63,10 +63,10 @@ def test_illumination_identity_and_change(tiny):
 def test_views_sample_inside_the_photograph():
     for seed in range(30):
         rng = np.random.default_rng(seed)
-        quad = synthetic._view_quad(rng, 400, 300, (120, 90), strength=1.0)
+        quad = synthetic.view_quad(rng, 400, 300, (120, 90), strength=1.0)
         assert quad[:, 0].min() >= 0 and quad[:, 0].max() <= 399
         assert quad[:, 1].min() >= 0 and quad[:, 1].max() <= 299
-        assert synthetic._convex_same_orientation(quad)
+        assert synthetic.convex_same_orientation(quad)
 
 
 def test_photo_lists_are_disjoint_and_load():

@@ -75,12 +75,15 @@ def cache_root() -> Path:
     return Path(os.environ.get("XRES_CACHE", "~/.cache/xres")).expanduser()
 
 
-# -- geometry ----------------------------------------------------------------------------
-def _frame(h: int, w: int) -> np.ndarray:
+# -- geometry (also the views of the training pairs, ``xres.train.data``) ------------------
+def frame_corners(h: int, w: int) -> np.ndarray:
+    """The corners of an h x w image, clockwise from the top-left, in OpenCV's convention
+    (pixel centres at integer coordinates), as ``cv2.warpPerspective`` maps them."""
     return np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], dtype=np.float64)
 
 
-def _rect(cx: float, cy: float, half_w: float, half_h: float) -> np.ndarray:
+def rect(cx: float, cy: float, half_w: float, half_h: float) -> np.ndarray:
+    """An axis-aligned rectangle's corners in the order of :func:`frame_corners`."""
     return np.array(
         [
             [cx - half_w, cy - half_h],
@@ -91,13 +94,15 @@ def _rect(cx: float, cy: float, half_w: float, half_h: float) -> np.ndarray:
     )
 
 
-def _convex_same_orientation(quad: np.ndarray) -> bool:
+def convex_same_orientation(quad: np.ndarray) -> bool:
+    """Whether ``quad`` is convex and ordered like :func:`frame_corners` (clockwise, y down)."""
     d = np.roll(quad, -1, axis=0) - quad
     cross = d[:, 0] * np.roll(d, -1, axis=0)[:, 1] - d[:, 1] * np.roll(d, -1, axis=0)[:, 0]
-    return bool(np.all(cross > 0))  # same orientation as _frame (clockwise in image y-down)
+    return bool(np.all(cross > 0))
 
 
-def _homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+def homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The homography mapping the 4 corners ``src`` to ``dst`` (float64, 3 x 3)."""
     import cv2
 
     return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32)).astype(
@@ -105,18 +110,32 @@ def _homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     )
 
 
-def _view_quad(
-    rng: np.random.Generator, ws: int, hs: int, base_half: tuple[float, float], strength: float
+def view_quad(
+    rng: np.random.Generator,
+    ws: int,
+    hs: int,
+    base_half: tuple[float, float],
+    strength: float,
+    centre: tuple[float, float] | None = None,
+    shift_span: tuple[float, float] | None = None,
 ) -> np.ndarray:
-    """A convex quadrilateral inside the photograph (ws x hs): where a view samples from."""
+    """A convex quadrilateral inside the photograph (ws x hs): where a view samples from.
+
+    A rectangle of half-size ``base_half`` around ``centre`` (default: the photograph's
+    centre) with scale (up to 1.6x either way), in-plane rotation (up to 35 deg), a tilt (one
+    side up to 55% shorter), corner jitter and a shift of up to 12% of ``shift_span``
+    (default: the photograph's size), each times ``strength``.
+    """
+    cx0, cy0 = (ws / 2, hs / 2) if centre is None else centre
+    span_x, span_y = (ws, hs) if shift_span is None else shift_span
     for attempt in range(400):
         s = strength * (0.985**attempt)  # relax slowly when the view does not fit
         scale = np.exp(rng.uniform(-1, 1) * np.log(1.6) * s)
         theta = np.deg2rad(rng.uniform(-35, 35) * s)
         hw, hh = base_half[0] * scale, base_half[1] * scale
-        cx = ws / 2 + rng.uniform(-0.12, 0.12) * ws * s
-        cy = hs / 2 + rng.uniform(-0.12, 0.12) * hs * s
-        quad = _rect(0, 0, hw, hh)
+        cx = cx0 + rng.uniform(-0.12, 0.12) * span_x * s
+        cy = cy0 + rng.uniform(-0.12, 0.12) * span_y * s
+        quad = rect(0, 0, hw, hh)
         # tilt: one side shorter (out-of-plane rotation), then corner jitter
         tilt = rng.uniform(0, 0.55) * s
         side = rng.integers(4)
@@ -137,12 +156,13 @@ def _view_quad(
             and quad[:, 0].max() <= ws - 1
             and quad[:, 1].max() <= hs - 1
         )
-        if inside and _convex_same_orientation(quad):
+        if inside and convex_same_orientation(quad):
             return quad
     raise RuntimeError("could not place a view inside the photograph")  # not reached
 
 
-def _warp(photo: np.ndarray, frame_to_photo: np.ndarray, h: int, w: int) -> np.ndarray:
+def warp(photo: np.ndarray, frame_to_photo: np.ndarray, h: int, w: int) -> np.ndarray:
+    """The h x w image whose pixel p shows the photograph at ``frame_to_photo(p)`` (cubic)."""
     import cv2
 
     return cv2.warpPerspective(
@@ -155,9 +175,12 @@ def _warp(photo: np.ndarray, frame_to_photo: np.ndarray, h: int, w: int) -> np.n
 
 
 # -- photometry --------------------------------------------------------------------------
-def _photometric(
+def photometric(
     image: np.ndarray, rng: np.random.Generator, strength: float, night: bool
 ) -> np.ndarray:
+    """An illumination change of uint8 RGB ``image``: optional blur, then either a night-like
+    darkening with a colour cast, or gamma, contrast, brightness and colour cast (each
+    growing with ``strength``); then sensor noise."""
     import cv2
 
     x = image.astype(np.float32) / 255.0
@@ -186,25 +209,25 @@ def _out_size(hs: int, ws: int, size: int) -> tuple[int, int]:
     return max(16, round(hs * scale)), max(16, round(ws * scale))
 
 
-def make_sequence(
-    folder: Path, split: str, photo: np.ndarray, rng: np.random.Generator, size: int = DEFAULT_SIZE
-) -> None:
-    """Write one sequence (6 images, 5 homographies) into ``folder``."""
+def sequence_images(
+    split: str, photo: np.ndarray, rng: np.random.Generator, size: int = DEFAULT_SIZE
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """One sequence in memory: 6 uint8 RGB images and the 5 homographies image 1 -> k."""
     import cv2
 
     hs, ws = photo.shape[:2]
     h, w = _out_size(hs, ws, size)
-    frame = _frame(h, w)
+    frame = frame_corners(h, w)
     images, Hs = [], []
     if split == "v":
         f1 = rng.uniform(0.55, 0.65)
         base_half = (f1 * (ws - 1) / 2, f1 * (hs - 1) / 2)
-        to_photo_1 = _homography(frame, _rect((ws - 1) / 2, (hs - 1) / 2, *base_half))
-        images.append(_warp(photo, to_photo_1, h, w))
+        to_photo_1 = homography(frame, rect((ws - 1) / 2, (hs - 1) / 2, *base_half))
+        images.append(warp(photo, to_photo_1, h, w))
         for k in range(2, N_IMAGES + 1):
             strength = 0.5 + 0.5 * (k - 1) / (N_IMAGES - 1)
-            to_photo_k = _homography(frame, _view_quad(rng, ws, hs, base_half, strength))
-            images.append(_warp(photo, to_photo_k, h, w))
+            to_photo_k = homography(frame, view_quad(rng, ws, hs, base_half, strength))
+            images.append(warp(photo, to_photo_k, h, w))
             H = np.linalg.inv(to_photo_k) @ to_photo_1
             Hs.append(H / H[2, 2])
     else:
@@ -216,8 +239,18 @@ def make_sequence(
         for k in range(2, N_IMAGES + 1):
             strength = 0.4 + 0.6 * (k - 1) / (N_IMAGES - 1)
             night = k == night_k or rng.random() < 0.15
-            images.append(_photometric(base, rng, strength, night))
+            images.append(photometric(base, rng, strength, night))
             Hs.append(np.eye(3))
+    return images, Hs
+
+
+def make_sequence(
+    folder: Path, split: str, photo: np.ndarray, rng: np.random.Generator, size: int = DEFAULT_SIZE
+) -> None:
+    """Write one sequence (6 images, 5 homographies) into ``folder``."""
+    import cv2
+
+    images, Hs = sequence_images(split, photo, rng, size)
     folder.mkdir(parents=True, exist_ok=True)
     for k, image in enumerate(images, start=1):
         if not cv2.imwrite(str(folder / f"{k}.ppm"), image[:, :, ::-1]):

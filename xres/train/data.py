@@ -9,8 +9,10 @@ Each :class:`TrainPair` holds two correspondence sets, one per loss direction:
 
 - synthetic: queries are fine-cell centres of the source image, mapped exactly through the
   pair's homography; a query whose image falls outside the target (or the photograph the
-  target shows) is dropped. Photographs: ``TRAIN_IMAGES`` of :mod:`xres.data.synthetic`
-  (disjoint from its ``EVAL_IMAGES``), split into training and validation photographs.
+  target shows) is dropped. The views and illumination changes are those of the
+  evaluation set (:mod:`xres.data.synthetic`); the photographs are
+  :func:`xres.train.photos.available` (never the evaluation's ``EVAL_IMAGES``), split into
+  training and validation photographs.
 - MegaDepth (official ``training_pairs.txt`` layout): ``image1 image2 x1 y1 x2 y2 ...`` in
   native pixels, scaled to the resized images; the same list serves both directions.
 
@@ -26,13 +28,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from xres.data import synthetic as synth
 from xres.errors import XresError
+from xres.eval.metrics import project
 from xres.model.resize import IMAGENET_MEAN, IMAGENET_STD
 
 FINE_STRIDE = 4
 # TRAIN_IMAGES of xres.data.synthetic split into training and validation photographs
 VAL_PHOTOS = ("coins", "motorcycle_right")
 MIN_POINTS = 16
+ILLUMINATION_SHARE = 0.3  # pairs with identity geometry (the evaluation: half are i_ pairs)
+VIEW_STRENGTH = (0.3, 1.15)  # the evaluation's views have strength 0.6 .. 1.0
+ZOOM = (0.7, 2.6)  # output px per photograph px of image A
 
 
 @dataclass
@@ -47,10 +54,11 @@ class TrainPair:
 
 def photo_split() -> tuple[tuple[str, ...], tuple[str, ...]]:
     """(training photographs, validation photographs), both disjoint from the eval images."""
-    from xres.data.synthetic import EVAL_IMAGES, TRAIN_IMAGES
+    from xres.data.synthetic import EVAL_IMAGES
+    from xres.train.photos import available
 
-    train = tuple(n for n in TRAIN_IMAGES if n not in VAL_PHOTOS and n not in EVAL_IMAGES)
-    val = tuple(n for n in VAL_PHOTOS if n in TRAIN_IMAGES and n not in EVAL_IMAGES)
+    train = tuple(n for n in available() if n not in VAL_PHOTOS and n not in EVAL_IMAGES)
+    val = tuple(n for n in VAL_PHOTOS if n in available() and n not in EVAL_IMAGES)
     return train, val
 
 
@@ -73,12 +81,12 @@ class SyntheticPairs:
     """Random homography + photometric pairs from package-shipped photographs."""
 
     def __init__(self, photos: tuple[str, ...], size: int, num_key: int = 128):
-        from xres.data.synthetic import load_photo
+        from xres.train.photos import load
 
         if not photos:
             raise XresError("no photographs to sample synthetic training pairs from")
         self.names = tuple(photos)
-        self.photos = [load_photo(n) for n in photos]
+        self.photos = [load(n) for n in photos]
         self.size = check_size(size)
         self.num_key = int(num_key)
 
@@ -91,90 +99,55 @@ class SyntheticPairs:
         raise RuntimeError("could not sample a synthetic pair with enough correspondences")
 
 
-def _frame(size: int) -> np.ndarray:
-    s = size - 1
-    return np.array([[0, 0], [s, 0], [s, s], [0, s]], dtype=np.float64)
+def _crop_half(rng: np.random.Generator, ws: int, hs: int, size: int) -> float:
+    """Half the side (photograph pixels) of image A's square crop: shown at a zoom (output px
+    per photograph px) log-uniform in ``ZOOM``, as the evaluation set shows its photographs
+    (about 1x at 320 px up to 2.4x at 640 px), within the photograph."""
+    zoom = np.exp(rng.uniform(np.log(ZOOM[0]), np.log(ZOOM[1])))
+    return float(min(size / zoom / 2, 0.45 * min(ws, hs)))
 
 
-def _inside(quad: np.ndarray, ws: int, hs: int) -> bool:
-    return bool(
-        quad[:, 0].min() >= 0
-        and quad[:, 1].min() >= 0
-        and quad[:, 0].max() <= ws - 1
-        and quad[:, 1].max() <= hs - 1
-    )
+def synthetic_pair(
+    photo: np.ndarray, rng: np.random.Generator, size: int, num_key: int
+) -> TrainPair | None:
+    """One pair from a photograph, or None when too few correspondences survive.
 
-
-def _convex(quad: np.ndarray) -> bool:
-    d = np.roll(quad, -1, axis=0) - quad
-    e = np.roll(d, -1, axis=0)
-    return bool(np.all(d[:, 0] * e[:, 1] - d[:, 1] * e[:, 0] > 0))
-
-
-def _quads(rng: np.random.Generator, ws: int, hs: int) -> tuple[np.ndarray, np.ndarray]:
-    """Where A and B sample the photograph: A an axis-aligned square, B a view of it with
-    scale (up to 1.6x either way), rotation (up to 35 deg), tilt and corner jitter, or (one
-    pair in four) the same square, for illumination-only pairs."""
-    m = min(ws, hs)
-    for attempt in range(200):
-        shrink = 0.99**attempt
-        half = rng.uniform(0.25, 0.45) * m * shrink
-        cx = rng.uniform(half, ws - 1 - half)
-        cy = rng.uniform(half, hs - 1 - half)
-        square = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
-        quad_A = square + [cx, cy]
-        if rng.random() < 0.25:
-            return quad_A, quad_A.copy()
-        scale = np.exp(rng.uniform(-1, 1) * np.log(1.6))
-        theta = np.deg2rad(rng.uniform(-35, 35))
-        q = square * scale
-        side = int(rng.integers(4))
-        tilt = rng.uniform(0, 0.4)
-        axis, idx = [(0, [0, 1]), (0, [2, 3]), (1, [0, 3]), (1, [1, 2])][side]
-        q[idx, axis] *= 1 - tilt
-        q += rng.uniform(-0.12, 0.12, size=(4, 2)) * half * scale
-        c, s = np.cos(theta), np.sin(theta)
-        q = q @ np.array([[c, s], [-s, c]])
-        q += [cx, cy] + rng.uniform(-0.15, 0.15, size=2) * half
-        if _inside(q, ws, hs) and _convex(q):
-            return quad_A, q
-    raise RuntimeError("could not place a view inside the photograph")
-
-
-def _warp(photo: np.ndarray, frame_to_photo: np.ndarray, size: int) -> np.ndarray:
-    import cv2
-
-    return cv2.warpPerspective(
-        photo,
-        frame_to_photo,
-        (size, size),
-        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-        borderMode=cv2.BORDER_REFLECT,
-    )
-
-
-def photometric(image: np.ndarray, rng: np.random.Generator, strength: float) -> np.ndarray:
-    """Gamma, contrast, brightness, colour cast, optional blur and darkening, noise."""
-    import cv2
-
-    x = image.astype(np.float32) / 255.0
-    if rng.random() < 0.3:
-        x = cv2.GaussianBlur(x, (0, 0), sigmaX=rng.uniform(0.3, 1.5))
-    x = np.power(x, np.exp(rng.uniform(-1, 1) * np.log(2.0) * strength))
-    mean = x.mean()
-    x = (x - mean) * np.exp(rng.uniform(-1, 1) * np.log(1.5) * strength) + mean
-    x = x + rng.uniform(-0.15, 0.15) * strength
-    x = x * rng.uniform(1 - 0.25 * strength, 1 + 0.25 * strength, size=3).astype(np.float32)
-    if rng.random() < 0.15 * strength:
-        x = x * rng.uniform(0.15, 0.4)
-    x = x + rng.normal(0, rng.uniform(0, 0.03), size=x.shape).astype(np.float32)
-    return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
-
-
-def project(points: np.ndarray, H: np.ndarray) -> np.ndarray:
-    p = np.hstack([points, np.ones((len(points), 1))]) @ H.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return p[:, :2] / p[:, 2:3]
+    The views and illumination changes are the evaluation set's own generators
+    (:mod:`xres.data.synthetic`): A is a frontal square crop anywhere in the photograph; B is
+    either (``ILLUMINATION_SHARE``) the same crop under an illumination change, like an
+    ``i_`` pair, or a view of it with a random strength, like a ``v_`` pair, with at most a
+    mild illumination change (the ``v_`` pairs have none).
+    """
+    hs, ws = photo.shape[:2]
+    half = _crop_half(rng, ws, hs, size)
+    cx = rng.uniform(half, ws - 1 - half)
+    cy = rng.uniform(half, hs - 1 - half)
+    frame = synth.frame_corners(size, size)
+    quad_A = synth.rect(cx, cy, half, half)
+    to_photo_A = synth.homography(frame, quad_A)
+    image_A = synth.warp(photo, to_photo_A, size, size)
+    if rng.random() < ILLUMINATION_SHARE:
+        to_photo_B = to_photo_A
+        night = bool(rng.random() < 0.2)
+        image_B = synth.photometric(image_A, rng, rng.uniform(0.4, 1.0), night)
+    else:
+        strength = rng.uniform(*VIEW_STRENGTH)
+        # shifts relative to the crop as the evaluation's relative to its 0.6 crop
+        span = (2 * half / 0.6, 2 * half / 0.6)
+        quad_B = synth.view_quad(rng, ws, hs, (half, half), strength, (cx, cy), span)
+        to_photo_B = synth.homography(frame, quad_B)
+        image_B = synth.warp(photo, to_photo_B, size, size)
+        if rng.random() < 0.5:
+            image_B = synth.photometric(image_B, rng, 0.2, night=False)
+    H_AB = np.linalg.inv(to_photo_B) @ to_photo_A
+    if rng.random() < 0.5:  # either image may be the changed one
+        image_A, image_B, H_AB = image_B, image_A, np.linalg.inv(H_AB)
+    qA, tB = exact_correspondences(H_AB, size, num_key, rng)
+    qB, tA = exact_correspondences(np.linalg.inv(H_AB), size, num_key, rng)
+    need = min(MIN_POINTS, num_key)
+    if len(qA) < need or len(qB) < need:
+        return None
+    return TrainPair(image_A, image_B, qA, tB, qB, tA)
 
 
 def cell_centres(size: int) -> np.ndarray:
@@ -190,35 +163,13 @@ def exact_correspondences(
     """Up to ``num_key`` source fine-cell centres and their images under ``H_ST`` that fall
     inside the target image."""
     src = cell_centres(size)
-    dst = project(src, H_ST)
+    # H_ST maps OpenCV pixel coordinates (centres at integers, as the warps use them); the
+    # cell centres are in xres's (pixel i covers [i, i + 1)): half a pixel either side
+    dst = project(src - 0.5, H_ST) + 0.5
     ok = np.isfinite(dst).all(axis=1) & (dst >= 0).all(axis=1) & (dst < size).all(axis=1)
     idx = np.flatnonzero(ok)
     idx = rng.permutation(idx)[:num_key]
     return src[idx], dst[idx]
-
-
-def synthetic_pair(
-    photo: np.ndarray, rng: np.random.Generator, size: int, num_key: int
-) -> TrainPair | None:
-    """One pair from a photograph, or None when too few correspondences survive."""
-    import cv2
-
-    hs, ws = photo.shape[:2]
-    quad_A, quad_B = _quads(rng, ws, hs)
-    frame = _frame(size).astype(np.float32)
-    to_photo_A = cv2.getPerspectiveTransform(frame, quad_A.astype(np.float32)).astype(np.float64)
-    to_photo_B = cv2.getPerspectiveTransform(frame, quad_B.astype(np.float32)).astype(np.float64)
-    H_AB = np.linalg.inv(to_photo_B) @ to_photo_A
-    image_A = photometric(_warp(photo, to_photo_A, size), rng, 0.3)
-    image_B = photometric(_warp(photo, to_photo_B, size), rng, rng.uniform(0.3, 1.0))
-    if rng.random() < 0.5:  # either image may be the "harder" one
-        image_A, image_B, H_AB = image_B, image_A, np.linalg.inv(H_AB)
-    qA, tB = exact_correspondences(H_AB, size, num_key, rng)
-    qB, tA = exact_correspondences(np.linalg.inv(H_AB), size, num_key, rng)
-    need = min(MIN_POINTS, num_key)
-    if len(qA) < need or len(qB) < need:
-        return None
-    return TrainPair(image_A, image_B, qA, tB, qB, tA)
 
 
 # -- MegaDepth format --------------------------------------------------------------------
