@@ -2,12 +2,26 @@
 
 from __future__ import annotations
 
+import json
+
 import cv2
 import numpy as np
 import pytest
 import torch
+from cli_helpers import one_line_error, run
 
+from xres.model.checkpoint import load_checkpoint
 from xres.train import data as tdata
+from xres.train.loop import (
+    TrainConfig,
+    batch_loss,
+    build_model,
+    build_optimiser,
+    load_backbone_weights,
+    map_torchvision_resnet,
+    set_train_mode,
+    train,
+)
 from xres.train.loss import bilinear_target, query_cells, target_distribution
 
 TINY = {
@@ -150,3 +164,258 @@ def test_hill_shade_of_planes():
         shade = hill_shade(elevation)
         assert shade.shape == (8, 8, 3)
         assert (shade == np.floor(255 * light + 0.5)).all(), name
+
+
+# -- loss and training -------------------------------------------------------------------
+def test_loss_decreases_on_one_fixed_pair():
+    torch.manual_seed(0)
+    cfg = TrainConfig(**TINY)
+    pair = tdata.SyntheticPairs(tdata.photo_split()[0][:1], 64, 32).sample(np.random.default_rng(1))
+    model = build_model(cfg)
+    opt, _ = build_optimiser(model, cfg)
+    set_train_mode(model, cfg)
+    losses = []
+    for _ in range(6):
+        opt.zero_grad()
+        loss = batch_loss(model, [pair], torch.device("cpu"))
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0] * 0.9, losses
+
+
+def test_frozen_backbone_trains_only_the_fpn():
+    cfg = TrainConfig(**{**TINY, "train_backbone": False})
+    model = build_model(cfg)
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    assert trainable and all("extractor_list" not in n for n in trainable)
+    assert any("fine_layer_block" in n for n in trainable)
+
+
+def _state(path):
+    return load_checkpoint(path).model.state_dict()
+
+
+def test_training_is_deterministic_and_resume_continues(tmp_path):
+    cfg = TrainConfig(**{**TINY, "epochs": 2})
+    train(cfg, tmp_path / "a")
+    train(cfg, tmp_path / "b")
+    sa, sb = _state(tmp_path / "a" / "epoch_002.pt"), _state(tmp_path / "b" / "epoch_002.pt")
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    # interrupted after epoch 1, then resumed: the same epoch-2 model
+    first = train(cfg, tmp_path / "c", epochs=1)
+    assert first.epoch == 1 and not (tmp_path / "c" / "epoch_002.pt").exists()
+    one_line_error(run("train", "--resume", tmp_path / "c", "--lr", 0.1), "drop --lr")
+    r = run("train", "--resume", tmp_path / "c")
+    assert r.exit_code == 0, r.output
+    sc = _state(tmp_path / "c" / "epoch_002.pt")
+    assert all(torch.allclose(sa[k].float(), sc[k].float(), atol=1e-6) for k in sa)
+    log = (tmp_path / "c" / "log.txt").read_text()
+    assert "epoch 1 train_loss" in log and "epoch 2 train_loss" in log
+    assert (tmp_path / "c" / "best.pt").is_file()
+    meta = load_checkpoint(tmp_path / "c" / "epoch_002.pt").meta
+    assert meta["epoch"] == 2 and meta["val_loss"] > 0
+
+
+def test_cli_train_synthetic_writes_a_run(tmp_path):
+    out = tmp_path / "run"
+    r = run(
+        "train",
+        "--out",
+        out,
+        "--image-size",
+        64,
+        "--batch-size",
+        1,
+        "--iterations",
+        1,
+        "--epochs",
+        1,
+        "--val-count",
+        1,
+        "--num-key",
+        8,
+        "--seed",
+        5,
+    )
+    assert r.exit_code == 0, r.output
+    assert {"train.json", "log.txt", "epoch_001.pt", "best.pt", "state.pt"} <= {
+        p.name for p in out.iterdir()
+    }
+    saved = json.loads((out / "train.json").read_text())
+    assert saved["config"]["seed"] == 5 and saved["config"]["image_size"] == 64
+    one_line_error(run("train", "--out", out), "not empty")
+    one_line_error(run("train", "--resume", tmp_path / "nowhere"), "not found")
+
+
+def test_config_file_in_the_official_layout(tmp_path, reference_dir):
+    from xres.train.loop import config_from_file
+
+    settings = config_from_file(reference_dir / "xrcnet.json")
+    cfg = TrainConfig.from_dict(settings)
+    assert (cfg.image_size, cfg.num_key, cfg.batch_size, cfg.epochs) == (400, 128, 64, 40)
+    assert (cfg.optimizer, cfg.lr, cfg.milestones) == ("sgd", 0.01, (5, 10, 15))
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"image_size": 64, "colour": 1}))
+    one_line_error(run("train", "--out", tmp_path / "x", "--config-file", bad), "colour")
+
+
+# -- MegaDepth format --------------------------------------------------------------------
+@pytest.fixture
+def megadepth(tmp_path):
+    images = tmp_path / "images"
+    (images / "scene").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for name, (h, w) in {"a.png": (48, 96), "b.png": (64, 64)}.items():
+        cv2.imwrite(str(images / "scene" / name), rng.integers(0, 255, (h, w, 3), np.uint8))
+    pairs = tmp_path / "pairs.txt"
+    lines = [
+        "scene/a.png scene/b.png 48 24 32 32 0 0 10 10 95 47 63 63",
+        "scene/b.png scene/a.png 32 32 48 24 200 5 1 1",
+    ]
+    pairs.write_text("\n".join(lines) + "\n")
+    return pairs, images
+
+
+def test_megadepth_pairs_are_parsed_and_scaled(megadepth):
+    pairs, images = megadepth
+    lines = tdata.read_pairs_file(pairs)
+    assert [(p.line, p.image_1, len(p.points)) for p in lines] == [
+        (1, "scene/a.png", 3),
+        (2, "scene/b.png", 2),
+    ]
+    source = tdata.MegaDepthPairs(pairs, images, 32, num_key=8)
+    p = source.get(0, np.random.default_rng(0))
+    assert p.image_A.shape == p.image_B.shape == (32, 32, 3)
+    order = np.argsort(p.queries_A[:, 0])
+    # a.png is 96x48 -> x / 3, y * 2 / 3; b.png is 64x64 -> / 2
+    assert np.allclose(p.queries_A[order], [[0, 0], [16, 16], [95 / 3, 47 * 32 / 48]])
+    assert np.allclose(p.targets_B[order], [[5, 5], [16, 16], [31.5, 31.5]])
+    assert np.array_equal(p.queries_B, p.targets_B)
+    q = source.get(1, np.random.default_rng(0))  # x = 200 lies outside b.png: dropped
+    assert len(q.queries_A) == 1
+
+
+def test_cli_train_on_a_pairs_file(tmp_path, megadepth):
+    pairs, images = megadepth
+    r = run(
+        "train",
+        "--out",
+        tmp_path / "run",
+        "--pairs",
+        pairs,
+        "--images",
+        images,
+        "--image-size",
+        32,
+        "--epochs",
+        1,
+        "--num-key",
+        4,
+        "--batch-size",
+        1,
+    )
+    assert r.exit_code == 0, r.output
+    assert "1 training / 1 validation pairs" in (tmp_path / "run" / "log.txt").read_text()
+
+
+@pytest.mark.parametrize(
+    "content, needles",
+    [
+        ("a.png b.png 1 2 3\n", [":1:", "5 field"]),
+        ("# comment\na.png b.png 1 2 3 4\na.png b.png 1 2 3 x\n", [":3:", "'x' is not a number"]),
+        ("a.png b.png 1 2 3 4 5 6\n", [":1:", "multiple of 4"]),
+        ("\n", ["has no pairs"]),
+    ],
+)
+def test_bad_pairs_lines_name_the_line(tmp_path, megadepth, content, needles):
+    _, images = megadepth
+    bad = tmp_path / "bad.txt"
+    bad.write_text(content)
+    one_line_error(
+        run("train", "--out", tmp_path / "r", "--pairs", bad, "--images", images), *needles
+    )
+
+
+def test_missing_pairs_file_images_dir_and_image(tmp_path, megadepth):
+    pairs, images = megadepth
+    one_line_error(
+        run("train", "--out", tmp_path / "r", "--pairs", tmp_path / "none.txt", "--images", images),
+        "pairs file not found",
+    )
+    one_line_error(
+        run("train", "--out", tmp_path / "r", "--pairs", pairs, "--images", tmp_path / "noimg"),
+        "images folder not found",
+    )
+    one_line_error(run("train", "--out", tmp_path / "r", "--pairs", pairs), "--images")
+    missing = tmp_path / "missing.txt"
+    missing.write_text("scene/a.png scene/zzz.png 1 1 2 2\n")
+    one_line_error(
+        run("train", "--out", tmp_path / "r", "--pairs", missing, "--images", images),
+        "missing.txt:1",
+        "scene/zzz.png",
+    )
+
+
+# -- backbone weights --------------------------------------------------------------------
+def _torchvision_layout(model) -> dict:
+    names = {
+        "0.0.": "conv1.",
+        "0.1.": "bn1.",
+        "0.4.": "layer1.",
+        "1.0.": "layer2.",
+        "2.0.": "layer3.",
+    }
+    out = {}
+    for key, value in model.state_dict().items():
+        if key.startswith("FeatureExtraction.extractor_list."):
+            rest = key[len("FeatureExtraction.extractor_list.") :]
+            src = next(s for s in names if rest.startswith(s))
+            out[names[src] + rest[len(src) :]] = value.clone()
+    return out
+
+
+def test_backbone_weights_map_from_torchvision_layout(tmp_path):
+    torch.manual_seed(1)
+    donor = build_model(TrainConfig(**TINY))
+    state = _torchvision_layout(donor)
+    assert "conv1.weight" in state and "layer1.0.conv1.weight" in state
+    assert "layer3.1.bn2.running_var" in state
+    state["layer4.0.conv1.weight"] = torch.zeros(512, 256, 3, 3)  # ignored
+    state["fc.weight"] = torch.zeros(1000, 512)
+    path = tmp_path / "resnet18.pth"
+    torch.save(state, path)
+    assert set(map_torchvision_resnet(state)) <= set(donor.state_dict())
+    torch.manual_seed(2)
+    model = build_model(TrainConfig(**{**TINY, "backbone_weights": str(path)}))
+    mine, theirs = model.state_dict(), donor.state_dict()
+    for key in theirs:
+        if "extractor_list" in key:
+            assert torch.equal(mine[key], theirs[key]), key
+    assert not torch.equal(
+        mine["FeatureExtraction.fine_layer_block.weight"],
+        theirs["FeatureExtraction.fine_layer_block.weight"],
+    )
+    del state["layer2.0.conv1.weight"]
+    torch.save(state, path)
+    with pytest.raises(ValueError, match="missing 1 weights.*layer2.0.conv1.weight"):
+        load_backbone_weights(build_model(TrainConfig(**TINY)), path)
+    one_line_error(
+        run("train", "--out", tmp_path / "r", "--backbone-weights", tmp_path / "none.pth"),
+        "backbone weights not found",
+    )
+
+
+def test_ship_writes_an_fp16_checkpoint_with_config_and_log(tmp_path):
+    from xres.model.checkpoint import read_checkpoint_file
+    from xres.train.ship import ship
+
+    train(TrainConfig(**TINY), tmp_path / "run", command="xres train --test")
+    target = ship(tmp_path / "run", tmp_path / "assets")
+    raw = read_checkpoint_file(target)
+    assert raw["state_dict"]["FeatureExtraction.fine_layer_block.weight"].dtype == torch.float16
+    loaded = load_checkpoint(target)
+    assert loaded.meta["epoch"] == 1 and "not the paper's weights" in loaded.meta["note"]
+    info = json.loads((tmp_path / "assets" / "xres_demo.json").read_text())
+    assert info["command"] == "xres train --test" and info["train_config"]["image_size"] == 64
+    assert "epoch 1 train_loss" in (tmp_path / "assets" / "xres_demo_log.txt").read_text()
