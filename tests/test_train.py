@@ -419,3 +419,60 @@ def test_ship_writes_an_fp16_checkpoint_with_config_and_log(tmp_path):
     info = json.loads((tmp_path / "assets" / "xres_demo.json").read_text())
     assert info["command"] == "xres train --test" and info["train_config"]["image_size"] == 64
     assert "epoch 1 train_loss" in (tmp_path / "assets" / "xres_demo_log.txt").read_text()
+
+
+# -- validation by the evaluation's MMA --------------------------------------------------
+@pytest.mark.parametrize(
+    "record, score",
+    [
+        ({"val_loss": 0.5}, 0.5),
+        ({"val_loss": 0.5, "val_mma": {}}, 0.5),
+        (
+            {"val_loss": 0.5, "val_mma": {"320": {"area": {"overall": 2.0}}}},
+            -2.0,
+        ),
+        (
+            {
+                "val_loss": 0.5,
+                "val_mma": {"320": {"area": {"overall": 2.0}}, "640": {"area": {"overall": 3.0}}},
+            },
+            -2.5,
+        ),
+    ],
+    ids=["loss", "empty-mma", "one-resolution", "mean-of-two"],
+)
+def test_best_epoch_score(record, score):
+    from xres.train.loop import validation_score
+
+    assert validation_score(record) == score
+
+
+def test_validation_sequences_are_the_evaluations_generator_on_validation_photos():
+    from xres.data.synthetic import sequence_images
+    from xres.train import validate
+    from xres.train.photos import load
+
+    pairs = validate.validation_pairs(("coins",), size=96)
+    assert [p.split for p in pairs] == ["i"] * 5 + ["v"] * 5
+    rng = np.random.default_rng([validate.VAL_SEED, 0, ord("v")])
+    images, Hs = sequence_images("v", load("coins"), rng, 96)
+    assert np.array_equal(pairs[5].image_A, images[0])
+    assert np.array_equal(pairs[9].image_B, images[5]) and np.array_equal(pairs[9].H, Hs[4])
+    assert all(np.array_equal(p.H, np.eye(3)) for p in pairs[:5])
+
+
+def test_training_logs_per_split_validation_mma_and_keeps_the_best_area(tmp_path):
+    cfg = TrainConfig(**{**TINY, "epochs": 2, "val_resolutions": (64, 96)})
+    state = train(cfg, tmp_path / "r")
+    lines = [json.loads(x) for x in (tmp_path / "r" / "val_mma.jsonl").read_text().splitlines()]
+    assert [x["epoch"] for x in lines] == [1, 2]
+    for x in lines:
+        for res in ("64", "96"):
+            assert set(x[res]["area"]) == set(x[res]["mma3"]) == {"i", "v", "overall"}
+            assert 0 <= x[res]["area"]["v"] <= 5
+    means = [(x["64"]["area"]["overall"] + x["96"]["area"]["overall"]) / 2 for x in lines]
+    best = int(np.argmax(means)) + 1
+    assert load_checkpoint(tmp_path / "r" / "best.pt").meta["epoch"] == best
+    assert state.best == pytest.approx(-max(means))
+    log = (tmp_path / "r" / "log.txt").read_text()
+    assert "64px area i" in log and "96px area i" in log

@@ -13,15 +13,26 @@ from xres.cli._errors import one_line_errors
 _OPTION = {"val_pairs": "--val-count", "train_backbone": "--train-backbone/--freeze-backbone"}
 
 
-def _milestones(ctx, param, value):
-    if value is None:
-        return None
-    try:
-        return tuple(int(v) for v in value.split(",") if v.strip())
-    except ValueError:
-        raise click.BadParameter(
-            f"expected comma-separated epoch numbers like 5,10,15, got {value!r}"
-        ) from None
+def _int_list(example: str):
+    def parse(ctx, param, value):
+        if value is None:
+            return None
+        try:
+            return tuple(int(v) for v in value.split(",") if v.strip())
+        except ValueError:
+            raise click.BadParameter(f"expected comma-separated {example}, got {value!r}") from None
+
+    return parse
+
+
+_milestones = _int_list("epoch numbers like 5,10,15")
+
+
+def _best_note(state, folder: Path) -> str:
+    last = state.history[-1] if state.history else {}
+    if last.get("val_mma"):  # best.pt by the validation area (RunState.best is minus it)
+        return f"best mean validation area {-state.best:.3f} -> {folder / 'best.pt'}"
+    return f"best validation loss {state.best:.6f} -> {folder / 'best.pt'}"
 
 
 @click.command("train")
@@ -112,6 +123,13 @@ def _milestones(ctx, param, value):
     help="Synthetic validation pairs [default: 32].",
 )
 @click.option(
+    "--val-resolutions",
+    callback=_int_list("resolutions like 320,640"),
+    default=None,
+    help="Per-split validation MMA at these resolutions each epoch (synthetic data; "
+    "best.pt by its area) [default: none].",
+)
+@click.option(
     "--train-backbone/--freeze-backbone",
     default=None,
     help="Train the ResNet too, or only the FPN layers [default: frozen].",
@@ -160,10 +178,7 @@ def command(
         state = train(
             cfg, resume, resume=True, command=command_line, device=dev, progress=progress, log=note
         )
-        note(
-            f"finished epoch {state.epoch}; best validation loss {state.best:.6f} -> "
-            f"{resume / 'best.pt'}"
-        )
+        note(f"finished epoch {state.epoch}; {_best_note(state, resume)}")
         return
     if out is None:
         raise XresError("missing --out DIR (the run folder), or --resume DIR")
@@ -188,6 +203,4 @@ def command(
             settings[key] = str(value) if isinstance(value, Path) else value
     cfg = TrainConfig.from_dict(settings).validate()
     state = train(cfg, out, command=command_line, device=dev, progress=progress, log=note)
-    note(
-        f"finished epoch {state.epoch}; best validation loss {state.best:.6f} -> {out / 'best.pt'}"
-    )
+    note(f"finished epoch {state.epoch}; {_best_note(state, out)}")

@@ -4,9 +4,13 @@ Run folder ``OUT``:
 
 - ``train.json``: the settings and the command line (read back by ``--resume``);
 - ``epoch_NNN.pt``: xres checkpoints (fp32) after each epoch, ``meta`` holds the losses;
-- ``best.pt``: the epoch with the lowest validation loss so far;
+- ``best.pt``: the best epoch so far: with ``val_resolutions`` (synthetic data) the highest
+  validation area (overall, mean over those resolutions), else the lowest validation loss;
 - ``state.pt``: model, optimiser and schedule after the last finished epoch (for resume);
-- ``log.txt``: one plain-text line per epoch (train and validation loss, lr, seconds).
+- ``log.txt``: one plain-text line per epoch (train and validation loss, lr, seconds, and the
+  per-split validation areas when measured);
+- ``val_mma.jsonl``: with ``val_resolutions``, one JSON line per epoch: MMA@3 and area per
+  split (``i``, ``v``, ``overall``) at each resolution (:mod:`xres.train.validate`).
 
 Determinism: ``torch.manual_seed(seed)`` before the model is built, deterministic algorithms,
 and every batch drawn from ``numpy.random.default_rng([seed, epoch, iteration])`` (validation
@@ -54,6 +58,7 @@ class TrainConfig:
     epochs: int = 40
     iterations: int = 100  # batches per epoch (synthetic; a pairs file: all its pairs)
     val_pairs: int = 32
+    val_resolutions: tuple[int, ...] = ()  # per-split validation MMA at these (synthetic)
     train_backbone: bool = False
     seed: int = 1
     dataset: str = "synthetic"
@@ -82,12 +87,18 @@ class TrainConfig:
             raise XresError(f"unknown dataset {self.dataset!r}: not in {{synthetic, megadepth}}")
         if self.dataset == "megadepth" and not (self.pairs and self.images):
             raise XresError("a pairs file needs both --pairs FILE and --images DIR")
+        if any(r < 64 or r % 16 for r in self.val_resolutions):
+            raise XresError(
+                f"val-resolutions must be multiples of 16 of at least 64 px, got "
+                f"{','.join(map(str, self.val_resolutions))}"
+            )
         return self
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d.pop("extra")
         d["milestones"] = list(self.milestones)
+        d["val_resolutions"] = list(self.val_resolutions)
         return d
 
     @classmethod
@@ -100,16 +111,21 @@ class TrainConfig:
                 f"{', '.join(sorted(known))}"
             )
         d = dict(d)
-        if "milestones" in d:
-            values = d["milestones"]
+        for name, example in (
+            ("milestones", "epoch numbers like [5, 10, 15]"),
+            ("val_resolutions", "resolutions like [320, 640]"),
+        ):
+            if name not in d:
+                continue
+            values = d[name]
             if not isinstance(values, (list, tuple)) or not all(_is_type(m, int) for m in values):
                 raise XresError(
-                    f"training setting milestones must be a list of epoch "
-                    f"numbers like [5, 10, 15], got {values!r}"
+                    f"training setting {name} must be a list of {example}, got {values!r}"
                 )
-            d["milestones"] = tuple(int(m) for m in values)
+            d[name] = tuple(int(m) for m in values)
+        lists = ("milestones", "val_resolutions")
         for f in fields(cls):
-            if f.name in d and f.name != "milestones" and not _is_type(d[f.name], f.type):
+            if f.name in d and f.name not in lists and not _is_type(d[f.name], f.type):
                 raise XresError(
                     f"training setting {f.name} must be {_TYPE_WORDS[f.type]}, got {d[f.name]!r}"
                 )
@@ -395,8 +411,17 @@ def validation_loss(
 @dataclass
 class RunState:
     epoch: int = 0  # epochs finished
-    best: float = math.inf
+    best: float = math.inf  # the lowest validation loss, or minus the highest area
     history: list = field(default_factory=list)
+
+
+def validation_score(record: dict) -> float:
+    """What ``best.pt`` minimises: minus the mean overall validation area when measured
+    (what the evaluation reports), else the validation loss."""
+    mma = record.get("val_mma")
+    if mma:
+        return -sum(r["area"]["overall"] for r in mma.values()) / len(mma)
+    return record["val_loss"]
 
 
 def write_run_config(out: Path, cfg: TrainConfig, command: str) -> None:
@@ -464,6 +489,12 @@ def train(
     out = Path(out)
     set_determinism(cfg.seed)
     sources = Sources(cfg)
+    val_mma_pairs = None
+    if cfg.val_resolutions and cfg.dataset == "synthetic":
+        from xres.train.data import photo_split
+        from xres.train.validate import validation_pairs
+
+        val_mma_pairs = validation_pairs(photo_split()[1])
     model = build_model(cfg).to(device)
     opt, sched = build_optimiser(model, cfg)
     state = RunState()
@@ -495,18 +526,20 @@ def train(
                 advance(1, f"epoch {epoch}/{cfg.epochs} loss {running / (it + 1):.4f}")
         train_loss = running / sources.iterations
         val_loss = validation_loss(model, sources, cfg, device)
+        record = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr}
+        if val_mma_pairs is not None:
+            from xres.train.validate import validation_mma
+
+            mma = validation_mma(model, val_mma_pairs, cfg.val_resolutions, device=device)
+            record["val_mma"] = {str(k): v for k, v in mma.items()}
+            _append(out / "val_mma.jsonl", json.dumps({"epoch": epoch, **mma}) + "\n")
         sched.step()
         seconds = time.perf_counter() - start
-        is_best = val_loss < state.best
-        state.best = min(state.best, val_loss)
+        record["seconds"] = round(seconds, 1)
+        score = validation_score(record)
+        is_best = score < state.best
+        state.best = min(state.best, score)
         state.epoch = epoch
-        record = {
-            "epoch": epoch,
-            "train_loss": train_loss,
-            "val_loss": val_loss,
-            "lr": lr,
-            "seconds": round(seconds, 1),
-        }
         state.history.append(record)
         meta = {"trained_by": "xres train", **record, "train_config": cfg.to_dict()}
         save_xres_checkpoint(out / f"epoch_{epoch:03d}.pt", model, meta)
@@ -524,10 +557,12 @@ def train(
             out / "state.pt.tmp",
         )
         (out / "state.pt.tmp").replace(out / "state.pt")
-        line = (
-            f"epoch {epoch} train_loss {train_loss:.6f} val_loss {val_loss:.6f} lr {lr:.3g} "
-            f"seconds {seconds:.1f}{' best' if is_best else ''}"
-        )
+        line = f"epoch {epoch} train_loss {train_loss:.6f} val_loss {val_loss:.6f} lr {lr:.3g} "
+        if val_mma_pairs is not None:
+            from xres.train.validate import format_mma
+
+            line += format_mma(mma) + " "
+        line += f"seconds {seconds:.1f}{' best' if is_best else ''}"
         _append(out / "log.txt", line + "\n")
         if log:
             log(line)
