@@ -476,3 +476,43 @@ def test_training_logs_per_split_validation_mma_and_keeps_the_best_area(tmp_path
     assert state.best == pytest.approx(-max(means))
     log = (tmp_path / "r" / "log.txt").read_text()
     assert "64px area i" in log and "96px area i" in log
+
+
+# -- the coarse head: its own learning rate, and epochs that train it alone ---------------
+def test_coarse_head_epochs_train_only_the_coarse_head_then_everything(tmp_path):
+    cfg = TrainConfig(**{**TINY, "epochs": 2, "coarse_head_lr": 1e-2, "coarse_head_epochs": 1})
+    torch.manual_seed(cfg.seed)
+    init = build_model(cfg).state_dict()
+    train(cfg, tmp_path / "r")
+    e1 = _state(tmp_path / "r" / "epoch_001.pt")
+    e2 = _state(tmp_path / "r" / "epoch_002.pt")
+    changed = {k for k in init if not torch.equal(init[k].float(), e1[k].float())}
+    assert changed == {
+        "FeatureExtraction.coarse_layer_block.weight",
+        "FeatureExtraction.coarse_layer_block.bias",
+    }  # BatchNorm statistics included: the frozen parts ran in eval mode
+    assert not torch.equal(
+        e1["FeatureExtraction.fine_layer_block.weight"].float(),
+        e2["FeatureExtraction.fine_layer_block.weight"].float(),
+    )
+
+
+@pytest.mark.parametrize(
+    "settings, lrs",
+    [({}, [1e-3]), ({"coarse_head_lr": 1e-2}, [1e-2, 1e-3])],
+    ids=["one-group", "coarse-head-group"],
+)
+def test_parameter_groups(settings, lrs):
+    from xres.train.loop import parameter_groups
+
+    cfg = TrainConfig(**{**TINY, **settings})
+    model = build_model(cfg)
+    groups = parameter_groups(model, cfg)
+    assert [g["lr"] for g in groups] == lrs
+    assert sum(len(g["params"]) for g in groups) == len(list(model.parameters()))
+    if len(groups) == 2:
+        head = dict(model.named_parameters())
+        assert [id(p) for p in groups[0]["params"]] == [
+            id(head["FeatureExtraction.coarse_layer_block.weight"]),
+            id(head["FeatureExtraction.coarse_layer_block.bias"]),
+        ]

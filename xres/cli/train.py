@@ -102,6 +102,18 @@ def _best_note(state, folder: Path) -> str:
 )
 @click.option("--lr", type=float, default=None, help="Learning rate [default: 0.01].")
 @click.option(
+    "--coarse-head-lr",
+    type=float,
+    default=None,
+    help="Learning rate of the coarse head (last 1/16 convolution) [default: --lr].",
+)
+@click.option(
+    "--coarse-head-epochs",
+    type=int,
+    default=None,
+    help="First epochs that train the coarse head alone [default: 0].",
+)
+@click.option(
     "--milestones",
     callback=_milestones,
     default=None,

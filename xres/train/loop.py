@@ -52,6 +52,8 @@ class TrainConfig:
     batch_size: int = 4
     optimizer: str = "sgd"
     lr: float = 0.01
+    coarse_head_lr: float | None = None  # lr of the coarse head (default: lr); see below
+    coarse_head_epochs: int = 0  # first epochs that train the coarse head alone
     momentum: float = 0.9
     milestones: tuple[int, ...] = (5, 10, 15)
     gamma: float = 0.5
@@ -76,6 +78,8 @@ class TrainConfig:
         tdata.check_size(self.image_size)
         if self.optimizer not in OPTIMISERS:
             raise XresError(f"unknown optimiser {self.optimizer!r}: not in {{sgd, adam}}")
+        if self.coarse_head_epochs < 0:
+            raise XresError(f"coarse-head-epochs must be 0 or more, got {self.coarse_head_epochs}")
         for name in ("num_key", "batch_size", "epochs", "iterations", "val_pairs"):
             if getattr(self, name) < 1:
                 raise XresError(
@@ -83,6 +87,8 @@ class TrainConfig:
                 )
         if not self.lr > 0:
             raise XresError(f"lr must be positive, got {self.lr}")
+        if self.coarse_head_lr is not None and not self.coarse_head_lr > 0:
+            raise XresError(f"coarse-head-lr must be positive, got {self.coarse_head_lr}")
         if self.dataset not in ("synthetic", "megadepth"):
             raise XresError(f"unknown dataset {self.dataset!r}: not in {{synthetic, megadepth}}")
         if self.dataset == "megadepth" and not (self.pairs and self.images):
@@ -138,6 +144,7 @@ _TYPE_WORDS = {
     "bool": "true or false",
     "str": "a text",
     "str | None": "a text or null",
+    "float | None": "a number or null",
 }
 
 
@@ -154,6 +161,8 @@ def _is_type(value, kind) -> bool:
         return isinstance(value, str)
     if kind == "str | None":
         return value is None or isinstance(value, str)
+    if kind == "float | None":
+        return value is None or _is_type(value, "float")
     return True
 
 
@@ -314,16 +323,45 @@ def build_model(cfg: TrainConfig) -> XRCNet:
     return model
 
 
-def set_train_mode(model: XRCNet, cfg: TrainConfig) -> None:
+def set_train_mode(model: XRCNet, cfg: TrainConfig, epoch: int | None = None) -> None:
     """Trainable parts in train mode; a frozen backbone keeps its BatchNorm statistics (the
-    official ``FeatureExtraction.eval()``)."""
+    official ``FeatureExtraction.eval()``). During the first ``coarse_head_epochs`` epochs
+    only the coarse head trains (everything else frozen, BatchNorm statistics kept)."""
+    if epoch is not None and epoch <= cfg.coarse_head_epochs:
+        model.eval()
+        for name, p in model.named_parameters():
+            p.requires_grad_(name.startswith(COARSE_HEAD))
+        return
+    if epoch is not None:
+        for name, p in model.named_parameters():
+            p.requires_grad_(cfg.train_backbone or not _in_backbone(name))
     model.train()
     if not cfg.train_backbone:
         model.FeatureExtraction.extractor_list.eval()
 
 
+def _in_backbone(name: str) -> bool:
+    return name.startswith("FeatureExtraction.extractor_list.")
+
+
+COARSE_HEAD = "FeatureExtraction.coarse_layer_block."
+
+
+def parameter_groups(model: XRCNet, cfg: TrainConfig) -> list[dict]:
+    """The trainable parameters, the coarse head (the last convolution of the 1/16 features,
+    which nothing else reads) in its own group when ``coarse_head_lr`` is set: the coarse
+    stage limits the viewpoint pairs, and this layer alone can learn it fast without
+    disturbing the fine features (docs/training.md)."""
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    if cfg.coarse_head_lr is None:
+        return [{"params": [p for _, p in named], "lr": cfg.lr}]
+    head = [p for n, p in named if n.startswith(COARSE_HEAD)]
+    rest = [p for n, p in named if not n.startswith(COARSE_HEAD)]
+    return [{"params": head, "lr": cfg.coarse_head_lr}, {"params": rest, "lr": cfg.lr}]
+
+
 def build_optimiser(model: XRCNet, cfg: TrainConfig):
-    params = [p for p in model.parameters() if p.requires_grad]
+    params = parameter_groups(model, cfg)
     if cfg.optimizer == "adam":
         opt = torch.optim.Adam(params, lr=cfg.lr)
     else:
@@ -512,9 +550,9 @@ def train(
     last = cfg.epochs if epochs is None else min(epochs, cfg.epochs)
     for epoch in range(state.epoch + 1, last + 1):
         start = time.perf_counter()
-        set_train_mode(model, cfg)
+        set_train_mode(model, cfg, epoch)
         running = 0.0
-        lr = opt.param_groups[0]["lr"]
+        lr = opt.param_groups[-1]["lr"]  # the main group's (the coarse head's is first)
         with _bar(progress, sources.iterations, f"epoch {epoch}/{cfg.epochs}") as advance:
             for it in range(sources.iterations):
                 pairs = sources.train_batch(cfg, epoch, it)
