@@ -13,11 +13,39 @@ from xres.regression import compare, measure
 TINY = {"sequences": 2, "seed": 3, "size": 256, "resolutions": [256], "top": 500}
 
 
-def test_compare_flags_only_a_fall_beyond_the_tolerance():
-    assert compare({320: 2.95}, {"320": 3.0}, 0.1) == []
-    assert compare({320: 3.5}, {"320": 3.0}, 0.1) == []
-    assert "320 px" in compare({320: 2.85}, {"320": 3.0}, 0.1)[0]
-    assert "not measured" in compare({}, {"320": 3.0}, 0.1)[0]
+RECORD = {"320": {"i": 4.0, "v": 3.0, "overall": 3.5}}
+
+
+@pytest.mark.parametrize(
+    "measured, expected",
+    [
+        ({320: {"i": 3.95, "v": 2.95, "overall": 3.45}}, []),
+        ({320: {"i": 4.5, "v": 3.5, "overall": 4.0}}, []),
+        (
+            {320: {"i": 4.5, "v": 2.85, "overall": 3.6}},
+            ["320 px: viewpoint area 2.850 < recorded 3.000 - 0.1"],
+        ),
+        (
+            {320: {"i": 3.8, "v": 3.0, "overall": 3.3}},
+            [
+                "320 px: illumination area 3.800 < recorded 4.000 - 0.1",
+                "320 px: overall area 3.300 < recorded 3.500 - 0.1",
+            ],
+        ),
+        ({320: {"i": 4.0, "overall": 3.5}}, ["320 px: viewpoint area not measured"]),
+        ({}, ["320 px: not measured"]),
+    ],
+    ids=["within", "above", "viewpoint-fell", "two-fell", "split-missing", "res-missing"],
+)
+def test_compare_flags_each_split_that_fell_beyond_the_tolerance(measured, expected):
+    assert compare(measured, RECORD, 0.1) == expected
+
+
+def test_compare_reads_an_overall_only_record():
+    assert compare({320: {"i": 1.0, "v": 1.0, "overall": 2.95}}, {"320": 3.0}, 0.1) == []
+    assert compare({320: 2.85}, {"320": 3.0}, 0.1) == [
+        "320 px: overall area 2.850 < recorded 3.000 - 0.1"
+    ]
 
 
 @pytest.mark.slow
