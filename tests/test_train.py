@@ -410,7 +410,8 @@ def test_ship_writes_an_fp16_checkpoint_with_config_and_log(tmp_path):
     from xres.model.checkpoint import read_checkpoint_file
     from xres.train.ship import ship
 
-    train(TrainConfig(**TINY), tmp_path / "run", command="xres train --test")
+    cfg = TrainConfig(**{**TINY, "val_resolutions": (64,)})
+    train(cfg, tmp_path / "run", command="xres train --test")
     target = ship(tmp_path / "run", tmp_path / "assets")
     raw = read_checkpoint_file(target)
     assert raw["state_dict"]["FeatureExtraction.fine_layer_block.weight"].dtype == torch.float16
@@ -419,6 +420,19 @@ def test_ship_writes_an_fp16_checkpoint_with_config_and_log(tmp_path):
     info = json.loads((tmp_path / "assets" / "xres_demo.json").read_text())
     assert info["command"] == "xres train --test" and info["train_config"]["image_size"] == 64
     assert "epoch 1 train_loss" in (tmp_path / "assets" / "xres_demo_log.txt").read_text()
+    assert set(info["val_mma"]["64"]["area"]) == {"i", "v", "overall"}
+    curves = (tmp_path / "assets" / "xres_demo_val_mma.jsonl").read_text().splitlines()
+    assert json.loads(curves[0])["epoch"] == 1
+    card = (tmp_path / "assets" / "xres_demo_card.md").read_text()
+    for needle in (
+        "xres train --test",
+        "not the paper's weights",
+        "astronaut, coffee",
+        "1 epochs of 2 batches of 2 pairs at 64 px",
+        "64px area i",
+        "What it is not",
+    ):
+        assert needle in card, needle
 
 
 # -- validation by the evaluation's MMA --------------------------------------------------

@@ -3,8 +3,11 @@
     python -m xres.train.ship RUN_DIR [--epoch N] [--assets xres/assets]
 
 Writes ``xres_demo.pt`` (fp16 storage, loaded as fp32), ``xres_demo.json`` (training
-settings, the command, the chosen epoch and its losses) and ``xres_demo_log.txt`` (the run's
-``log.txt``). Default epoch: ``best.pt`` (lowest validation loss).
+settings, the command, the chosen epoch, its losses and validation MMA),
+``xres_demo_log.txt`` (the run's ``log.txt``), ``xres_demo_val_mma.jsonl`` (the per-split
+validation curves, when measured) and ``xres_demo_card.md``, the model card (data, command,
+budget, what it is not). Default epoch: ``best.pt`` (highest validation area when measured,
+else lowest validation loss).
 """
 
 from __future__ import annotations
@@ -20,8 +23,39 @@ from xres.train.loop import read_run_config
 MAX_BYTES = 20 * 1024 * 1024
 NOTE = (
     "small demo model trained on CPU by 'xres train' on synthetic homography pairs of "
-    "scikit-image photographs; not the paper's weights"
+    "photographs shipped with scikit-image and matplotlib and procedural textures; not the "
+    "paper's weights"
 )
+CARD = """# Model card: xres_demo.pt (the demo model, not the paper's weights)
+
+**What it is.** XRCNet's architecture (`{backbone}`, learned consensus off) trained by
+`xres train` from its random initialisation (seed {seed}) on this project's shared 2-core CPU,
+to show `xres sweep` with no arguments doing something meaningful without a download.
+{params} parameters, stored in fp16 ({size_mb:.1f} MB), loaded as fp32.
+
+**Data.** Synthetic pairs with exact correspondences (random homographies and illumination
+changes made by the evaluation set's own generators, `xres.data.synthetic`) of {data}.
+Never the photographs of the synthetic evaluation set ({eval_images}).
+
+**Command.**
+
+    {command}
+
+then `python -m xres.train.ship RUN` (epoch {epoch} of {epochs_run}, `{source}`).
+
+**Budget.** {epochs_run} epochs of {iterations} batches of {batch_size} pairs at {image_size} px
+({steps} batches), {minutes:.0f} minutes of one CPU thread shared with other jobs; the first
+{coarse_head_epochs} epochs train the coarse head alone. Validation per epoch: the evaluation's
+generator on {val_photos}, MMA and area per split ({val_resolutions} px), in
+`xres_demo_val_mma.jsonl` and `xres_demo_log.txt`; this epoch: {val_line}.
+
+**What it is not.** Not the paper's model (that is the official `xrcnet.pth`, trained on
+MegaDepth with an ImageNet backbone); not trained on real scenes or real viewpoint changes;
+its numbers are not comparable with published ones and say nothing about HPatches or InLoc.
+It beats its own random start on the synthetic set and stays below SIFT there (README, "The
+embedded demo model"; `python benchmarks/demo_table.py`). For real results use
+`--checkpoint xrcnet.pth`.
+"""
 
 
 def ship(run: str | Path, assets: str | Path, epoch: int | None = None) -> Path:
@@ -48,11 +82,55 @@ def ship(run: str | Path, assets: str | Path, epoch: int | None = None) -> Path:
             sum(float(line.split("seconds ")[1].split()[0]) for line in _epoch_lines(run)), 1
         ),
         "storage": "fp16",
+        "source": source.name,
         "sha256": file_sha256(target),
     }
+    if meta.get("val_mma"):
+        info["val_mma"] = meta["val_mma"]
     (assets / "xres_demo.json").write_text(json.dumps(info, indent=1) + "\n")
     shutil.copyfile(run / "log.txt", assets / "xres_demo_log.txt")
+    if (run / "val_mma.jsonl").is_file():
+        shutil.copyfile(run / "val_mma.jsonl", assets / "xres_demo_val_mma.jsonl")
+    (assets / "xres_demo_card.md").write_text(card(info, run, loaded.model, target))
     return target
+
+
+def card(info: dict, run: Path, model, target: Path) -> str:
+    """The model card's text from the shipped run's settings and log."""
+    from xres.data.synthetic import EVAL_IMAGES
+    from xres.train.validate import format_mma
+
+    cfg = info["train_config"]
+    data = next(
+        (
+            line.removeprefix("# data: ")
+            for line in (run / "log.txt").read_text().splitlines()
+            if line.startswith("# data: ")
+        ),
+        cfg["dataset"],
+    )
+    val_mma = info.get("val_mma") or {}
+    return CARD.format(
+        backbone=cfg["backbone"],
+        seed=cfg["seed"],
+        params=sum(p.numel() for p in model.parameters()),
+        size_mb=target.stat().st_size / 1e6,
+        data=data,
+        eval_images=", ".join(EVAL_IMAGES),
+        command=info["command"],
+        epoch=info["epoch"],
+        epochs_run=info["epochs_run"],
+        source=info.get("source", "best.pt"),
+        iterations=cfg["iterations"],
+        batch_size=cfg["batch_size"],
+        image_size=cfg["image_size"],
+        steps=info["epochs_run"] * cfg["iterations"],
+        minutes=info["train_seconds"] / 60,
+        coarse_head_epochs=cfg.get("coarse_head_epochs", 0),
+        val_photos=data.split("(validation: ")[-1].rstrip(")") if "validation" in data else "-",
+        val_resolutions=", ".join(map(str, cfg.get("val_resolutions", []))) or "none",
+        val_line=format_mma({int(k): v for k, v in val_mma.items()}) if val_mma else "-",
+    )
 
 
 def _epoch_lines(run: Path) -> list[str]:
