@@ -84,7 +84,7 @@ def main() -> None:
     seed = args.seed
     if seed is None:
         meta = json.loads((demo_checkpoint().parent / "xres_demo.json").read_text())
-        seed = meta["train_config"]["seed"]
+        seed = meta.get("random_start_seed", meta["train_config"]["seed"])
     tmp = Path(tempfile.mkdtemp(prefix="xres-demo-table-"))
     runs_dir = args.runs_dir or tmp / "runs"
     init = random_start(demo, seed, tmp / "random_init.pt")

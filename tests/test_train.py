@@ -530,3 +530,39 @@ def test_parameter_groups(settings, lrs):
             id(head["FeatureExtraction.coarse_layer_block.weight"]),
             id(head["FeatureExtraction.coarse_layer_block.bias"]),
         ]
+
+
+def test_heads_only_trains_the_two_heads_and_keeps_batchnorm_statistics(tmp_path):
+    cfg = TrainConfig(**{**TINY, "heads_only": True})
+    torch.manual_seed(cfg.seed)
+    init = build_model(cfg).state_dict()
+    train(cfg, tmp_path / "r")
+    e1 = _state(tmp_path / "r" / "epoch_001.pt")
+    changed = {k for k in init if not torch.equal(init[k].float(), e1[k].float())}
+    assert changed == {
+        f"FeatureExtraction.{h}_layer_block.{w}"
+        for h in ("fine", "coarse")
+        for w in ("weight", "bias")
+    }
+
+
+def test_init_checkpoint_starts_from_its_weights(tmp_path):
+    train(TrainConfig(**TINY), tmp_path / "a")
+    start = tmp_path / "a" / "epoch_001.pt"
+    model = build_model(TrainConfig(**{**TINY, "seed": 9, "init_checkpoint": str(start)}))
+    saved = _state(start)
+    assert all(torch.equal(saved[k].float(), v.float()) for k, v in model.state_dict().items())
+    one_line_error(
+        run("train", "--out", tmp_path / "b", "--init-checkpoint", tmp_path / "none.pt"),
+        "none.pt",
+    )
+    # shipped, the model names the run it started from and that run's seed (its random start)
+    from xres.train.ship import ship
+
+    train(TrainConfig(**{**TINY, "seed": 9, "init_checkpoint": str(start)}), tmp_path / "c")
+    ship(tmp_path / "c", tmp_path / "assets")
+    info = json.loads((tmp_path / "assets" / "xres_demo.json").read_text())
+    assert info["random_start_seed"] == TINY["seed"] and info["train_config"]["seed"] == 9
+    assert info["started_from"][0]["checkpoint"] == str(start)
+    assert info["started_from"][0]["epochs"] == 1
+    assert f"It started from `{start}`" in (tmp_path / "assets" / "xres_demo_card.md").read_text()

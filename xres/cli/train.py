@@ -152,6 +152,16 @@ def _best_note(state, folder: Path) -> str:
     default=None,
     help="ImageNet ResNet state dict in torchvision's key layout (layer4/fc ignored).",
 )
+@click.option(
+    "--init-checkpoint",
+    default=None,
+    help="Start from this checkpoint's weights (same backbone, no learned consensus).",
+)
+@click.option(
+    "--heads-only/--no-heads-only",
+    default=None,
+    help="Train only the fine and coarse 3x3 heads, everything else frozen [default: off].",
+)
 @click.option("--seed", type=int, default=None, help="Random seed [default: 1].")
 @click.option("--threads", type=int, default=None, help="torch CPU threads [default: torch's].")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto.")

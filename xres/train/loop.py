@@ -68,6 +68,8 @@ class TrainConfig:
     images: str | None = None
     val_pairs_file: str | None = None
     backbone_weights: str | None = None
+    init_checkpoint: str | None = None  # start from these weights (an xres or official file)
+    heads_only: bool = False  # train only the two 3x3 heads (fine and coarse), all else frozen
     extra: dict = field(default_factory=dict, compare=False)
 
     def validate(self) -> TrainConfig:
@@ -314,13 +316,39 @@ def backbone_parameters(model: XRCNet) -> list[torch.nn.Parameter]:
     return list(model.FeatureExtraction.extractor_list.parameters())
 
 
+HEADS = ("FeatureExtraction.coarse_layer_block.", "FeatureExtraction.fine_layer_block.")
+
+
 def build_model(cfg: TrainConfig) -> XRCNet:
     model = XRCNet(ModelConfig(backbone=cfg.backbone, nc_learned=False))
     if cfg.backbone_weights:
         load_backbone_weights(model, cfg.backbone_weights)
-    for p in backbone_parameters(model):
-        p.requires_grad_(cfg.train_backbone)
+    if cfg.init_checkpoint:
+        load_init_checkpoint(model, cfg.init_checkpoint)
+    for name, p in model.named_parameters():
+        p.requires_grad_(_trains(name, cfg))
     return model
+
+
+def _trains(name: str, cfg: TrainConfig) -> bool:
+    if cfg.heads_only:
+        return name.startswith(HEADS)
+    return cfg.train_backbone or not _in_backbone(name)
+
+
+def load_init_checkpoint(model: XRCNet, path: str | Path) -> None:
+    """Start from the weights of a checkpoint of the same architecture (learned consensus
+    off)."""
+    from xres.model.checkpoint import load_checkpoint
+
+    loaded = load_checkpoint(path)
+    if loaded.model.NeighConsensus is not None or loaded.config.backbone != model.config.backbone:
+        raise XresError(
+            f"--init-checkpoint {path} is a {loaded.config.backbone} "
+            f"{'with' if loaded.model.NeighConsensus is not None else 'without'} learned "
+            f"consensus; training needs a {model.config.backbone} without"
+        )
+    model.load_state_dict(loaded.model.state_dict())
 
 
 def set_train_mode(model: XRCNet, cfg: TrainConfig, epoch: int | None = None) -> None:
@@ -334,7 +362,10 @@ def set_train_mode(model: XRCNet, cfg: TrainConfig, epoch: int | None = None) ->
         return
     if epoch is not None:
         for name, p in model.named_parameters():
-            p.requires_grad_(cfg.train_backbone or not _in_backbone(name))
+            p.requires_grad_(_trains(name, cfg))
+    if cfg.heads_only:  # nothing with BatchNorm trains: keep its statistics
+        model.eval()
+        return
     model.train()
     if not cfg.train_backbone:
         model.FeatureExtraction.extractor_list.eval()

@@ -42,6 +42,7 @@ Never the photographs of the synthetic evaluation set ({eval_images}).
     {command}
 
 then `python -m xres.train.ship RUN` (epoch {epoch} of {epochs_run}, `{source}`).
+{lineage}
 
 **Budget.** {epochs_run} epochs of {iterations} batches of {batch_size} pairs at {image_size} px
 ({steps} batches), {minutes:.0f} minutes of one CPU thread shared with other jobs; the first
@@ -87,12 +88,43 @@ def ship(run: str | Path, assets: str | Path, epoch: int | None = None) -> Path:
     }
     if meta.get("val_mma"):
         info["val_mma"] = meta["val_mma"]
+    lineage = started_from(cfg.init_checkpoint)
+    if lineage:
+        info["started_from"] = lineage
+    info["random_start_seed"] = lineage[-1]["seed"] if lineage else cfg.seed
     (assets / "xres_demo.json").write_text(json.dumps(info, indent=1) + "\n")
     shutil.copyfile(run / "log.txt", assets / "xres_demo_log.txt")
     if (run / "val_mma.jsonl").is_file():
         shutil.copyfile(run / "val_mma.jsonl", assets / "xres_demo_val_mma.jsonl")
     (assets / "xres_demo_card.md").write_text(card(info, run, loaded.model, target))
     return target
+
+
+def started_from(init: str | None) -> list[dict]:
+    """The runs an ``--init-checkpoint`` chain went through, latest first: each one's
+    command, checkpoint, seed and epochs (read from the run folder holding the checkpoint)."""
+    chain = []
+    while init:
+        folder = Path(init).parent
+        try:
+            cfg, command = read_run_config(folder)
+        except (OSError, ValueError):  # not an xres run folder: the chain ends here
+            chain.append({"checkpoint": str(init)})
+            break
+        chain.append(
+            {
+                "checkpoint": str(init),
+                "command": command,
+                "seed": cfg.seed,
+                "epochs": _epochs(folder),
+            }
+        )
+        init = cfg.init_checkpoint
+    return chain
+
+
+def _epochs(run: Path) -> int:
+    return len(_epoch_lines(run)) if (run / "log.txt").is_file() else 0
 
 
 def card(info: dict, run: Path, model, target: Path) -> str:
@@ -110,9 +142,19 @@ def card(info: dict, run: Path, model, target: Path) -> str:
         cfg["dataset"],
     )
     val_mma = info.get("val_mma") or {}
+    lineage = "".join(
+        f"\nIt started from `{x['checkpoint']}`"
+        + (
+            f", made by ({x.get('epochs', '?')} epochs):\n\n    {x['command']}\n"
+            if "command" in x
+            else ".\n"
+        )
+        for x in info.get("started_from", [])
+    )
     return CARD.format(
+        lineage=lineage,
         backbone=cfg["backbone"],
-        seed=cfg["seed"],
+        seed=info["random_start_seed"],
         params=sum(p.numel() for p in model.parameters()),
         size_mb=target.stat().st_size / 1e6,
         data=data,
