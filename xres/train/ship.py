@@ -34,7 +34,7 @@ to show `xres sweep` with no arguments doing something meaningful without a down
 {params} parameters, stored in fp16 ({size_mb:.1f} MB), loaded as fp32.
 
 **Data.** Synthetic pairs with exact correspondences (random homographies and illumination
-changes made by the evaluation set's own generators, `xres.data.synthetic`) of {data}.
+changes made by the evaluation set's own generators, `xres.data.synthetic`) from {data}.
 Never the photographs of the synthetic evaluation set ({eval_images}).
 
 **Command.**
@@ -45,17 +45,17 @@ then `python -m xres.train.ship RUN` (epoch {epoch} of {epochs_run}, `{source}`)
 {lineage}
 
 **Budget.** {epochs_run} epochs of {iterations} batches of {batch_size} pairs at {image_size} px
-({steps} batches), {minutes:.0f} minutes of one CPU thread shared with other jobs; the first
-{coarse_head_epochs} epochs train the coarse head alone. Validation per epoch: the evaluation's
+({steps} batches), {minutes:.0f} minutes of one CPU thread shared with other jobs{phase}.
+Validation per epoch: the evaluation's
 generator on {val_photos}, MMA and area per split ({val_resolutions} px), in
 `xres_demo_val_mma.jsonl` and `xres_demo_log.txt`; this epoch: {val_line}.
 
 **What it is not.** Not the paper's model (that is the official `xrcnet.pth`, trained on
 MegaDepth with an ImageNet backbone); not trained on real scenes or real viewpoint changes;
 its numbers are not comparable with published ones and say nothing about HPatches or InLoc.
-It beats its own random start on the synthetic set and stays below SIFT there (README, "The
-embedded demo model"; `python benchmarks/demo_table.py`). For real results use
-`--checkpoint xrcnet.pth`.
+How it compares with its own random start and with SIFT on the synthetic evaluation set is
+the README's table ("The embedded demo model", `python benchmarks/demo_table.py`). For real
+results use `--checkpoint xrcnet.pth`.
 """
 
 
@@ -135,7 +135,7 @@ def card(info: dict, run: Path, model, target: Path) -> str:
     cfg = info["train_config"]
     data = next(
         (
-            line.removeprefix("# data: ")
+            line.removeprefix("# data: ").removeprefix("synthetic pairs from ")
             for line in (run / "log.txt").read_text().splitlines()
             if line.startswith("# data: ")
         ),
@@ -145,7 +145,7 @@ def card(info: dict, run: Path, model, target: Path) -> str:
     lineage = "".join(
         f"\nIt started from `{x['checkpoint']}`"
         + (
-            f", made by ({x.get('epochs', '?')} epochs):\n\n    {x['command']}\n"
+            f" (its run finished {x.get('epochs', '?')} epochs), made by:\n\n    {x['command']}\n"
             if "command" in x
             else ".\n"
         )
@@ -168,7 +168,11 @@ def card(info: dict, run: Path, model, target: Path) -> str:
         image_size=cfg["image_size"],
         steps=info["epochs_run"] * cfg["iterations"],
         minutes=info["train_seconds"] / 60,
-        coarse_head_epochs=cfg.get("coarse_head_epochs", 0),
+        phase=(
+            f"; the first {cfg['coarse_head_epochs']} epochs trained the coarse head alone"
+            if cfg.get("coarse_head_epochs")
+            else ""
+        ),
         val_photos=data.split("(validation: ")[-1].rstrip(")") if "validation" in data else "-",
         val_resolutions=", ".join(map(str, cfg.get("val_resolutions", []))) or "none",
         val_line=format_mma({int(k): v for k, v in val_mma.items()}) if val_mma else "-",
