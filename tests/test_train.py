@@ -92,6 +92,80 @@ def test_synthetic_pairs_are_exact_and_disjoint_from_the_eval_images():
     assert np.array_equal(p.targets_A, again.targets_A)
 
 
+@pytest.mark.parametrize(
+    "H, query, target",
+    [
+        (np.eye(3), (2.0, 6.0), (2.0, 6.0)),
+        # x' = 2x in OpenCV's convention (centres at integers): 2 -> 1.5 -> 3 -> 3.5
+        (np.diag([2.0, 2.0, 1.0]), (2.0, 6.0), (3.5, 11.5)),
+        # a shift by one pixel is one pixel in either convention
+        (np.array([[1.0, 0, 1], [0, 1, -1], [0, 0, 1]]), (2.0, 6.0), (3.0, 5.0)),
+    ],
+    ids=["identity", "scale-2", "shift"],
+)
+def test_correspondences_map_pixel_centres(H, query, target):
+    src, dst = tdata.exact_correspondences(H, 32, 10**6, np.random.default_rng(0))
+    i = np.flatnonzero((src == query).all(axis=1))
+    assert len(i) == 1 and np.allclose(dst[i[0]], target)
+    assert ((dst >= 0) & (dst < 32)).all()
+
+
+def test_view_pairs_show_the_same_content_at_correspondences():
+    # on a smooth image, the colour at a query in A is the colour at its target in B
+    source = tdata.SyntheticPairs(("jacksboro_dem",), 128, num_key=64)
+    rng = np.random.default_rng(4)
+    views = 0
+    for _ in range(6):
+        p = source.sample(rng)
+        a = p.image_A.astype(np.float64).mean(axis=2)
+        b = cv2.GaussianBlur(p.image_B.astype(np.float64).mean(axis=2), (0, 0), 1.0)
+        a = cv2.GaussianBlur(a, (0, 0), 1.0)
+        sample_a = a[p.queries_A[:, 1].astype(int), p.queries_A[:, 0].astype(int)]
+        t = np.clip(np.round(p.targets_B - 0.5).astype(int), 0, 127)
+        sample_b = b[t[:, 1], t[:, 0]]
+        if np.abs(p.targets_B - p.queries_A).max() > 1:  # a view, not an illumination pair
+            views += 1
+            assert np.corrcoef(sample_a, sample_b)[0, 1] > 0.8
+    assert views >= 2
+
+
+@pytest.mark.parametrize("name", ["astronaut", "coffee", "chelsea", "rocket", "lena"])
+def test_training_photographs_never_include_the_evaluation_ones(name):
+    from xres.errors import XresError
+    from xres.train import photos
+
+    assert name not in photos.available()
+    with pytest.raises(XresError, match="unknown training photograph"):
+        photos.load(name)
+
+
+def test_training_photographs_load_as_rgb_and_dead_leaves_are_fixed():
+    from xres.train import photos
+
+    for name in photos.EXTRA_SKIMAGE + photos.MATPLOTLIB + photos.DEAD_LEAVES[:1]:
+        image = photos.load(name)
+        assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
+        assert image.std() > 10, name  # not blank
+    assert np.array_equal(photos.load("dead_leaves_0"), photos.load("dead_leaves_0"))
+    assert not np.array_equal(photos.load("dead_leaves_0"), photos.load("dead_leaves_1"))
+
+
+def test_hill_shade_of_planes():
+    from xres.train.photos import hill_shade
+
+    xs = np.mgrid[0:8, 0:8][1].astype(np.float64)
+    # light from azimuth 315 deg at 45 deg: (0.5, -0.5, sin 45); the slope is scaled to 4
+    expected = {
+        "flat": (np.zeros((8, 8)), np.sin(np.pi / 4)),
+        "facing": (-xs, (4 * 0.5 + np.sin(np.pi / 4)) / np.sqrt(17)),
+        "away": (xs, 0.0),  # (-2 + sin 45) / sqrt(17) < 0: in shadow
+    }
+    for name, (elevation, light) in expected.items():
+        shade = hill_shade(elevation)
+        assert shade.shape == (8, 8, 3)
+        assert (shade == np.floor(255 * light + 0.5)).all(), name
+
+
 # -- loss and training -------------------------------------------------------------------
 def test_loss_decreases_on_one_fixed_pair():
     torch.manual_seed(0)
@@ -336,7 +410,8 @@ def test_ship_writes_an_fp16_checkpoint_with_config_and_log(tmp_path):
     from xres.model.checkpoint import read_checkpoint_file
     from xres.train.ship import ship
 
-    train(TrainConfig(**TINY), tmp_path / "run", command="xres train --test")
+    cfg = TrainConfig(**{**TINY, "val_resolutions": (64,)})
+    train(cfg, tmp_path / "run", command="xres train --test")
     target = ship(tmp_path / "run", tmp_path / "assets")
     raw = read_checkpoint_file(target)
     assert raw["state_dict"]["FeatureExtraction.fine_layer_block.weight"].dtype == torch.float16
@@ -345,3 +420,149 @@ def test_ship_writes_an_fp16_checkpoint_with_config_and_log(tmp_path):
     info = json.loads((tmp_path / "assets" / "xres_demo.json").read_text())
     assert info["command"] == "xres train --test" and info["train_config"]["image_size"] == 64
     assert "epoch 1 train_loss" in (tmp_path / "assets" / "xres_demo_log.txt").read_text()
+    assert set(info["val_mma"]["64"]["area"]) == {"i", "v", "overall"}
+    curves = (tmp_path / "assets" / "xres_demo_val_mma.jsonl").read_text().splitlines()
+    assert json.loads(curves[0])["epoch"] == 1
+    card = (tmp_path / "assets" / "xres_demo_card.md").read_text()
+    for needle in (
+        "xres train --test",
+        "not the paper's weights",
+        "astronaut, coffee",
+        "1 epochs of 2 batches of 2 pairs at 64 px",
+        "64px area i",
+        "What it is not",
+    ):
+        assert needle in card, needle
+
+
+# -- validation by the evaluation's MMA --------------------------------------------------
+@pytest.mark.parametrize(
+    "record, score",
+    [
+        ({"val_loss": 0.5}, 0.5),
+        ({"val_loss": 0.5, "val_mma": {}}, 0.5),
+        (
+            {"val_loss": 0.5, "val_mma": {"320": {"area": {"overall": 2.0}}}},
+            -2.0,
+        ),
+        (
+            {
+                "val_loss": 0.5,
+                "val_mma": {"320": {"area": {"overall": 2.0}}, "640": {"area": {"overall": 3.0}}},
+            },
+            -2.5,
+        ),
+    ],
+    ids=["loss", "empty-mma", "one-resolution", "mean-of-two"],
+)
+def test_best_epoch_score(record, score):
+    from xres.train.loop import validation_score
+
+    assert validation_score(record) == score
+
+
+def test_validation_sequences_are_the_evaluations_generator_on_validation_photos():
+    from xres.data.synthetic import sequence_images
+    from xres.train import validate
+    from xres.train.photos import load
+
+    pairs = validate.validation_pairs(("coins",), size=96)
+    assert [p.split for p in pairs] == ["i"] * 5 + ["v"] * 5
+    rng = np.random.default_rng([validate.VAL_SEED, 0, ord("v")])
+    images, Hs = sequence_images("v", load("coins"), rng, 96)
+    assert np.array_equal(pairs[5].image_A, images[0])
+    assert np.array_equal(pairs[9].image_B, images[5]) and np.array_equal(pairs[9].H, Hs[4])
+    assert all(np.array_equal(p.H, np.eye(3)) for p in pairs[:5])
+
+
+def test_training_logs_per_split_validation_mma_and_keeps_the_best_area(tmp_path):
+    cfg = TrainConfig(**{**TINY, "epochs": 2, "val_resolutions": (64, 96)})
+    state = train(cfg, tmp_path / "r")
+    lines = [json.loads(x) for x in (tmp_path / "r" / "val_mma.jsonl").read_text().splitlines()]
+    assert [x["epoch"] for x in lines] == [1, 2]
+    for x in lines:
+        for res in ("64", "96"):
+            assert set(x[res]["area"]) == set(x[res]["mma3"]) == {"i", "v", "overall"}
+            assert 0 <= x[res]["area"]["v"] <= 5
+    means = [(x["64"]["area"]["overall"] + x["96"]["area"]["overall"]) / 2 for x in lines]
+    best = int(np.argmax(means)) + 1
+    assert load_checkpoint(tmp_path / "r" / "best.pt").meta["epoch"] == best
+    assert state.best == pytest.approx(-max(means))
+    log = (tmp_path / "r" / "log.txt").read_text()
+    assert "64px area i" in log and "96px area i" in log
+
+
+# -- the coarse head: its own learning rate, and epochs that train it alone ---------------
+def test_coarse_head_epochs_train_only_the_coarse_head_then_everything(tmp_path):
+    cfg = TrainConfig(**{**TINY, "epochs": 2, "coarse_head_lr": 1e-2, "coarse_head_epochs": 1})
+    torch.manual_seed(cfg.seed)
+    init = build_model(cfg).state_dict()
+    train(cfg, tmp_path / "r")
+    e1 = _state(tmp_path / "r" / "epoch_001.pt")
+    e2 = _state(tmp_path / "r" / "epoch_002.pt")
+    changed = {k for k in init if not torch.equal(init[k].float(), e1[k].float())}
+    assert changed == {
+        "FeatureExtraction.coarse_layer_block.weight",
+        "FeatureExtraction.coarse_layer_block.bias",
+    }  # BatchNorm statistics included: the frozen parts ran in eval mode
+    assert not torch.equal(
+        e1["FeatureExtraction.fine_layer_block.weight"].float(),
+        e2["FeatureExtraction.fine_layer_block.weight"].float(),
+    )
+
+
+@pytest.mark.parametrize(
+    "settings, lrs",
+    [({}, [1e-3]), ({"coarse_head_lr": 1e-2}, [1e-2, 1e-3])],
+    ids=["one-group", "coarse-head-group"],
+)
+def test_parameter_groups(settings, lrs):
+    from xres.train.loop import parameter_groups
+
+    cfg = TrainConfig(**{**TINY, **settings})
+    model = build_model(cfg)
+    groups = parameter_groups(model, cfg)
+    assert [g["lr"] for g in groups] == lrs
+    assert sum(len(g["params"]) for g in groups) == len(list(model.parameters()))
+    if len(groups) == 2:
+        head = dict(model.named_parameters())
+        assert [id(p) for p in groups[0]["params"]] == [
+            id(head["FeatureExtraction.coarse_layer_block.weight"]),
+            id(head["FeatureExtraction.coarse_layer_block.bias"]),
+        ]
+
+
+def test_heads_only_trains_the_two_heads_and_keeps_batchnorm_statistics(tmp_path):
+    cfg = TrainConfig(**{**TINY, "heads_only": True})
+    torch.manual_seed(cfg.seed)
+    init = build_model(cfg).state_dict()
+    train(cfg, tmp_path / "r")
+    e1 = _state(tmp_path / "r" / "epoch_001.pt")
+    changed = {k for k in init if not torch.equal(init[k].float(), e1[k].float())}
+    assert changed == {
+        f"FeatureExtraction.{h}_layer_block.{w}"
+        for h in ("fine", "coarse")
+        for w in ("weight", "bias")
+    }
+
+
+def test_init_checkpoint_starts_from_its_weights(tmp_path):
+    train(TrainConfig(**TINY), tmp_path / "a")
+    start = tmp_path / "a" / "epoch_001.pt"
+    model = build_model(TrainConfig(**{**TINY, "seed": 9, "init_checkpoint": str(start)}))
+    saved = _state(start)
+    assert all(torch.equal(saved[k].float(), v.float()) for k, v in model.state_dict().items())
+    one_line_error(
+        run("train", "--out", tmp_path / "b", "--init-checkpoint", tmp_path / "none.pt"),
+        "none.pt",
+    )
+    # shipped, the model names the run it started from and that run's seed (its random start)
+    from xres.train.ship import ship
+
+    train(TrainConfig(**{**TINY, "seed": 9, "init_checkpoint": str(start)}), tmp_path / "c")
+    ship(tmp_path / "c", tmp_path / "assets")
+    info = json.loads((tmp_path / "assets" / "xres_demo.json").read_text())
+    assert info["random_start_seed"] == TINY["seed"] and info["train_config"]["seed"] == 9
+    assert info["started_from"][0]["checkpoint"] == str(start)
+    assert info["started_from"][0]["epochs"] == 1
+    assert f"It started from `{start}`" in (tmp_path / "assets" / "xres_demo_card.md").read_text()

@@ -4,9 +4,13 @@ Run folder ``OUT``:
 
 - ``train.json``: the settings and the command line (read back by ``--resume``);
 - ``epoch_NNN.pt``: xres checkpoints (fp32) after each epoch, ``meta`` holds the losses;
-- ``best.pt``: the epoch with the lowest validation loss so far;
+- ``best.pt``: the best epoch so far: with ``val_resolutions`` (synthetic data) the highest
+  validation area (overall, mean over those resolutions), else the lowest validation loss;
 - ``state.pt``: model, optimiser and schedule after the last finished epoch (for resume);
-- ``log.txt``: one plain-text line per epoch (train and validation loss, lr, seconds).
+- ``log.txt``: one plain-text line per epoch (train and validation loss, lr, seconds, and the
+  per-split validation areas when measured);
+- ``val_mma.jsonl``: with ``val_resolutions``, one JSON line per epoch: MMA@3 and area per
+  split (``i``, ``v``, ``overall``) at each resolution (:mod:`xres.train.validate`).
 
 Determinism: ``torch.manual_seed(seed)`` before the model is built, deterministic algorithms,
 and every batch drawn from ``numpy.random.default_rng([seed, epoch, iteration])`` (validation
@@ -48,12 +52,15 @@ class TrainConfig:
     batch_size: int = 4
     optimizer: str = "sgd"
     lr: float = 0.01
+    coarse_head_lr: float | None = None  # lr of the coarse head (default: lr); see below
+    coarse_head_epochs: int = 0  # first epochs that train the coarse head alone
     momentum: float = 0.9
     milestones: tuple[int, ...] = (5, 10, 15)
     gamma: float = 0.5
     epochs: int = 40
     iterations: int = 100  # batches per epoch (synthetic; a pairs file: all its pairs)
     val_pairs: int = 32
+    val_resolutions: tuple[int, ...] = ()  # per-split validation MMA at these (synthetic)
     train_backbone: bool = False
     seed: int = 1
     dataset: str = "synthetic"
@@ -61,6 +68,8 @@ class TrainConfig:
     images: str | None = None
     val_pairs_file: str | None = None
     backbone_weights: str | None = None
+    init_checkpoint: str | None = None  # start from these weights (an xres or official file)
+    heads_only: bool = False  # train only the two 3x3 heads (fine and coarse), all else frozen
     extra: dict = field(default_factory=dict, compare=False)
 
     def validate(self) -> TrainConfig:
@@ -71,6 +80,8 @@ class TrainConfig:
         tdata.check_size(self.image_size)
         if self.optimizer not in OPTIMISERS:
             raise XresError(f"unknown optimiser {self.optimizer!r}: not in {{sgd, adam}}")
+        if self.coarse_head_epochs < 0:
+            raise XresError(f"coarse-head-epochs must be 0 or more, got {self.coarse_head_epochs}")
         for name in ("num_key", "batch_size", "epochs", "iterations", "val_pairs"):
             if getattr(self, name) < 1:
                 raise XresError(
@@ -78,16 +89,24 @@ class TrainConfig:
                 )
         if not self.lr > 0:
             raise XresError(f"lr must be positive, got {self.lr}")
+        if self.coarse_head_lr is not None and not self.coarse_head_lr > 0:
+            raise XresError(f"coarse-head-lr must be positive, got {self.coarse_head_lr}")
         if self.dataset not in ("synthetic", "megadepth"):
             raise XresError(f"unknown dataset {self.dataset!r}: not in {{synthetic, megadepth}}")
         if self.dataset == "megadepth" and not (self.pairs and self.images):
             raise XresError("a pairs file needs both --pairs FILE and --images DIR")
+        if any(r < 64 or r % 16 for r in self.val_resolutions):
+            raise XresError(
+                f"val-resolutions must be multiples of 16 of at least 64 px, got "
+                f"{','.join(map(str, self.val_resolutions))}"
+            )
         return self
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d.pop("extra")
         d["milestones"] = list(self.milestones)
+        d["val_resolutions"] = list(self.val_resolutions)
         return d
 
     @classmethod
@@ -100,16 +119,21 @@ class TrainConfig:
                 f"{', '.join(sorted(known))}"
             )
         d = dict(d)
-        if "milestones" in d:
-            values = d["milestones"]
+        for name, example in (
+            ("milestones", "epoch numbers like [5, 10, 15]"),
+            ("val_resolutions", "resolutions like [320, 640]"),
+        ):
+            if name not in d:
+                continue
+            values = d[name]
             if not isinstance(values, (list, tuple)) or not all(_is_type(m, int) for m in values):
                 raise XresError(
-                    f"training setting milestones must be a list of epoch "
-                    f"numbers like [5, 10, 15], got {values!r}"
+                    f"training setting {name} must be a list of {example}, got {values!r}"
                 )
-            d["milestones"] = tuple(int(m) for m in values)
+            d[name] = tuple(int(m) for m in values)
+        lists = ("milestones", "val_resolutions")
         for f in fields(cls):
-            if f.name in d and f.name != "milestones" and not _is_type(d[f.name], f.type):
+            if f.name in d and f.name not in lists and not _is_type(d[f.name], f.type):
                 raise XresError(
                     f"training setting {f.name} must be {_TYPE_WORDS[f.type]}, got {d[f.name]!r}"
                 )
@@ -122,6 +146,7 @@ _TYPE_WORDS = {
     "bool": "true or false",
     "str": "a text",
     "str | None": "a text or null",
+    "float | None": "a number or null",
 }
 
 
@@ -138,6 +163,8 @@ def _is_type(value, kind) -> bool:
         return isinstance(value, str)
     if kind == "str | None":
         return value is None or isinstance(value, str)
+    if kind == "float | None":
+        return value is None or _is_type(value, "float")
     return True
 
 
@@ -289,25 +316,83 @@ def backbone_parameters(model: XRCNet) -> list[torch.nn.Parameter]:
     return list(model.FeatureExtraction.extractor_list.parameters())
 
 
+HEADS = ("FeatureExtraction.coarse_layer_block.", "FeatureExtraction.fine_layer_block.")
+
+
 def build_model(cfg: TrainConfig) -> XRCNet:
     model = XRCNet(ModelConfig(backbone=cfg.backbone, nc_learned=False))
     if cfg.backbone_weights:
         load_backbone_weights(model, cfg.backbone_weights)
-    for p in backbone_parameters(model):
-        p.requires_grad_(cfg.train_backbone)
+    if cfg.init_checkpoint:
+        load_init_checkpoint(model, cfg.init_checkpoint)
+    for name, p in model.named_parameters():
+        p.requires_grad_(_trains(name, cfg))
     return model
 
 
-def set_train_mode(model: XRCNet, cfg: TrainConfig) -> None:
+def _trains(name: str, cfg: TrainConfig) -> bool:
+    if cfg.heads_only:
+        return name.startswith(HEADS)
+    return cfg.train_backbone or not _in_backbone(name)
+
+
+def load_init_checkpoint(model: XRCNet, path: str | Path) -> None:
+    """Start from the weights of a checkpoint of the same architecture (learned consensus
+    off)."""
+    from xres.model.checkpoint import load_checkpoint
+
+    loaded = load_checkpoint(path)
+    if loaded.model.NeighConsensus is not None or loaded.config.backbone != model.config.backbone:
+        raise XresError(
+            f"--init-checkpoint {path} is a {loaded.config.backbone} "
+            f"{'with' if loaded.model.NeighConsensus is not None else 'without'} learned "
+            f"consensus; training needs a {model.config.backbone} without"
+        )
+    model.load_state_dict(loaded.model.state_dict())
+
+
+def set_train_mode(model: XRCNet, cfg: TrainConfig, epoch: int | None = None) -> None:
     """Trainable parts in train mode; a frozen backbone keeps its BatchNorm statistics (the
-    official ``FeatureExtraction.eval()``)."""
+    official ``FeatureExtraction.eval()``). During the first ``coarse_head_epochs`` epochs
+    only the coarse head trains (everything else frozen, BatchNorm statistics kept)."""
+    if epoch is not None and epoch <= cfg.coarse_head_epochs:
+        model.eval()
+        for name, p in model.named_parameters():
+            p.requires_grad_(name.startswith(COARSE_HEAD))
+        return
+    if epoch is not None:
+        for name, p in model.named_parameters():
+            p.requires_grad_(_trains(name, cfg))
+    if cfg.heads_only:  # nothing with BatchNorm trains: keep its statistics
+        model.eval()
+        return
     model.train()
     if not cfg.train_backbone:
         model.FeatureExtraction.extractor_list.eval()
 
 
+def _in_backbone(name: str) -> bool:
+    return name.startswith("FeatureExtraction.extractor_list.")
+
+
+COARSE_HEAD = "FeatureExtraction.coarse_layer_block."
+
+
+def parameter_groups(model: XRCNet, cfg: TrainConfig) -> list[dict]:
+    """The trainable parameters, the coarse head (the last convolution of the 1/16 features,
+    which nothing else reads) in its own group when ``coarse_head_lr`` is set: the coarse
+    stage limits the viewpoint pairs, and this layer alone can learn it fast without
+    disturbing the fine features (docs/training.md)."""
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    if cfg.coarse_head_lr is None:
+        return [{"params": [p for _, p in named], "lr": cfg.lr}]
+    head = [p for n, p in named if n.startswith(COARSE_HEAD)]
+    rest = [p for n, p in named if not n.startswith(COARSE_HEAD)]
+    return [{"params": head, "lr": cfg.coarse_head_lr}, {"params": rest, "lr": cfg.lr}]
+
+
 def build_optimiser(model: XRCNet, cfg: TrainConfig):
-    params = [p for p in model.parameters() if p.requires_grad]
+    params = parameter_groups(model, cfg)
     if cfg.optimizer == "adam":
         opt = torch.optim.Adam(params, lr=cfg.lr)
     else:
@@ -395,8 +480,17 @@ def validation_loss(
 @dataclass
 class RunState:
     epoch: int = 0  # epochs finished
-    best: float = math.inf
+    best: float = math.inf  # the lowest validation loss, or minus the highest area
     history: list = field(default_factory=list)
+
+
+def validation_score(record: dict) -> float:
+    """What ``best.pt`` minimises: minus the mean overall validation area when measured
+    (what the evaluation reports), else the validation loss."""
+    mma = record.get("val_mma")
+    if mma:
+        return -sum(r["area"]["overall"] for r in mma.values()) / len(mma)
+    return record["val_loss"]
 
 
 def write_run_config(out: Path, cfg: TrainConfig, command: str) -> None:
@@ -464,6 +558,12 @@ def train(
     out = Path(out)
     set_determinism(cfg.seed)
     sources = Sources(cfg)
+    val_mma_pairs = None
+    if cfg.val_resolutions and cfg.dataset == "synthetic":
+        from xres.train.data import photo_split
+        from xres.train.validate import validation_pairs
+
+        val_mma_pairs = validation_pairs(photo_split()[1])
     model = build_model(cfg).to(device)
     opt, sched = build_optimiser(model, cfg)
     state = RunState()
@@ -481,9 +581,9 @@ def train(
     last = cfg.epochs if epochs is None else min(epochs, cfg.epochs)
     for epoch in range(state.epoch + 1, last + 1):
         start = time.perf_counter()
-        set_train_mode(model, cfg)
+        set_train_mode(model, cfg, epoch)
         running = 0.0
-        lr = opt.param_groups[0]["lr"]
+        lr = opt.param_groups[-1]["lr"]  # the main group's (the coarse head's is first)
         with _bar(progress, sources.iterations, f"epoch {epoch}/{cfg.epochs}") as advance:
             for it in range(sources.iterations):
                 pairs = sources.train_batch(cfg, epoch, it)
@@ -495,18 +595,20 @@ def train(
                 advance(1, f"epoch {epoch}/{cfg.epochs} loss {running / (it + 1):.4f}")
         train_loss = running / sources.iterations
         val_loss = validation_loss(model, sources, cfg, device)
+        record = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr}
+        if val_mma_pairs is not None:
+            from xres.train.validate import validation_mma
+
+            mma = validation_mma(model, val_mma_pairs, cfg.val_resolutions, device=device)
+            record["val_mma"] = {str(k): v for k, v in mma.items()}
+            _append(out / "val_mma.jsonl", json.dumps({"epoch": epoch, **mma}) + "\n")
         sched.step()
         seconds = time.perf_counter() - start
-        is_best = val_loss < state.best
-        state.best = min(state.best, val_loss)
+        record["seconds"] = round(seconds, 1)
+        score = validation_score(record)
+        is_best = score < state.best
+        state.best = min(state.best, score)
         state.epoch = epoch
-        record = {
-            "epoch": epoch,
-            "train_loss": train_loss,
-            "val_loss": val_loss,
-            "lr": lr,
-            "seconds": round(seconds, 1),
-        }
         state.history.append(record)
         meta = {"trained_by": "xres train", **record, "train_config": cfg.to_dict()}
         save_xres_checkpoint(out / f"epoch_{epoch:03d}.pt", model, meta)
@@ -524,10 +626,12 @@ def train(
             out / "state.pt.tmp",
         )
         (out / "state.pt.tmp").replace(out / "state.pt")
-        line = (
-            f"epoch {epoch} train_loss {train_loss:.6f} val_loss {val_loss:.6f} lr {lr:.3g} "
-            f"seconds {seconds:.1f}{' best' if is_best else ''}"
-        )
+        line = f"epoch {epoch} train_loss {train_loss:.6f} val_loss {val_loss:.6f} lr {lr:.3g} "
+        if val_mma_pairs is not None:
+            from xres.train.validate import format_mma
+
+            line += format_mma(mma) + " "
+        line += f"seconds {seconds:.1f}{' best' if is_best else ''}"
         _append(out / "log.txt", line + "\n")
         if log:
             log(line)
