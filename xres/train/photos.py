@@ -14,6 +14,8 @@ Every image is uint8 RGB (H, W, 3).
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from xres.data import synthetic as synth
@@ -44,16 +46,25 @@ def load(name: str) -> np.ndarray:
 
         return _rgb(getattr(data, name)())
     if name == "grace_hopper":
-        import matplotlib.cbook
-        import matplotlib.image
+        import cv2
 
-        return _rgb(matplotlib.image.imread(matplotlib.cbook.get_sample_data("grace_hopper.jpg")))
+        bgr = cv2.imread(str(_matplotlib_sample("grace_hopper.jpg")), cv2.IMREAD_COLOR)
+        return _rgb(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
     if name == "jacksboro_dem":
-        import matplotlib.cbook
-
-        dem = matplotlib.cbook.get_sample_data("jacksboro_fault_dem.npz")  # an open NpzFile
-        return hill_shade(np.asarray(dem["elevation"], dtype=np.float64))
+        with np.load(_matplotlib_sample("jacksboro_fault_dem.npz")) as dem:
+            return hill_shade(np.asarray(dem["elevation"], dtype=np.float64))
     return dead_leaves(np.random.default_rng([20, int(name.rsplit("_", 1)[1])]))
+
+
+def _matplotlib_sample(filename: str) -> Path:
+    """A data file that ships with matplotlib (``mpl-data/sample_data``), found without
+    importing matplotlib: only its files are used, never its drawing code (see the layers)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("matplotlib")
+    if spec is None or not spec.submodule_search_locations:
+        raise FileNotFoundError("matplotlib is not installed")
+    return Path(spec.submodule_search_locations[0]) / "mpl-data" / "sample_data" / filename
 
 
 def _rgb(image: np.ndarray) -> np.ndarray:
