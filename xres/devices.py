@@ -196,3 +196,9 @@ def plan_placement(
         left[best.name] -= need[stage]
         used.add(best.name)
     return Placement({stage: stages[stage] for stage in STAGES})
+
+
+def memory_budget_bytes(gigabytes: float | None) -> int | None:
+    """``--memory-budget GB`` in bytes (GiB, as the budget is compared with tensor sizes);
+    None stays None: the default share of free memory."""
+    return None if gigabytes is None else int(gigabytes * (1 << 30))

@@ -43,3 +43,11 @@ def results_options(common_pairs_help: str, bootstrap_help: str) -> Callable:
         return command
 
     return decorate
+
+
+def memory_budget_option(help_text: str) -> Callable:
+    """``--memory-budget GB``: xrcnet's coarse-stage budget (``xres match``, ``xres sweep``);
+    the matches do not depend on it (``xres.devices.memory_budget_bytes``)."""
+    return click.option(
+        "--memory-budget", type=click.FloatRange(min=0), default=None, help=help_text
+    )

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from xres.cli._errors import one_line_errors
+from xres.cli._options import memory_budget_option
 
 
 @click.command("match")
@@ -53,12 +54,7 @@ from xres.cli._errors import one_line_errors
     default=None,
     help="Split the stages over devices, e.g. cuda:0,cuda:1 (automatic plan).",
 )
-@click.option(
-    "--memory-budget",
-    type=click.FloatRange(min=0),
-    default=None,
-    help="GB of 4D correlation the coarse stage may hold [default: 40% of free].",
-)
+@memory_budget_option("GB of 4D correlation the coarse stage may hold [default: 40% of free].")
 @click.option(
     "--reference", is_flag=True, help="Use the straightforward dense path (slow; the same matches)."
 )
@@ -113,7 +109,9 @@ def command(
     for img in (img_a, img_b):  # a too-small resolution fails here, before the model loads
         resized_shape(img.shape[0], img.shape[1], resolution)
     checkpoint = checkpoint or _default_checkpoint()
-    budget = int(memory_budget * (1 << 30)) if memory_budget is not None else None
+    from xres.devices import memory_budget_bytes
+
+    budget = memory_budget_bytes(memory_budget)
     method = XRCNetMethod(
         checkpoint,
         dev,

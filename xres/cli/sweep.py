@@ -20,7 +20,7 @@ from pathlib import Path
 import click
 
 from xres.cli._errors import one_line_errors
-from xres.cli._options import results_options
+from xres.cli._options import memory_budget_option, results_options
 from xres.config import SweepSettings
 from xres.presets import PRESETS
 from xres.presets import help_text as preset_help
@@ -138,12 +138,9 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
     help="InLoc DensePV: memory for the scans kept once read (the least recently "
     "used go first; the numbers do not depend on it).",
 )
-@click.option(
-    "--memory-budget",
-    type=click.FloatRange(min=0),
-    default=None,
-    help="xrcnet: GB of 4D correlation the coarse stage may hold [default: 40% of free "
-    "memory]; lower it on a small machine (the matches do not depend on it).",
+@memory_budget_option(
+    "xrcnet: GB of 4D correlation the coarse stage may hold [default: 40% of free "
+    "memory]; lower it on a small machine (the matches do not depend on it)."
 )
 @click.option(
     "--method",

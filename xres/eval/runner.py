@@ -18,6 +18,7 @@ from pathlib import Path
 
 from xres.config import SweepSettings
 from xres.data.base import Pair
+from xres.devices import memory_budget_bytes
 from xres.errors import XresError
 from xres.eval import sweep as engine
 
@@ -108,7 +109,7 @@ def prepare(settings: SweepSettings, first=None, note: Callable[[str], None] = _
                 f"--memory-budget is xrcnet's coarse-stage budget; method "
                 f"{settings.method!r} does not take it"
             )
-        extra["memory_budget"] = int(settings.memory_budget_gb * (1 << 30))
+        extra["memory_budget"] = memory_budget_bytes(settings.memory_budget_gb)
     try:
         method = build_method(
             settings.method,
