@@ -242,6 +242,16 @@ def test_products_of_gemm_rows_rows_have_the_bits_of_large_products():
         assert torch.equal(rows @ targets.t(), large[start : start + fast.GEMM_ROWS])
         batched = torch.bmm(rows.unsqueeze(0), targets[:48].t().unsqueeze(0))[0]
         assert torch.equal(batched, large[start : start + fast.GEMM_ROWS, :48])
+    # fewer rows, padded by row_products (as every rebuilt C2 entry), batched or not, with
+    # targets gathered anywhere and as few as one
+    picked = torch.randint(0, targets.shape[0], (50, 5), generator=g)
+    for n in (1, 4, 7, 15):
+        rows = queries[3 : 3 + n]
+        assert torch.equal(fast.row_products(rows, targets.t()), large[3 : 3 + n])
+        batch = queries[torch.arange(50 * n).view(50, n)]
+        got = fast.row_products(batch, targets[picked].transpose(1, 2))
+        want = large[torch.arange(50 * n).view(50, n, 1), picked.unsqueeze(1)]
+        assert torch.equal(got, want)
 
 
 def test_bound_margin_covers_the_rounding_of_cosines():
@@ -481,20 +491,74 @@ def test_fp16_correlation_gives_the_dense_matches(budget):
 
 
 @pytest.mark.slow
-def test_tiled_mode_on_the_demo_checkpoint_keeps_the_matches(official_dir):
-    """Tiled: C2 entries are rebuilt from the features by other products than the dense
-    tensor's, so they differ in their last bits; the set of matches is the dense one, each
-    score within 1e-5 relative, and only matches of scores equal to that rounding may swap
-    places in the order (as seen at 640 px on the demo checkpoint)."""
+@pytest.mark.parametrize("checkpoint", ["demo", "xrcnet_random.pth.tar"])
+def test_tiled_mode_gives_the_whole_modes_matches_bit_for_bit(official_dir, checkpoint):
+    """Tiled: C2 entries are rebuilt from the features, by products of at least GEMM_ROWS
+    rows (``fast.row_products``), hence with the whole tensor's bits: the same matches, in
+    the same order, with the same scores, so no near-tie at the top-N cut can fall the other
+    way (it did with the unpadded products: one pair of 2000 swapped at 640 px here)."""
     from xres.assets import demo_checkpoint
 
-    model = load_checkpoint(demo_checkpoint()).model
+    path = demo_checkpoint() if checkpoint == "demo" else official_dir / checkpoint
+    model = load_checkpoint(path).model
     a = read_image(official_dir / "coffee_1.png")
     b = read_image(official_dir / "coffee_2.png")
-    dense = match_pair(model, a, b, 640, path="dense")
+    whole = match_pair(model, a, b, 640, path="fast", memory_budget=1 << 34)
     tiled = match_pair(model, a, b, 640, path="fast", memory_budget=64 << 10)
+    assert np.array_equal(tiled.matches_resized, whole.matches_resized)
+    assert np.array_equal(tiled.scores, whole.scores)
+    dense = match_pair(model, a, b, 640, path="dense")
     assert_same_matches(tiled, dense)
-    assert len(tiled.scores) == 2000
+    assert len(tiled.scores) == len(dense.scores) > 1000
+
+
+def _unit_rows(g, cells, c=256):
+    return l2_normalise(torch.randn(1, c, *cells, generator=g))
+
+
+@pytest.mark.parametrize("strip", [16, 5])
+def test_rebuilt_c2_entries_have_the_whole_tensors_bits(monkeypatch, strip):
+    # every reader of a tiled C2 (blocks of corners, shared targets, whole rows, both ways,
+    # the column tops) returns exactly the whole tensor's entries; tiles of 5 rows (fewer
+    # than GEMM_ROWS) and strips of 5 cells take the padded products
+    monkeypatch.setattr(fast, "STRIP", strip)
+    g = torch.Generator().manual_seed(3)
+    coarse_A, coarse_B = _unit_rows(g, (18, 23)), _unit_rows(g, (17, 21))
+    la, lb = 18 * 23, 17 * 21
+    tile = 5 * 4 * lb * 4  # the same tiles both ways: the sums add the same partial sums
+    whole = fast.coarse_stats(coarse_A, coarse_B, 1 << 30, tile_bytes=tile)
+    tiled = fast.coarse_stats(coarse_A, coarse_B, 0, tile_bytes=tile)
+    assert whole.mode is fast.CoarseMode.IN_PLACE and tiled.mode is fast.CoarseMode.TILED
+    assert tiled.tile_rows == 5
+    table = whole.full
+    corners = torch.randint(0, la, (300, 4), generator=g)
+    cells = torch.randint(0, lb, (300, 9), generator=g)
+    block = fast.c2_block(tiled, corners, cells)
+    assert torch.equal(block, table[corners.unsqueeze(2), cells.unsqueeze(1)])
+    one = fast.c2_block(tiled, corners[:1], cells[:1, :1])
+    assert torch.equal(one, table[corners[:1].unsqueeze(2), cells[:1, :1].unsqueeze(1)])
+    assert torch.equal(fast.c2_shared(tiled, corners, cells[0]), table[corners][:, :, cells[0]])
+    assert torch.equal(fast.c2_rows(tiled, corners[0]), table[corners[0]])
+    assert torch.equal(fast.c2_rows(tiled, cells[0], False), table.t()[cells[0]])
+    back = fast.c2_block(tiled.transposed(), cells[:, :4], corners)
+    assert torch.equal(back, table.t()[cells[:, :4].unsqueeze(2), corners.unsqueeze(1)])
+    for r0, r1 in ((0, 5), (400, la)):  # a tile of 5 rows, and the last, short one
+        assert torch.equal(fast.rows_block(tiled, r0, r1), table[r0:r1])
+    for name in ("max2_row", "row_sum", "row_bound", "col_sum", "col_bound", "row_strip"):
+        assert torch.equal(getattr(tiled, name), getattr(whole, name)), name
+    for name in ("col_strip", "row_top", "col_top"):
+        assert torch.equal(getattr(tiled, name), getattr(whole, name)), name
+
+
+def test_fewer_cells_than_gemm_rows_keep_c2_whole():
+    # a product of fewer rows than GEMM_ROWS has no rebuilt twin of the same bits: such a C2
+    # (a few kB) is kept whole even with no budget, with the reference's own product
+    g = torch.Generator().manual_seed(4)
+    coarse_A, coarse_B = _unit_rows(g, (3, 4)), _unit_rows(g, (9, 11))
+    stats = fast.coarse_stats(coarse_A, coarse_B, 0)
+    assert stats.mode is fast.CoarseMode.IN_PLACE
+    c0 = correlation_4d(coarse_A, coarse_B).view(12, 99)
+    assert torch.equal(stats.max0_row, c0.amax(dim=1))
 
 
 # -- the package's structure: one copy of each C2 reader, knobs set on the package ----------

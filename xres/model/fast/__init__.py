@@ -26,7 +26,6 @@ import types
 from xres.model.fast import knobs
 from xres.model.fast.bounds import (
     BOUND_MARGIN,
-    GEMM_ROWS,
     MARGIN_UNITS,
     TF32_UNIT,
     bound_margin,
@@ -45,6 +44,7 @@ from xres.model.fast.coarse import (
     strip_cells,
     strip_max,
 )
+from xres.model.fast.gemm import GEMM_ROWS, gemm_rows, row_products
 from xres.model.fast.grid import FineGrid
 from xres.model.fast.knobs import (
     DEFAULT_TILE_BYTES,
@@ -73,6 +73,8 @@ __all__ = [
     "DEFAULT_TILE_BYTES",
     "FULL_CHUNK_GROUPS",
     "GEMM_ROWS",
+    "gemm_rows",
+    "row_products",
     "GROUP_CELLS",
     "GROUP_ROUNDS",
     "MARGIN_UNITS",

@@ -25,7 +25,8 @@ scoring every position, from four facts:
 4. **Scored products have the reference's bits.** Map values are summed term by term in the
    reference's order and normalised by the same float64 sum (``_map_totals``); fine
    products are matrix products of at least ``GEMM_ROWS`` rows, which take the kernel of the
-   reference's large products (``_gemm_rows``).
+   reference's large products (``gemm.gemm_rows``). So are the rebuilt entries of C2
+   where it is not kept whole (``coarse``): the tiled mode's scores are the whole mode's.
 
 The mutual check's top-N pruning (``extract._pruned_backward``, ``search.StagedSearch``)
 rests on one more bound: should (a, b) be mutual, its backward score is b's coarse map at
@@ -42,9 +43,9 @@ change a result, are in ``knobs.py``.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
 from xres.model.fast.coarse import CoarseStats, c2_block, c2_shared
+from xres.model.fast.gemm import GEMM_ROWS as GEMM_ROWS
 from xres.model.reweight import ROW_EPS, bilinear_corners
 
 # -- safety margins ---------------------------------------------------------------------------
@@ -81,7 +82,6 @@ COSINE_ROUNDING_PER_CHANNEL = 2
 RADIUS_MARGIN = 1e-5
 # Fine cosines come from matrix products of at least this many rows: products of fewer rows
 # take another kernel, whose last bits differ from the reference's (which breaks near-ties).
-GEMM_ROWS = 16
 
 
 def unit_roundoff(*tensors: torch.Tensor) -> float:
@@ -137,13 +137,6 @@ def cell_cosine_bounds(blocks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     scale = f2.amax(dim=1) + m2.squeeze(1)
     radius = (d2.clamp(min=0) + RADIUS_MARGIN * scale).sqrt()
     return mean, radius
-
-
-def _gemm_rows(features: torch.Tensor) -> torch.Tensor:
-    """(..., n, C) with zero rows added up to ``GEMM_ROWS``: every matrix product of fine
-    features then takes the kernel of the reference's large products, hence its bits."""
-    n = features.shape[-2]
-    return features if n >= GEMM_ROWS else F.pad(features, (0, 0, 0, GEMM_ROWS - n))
 
 
 def _map_totals(weights: torch.Tensor, sums: torch.Tensor) -> torch.Tensor:

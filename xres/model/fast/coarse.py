@@ -10,7 +10,9 @@ Read in the order it runs:
    largest |C2|, the (K+1)-th largest |C2| (a bound on all the others) and the max |C2| over
    each strip of ``STRIP`` consecutive cells of the other image;
 3. ``c2_block``, ``c2_shared``, ``c2_rows``: any entry of C2 on demand, read from the whole
-   tensor or rebuilt from the two coarse feature vectors and the stored maxima.
+   tensor or rebuilt from the two coarse feature vectors and the stored maxima, with the
+   bits of the whole tensor's entry (products of at least ``GEMM_ROWS`` rows, ``gemm``), so
+   the tiled mode's matches and scores are the whole mode's.
 
 Every function reads the statistics with A as the source side; a search from B reads
 ``stats.transposed()``, a view with the roles of A and B swapped.
@@ -23,7 +25,9 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from xres.model.correlation import correlation_4d
 from xres.model.fast import knobs
+from xres.model.fast.gemm import GEMM_ROWS, row_products
 from xres.model.mutual import MUTUAL_EPS
 
 
@@ -171,11 +175,13 @@ def coarse_stats(
     if filtered is not None:
         stats.full = filtered.reshape(la, lb)
         stats.mode = CoarseMode.GIVEN
-        tiles = ((r0, stats.full[r0 : r0 + sub_rows]) for r0 in range(0, la, sub_rows))
+        tiles = ((r0, stats.full[r0:r1]) for r0, r1 in _row_ranges(la, rows_per_tile, sub_rows))
         _summaries(stats, tiles, k)
         return stats
-    if la * lb * elem + 4 * rows_per_tile * lb * elem <= budget_bytes:
-        full = torch.bmm(fa.unsqueeze(0), fb.t().unsqueeze(0))[0]  # as correlation_4d
+    # fewer cells than GEMM_ROWS: C2 is small, and its own product is not one of large
+    # products' kernel, so no entry is rebuilt (``gemm``)
+    if la * lb * elem + 4 * rows_per_tile * lb * elem <= budget_bytes or min(la, lb) < GEMM_ROWS:
+        full = correlation_4d(coarse_A, coarse_B).view(la, lb)  # the reference's product
         stats.mode = CoarseMode.IN_PLACE
     else:
         full = None
@@ -196,27 +202,40 @@ def _level_tiles(stats: CoarseStats, full, level: int, rows_per_tile: int, sub_r
     """Tiles (first row, rows r0:r0+n of C_level) over every row of A, ``sub_rows`` rows at a
     time. With the whole tensor ``full``, which holds C_{level-1}, each tile is filtered in
     place by that level's maxima as it goes (C0 as it is); else recomputed from the coarse
-    features, ``rows_per_tile`` rows per GEMM."""
+    features, ``rows_per_tile`` rows per GEMM. Both ways the tiles are the same rows
+    (``_row_ranges``), so the float64 column sums add the same partial sums in the same order:
+    the tiled mode's statistics are the whole mode's, bit for bit."""
     la = stats.coarse_A.shape[0]
     if full is None:
-        for t0 in range(0, la, rows_per_tile):
-            block = rows_block(stats, t0, min(la, t0 + rows_per_tile), level)
-            for s0 in range(0, block.shape[0], sub_rows):
-                yield t0 + s0, block[s0 : s0 + sub_rows]
+        block, t0 = None, -1
+        for r0, r1 in _row_ranges(la, rows_per_tile, sub_rows):
+            if block is None or r0 >= t0 + block.shape[0]:
+                t0 = r0
+                block = rows_block(stats, t0, min(la, t0 + rows_per_tile), level)
+            yield r0, block[r0 - t0 : r1 - t0]
         return
     if level == 0:
-        for r0 in range(0, la, sub_rows):
-            yield r0, full[r0 : r0 + sub_rows]
+        for r0, r1 in _row_ranges(la, rows_per_tile, sub_rows):
+            yield r0, full[r0:r1]
         return
     max_row = getattr(stats, f"max{level - 1}_row")
     col_eps = getattr(stats, f"max{level - 1}_col") + MUTUAL_EPS
     ratio_a = full.new_empty(min(la, sub_rows), full.shape[1])
     ratio_b = torch.empty_like(ratio_a)
-    for r0 in range(0, la, sub_rows):
-        tile = full[r0 : r0 + sub_rows]
+    for r0, r1 in _row_ranges(la, rows_per_tile, sub_rows):
+        tile = full[r0:r1]
         n = tile.shape[0]
         _mm_in_place(tile, max_row[r0 : r0 + n], col_eps, ratio_a[:n], ratio_b[:n])
         yield r0, tile
+
+
+def _row_ranges(la: int, rows_per_tile: int, sub_rows: int):
+    """(r0, r1) over every row of A: tiles of ``rows_per_tile`` rows (one GEMM each where C2
+    is rebuilt), each cut into runs of ``sub_rows``."""
+    for t0 in range(0, la, rows_per_tile):
+        t1 = min(la, t0 + rows_per_tile)
+        for r0 in range(t0, t1, sub_rows):
+            yield r0, min(t1, r0 + sub_rows)
 
 
 def _mm_in_place(tile, max_row, col_eps, ratio_a, ratio_b) -> None:
@@ -231,7 +250,7 @@ def rows_block(stats: CoarseStats, r0: int, r1: int, level: int = 2) -> torch.Te
     """Rows r0:r1 (A cells) of C0, C1 or C2 against every B cell."""
     if stats.full is not None and level == 2:
         return stats.full[r0:r1]
-    block = torch.mm(stats.coarse_A[r0:r1], stats.coarse_B.t())
+    block = row_products(stats.coarse_A[r0:r1], stats.coarse_B.t())
     if level >= 1:
         block = mm_block(block, stats.max0_row[r0:r1], stats.max0_col)
     if level >= 2:
@@ -344,7 +363,7 @@ def _rebuilt_by_strip(stats: CoarseStats, chosen: torch.Tensor) -> torch.Tensor:
         start += n
         b = slots // count
         a0, a1 = s * strip, min(la, (s + 1) * strip)
-        c = stats.coarse_A[a0:a1] @ stats.coarse_B[b].t()  # (rows of the strip, n)
+        c = row_products(stats.coarse_A[a0:a1], stats.coarse_B[b].t())  # (strip rows, n)
         c = mm_block(c, stats.max0_row[a0:a1], stats.max0_col[b])
         c = mm_block(c, stats.max1_row[a0:a1], stats.max1_col[b])
         out[slots, : a1 - a0] = c.t().float()
@@ -422,7 +441,7 @@ def c2_block(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) -> 
     whole (for B -> A, pass ``stats.transposed()``)."""
     if stats.full is not None:
         return _entries(stats.full, corners.unsqueeze(2), cells.unsqueeze(1))
-    c = torch.bmm(stats.coarse_A[corners], stats.coarse_B[cells].transpose(1, 2))
+    c = row_products(stats.coarse_A[corners], stats.coarse_B[cells].transpose(1, 2))
     for level in ("0", "1"):
         max_row = getattr(stats, f"max{level}_row")[corners]  # (nq, 4)
         max_col = getattr(stats, f"max{level}_col")[cells]  # (nq, m)
@@ -446,7 +465,7 @@ def c2_rows(stats: CoarseStats, cells: torch.Tensor, source_is_A: bool = True) -
     stats = stats if source_is_A else stats.transposed()
     if stats.full is not None:
         return stats.full[cells]
-    c = stats.coarse_A[cells] @ stats.coarse_B.t()
+    c = row_products(stats.coarse_A[cells], stats.coarse_B.t())
     for level in ("0", "1"):
         max_row, max_col = getattr(stats, f"max{level}_row"), getattr(stats, f"max{level}_col")
         c = mm_block(c, max_row[cells], max_col)

@@ -37,7 +37,6 @@ from xres.model.fast import knobs
 from xres.model.fast.bounds import (
     BOUND_MARGIN,
     _beats,
-    _gemm_rows,
     _kept,
     _map_totals,
     _reach,
@@ -45,6 +44,7 @@ from xres.model.fast.bounds import (
     bound_margin,
 )
 from xres.model.fast.coarse import CoarseStats, c2_block, c2_shared, strip_cells
+from xres.model.fast.gemm import gemm_rows
 from xres.model.fast.grid import FineGrid
 from xres.model.reweight import bilinear_corners
 
@@ -246,7 +246,7 @@ class _Groups:
         self.total = self.padded(total, 1.0)  # (ng, slots)
         cell_slot = (q[:, 1] % r) * r + q[:, 0] % r
         # (ng, max(slots, GEMM_ROWS), C)
-        self.features = _gemm_rows(self.padded(src.cells[gid, cell_slot], 0.0))
+        self.features = gemm_rows(self.padded(src.cells[gid, cell_slot], 0.0))
 
     def padded(self, values: torch.Tensor, fill) -> torch.Tensor:
         """Per query (nq, ...) -> (ng, slots, ...), ``fill`` where a slot has no query."""
@@ -501,7 +501,7 @@ def _needed_cells(
     a flat map the best product is set by the cosines, so a best found this way prunes far
     more of the union than the |w| order would."""
     used = need.any(dim=0).nonzero().squeeze(1)
-    n, rows = qfeat.shape[0], _gemm_rows(qfeat)
+    n, rows = qfeat.shape[0], gemm_rows(qfeat)
     if used.numel() > knobs.PROBE_UNION:
         if qmean is None:
             estimate = qfeat @ grid.bounds()[0][cells[used]].t()

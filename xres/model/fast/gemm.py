@@ -1,0 +1,37 @@
+"""Matrix products with the bits of the reference's large products.
+
+A float32 dot product of C channels rounds C times; which way each rounding goes depends on
+the order the BLAS kernel adds the terms in, and the kernel depends on the product's shape.
+On the CPU (MKL, AVX-512, measured by ``tests/test_fast.py``) a product of at least
+``GEMM_ROWS`` rows takes the kernel of the reference's whole-tensor products, whichever
+operand holds A's cells and however few target columns there are; one of fewer rows often
+takes another kernel (rounded differently in about 9 entries of 10), and so does one of a
+single column (a matrix-vector product). So every product whose entries the fast path
+compares with, or returns in place of, the reference's is made with at least ``GEMM_ROWS``
+rows and ``GEMM_COLUMNS`` columns: zeros are added, and their products dropped.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+GEMM_ROWS = 16
+GEMM_COLUMNS = 2
+
+
+def gemm_rows(features: torch.Tensor) -> torch.Tensor:
+    """(..., n, C) with zero rows added up to ``GEMM_ROWS``."""
+    n = features.shape[-2]
+    return features if n >= GEMM_ROWS else F.pad(features, (0, 0, 0, GEMM_ROWS - n))
+
+
+def row_products(rows: torch.Tensor, targets_t: torch.Tensor) -> torch.Tensor:
+    """``rows @ targets_t`` ((..., n, C) @ (..., C, m) -> (..., n, m)) with the reference's
+    bits: padded to ``GEMM_ROWS`` rows and ``GEMM_COLUMNS`` columns for the product, the
+    padding's products dropped."""
+    n, m = rows.shape[-2], targets_t.shape[-1]
+    if n >= GEMM_ROWS and m >= GEMM_COLUMNS:
+        return rows @ targets_t
+    wide = targets_t if m >= GEMM_COLUMNS else F.pad(targets_t, (0, GEMM_COLUMNS - m))
+    return (gemm_rows(rows) @ wide)[..., :n, :m]
