@@ -92,6 +92,15 @@ def test_synthetic_pairs_are_exact_and_disjoint_from_the_eval_images():
     assert np.array_equal(p.targets_A, again.targets_A)
 
 
+@pytest.mark.parametrize("share, identity", [(1.0, 8), (0.0, 0)])
+def test_illumination_share_sets_the_pairs_of_identity_geometry(share, identity):
+    # an illumination pair maps every query onto itself; a view pair moves them
+    source = tdata.SyntheticPairs(tdata.photo_split()[0][:1], 64, 16, illumination_share=share)
+    rng = np.random.default_rng(2)
+    pairs = [source.sample(rng) for _ in range(8)]
+    assert sum(np.allclose(p.queries_A, p.targets_B) for p in pairs) == identity
+
+
 @pytest.mark.parametrize(
     "H, query, target",
     [

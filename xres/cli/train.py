@@ -114,6 +114,13 @@ def _best_note(state, folder: Path) -> str:
     help="First epochs that train the coarse head alone [default: 0].",
 )
 @click.option(
+    "--illumination-share",
+    type=float,
+    default=None,
+    help="Share of synthetic training pairs with identity geometry and an illumination "
+    "change [default: 0.3].",
+)
+@click.option(
     "--milestones",
     callback=_milestones,
     default=None,

@@ -80,7 +80,13 @@ def check_size(size: int) -> int:
 class SyntheticPairs:
     """Random homography + photometric pairs from package-shipped photographs."""
 
-    def __init__(self, photos: tuple[str, ...], size: int, num_key: int = 128):
+    def __init__(
+        self,
+        photos: tuple[str, ...],
+        size: int,
+        num_key: int = 128,
+        illumination_share: float = ILLUMINATION_SHARE,
+    ):
         from xres.train.photos import load
 
         if not photos:
@@ -89,11 +95,12 @@ class SyntheticPairs:
         self.photos = [load(n) for n in photos]
         self.size = check_size(size)
         self.num_key = int(num_key)
+        self.illumination_share = float(illumination_share)
 
     def sample(self, rng: np.random.Generator) -> TrainPair:
         for _ in range(100):
             photo = self.photos[int(rng.integers(len(self.photos)))]
-            pair = synthetic_pair(photo, rng, self.size, self.num_key)
+            pair = synthetic_pair(photo, rng, self.size, self.num_key, self.illumination_share)
             if pair is not None:
                 return pair
         raise RuntimeError("could not sample a synthetic pair with enough correspondences")
@@ -108,13 +115,17 @@ def _crop_half(rng: np.random.Generator, ws: int, hs: int, size: int) -> float:
 
 
 def synthetic_pair(
-    photo: np.ndarray, rng: np.random.Generator, size: int, num_key: int
+    photo: np.ndarray,
+    rng: np.random.Generator,
+    size: int,
+    num_key: int,
+    illumination_share: float = ILLUMINATION_SHARE,
 ) -> TrainPair | None:
     """One pair from a photograph, or None when too few correspondences survive.
 
     The views and illumination changes are the evaluation set's own generators
     (:mod:`xres.data.synthetic`): A is a frontal square crop anywhere in the photograph; B is
-    either (``ILLUMINATION_SHARE``) the same crop under an illumination change, like an
+    either (``illumination_share`` of the pairs) the same crop under an illumination change, like an
     ``i_`` pair, or a view of it with a random strength, like a ``v_`` pair, with at most a
     mild illumination change (the ``v_`` pairs have none).
     """
@@ -126,7 +137,7 @@ def synthetic_pair(
     quad_A = synth.rect(cx, cy, half, half)
     to_photo_A = synth.homography(frame, quad_A)
     image_A = synth.warp(photo, to_photo_A, size, size)
-    if rng.random() < ILLUMINATION_SHARE:
+    if rng.random() < illumination_share:
         to_photo_B = to_photo_A
         night = bool(rng.random() < 0.2)
         image_B = synth.photometric(image_A, rng, rng.uniform(0.4, 1.0), night)

@@ -70,6 +70,7 @@ class TrainConfig:
     backbone_weights: str | None = None
     init_checkpoint: str | None = None  # start from these weights (an xres or official file)
     heads_only: bool = False  # train only the two 3x3 heads (fine and coarse), all else frozen
+    illumination_share: float = tdata.ILLUMINATION_SHARE  # synthetic pairs of identity geometry
     extra: dict = field(default_factory=dict, compare=False)
 
     def validate(self) -> TrainConfig:
@@ -91,6 +92,10 @@ class TrainConfig:
             raise XresError(f"lr must be positive, got {self.lr}")
         if self.coarse_head_lr is not None and not self.coarse_head_lr > 0:
             raise XresError(f"coarse-head-lr must be positive, got {self.coarse_head_lr}")
+        if not 0 <= self.illumination_share <= 1:
+            raise XresError(
+                f"illumination-share must be between 0 and 1, got {self.illumination_share}"
+            )
         if self.dataset not in ("synthetic", "megadepth"):
             raise XresError(f"unknown dataset {self.dataset!r}: not in {{synthetic, megadepth}}")
         if self.dataset == "megadepth" and not (self.pairs and self.images):
@@ -409,8 +414,9 @@ class Sources:
     def __init__(self, cfg: TrainConfig):
         if cfg.dataset == "synthetic":
             train_photos, val_photos = tdata.photo_split()
-            self.train = tdata.SyntheticPairs(train_photos, cfg.image_size, cfg.num_key)
-            self.val = tdata.SyntheticPairs(val_photos, cfg.image_size, cfg.num_key)
+            share = cfg.illumination_share
+            self.train = tdata.SyntheticPairs(train_photos, cfg.image_size, cfg.num_key, share)
+            self.val = tdata.SyntheticPairs(val_photos, cfg.image_size, cfg.num_key, share)
             self.iterations = cfg.iterations
             self.val_count = cfg.val_pairs
             self.describe = (
