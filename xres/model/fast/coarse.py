@@ -441,7 +441,10 @@ def c2_block(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) -> 
     whole (for B -> A, pass ``stats.transposed()``)."""
     if stats.full is not None:
         return _entries(stats.full, corners.unsqueeze(2), cells.unsqueeze(1))
-    c = row_products(stats.coarse_A[corners], stats.coarse_B[cells].transpose(1, 2))
+    # the target cells as the product's rows (a query has many, its corners 4): no padding
+    # where there are GEMM_ROWS of them, and the same bits either way round (``gemm``)
+    c = row_products(stats.coarse_B[cells], stats.coarse_A[corners].transpose(1, 2))
+    c = c.transpose(1, 2).contiguous()
     for level in ("0", "1"):
         max_row = getattr(stats, f"max{level}_row")[corners]  # (nq, 4)
         max_col = getattr(stats, f"max{level}_col")[cells]  # (nq, m)
@@ -451,11 +454,16 @@ def c2_block(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) -> 
 
 def c2_shared(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
     """C2 between groups' corner cells (ng, 4) and the same target cells (m,) for all:
-    (ng, 4, m). Neighbouring groups share corners, so with C2 kept whole each distinct corner
-    is read once (the reads are scattered over a large tensor: they are the cost)."""
-    if stats.full is None:
-        return c2_block(stats, corners, cells.expand(corners.shape[0], -1))
+    (ng, 4, m). Neighbouring groups share corners, so each distinct corner is read once with
+    C2 kept whole (the reads are scattered over a large tensor: they are the cost), or its
+    entries rebuilt once."""
     distinct, inverse = torch.unique(corners, return_inverse=True)
+    if stats.full is None:  # each distinct corner's entries rebuilt once, in one product
+        c = row_products(stats.coarse_A[distinct], stats.coarse_B[cells].t())
+        for level in ("0", "1"):
+            max_row = getattr(stats, f"max{level}_row")[distinct]
+            c = mm_block(c, max_row, getattr(stats, f"max{level}_col")[cells])
+        return c[inverse]
     return _entries(stats.full, distinct.unsqueeze(1), cells.unsqueeze(0))[inverse]
 
 
