@@ -80,8 +80,6 @@ COSINE_ROUNDING_PER_CHANNEL = 2
 # ``cell_cosine_bounds``: |f - m|^2 expanded as |f|^2 - 2 f.m + |m|^2 loses ~1e-6 of the
 # scale |f|^2 + |m|^2 to rounding (float32, C = 256); the radius adds 1e-5 of it, 10x that.
 RADIUS_MARGIN = 1e-5
-# Fine cosines come from matrix products of at least this many rows: products of fewer rows
-# take another kernel, whose last bits differ from the reference's (which breaks near-ties).
 
 
 def unit_roundoff(*tensors: torch.Tensor) -> float:

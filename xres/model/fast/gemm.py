@@ -3,8 +3,8 @@
 A float32 dot product of C channels rounds C times; which way each rounding goes depends on
 the order the BLAS kernel adds the terms in, and the kernel depends on the product's shape.
 On the CPU (MKL, AVX-512, measured by ``tests/test_fast.py``) a product of at least
-``GEMM_ROWS`` rows takes the kernel of the reference's whole-tensor products, whichever
-operand holds A's cells and however few target columns there are; one of fewer rows often
+``GEMM_ROWS`` rows and two or more columns takes the kernel of the reference's whole-tensor
+products, whichever operand holds A's cells; one of fewer rows often
 takes another kernel (rounded differently in about 9 entries of 10), and so does one of a
 single column (a matrix-vector product). So every product whose entries the fast path
 compares with, or returns in place of, the reference's is made with at least ``GEMM_ROWS``
