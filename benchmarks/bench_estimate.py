@@ -59,6 +59,7 @@ def main() -> None:
                 engine.run_sweep(store, prepared.method, prepared.pairs, [r], settings.top)
                 walls[r] = time.perf_counter() - t0
             rows = store.rows()
+        after = runner.estimate(settings, prepared)  # the same calibration, after the sweep
     print(
         f"{len(prepared.pairs)} pairs x {list(resolutions)} px; calibration "
         f"{calibration_s:.1f} s at {record['calibration_px']} px"
@@ -78,6 +79,12 @@ def main() -> None:
         )
     p, m, w = totals
     print(f"| all | {p:.2f} | {m:.2f} | {m / p:.2f} | {w:.2f} | {w / p:.2f} |")
+    # the machine's speed drift during the sweep: the prediction made again after it
+    p_after = sum(e["seconds"] for e in after["resolutions"].values())
+    print(
+        f"drift check: the calibration repeated after the sweep predicts {p_after:.1f} s "
+        f"(before: {p:.1f} s); actual/predicted-after {w / p_after:.2f}"
+    )
     off = abs(w / p - 1)
     print(
         f"total: predicted {p:.1f} s, actual {w:.1f} s, actual/predicted {w / p:.2f} "

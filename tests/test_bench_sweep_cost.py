@@ -37,4 +37,4 @@ def test_bench_estimate_prints_predicted_actual_and_ratio():
     out = run("bench_estimate.py", "--resolutions", "64,96")
     cells = [line.split("|")[1].strip() for line in out.splitlines() if line.startswith("| ")]
     assert cells == ["px", "64", "96", "all"]
-    assert "actual/predicted" in out
+    assert "actual/predicted" in out and "drift check: the calibration repeated" in out

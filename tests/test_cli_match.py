@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 from cli_helpers import one_line_error, run
+from conftest import assert_matches_agree
 
 
 @pytest.fixture
@@ -35,9 +36,11 @@ def test_match_writes_official_export_and_plot(tmp_path, official_dir, ckpt):
     data = np.load(out)
     assert sorted(data.files) == ["keypoints_A", "keypoints_B", "scores"]
     golden = np.load(official_dir / "golden_coffee_400.npz")
-    assert data["scores"].shape == golden["scores"].shape
-    assert np.allclose(
-        np.sort(data["keypoints_A"][:, 0]), np.sort(golden["keypoints_A"][:, 0]), atol=0.01
+    assert_matches_agree(  # to a near-tie: the goldens were made on another CPU
+        np.hstack([data["keypoints_A"], data["keypoints_B"]]),
+        data["scores"],
+        np.hstack([golden["keypoints_A"], golden["keypoints_B"]]),
+        golden["scores"],
     )
     assert png.stat().st_size > 1000
 

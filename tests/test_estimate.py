@@ -10,6 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from xres.cli import cli
+from xres.errors import XresError
 from xres.eval import estimate as cost
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -39,6 +40,37 @@ def test_fit_stage_needs_two_increasing_points(p1, p2):
         cost.fit_stage(p1, 1.0, p2, 2.0, 1.0)
 
 
+@pytest.mark.parametrize(
+    "t1, t2, floor, expected",
+    [
+        (1.0, 2.0, 1.0, 1.0),  # 4x the pixels, 2x the time: the floor (a fixed cost in it)
+        (1.0, 8.0, 1.0, 1.5),  # 4x, 8x: measured P^1.5
+        (1.0, 8.0, 2.0, 2.0),  # the coarse stage's floor holds
+        (1.0, 64.0, 1.0, 2.0),  # P^3 measured: capped at MAX_EXPONENT
+        (0.0, 1.0, 1.0, 1.0),  # no time at the smaller point: the floor
+    ],
+    ids=["floor", "measured", "coarse floor", "capped", "zero"],
+)
+def test_stage_exponent_is_the_measured_scaling_within_bounds(t1, t2, floor, expected):
+    assert cost.stage_exponent(100, t1, 400, t2, floor) == pytest.approx(expected, rel=1e-12)
+
+
+def test_a_stage_steeper_than_its_floor_is_extrapolated_with_its_measured_scaling():
+    """fine = 1e-8 P^1.5 exactly at both points: k = 1.5 and a = 0, exact at 400 px."""
+    cal = synthetic_calibration()
+    for point in cal.points.values():
+        point["stages"]["fine"] = 1e-8 * point["pixels"] ** 1.5
+    stages, _ = cal.fits()
+    assert stages["fine"].exponent == pytest.approx(1.5, rel=1e-12)
+    p = cost.pair_pixels((100, 100), (100, 100), 400)
+    assert stages["fine"].at(p) == pytest.approx(1e-8 * p**1.5, rel=1e-9)
+    assert stages["coarse"].exponent == 2.0 and stages["backbone"].exponent == 1.0
+
+
+def same_pairs(n: int, shape=(100, 100), image_A: str = "A") -> list[cost.PairShape]:
+    return [cost.PairShape(shape, shape, image_A) for _ in range(n)]
+
+
 def synthetic_calibration() -> cost.Calibration:
     """A 'pair' of two 100x100 images at 64 and 96 px whose stages follow exactly
     backbone 0.1 + 1e-5 P, coarse 1e-9 P^2, fine 2e-6 P, other 0.01, outside 0.005."""
@@ -60,7 +92,7 @@ def synthetic_calibration() -> cost.Calibration:
 
 
 def test_predict_extrapolates_each_stage_with_its_scaling():
-    (e,) = cost.predict(synthetic_calibration(), [400], n_pairs=5, reuse=False)
+    (e,) = cost.predict(synthetic_calibration(), [400], same_pairs(5), reuse=False)
     p = 2 * 400 * 400
     assert cost.pair_pixels((100, 100), (100, 100), 400) == p
     stages = {
@@ -79,10 +111,42 @@ def test_predict_extrapolates_each_stage_with_its_scaling():
 def test_reuse_runs_the_backbone_once_per_image():
     """A sequence of 5 pairs of one image 1: 6 backbone passes instead of 10."""
     cal = synthetic_calibration()
-    (without,) = cost.predict(cal, [400], n_pairs=5, n_images_A=1, reuse=False)
-    (with_,) = cost.predict(cal, [400], n_pairs=5, n_images_A=1, reuse=True)
+    (without,) = cost.predict(cal, [400], same_pairs(5), reuse=False)
+    (with_,) = cost.predict(cal, [400], same_pairs(5), reuse=True)
     assert with_.stages["backbone"] == pytest.approx(without.stages["backbone"] * 6 / 10)
     assert with_.stages["coarse"] == without.stages["coarse"]
+
+
+def test_each_pair_is_predicted_at_its_own_size():
+    """A 100x50 pair (image k 50x100) at 400 px, beside one of the calibration pair's size:
+    each stage is the sum of the two pairs' own; the peak is the largest pair's."""
+    cal = synthetic_calibration()
+    stages, memory = cal.fits()
+    small = cost.PairShape((100, 50), (50, 100), "B")
+    (e,) = cost.predict(cal, [400], [*same_pairs(1), small], reuse=True)
+    big_p = cost.pair_pixels((100, 100), (100, 100), 400)
+    small_p = cost.pair_pixels((100, 50), (50, 100), 400)
+    assert small_p < big_p
+    for name in ("coarse", "fine", "other", "outside"):
+        expected = stages[name].at(big_p) + stages[name].at(small_p)
+        assert e.stages[name] == pytest.approx(expected, rel=1e-12), name
+    assert e.stages["backbone"] == pytest.approx(
+        stages["backbone"].at(big_p) + stages["backbone"].at(small_p), rel=1e-12
+    )
+    assert e.peak_bytes == int(memory.at(big_p))
+
+
+def test_pair_shapes_come_from_the_headers_and_fall_back_to_the_calibration_pair(tmp_path):
+    import cv2
+    import numpy as np
+
+    from xres.data.base import Pair
+
+    cv2.imwrite(str(tmp_path / "a.ppm"), np.zeros((30, 50, 3), np.uint8))
+    (tmp_path / "b.tif").write_bytes(b"II*\x00")  # a format the header reader does not know
+    pair = Pair("s/1-2", "v", tmp_path / "a.ppm", tmp_path / "b.tif", np.eye(3))
+    (shape,) = cost.pair_shapes([pair], fallback=((1, 2), (3, 4)))
+    assert shape == cost.PairShape((30, 50), (3, 4), str(tmp_path / "a.ppm"))
 
 
 def test_split_over_processes_is_the_longest_share():
@@ -97,10 +161,46 @@ def test_split_over_processes_is_the_longest_share():
 
 @pytest.mark.parametrize(
     "resolutions, expected",
-    [([720, 3840], (160, 320)), ([320, 960], (160, 320)), ([160], (80, 160)), ([64], (32, 64))],
+    [
+        ([720, 3840], (720, 1440)),
+        ([320, 960], (320, 640)),
+        ([4000], (720, 1440)),  # at most 720 and twice it
+        ([100], (96, 192)),  # multiples of 16
+        ([16], (32, 64)),  # at least 32
+    ],
 )
 def test_calibration_resolutions_are_small(resolutions, expected):
     assert cost.calibration_resolutions(resolutions) == expected
+
+
+@pytest.mark.parametrize(
+    "n_pairs, expected",
+    [(20, [0, 6, 13, 19]), (4, [0, 1, 2, 3]), (2, [0, 1]), (7, [0, 2, 4, 6])],
+)
+def test_calibration_pairs_are_spread_over_the_dataset(n_pairs, expected):
+    assert cost.calibration_pairs(list(range(n_pairs))) == expected
+
+
+def test_a_calibration_pair_that_fails_is_left_out(tmp_path):
+    """v_tiny/1-6 (the last pair, one of the four calibrated) has a corrupt image: the
+    estimate is made from the other three; with every pair corrupt, one clear error."""
+    from xres.config import SweepSettings
+    from xres.eval import runner
+
+    root = make_tree(tmp_path / "hp")
+    (root / "v_tiny" / "6.ppm").write_bytes(b"not an image")
+    settings = SweepSettings(
+        dataset="hpatches", root=root, sequences=("*",), resolutions=(64,), top=50
+    )
+    prepared = runner.prepare(settings)
+    record = runner.estimate(settings, prepared)
+    assert record["calibration_pairs"] == ["i_tiny/1-2", "i_tiny/1-5", "v_tiny/1-3"]
+    assert record["resolutions"]["64"]["pairs"] == 10
+    for k in range(1, 7):
+        (root / "i_tiny" / f"{k}.ppm").write_bytes(b"")
+        (root / "v_tiny" / f"{k}.ppm").write_bytes(b"")
+    with pytest.raises(XresError, match="the calibration failed: i_tiny/1-2"):
+        runner.estimate(settings, prepared)
 
 
 def test_sweep_estimate_prints_and_stores_nothing(tmp_path):
@@ -110,7 +210,8 @@ def test_sweep_estimate_prints_and_stores_nothing(tmp_path):
     args += ["--resolutions", "64,96", "--top", "50", "--runs-dir", str(runs), "--device", "cpu"]
     result = CliRunner().invoke(cli, [*args, "--estimate"])
     assert result.exit_code == 0, result.output
-    assert "estimate, cpu, calibrated at 32/64 px" in result.output
+    assert "estimate, cpu, calibrated at 64/128 px" in result.output
+    assert "(calibrated on 4 pair(s);" in result.output
     assert "over N processes" in result.output
     assert not runs.exists()
 
@@ -147,7 +248,7 @@ def test_a_sweep_stores_its_prediction_and_report_shows_it_beside_the_actual(tmp
     (folder,) = runs.iterdir()
     with RunStore.open(folder) as store:
         stored = store.manifest["estimate"]
-    assert stored["calibration_px"] == [32, 64] and stored["resolutions"]["64"]["pairs"] == 5
+    assert stored["calibration_px"] == [64, 128] and stored["resolutions"]["64"]["pairs"] == 5
     report = CliRunner().invoke(cli, ["report", str(folder), "--json", "-"])
     (row,) = json.loads(report.stdout)["cost"]
     assert row["resolution"] == 64 and row["load_wait_s"] >= 0

@@ -117,3 +117,45 @@ def test_fingerprint_follows_files(tmp_path):
     assert a != HPatches(tmp_path, sequences=["v_*"]).fingerprint()
     (tmp_path / "v_tiny" / "H_1_2").write_text("1 0 0\n0 1 0\n0 0 1\n")
     assert a != HPatches(tmp_path, sequences=["*"]).fingerprint()
+
+
+KNOWN = (30, 50)  # the images the rows write: 30 rows, 50 columns
+
+
+def _jpeg_with_exif_padding(image: np.ndarray, padding: int) -> bytes:
+    """A JPEG with an APP1 segment of ``padding`` bytes before the frame header."""
+    ok, encoded = cv2.imencode(".jpg", image)
+    assert ok
+    data = encoded.tobytes()
+    segment = b"\xff\xe1" + (padding + 2).to_bytes(2, "big") + b"\x00" * padding
+    return data[:2] + segment + data[2:]
+
+
+@pytest.mark.parametrize(
+    "name, write, expected",
+    [
+        ("a.ppm", lambda p, im: cv2.imwrite(str(p), im), KNOWN),
+        ("a.pgm", lambda p, im: cv2.imwrite(str(p), im[:, :, 0]), KNOWN),
+        ("a.png", lambda p, im: cv2.imwrite(str(p), im), KNOWN),
+        ("a.jpg", lambda p, im: cv2.imwrite(str(p), im), KNOWN),
+        ("big-exif.jpg", lambda p, im: p.write_bytes(_jpeg_with_exif_padding(im, 65000)), KNOWN),
+        ("comment.ppm", lambda p, im: p.write_bytes(b"P6\n# made by hand\n50 30\n255\n"), KNOWN),
+        ("a.tif", lambda p, im: p.write_bytes(b"II*\x00" + b"\x00" * 20), None),
+        ("cut.ppm", lambda p, im: p.write_bytes(b"P6\n50"), None),
+        ("cut.jpg", lambda p, im: p.write_bytes(b"\xff\xd8\xff\xe0\x00\x10JFIF"), None),
+        ("empty.png", lambda p, im: p.write_bytes(b""), None),
+        ("missing.png", lambda p, im: None, None),
+    ],
+)
+def test_image_size_reads_headers_only(tmp_path, name, write, expected):
+    """(rows, columns) from the header, as OpenCV decodes the file; None where it cannot
+    tell (a sweep's estimate then uses the calibration pair's size)."""
+    from xres.data.images import image_size
+
+    image = np.random.default_rng(0).integers(0, 255, (30, 50, 3)).astype(np.uint8)
+    path = tmp_path / name
+    write(path, image)
+    assert image_size(path) == expected
+    if expected is not None and path.suffix == ".jpg":  # the decoder agrees
+        decoded = cv2.imdecode(np.fromfile(str(path), np.uint8), cv2.IMREAD_COLOR)
+        assert decoded.shape[:2] == expected

@@ -94,7 +94,11 @@ def test_convolution_in_bands_gives_the_same_numbers(kernel, shape, dtype):
     with torch.no_grad():
         whole = conv(x)
         for band_bytes in (1, 16 * 23 * 8 * 5, 1 << 30):  # 1 row, a few rows, one band
-            assert torch.equal(conv_in_bands(conv, x, band_bytes), whole)
+            bands = conv_in_bands(conv, x, band_bytes)
+            if dtype == torch.float32:
+                assert torch.equal(bands, whole)
+            else:  # float64: oneDNN on an AMD EPYC sums a band of rows in another order
+                torch.testing.assert_close(bands, whole, rtol=1e-13, atol=1e-14)
 
 
 def test_merge_in_place_by_channels_gives_the_same_numbers(monkeypatch):

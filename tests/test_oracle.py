@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import assert_matches_agree
 
 from xres.data.images import read_image
 from xres.model.checkpoint import load_checkpoint
@@ -58,20 +59,16 @@ def test_golden_matches(official_dir, name):
     )
     assert result.resized_A == tuple(golden["resized_A"])
     assert result.resized_B == tuple(golden["resized_B"])
-    assert len(result.scores) == len(golden["scores"])
-    assert (
-        agreement(
-            golden["matches_resized"], golden["scores"], result.matches_resized, result.scores
-        )
-        >= 0.99
+    # the official code ran on another CPU: float32 convolutions round differently there, so
+    # a mutual check at a near-tie may fall the other way (seen on an AMD EPYC: one match
+    # more or fewer of 573..1643, scores equal to 6 digits)
+    assert_matches_agree(
+        result.matches_resized, result.scores, golden["matches_resized"], golden["scores"]
     )
     native = result.to_native()
-    assert (
-        agreement(
-            np.hstack([golden["keypoints_A"], golden["keypoints_B"]]),
-            golden["scores"],
-            np.hstack([native.keypoints_A, native.keypoints_B]),
-            native.scores,
-        )
-        >= 0.99
+    assert_matches_agree(
+        np.hstack([native.keypoints_A, native.keypoints_B]),
+        native.scores,
+        np.hstack([golden["keypoints_A"], golden["keypoints_B"]]),
+        golden["scores"],
     )

@@ -159,10 +159,10 @@ def print_estimate(record: dict, console=None) -> None:
     )
     console.print(f"in all: {format_duration(total)}; over N processes (GPUs alike) {split}")
     console.print(
-        "(extrapolated per stage from one pair at the two calibration resolutions: backbone "
-        "and fine ~ pixels, coarse ~ pixels^2; feature reuse "
-        + ("on" if record.get("reuse") else "off")
-        + "; nothing was stored)"
+        f"(calibrated on {len(record.get('calibration_pairs', [])) or 1} pair(s); "
+        "extrapolated per stage with the scaling measured between the two calibration "
+        "resolutions, at least ~ pixels, the coarse stage ~ pixels^2; each pair at its size; "
+        "feature reuse " + ("on" if record.get("reuse") else "off") + "; nothing was stored)"
     )
 
 

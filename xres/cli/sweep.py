@@ -538,16 +538,15 @@ def _sweep(ctx: click.Context, group) -> None:
     # 4. the sweep (the store, and with it the run's lock, closed on every way out)
     try:
         runner.record_estimate(store, settings, prepared)
-        _sweep_into(store, setup, prepared.pairs, prepared.method)
+        _sweep_and_summarise(store, setup, prepared.pairs, prepared.method)
     finally:
         store.close()
 
 
-def _sweep_into(store, setup: dict, pairs, matcher) -> None:
+def _sweep_and_summarise(store, setup: dict, pairs, matcher) -> None:
     """Run the sweep into the open ``store``, then print the summary."""
     from xres import console
     from xres.eval import runner
-    from xres.eval import sweep as engine
     from xres.report import print_inloc_result
 
     settings = setup["settings"]
@@ -560,33 +559,26 @@ def _sweep_into(store, setup: dict, pairs, matcher) -> None:
                 f"{pipe.pnp}, ranked by {pipe.rank}"
                 + (f", dense SIFT {pipe.dsift})" if pipe.rank == "densepv" else ")")
             )
-            result = engine.run_inloc(
-                store=store,
-                method=matcher,
-                resolutions=res_list,
-                root=settings.root,
-                shortlist=settings.shortlist,
-                gt=settings.gt,
-                top=settings.top,
+            result = runner.sweep_into(
+                store,
+                settings,
+                matcher,
+                pairs,
                 progress=console.progress,
+                gt=settings.gt,
                 pipeline=pipe,
-                scan_cache_gb=settings.scan_cache_gb,
             )
             print_inloc_result(result, console.out, store)
             return
         total = len(res_list) * len(pairs)
         with console.progress(total, "sweep") as advance:
-            counts = engine.run_sweep(
+            counts = runner.sweep_into(
                 store,
+                settings,
                 matcher,
                 pairs,
-                res_list,
-                settings.top,
-                settings.used_devices,
-                settings.save_matches,
                 advance=advance,
                 note=lambda m: console.note(f"note: {m}"),
-                protocol=settings.protocol,
             )
     except KeyboardInterrupt:
         kept = len(store.done_keys())

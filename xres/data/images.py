@@ -63,3 +63,59 @@ def to_rgb(image: np.ndarray, source: str = "image") -> np.ndarray:
     if image.ndim == 3 and image.shape[2] == 3:
         return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     raise XresError(f"unsupported image shape {image.shape} in {source}")
+
+
+def image_size(path: str | Path) -> tuple[int, int] | None:
+    """(rows, columns) of a PPM/PGM, PNG or JPEG file from its header alone (the file is not
+    decoded: a sweep's estimate sizes hundreds of images this way); None for another format,
+    a header it cannot parse, or a file it cannot read."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(64 * 1024)
+    except OSError:
+        return None
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+        return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+    if head[:2] in (b"P5", b"P6"):
+        return _netpbm_size(head)
+    if head[:2] == b"\xff\xd8":  # a large EXIF block can push the frame header further
+        return _jpeg_size(head) or _jpeg_size(Path(path).read_bytes())
+    return None
+
+
+def _netpbm_size(head: bytes) -> tuple[int, int] | None:
+    """Width and height are the first two numbers after the magic ('#' starts a comment)."""
+    numbers: list[int] = []
+    for line in head[2:].split(b"\n"):
+        for token in line.split(b"#", 1)[0].split():
+            if not token.isdigit():
+                return None
+            numbers.append(int(token))
+            if len(numbers) == 2:
+                return numbers[1], numbers[0]
+    return None
+
+
+# start-of-frame markers (baseline, progressive, ...): all of 0xC0-0xCF but DHT, JPG, DAC
+_JPEG_SOF = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """Walk the marker segments to the first start-of-frame: height and width follow its
+    precision byte. None where ``data`` ends first."""
+    i = 2
+    while i + 9 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+        elif marker in _JPEG_SOF:
+            return int.from_bytes(data[i + 5 : i + 7], "big"), int.from_bytes(
+                data[i + 7 : i + 9], "big"
+            )
+        elif marker == 0x01 or 0xD0 <= marker <= 0xD8:  # no length field
+            i += 2
+        else:
+            i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+    return None

@@ -221,6 +221,54 @@ def job_names(settings: SweepSettings, pairs: Sequence[Pair]) -> list[str]:
     return [p.name for p in pairs]
 
 
+def sweep_into(
+    store,
+    settings: SweepSettings,
+    matcher,
+    pairs: Sequence[Pair],
+    advance=None,
+    progress=None,
+    note: Callable[[str], None] = _quiet,
+    only=None,
+    matches_folder: Path | None = None,
+    gt: Path | None = None,
+    pipeline=None,
+):
+    """The sweep of ``settings`` into the open ``store`` (or a rank's shard): the pairs'
+    rows (:func:`xres.eval.sweep.run_sweep`, progress through ``advance``; its counts), or
+    for InLoc the queries' (``run_inloc`` with ``pipeline``, default the settings', and
+    ``progress``; its result). ``only``: the jobs of a torchrun rank's share."""
+    res_list = list(settings.resolutions)
+    if settings.inloc:
+        return engine.run_inloc(
+            store=store,
+            method=matcher,
+            resolutions=res_list,
+            root=settings.root,
+            shortlist=settings.shortlist,
+            gt=gt,
+            top=settings.top,
+            only=only,
+            progress=progress,
+            pipeline=pipeline or inloc_pipeline(settings),
+            scan_cache_gb=settings.scan_cache_gb,
+        )
+    return engine.run_sweep(
+        store,
+        matcher,
+        pairs,
+        res_list,
+        settings.top,
+        settings.used_devices,
+        settings.save_matches,
+        advance=advance,
+        note=note,
+        only=only,
+        matches_folder=matches_folder,
+        protocol=settings.protocol,
+    )
+
+
 def run_distributed(
     group,
     settings: SweepSettings,
@@ -285,33 +333,17 @@ def run_distributed(
     share = [tuple(k) for k in payload["plan"][group.rank]]
 
     def run(shard, only, advance):
-        if settings.inloc:
-            return engine.run_inloc(
-                store=shard,
-                method=matcher,
-                resolutions=res_list,
-                root=settings.root,
-                shortlist=settings.shortlist,
-                gt=None,
-                top=settings.top,
-                only=only,
-                progress=distributed.progress_factory(advance),
-                pipeline=inloc_pipeline(settings),
-                scan_cache_gb=settings.scan_cache_gb,
-            )
-        return engine.run_sweep(
+        return sweep_into(
             shard,
+            settings,
             matcher,
             pairs,
-            res_list,
-            settings.top,
-            settings.used_devices,
-            settings.save_matches,
             advance=advance,
+            progress=distributed.progress_factory(advance),
             note=lambda m: note(f"note: rank {group.rank}: {m}"),
             only=only,
             matches_folder=folder,
-            protocol=settings.protocol,
+            gt=None,
         )
 
     # every rank its share; rank 0 shows the group's progress, then merges the shards
@@ -362,13 +394,14 @@ def run_distributed(
 SPLIT_PROCESSES = (1, 2, 4, 8)
 
 
-def estimate(settings: SweepSettings, prepared: Prepared, repeats: int = 2) -> dict:
-    """The predicted cost of the sweep (:mod:`xres.eval.estimate`), calibrated on its first
-    pair: the record a run stores (``estimate``), with ``split``: the seconds of the longest
-    share on each of ``SPLIT_PROCESSES`` processes (GPUs).
+def estimate(settings: SweepSettings, prepared: Prepared, repeats: int = 1) -> dict:
+    """The predicted cost of the sweep (:mod:`xres.eval.estimate`), calibrated on a few of
+    its pairs (``calibration_pairs``): the record a run stores (``estimate``), with
+    ``split``: the seconds of the longest share on each of ``SPLIT_PROCESSES`` processes
+    (GPUs).
 
     Raises:
-        XresError: an InLoc sweep (not estimated), or the calibration pair failed.
+        XresError: an InLoc sweep (not estimated), or every calibration pair failed.
     """
     from xres.eval import estimate as cost
 
@@ -381,15 +414,15 @@ def estimate(settings: SweepSettings, prepared: Prepared, repeats: int = 2) -> d
     method = prepared.method
     cal = cost.calibrate(
         method,
-        pairs[0],
+        cost.calibration_pairs(pairs),
         settings.resolutions,
         settings.used_devices,
         settings.top,
         repeats,
     )
-    n_images_A = len({engine._reference(p) for p in pairs})
     reuse = bool(getattr(method, "reuses_features", False))
-    estimates = cost.predict(cal, settings.resolutions, len(pairs), n_images_A, reuse)
+    shapes = cost.pair_shapes(pairs, fallback=(cal.shape_A, cal.shape_B))
+    estimates = cost.predict(cal, settings.resolutions, shapes, reuse)
     record = cost.to_record(estimates, cal)
     record["reuse"] = reuse
     record["split"] = {str(n): cost.split_over(estimates, n) for n in SPLIT_PROCESSES}
@@ -411,7 +444,7 @@ def record_estimate(store, settings: SweepSettings, prepared: Prepared) -> dict 
     if sorted(stored.get("resolutions", {})) == sorted(map(str, settings.resolutions)):
         return None
     try:
-        record = estimate(settings, prepared, repeats=1)
+        record = estimate(settings, prepared)
     except Exception as exc:  # noqa: BLE001 - an estimate never stops a sweep
         if engine.is_oom(exc):
             engine._free_memory(settings.used_devices)

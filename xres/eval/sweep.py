@@ -32,6 +32,7 @@ import threading
 import time
 from collections.abc import Callable, Collection, Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -438,16 +439,10 @@ def run_sweep(
         try:
             with loader:
                 _run_resolution(
-                    store,
-                    method,
+                    _Sweep(store, method, top, device, folder, protocol, reuse_features),
                     loader,
                     todo,
                     resolution,
-                    top,
-                    device,
-                    folder,
-                    protocol,
-                    reuse_features,
                     counts,
                     advance,
                     note,
@@ -460,26 +455,45 @@ def run_sweep(
     return counts
 
 
+@dataclass(frozen=True)
+class _Sweep:
+    """What every pair of a :func:`run_sweep` call is scored with, and where it goes."""
+
+    store: RunStore
+    method: Method
+    top: int
+    device: str
+    folder: Path | None  # where matches are saved (None: not saved)
+    protocol: str
+    reuse: bool
+
+
 def _run_resolution(
-    store,
-    method,
-    loader,
-    todo,
-    resolution,
-    top,
-    device,
-    folder,
-    protocol,
-    reuse,
-    counts,
-    advance,
-    note,
+    sweep: _Sweep,
+    loader: Prefetcher,
+    todo: Sequence[Pair],
+    resolution: int,
+    counts: dict,
+    advance: Callable[..., None],
+    note: Callable[[str], None],
 ) -> None:
-    """The pairs ``todo`` of one resolution, loaded one ahead by ``loader``, into ``store``."""
+    """The pairs ``todo`` of one resolution, loaded one ahead by ``loader``, into the
+    sweep's store."""
+    store, device = sweep.store, sweep.device
     for index, (pair, loaded, _) in enumerate(loader):
         label = f"{resolution} px {pair.name}"
         try:
-            row = score_pair(method, pair, loaded, resolution, top, device, folder, protocol, reuse)
+            row = score_pair(
+                sweep.method,
+                pair,
+                loaded,
+                resolution,
+                sweep.top,
+                device,
+                sweep.folder,
+                sweep.protocol,
+                sweep.reuse,
+            )
         except Exception as exc:  # only out-of-memory is handled here; others re-raised
             if not is_oom(exc):
                 raise
