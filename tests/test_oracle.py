@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import assert_matches_agree
+from conftest import agreement, assert_matches_agree
 
 from xres.data.images import read_image
 from xres.model.checkpoint import load_checkpoint
@@ -20,18 +20,6 @@ GOLDENS = [
     "golden_nc_astronaut_512.npz",
     pytest.param("golden_coffee_1200.npz", marks=pytest.mark.slow),
 ]
-
-
-def agreement(golden_matches, golden_scores, matches, scores, px=0.01, rel=1e-4):
-    """Fraction of golden matches found in ``matches`` (coords within px, score within rel)."""
-    found = 0
-    for g, gs in zip(golden_matches, golden_scores):
-        close = np.all(np.abs(matches - g) <= px, axis=1)
-        if close.any():
-            s = scores[np.argmax(close)]
-            if abs(s - gs) <= rel * max(abs(gs), 1e-12) or abs(s - gs) < 1e-9:
-                found += 1
-    return found / max(len(golden_matches), 1)
 
 
 def test_agreement_detects_a_different_answer():

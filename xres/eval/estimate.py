@@ -262,7 +262,7 @@ def pair_shapes(pairs: Sequence, fallback: tuple[tuple[int, int], tuple[int, int
         PairShape(
             image_size(pair.path_A) or fallback[0],
             image_size(pair.path_B) or fallback[1],
-            str(pair.path_A),
+            str(pair.path_A),  # image 1's path: what the sweep's feature reuse keys it by
         )
         for pair in pairs
     ]
@@ -278,6 +278,7 @@ def predict(
     memory of the largest; with ``reuse`` image 1's backbone pass is counted once per distinct
     ``image_A`` (see the module docstring)."""
     stages, memory = cal.fits()
+    backbone = stages.get("backbone")
     out = []
     for resolution in resolutions:
         per_stage = dict.fromkeys(stages, 0.0)
@@ -288,7 +289,6 @@ def predict(
             for name, fit in stages.items():
                 if name != "backbone":
                     per_stage[name] += fit.at(pixels)
-            backbone = stages.get("backbone")
             if backbone is not None:  # each image's pass: half of a pair of two like it
                 for shape, first in ((pair.shape_A, True), (pair.shape_B, False)):
                     if first and reuse and pair.image_A in seen:

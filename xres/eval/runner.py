@@ -343,7 +343,6 @@ def run_distributed(
             note=lambda m: note(f"note: rank {group.rank}: {m}"),
             only=only,
             matches_folder=folder,
-            gt=None,
         )
 
     # every rank its share; rank 0 shows the group's progress, then merges the shards
