@@ -1108,3 +1108,27 @@ def test_ctrl_c_during_final_summary(tmp_path, fake, monkeypatch):
     runs = tmp_path / "runs"
     one_error_line(invoke(*sweep_args(tree, runs)), "interrupted", code=130)
     assert len(stored(runs / "r")) == 10
+
+
+@pytest.mark.parametrize(
+    "where, value, finite",
+    [
+        ("nowhere", None, True),
+        ("first", float("nan"), False),
+        ("last", float("inf"), False),
+        ("middle", float("-inf"), False),
+        ("first", 1.0, True),  # every value at the bound of unit features
+    ],
+)
+def test_the_features_check_finds_every_non_finite_value(where, value, finite):
+    """`_all_finite` (one float32 sum of L2-normalised features) against isfinite().all()."""
+    from xres.model.features import _all_finite
+
+    features = torch.full((1, 256, 40, 60), -1.0)
+    if value is not None:
+        index = {"first": 0, "middle": features.numel() // 2, "last": -1}[where]
+        features.view(-1)[index] = value
+        if value == 1.0:
+            features.fill_(1.0)
+    assert _all_finite(features) is finite
+    assert _all_finite(features) == bool(torch.isfinite(features).all())
