@@ -555,6 +555,42 @@ def test_heads_only_trains_the_two_heads_and_keeps_batchnorm_statistics(tmp_path
     }
 
 
+def test_fine_only_trains_the_fine_path_alone(tmp_path):
+    cfg = TrainConfig(**{**TINY, "fine_only": True, "fine_contrast": 1.0})
+    torch.manual_seed(cfg.seed)
+    init = build_model(cfg).state_dict()
+    train(cfg, tmp_path / "r")
+    e1 = _state(tmp_path / "r" / "epoch_001.pt")
+    changed = {k for k in init if not torch.equal(init[k].float(), e1[k].float())}
+    assert changed == {
+        f"FeatureExtraction.{layer}.{w}"
+        for layer in ("inner_block_list.1", "inner_block_list.2", "fine_layer_block")
+        for w in ("weight", "bias")
+    }
+
+
+def test_contrast_term_is_the_cross_entropy_of_the_cosine_softmax():
+    """Exact on a 1 x 2 target grid: query feature e0, targets e0 and e1 (cos 1 and 0)."""
+    from xres.train.loss import CONTRAST_TEMPERATURE, contrast_loss
+
+    fine_S = torch.zeros(1, 2, 1, 1)
+    fine_S[0, 0] = 1.0
+    fine_T = torch.zeros(1, 2, 1, 2)
+    fine_T[0, 0, 0, 0] = 1.0
+    fine_T[0, 1, 0, 1] = 1.0
+    cells = torch.zeros(1, 2, dtype=torch.long)
+    z = 1 / CONTRAST_TEMPERATURE
+    for weights, expected in (
+        ((1.0, 0.0), -z + np.log(np.exp(z) + 1)),  # all mass on the matching position
+        ((0.0, 1.0), np.log(np.exp(z) + 1)),  # all on the other one
+        ((0.5, 0.5), -z / 2 + np.log(np.exp(z) + 1)),
+    ):
+        target = torch.tensor(weights).view(1, 1, 2)
+        assert contrast_loss(fine_S, fine_T, cells, target).item() == pytest.approx(
+            expected, abs=1e-5
+        )
+
+
 def test_init_checkpoint_starts_from_its_weights(tmp_path):
     train(TrainConfig(**TINY), tmp_path / "a")
     start = tmp_path / "a" / "epoch_001.pt"

@@ -169,6 +169,19 @@ def _best_note(state, folder: Path) -> str:
     default=None,
     help="Train only the fine and coarse 3x3 heads, everything else frozen [default: off].",
 )
+@click.option(
+    "--fine-only/--no-fine-only",
+    default=None,
+    help="Train only the layers that the fine features alone read (the laterals of layer2 "
+    "and layer1, the fine head) [default: off].",
+)
+@click.option(
+    "--fine-contrast",
+    type=float,
+    default=None,
+    help="Weight of a contrastive term on the fine features (softmax of cosines / 0.05 "
+    "against the target); not the official loss [default: 0, off].",
+)
 @click.option("--seed", type=int, default=None, help="Random seed [default: 1].")
 @click.option("--threads", type=int, default=None, help="torch CPU threads [default: torch's].")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto.")

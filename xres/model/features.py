@@ -145,4 +145,3 @@ def _all_finite(features: torch.Tensor) -> bool:
     anywhere makes it non-finite. One read pass, where ``isfinite(x).all()`` writes a bool
     map of the whole size first (40x slower at 2400 px)."""
     return bool(torch.isfinite(features.sum(dtype=torch.float32)))
-

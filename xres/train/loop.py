@@ -70,6 +70,8 @@ class TrainConfig:
     backbone_weights: str | None = None
     init_checkpoint: str | None = None  # start from these weights (an xres or official file)
     heads_only: bool = False  # train only the two 3x3 heads (fine and coarse), all else frozen
+    fine_only: bool = False  # train only what the fine features alone read (FINE_PATH)
+    fine_contrast: float = 0.0  # weight of the fine contrast term (loss.contrast_loss); 0: off
     illumination_share: float = tdata.ILLUMINATION_SHARE  # synthetic pairs of identity geometry
     extra: dict = field(default_factory=dict, compare=False)
 
@@ -92,6 +94,10 @@ class TrainConfig:
             raise XresError(f"lr must be positive, got {self.lr}")
         if self.coarse_head_lr is not None and not self.coarse_head_lr > 0:
             raise XresError(f"coarse-head-lr must be positive, got {self.coarse_head_lr}")
+        if not self.fine_contrast >= 0:
+            raise XresError(f"fine-contrast must be 0 or more, got {self.fine_contrast}")
+        if self.heads_only and self.fine_only:
+            raise XresError("--heads-only and --fine-only exclude each other: pick one")
         if not 0 <= self.illumination_share <= 1:
             raise XresError(
                 f"illumination-share must be between 0 and 1, got {self.illumination_share}"
@@ -322,6 +328,13 @@ def backbone_parameters(model: XRCNet) -> list[torch.nn.Parameter]:
 
 
 HEADS = ("FeatureExtraction.coarse_layer_block.", "FeatureExtraction.fine_layer_block.")
+# the layers that only the fine (1/4) features read: the laterals of layer2 and layer1 and the
+# fine head (the lateral of layer3 also feeds the coarse head)
+FINE_PATH = (
+    "FeatureExtraction.inner_block_list.1.",
+    "FeatureExtraction.inner_block_list.2.",
+    "FeatureExtraction.fine_layer_block.",
+)
 
 
 def build_model(cfg: TrainConfig) -> XRCNet:
@@ -338,6 +351,8 @@ def build_model(cfg: TrainConfig) -> XRCNet:
 def _trains(name: str, cfg: TrainConfig) -> bool:
     if cfg.heads_only:
         return name.startswith(HEADS)
+    if cfg.fine_only:
+        return name.startswith(FINE_PATH)
     return cfg.train_backbone or not _in_backbone(name)
 
 
@@ -368,7 +383,7 @@ def set_train_mode(model: XRCNet, cfg: TrainConfig, epoch: int | None = None) ->
     if epoch is not None:
         for name, p in model.named_parameters():
             p.requires_grad_(_trains(name, cfg))
-    if cfg.heads_only:  # nothing with BatchNorm trains: keep its statistics
+    if cfg.heads_only or cfg.fine_only:  # nothing with BatchNorm trains: keep its statistics
         model.eval()
         return
     model.train()
@@ -454,7 +469,9 @@ class Sources:
         return self.val.sample(rng)
 
 
-def batch_loss(model: XRCNet, pairs: list[tdata.TrainPair], device: torch.device) -> torch.Tensor:
+def batch_loss(
+    model: XRCNet, pairs: list[tdata.TrainPair], device: torch.device, contrast: float = 0.0
+) -> torch.Tensor:
     image_A = tdata.to_batch([p.image_A for p in pairs], device)
     image_B = tdata.to_batch([p.image_B for p in pairs], device)
     corr, fine_A, fine_B = model(image_A, image_B)
@@ -464,7 +481,9 @@ def batch_loss(model: XRCNet, pairs: list[tdata.TrainPair], device: torch.device
 
     corrs = [(t(p.queries_A), t(p.targets_B), t(p.queries_B), t(p.targets_A)) for p in pairs]
     cfg = model.config
-    return strong_loss(corr, fine_A, fine_B, corrs, cfg.fine_coarse_ratio, cfg.fine_stride)
+    return strong_loss(
+        corr, fine_A, fine_B, corrs, cfg.fine_coarse_ratio, cfg.fine_stride, contrast
+    )
 
 
 @torch.no_grad()
@@ -594,7 +613,7 @@ def train(
             for it in range(sources.iterations):
                 pairs = sources.train_batch(cfg, epoch, it)
                 opt.zero_grad(set_to_none=True)
-                loss = batch_loss(model, pairs, device)
+                loss = batch_loss(model, pairs, device, cfg.fine_contrast)
                 loss.backward()
                 opt.step()
                 running += loss.item()

@@ -17,6 +17,14 @@ For each ground-truth correspondence (query q in the source S, point p in the ta
   averaged over the pair's queries; both directions (S = A, T = B and back) summed; mean over
   the batch. The official orthogonal and weak terms are off in its XRCNet config
   (``weight_loss`` [0, 1, 0], loss ``meanfnorm``) and not implemented.
+
+An optional term that is not the official one (``contrast`` > 0, xres's demo model): the
+cross-entropy of the softmax of the query's fine cosines over the whole target grid
+(temperature ``CONTRAST_TEMPERATURE``) against the same target distribution. Why: the
+``meanfnorm`` prediction is the coarse probability times the cosine, and a coarse probability
+is about 1 / (coarse cells), so the loss is nearly ``-2 <prediction, target>``: it rewards a
+high cosine at the target and hardly penalises a high cosine anywhere else, which fine
+features can meet by becoming alike (docs/training.md).
 """
 
 from __future__ import annotations
@@ -24,8 +32,9 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from xres.model.reweight import reweighted_correlation
+from xres.model.reweight import fine_correlation, reweighted_correlation
 
+CONTRAST_TEMPERATURE = 0.05  # cosines / 0.05: a softmax that separates cosines 0.1 apart
 GAUSS_3 = torch.tensor([[1.0, 2.0, 1.0], [2.0, 4.0, 2.0], [1.0, 2.0, 1.0]]) / 16.0
 
 
@@ -82,8 +91,10 @@ def direction_loss(
     ratio: int,
     stride: int,
     source_is_A: bool,
+    contrast: float = 0.0,
 ) -> torch.Tensor:
-    """Mean F-norm between prediction and target over one pair's queries, one direction.
+    """Mean F-norm between prediction and target over one pair's queries, one direction,
+    plus ``contrast`` times the fine contrast term (module docstring).
 
     Args:
         corr: (1, 1, hA, wA, hB, wB); fine_S, fine_T: (1, C, H, W) L2-normalised.
@@ -94,7 +105,20 @@ def direction_loss(
     cells = query_cells(queries, hs, ws, stride)
     pred = reweighted_correlation(corr, fine_S, fine_T, cells, ratio, source_is_A)
     target = target_distribution(targets.to(pred.device), ht, wt, stride)
-    return (pred - target).reshape(pred.shape[0], -1).norm(dim=1).mean()
+    loss = (pred - target).reshape(pred.shape[0], -1).norm(dim=1).mean()
+    if contrast > 0:
+        loss = loss + contrast * contrast_loss(fine_S, fine_T, cells, target)
+    return loss
+
+
+def contrast_loss(
+    fine_S: torch.Tensor, fine_T: torch.Tensor, cells: torch.Tensor, target: torch.Tensor
+) -> torch.Tensor:
+    """Cross-entropy of softmax(cos / ``CONTRAST_TEMPERATURE``) over the target fine grid
+    against ``target`` (N, HT, WT), mean over the queries (fine cells ``cells`` (N, 2))."""
+    cos = fine_correlation(fine_S, fine_T, cells)  # (N, HT * WT)
+    log_p = torch.log_softmax(cos / CONTRAST_TEMPERATURE, dim=1)
+    return -(target.reshape(target.shape[0], -1) * log_p).sum(dim=1).mean()
 
 
 def strong_loss(
@@ -104,8 +128,9 @@ def strong_loss(
     correspondences: list[tuple[torch.Tensor, ...]],
     ratio: int = 4,
     stride: int = 4,
+    contrast: float = 0.0,
 ) -> torch.Tensor:
-    """Both directions, mean over the batch.
+    """Both directions, mean over the batch (``contrast``: weight of the fine contrast term).
 
     Args:
         corr: (B, 1, hA, wA, hB, wB); fine_A, fine_B: (B, C, H, W).
@@ -116,7 +141,7 @@ def strong_loss(
         c = corr[b : b + 1]
         fa, fb = fine_A[b : b + 1], fine_B[b : b + 1]
         losses.append(
-            direction_loss(c, fa, fb, qA, tB, ratio, stride, True)
-            + direction_loss(c, fb, fa, qB, tA, ratio, stride, False)
+            direction_loss(c, fa, fb, qA, tB, ratio, stride, True, contrast)
+            + direction_loss(c, fb, fa, qB, tA, ratio, stride, False, contrast)
         )
     return torch.stack(losses).mean()
