@@ -569,6 +569,18 @@ def test_fine_only_trains_the_fine_path_alone(tmp_path):
     }
 
 
+def test_freeze_batchnorm_keeps_the_statistics_while_the_resnet_trains(tmp_path):
+    cfg = TrainConfig(**{**TINY, "train_backbone": True, "freeze_batchnorm": True})
+    torch.manual_seed(cfg.seed)
+    init = build_model(cfg).state_dict()
+    train(cfg, tmp_path / "r")
+    e1 = _state(tmp_path / "r" / "epoch_001.pt")
+    stats = [k for k in init if k.endswith(("running_mean", "running_var"))]
+    assert stats and all(torch.equal(init[k].float(), e1[k].float()) for k in stats)
+    conv = "FeatureExtraction.extractor_list.0.0.weight"  # the stem trains
+    assert not torch.equal(init[conv].float(), e1[conv].float())
+
+
 def test_contrast_term_is_the_cross_entropy_of_the_cosine_softmax():
     """Exact on a 1 x 2 target grid: query feature e0, targets e0 and e1 (cos 1 and 0)."""
     from xres.train.loss import CONTRAST_TEMPERATURE, contrast_loss

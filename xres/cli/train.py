@@ -182,6 +182,12 @@ def _best_note(state, folder: Path) -> str:
     help="Weight of a contrastive term on the fine features (softmax of cosines / 0.05 "
     "against the target); not the official loss [default: 0, off].",
 )
+@click.option(
+    "--freeze-batchnorm/--no-freeze-batchnorm",
+    default=None,
+    help="BatchNorm layers keep their running statistics while the layers around them "
+    "train [default: off].",
+)
 @click.option("--seed", type=int, default=None, help="Random seed [default: 1].")
 @click.option("--threads", type=int, default=None, help="torch CPU threads [default: torch's].")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N or auto.")

@@ -72,6 +72,7 @@ class TrainConfig:
     heads_only: bool = False  # train only the two 3x3 heads (fine and coarse), all else frozen
     fine_only: bool = False  # train only what the fine features alone read (FINE_PATH)
     fine_contrast: float = 0.0  # weight of the fine contrast term (loss.contrast_loss); 0: off
+    freeze_batchnorm: bool = False  # BatchNorm layers keep their statistics while others train
     illumination_share: float = tdata.ILLUMINATION_SHARE  # synthetic pairs of identity geometry
     extra: dict = field(default_factory=dict, compare=False)
 
@@ -389,6 +390,10 @@ def set_train_mode(model: XRCNet, cfg: TrainConfig, epoch: int | None = None) ->
     model.train()
     if not cfg.train_backbone:
         model.FeatureExtraction.extractor_list.eval()
+    if cfg.freeze_batchnorm:  # a random start's statistics are the identity: keep them
+        for module in model.modules():
+            if isinstance(module, torch.nn.BatchNorm2d):
+                module.eval()
 
 
 def _in_backbone(name: str) -> bool:
