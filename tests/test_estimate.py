@@ -140,13 +140,15 @@ def test_pair_shapes_come_from_the_headers_and_fall_back_to_the_calibration_pair
     import cv2
     import numpy as np
 
-    from xres.data.base import Pair
+    from xres.data.base import Pair, image_1_key
 
     cv2.imwrite(str(tmp_path / "a.ppm"), np.zeros((30, 50, 3), np.uint8))
     (tmp_path / "b.tif").write_bytes(b"II*\x00")  # a format the header reader does not know
     pair = Pair("s/1-2", "v", tmp_path / "a.ppm", tmp_path / "b.tif", np.eye(3))
     (shape,) = cost.pair_shapes([pair], fallback=((1, 2), (3, 4)))
-    assert shape == cost.PairShape((30, 50), (3, 4), str(tmp_path / "a.ppm"))
+    # image 1 is keyed as the sweep keys it for feature reuse (one backbone pass per key)
+    assert shape == cost.PairShape((30, 50), (3, 4), image_1_key(pair))
+    assert image_1_key(pair) == f"path:{tmp_path / 'a.ppm'}"
 
 
 def test_split_over_processes_is_the_longest_share():

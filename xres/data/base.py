@@ -60,6 +60,14 @@ class Pair:
         return read_image(self.path_A), read_image(self.path_B), H
 
 
+def image_1_key(pair) -> str:
+    """What names a pair's image 1: its path, or for a pair without one its own name. The
+    sweep computes an image's features once per key (``eval.sweep``) and the cost estimate
+    counts one backbone pass per key (``eval.estimate``)."""
+    path = getattr(pair, "path_A", None)
+    return f"path:{path}" if path is not None else f"pair:{pair.name}"
+
+
 def read_homography(path: str | Path) -> np.ndarray:
     """Read a 3x3 homography text file (HPatches ``H_1_k``: 3 lines of 3 numbers)."""
     path = Path(path)

@@ -256,13 +256,14 @@ class PairShape:
 def pair_shapes(pairs: Sequence, fallback: tuple[tuple[int, int], tuple[int, int]]) -> list:
     """Each pair's :class:`PairShape` from its files' headers; an image whose header is not
     readable gets the size of ``fallback`` (the calibration pair's image 1 or image k)."""
+    from xres.data.base import image_1_key
     from xres.data.images import image_size
 
     return [
         PairShape(
             image_size(pair.path_A) or fallback[0],
             image_size(pair.path_B) or fallback[1],
-            str(pair.path_A),  # image 1's path: what the sweep's feature reuse keys it by
+            image_1_key(pair),  # the sweep's feature reuse keys image 1 by it
         )
         for pair in pairs
     ]

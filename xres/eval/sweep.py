@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from xres.data.base import Pair
+from xres.data.base import Pair, image_1_key
 from xres.errors import XresError
 from xres.eval.homography import homography_error
 from xres.eval.metrics import correct_counts
@@ -298,7 +298,7 @@ def score_pair(
     if prepared is not None:
         extra["prepared"] = prepared
     if reuse and getattr(method, "reuses_features", False):
-        extra["reuse_A"] = _reference(pair)
+        extra["reuse_A"] = image_1_key(pair)
     try:
         with measure_peak(device) as peak:
             start = time.perf_counter()
@@ -338,19 +338,13 @@ def score_pair(
     )
 
 
-def _reference(pair) -> str:
-    """What names a pair's image 1 (its path; a pair without one: its own name)."""
-    path = getattr(pair, "path_A", None)
-    return f"path:{path}" if path is not None else f"pair:{pair.name}"
-
-
 def by_reference(pairs: Sequence[Pair]) -> list[Pair]:
     """The pairs grouped by image 1 (in the order each image 1 first comes), each group in
     its own order: consecutive pairs share image 1, so its features are computed once. The
     rows stored do not depend on the order (one row per key)."""
     groups: dict[str, list[Pair]] = {}
     for pair in pairs:
-        groups.setdefault(_reference(pair), []).append(pair)
+        groups.setdefault(image_1_key(pair), []).append(pair)
     return [pair for group in groups.values() for pair in group]
 
 
