@@ -183,6 +183,12 @@ def _best_note(state, folder: Path) -> str:
     "against the target); not the official loss [default: 0, off].",
 )
 @click.option(
+    "--contrast-temperature",
+    type=float,
+    default=None,
+    help="Temperature of that term's softmax [default: 0.05].",
+)
+@click.option(
     "--freeze-batchnorm/--no-freeze-batchnorm",
     default=None,
     help="BatchNorm layers keep their running statistics while the layers around them "

@@ -36,7 +36,7 @@ from xres.model.checkpoint import save_xres_checkpoint
 from xres.model.xrcnet import XRCNet
 from xres.safeload import torch_load
 from xres.train import data as tdata
-from xres.train.loss import strong_loss
+from xres.train.loss import CONTRAST_TEMPERATURE, strong_loss
 
 OPTIMISERS = ("sgd", "adam")
 VAL_SEED = 10**6
@@ -72,6 +72,7 @@ class TrainConfig:
     heads_only: bool = False  # train only the two 3x3 heads (fine and coarse), all else frozen
     fine_only: bool = False  # train only what the fine features alone read (FINE_PATH)
     fine_contrast: float = 0.0  # weight of the fine contrast term (loss.contrast_loss); 0: off
+    contrast_temperature: float = CONTRAST_TEMPERATURE  # of that term's softmax
     freeze_batchnorm: bool = False  # BatchNorm layers keep their statistics while others train
     illumination_share: float = tdata.ILLUMINATION_SHARE  # synthetic pairs of identity geometry
     extra: dict = field(default_factory=dict, compare=False)
@@ -97,6 +98,10 @@ class TrainConfig:
             raise XresError(f"coarse-head-lr must be positive, got {self.coarse_head_lr}")
         if not self.fine_contrast >= 0:
             raise XresError(f"fine-contrast must be 0 or more, got {self.fine_contrast}")
+        if not self.contrast_temperature > 0:
+            raise XresError(
+                f"contrast-temperature must be positive, got {self.contrast_temperature}"
+            )
         if self.heads_only and self.fine_only:
             raise XresError("--heads-only and --fine-only exclude each other: pick one")
         if not 0 <= self.illumination_share <= 1:
@@ -475,7 +480,11 @@ class Sources:
 
 
 def batch_loss(
-    model: XRCNet, pairs: list[tdata.TrainPair], device: torch.device, contrast: float = 0.0
+    model: XRCNet,
+    pairs: list[tdata.TrainPair],
+    device: torch.device,
+    contrast: float = 0.0,
+    temperature: float = CONTRAST_TEMPERATURE,
 ) -> torch.Tensor:
     image_A = tdata.to_batch([p.image_A for p in pairs], device)
     image_B = tdata.to_batch([p.image_B for p in pairs], device)
@@ -487,7 +496,7 @@ def batch_loss(
     corrs = [(t(p.queries_A), t(p.targets_B), t(p.queries_B), t(p.targets_A)) for p in pairs]
     cfg = model.config
     return strong_loss(
-        corr, fine_A, fine_B, corrs, cfg.fine_coarse_ratio, cfg.fine_stride, contrast
+        corr, fine_A, fine_B, corrs, cfg.fine_coarse_ratio, cfg.fine_stride, contrast, temperature
     )
 
 
@@ -618,7 +627,7 @@ def train(
             for it in range(sources.iterations):
                 pairs = sources.train_batch(cfg, epoch, it)
                 opt.zero_grad(set_to_none=True)
-                loss = batch_loss(model, pairs, device, cfg.fine_contrast)
+                loss = batch_loss(model, pairs, device, cfg.fine_contrast, cfg.contrast_temperature)
                 loss.backward()
                 opt.step()
                 running += loss.item()

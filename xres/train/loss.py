@@ -34,7 +34,7 @@ import torch.nn.functional as F
 
 from xres.model.reweight import fine_correlation, reweighted_correlation
 
-CONTRAST_TEMPERATURE = 0.05  # cosines / 0.05: a softmax that separates cosines 0.1 apart
+CONTRAST_TEMPERATURE = 0.05  # default: cosines / 0.05, a softmax that separates cosines 0.1 apart
 GAUSS_3 = torch.tensor([[1.0, 2.0, 1.0], [2.0, 4.0, 2.0], [1.0, 2.0, 1.0]]) / 16.0
 
 
@@ -92,6 +92,7 @@ def direction_loss(
     stride: int,
     source_is_A: bool,
     contrast: float = 0.0,
+    temperature: float = CONTRAST_TEMPERATURE,
 ) -> torch.Tensor:
     """Mean F-norm between prediction and target over one pair's queries, one direction,
     plus ``contrast`` times the fine contrast term (module docstring).
@@ -107,17 +108,21 @@ def direction_loss(
     target = target_distribution(targets.to(pred.device), ht, wt, stride)
     loss = (pred - target).reshape(pred.shape[0], -1).norm(dim=1).mean()
     if contrast > 0:
-        loss = loss + contrast * contrast_loss(fine_S, fine_T, cells, target)
+        loss = loss + contrast * contrast_loss(fine_S, fine_T, cells, target, temperature)
     return loss
 
 
 def contrast_loss(
-    fine_S: torch.Tensor, fine_T: torch.Tensor, cells: torch.Tensor, target: torch.Tensor
+    fine_S: torch.Tensor,
+    fine_T: torch.Tensor,
+    cells: torch.Tensor,
+    target: torch.Tensor,
+    temperature: float = CONTRAST_TEMPERATURE,
 ) -> torch.Tensor:
-    """Cross-entropy of softmax(cos / ``CONTRAST_TEMPERATURE``) over the target fine grid
-    against ``target`` (N, HT, WT), mean over the queries (fine cells ``cells`` (N, 2))."""
+    """Cross-entropy of softmax(cos / ``temperature``) over the target fine grid against
+    ``target`` (N, HT, WT), mean over the queries (fine cells ``cells`` (N, 2))."""
     cos = fine_correlation(fine_S, fine_T, cells)  # (N, HT * WT)
-    log_p = torch.log_softmax(cos / CONTRAST_TEMPERATURE, dim=1)
+    log_p = torch.log_softmax(cos / temperature, dim=1)
     return -(target.reshape(target.shape[0], -1) * log_p).sum(dim=1).mean()
 
 
@@ -129,8 +134,10 @@ def strong_loss(
     ratio: int = 4,
     stride: int = 4,
     contrast: float = 0.0,
+    temperature: float = CONTRAST_TEMPERATURE,
 ) -> torch.Tensor:
-    """Both directions, mean over the batch (``contrast``: weight of the fine contrast term).
+    """Both directions, mean over the batch (``contrast``: weight of the fine contrast term,
+    ``temperature`` its softmax's).
 
     Args:
         corr: (B, 1, hA, wA, hB, wB); fine_A, fine_B: (B, C, H, W).
@@ -141,7 +148,7 @@ def strong_loss(
         c = corr[b : b + 1]
         fa, fb = fine_A[b : b + 1], fine_B[b : b + 1]
         losses.append(
-            direction_loss(c, fa, fb, qA, tB, ratio, stride, True, contrast)
-            + direction_loss(c, fb, fa, qB, tA, ratio, stride, False, contrast)
+            direction_loss(c, fa, fb, qA, tB, ratio, stride, True, contrast, temperature)
+            + direction_loss(c, fb, fa, qB, tA, ratio, stride, False, contrast, temperature)
         )
     return torch.stack(losses).mean()
