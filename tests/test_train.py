@@ -603,6 +603,25 @@ def test_contrast_term_is_the_cross_entropy_of_the_cosine_softmax():
         )
 
 
+@pytest.mark.parametrize(
+    "maps, in_first, expected",
+    [
+        ((0.75, 0.25), 1.0, -np.log(0.75)),  # all target mass in the first coarse cell
+        ((0.75, 0.25), 0.5, -(np.log(0.75) + np.log(0.25)) / 2),  # split over both
+        ((1.5, -0.5), 0.0, -np.log(1e-8)),  # a negative map value is clamped for the log
+    ],
+    ids=["first-cell", "split", "negative-clamped"],
+)
+def test_coarse_contrast_term_pools_the_target_per_coarse_cell(maps, in_first, expected):
+    from xres.train.loss import coarse_contrast_loss
+
+    target = torch.zeros(1, 4, 8)  # fine grid of a 1 x 2 coarse grid, ratio 4
+    target[0, 1, 2] = in_first  # inside coarse cell 0
+    target[0, 3, 5] = 1 - in_first  # inside coarse cell 1
+    loss = coarse_contrast_loss(torch.tensor(maps).view(1, 1, 2), target, 4)
+    assert loss.item() == pytest.approx(expected, rel=1e-5)
+
+
 def test_init_checkpoint_starts_from_its_weights(tmp_path):
     train(TrainConfig(**TINY), tmp_path / "a")
     start = tmp_path / "a" / "epoch_001.pt"

@@ -189,6 +189,13 @@ def _best_note(state, folder: Path) -> str:
     help="Temperature of that term's softmax [default: 0.05].",
 )
 @click.option(
+    "--coarse-contrast",
+    type=float,
+    default=None,
+    help="Weight of a cross-entropy term on the queries' coarse maps against the target; "
+    "not the official loss [default: 0, off].",
+)
+@click.option(
     "--freeze-batchnorm/--no-freeze-batchnorm",
     default=None,
     help="BatchNorm layers keep their running statistics while the layers around them "

@@ -73,6 +73,7 @@ class TrainConfig:
     fine_only: bool = False  # train only what the fine features alone read (FINE_PATH)
     fine_contrast: float = 0.0  # weight of the fine contrast term (loss.contrast_loss); 0: off
     contrast_temperature: float = CONTRAST_TEMPERATURE  # of that term's softmax
+    coarse_contrast: float = 0.0  # weight of the coarse contrast term (loss.coarse_contrast_loss)
     freeze_batchnorm: bool = False  # BatchNorm layers keep their statistics while others train
     illumination_share: float = tdata.ILLUMINATION_SHARE  # synthetic pairs of identity geometry
     extra: dict = field(default_factory=dict, compare=False)
@@ -96,8 +97,11 @@ class TrainConfig:
             raise XresError(f"lr must be positive, got {self.lr}")
         if self.coarse_head_lr is not None and not self.coarse_head_lr > 0:
             raise XresError(f"coarse-head-lr must be positive, got {self.coarse_head_lr}")
-        if not self.fine_contrast >= 0:
-            raise XresError(f"fine-contrast must be 0 or more, got {self.fine_contrast}")
+        for name in ("fine_contrast", "coarse_contrast"):
+            if not getattr(self, name) >= 0:
+                raise XresError(
+                    f"{name.replace('_', '-')} must be 0 or more, got {getattr(self, name)}"
+                )
         if not self.contrast_temperature > 0:
             raise XresError(
                 f"contrast-temperature must be positive, got {self.contrast_temperature}"
@@ -485,6 +489,7 @@ def batch_loss(
     device: torch.device,
     contrast: float = 0.0,
     temperature: float = CONTRAST_TEMPERATURE,
+    coarse_contrast: float = 0.0,
 ) -> torch.Tensor:
     image_A = tdata.to_batch([p.image_A for p in pairs], device)
     image_B = tdata.to_batch([p.image_B for p in pairs], device)
@@ -495,9 +500,9 @@ def batch_loss(
 
     corrs = [(t(p.queries_A), t(p.targets_B), t(p.queries_B), t(p.targets_A)) for p in pairs]
     cfg = model.config
-    return strong_loss(
-        corr, fine_A, fine_B, corrs, cfg.fine_coarse_ratio, cfg.fine_stride, contrast, temperature
-    )
+    ratio, stride = cfg.fine_coarse_ratio, cfg.fine_stride
+    terms = (contrast, temperature, coarse_contrast)
+    return strong_loss(corr, fine_A, fine_B, corrs, ratio, stride, *terms)
 
 
 @torch.no_grad()
@@ -627,7 +632,8 @@ def train(
             for it in range(sources.iterations):
                 pairs = sources.train_batch(cfg, epoch, it)
                 opt.zero_grad(set_to_none=True)
-                loss = batch_loss(model, pairs, device, cfg.fine_contrast, cfg.contrast_temperature)
+                terms = (cfg.fine_contrast, cfg.contrast_temperature, cfg.coarse_contrast)
+                loss = batch_loss(model, pairs, device, *terms)
                 loss.backward()
                 opt.step()
                 running += loss.item()

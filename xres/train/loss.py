@@ -24,7 +24,10 @@ cross-entropy of the softmax of the query's fine cosines over the whole target g
 ``meanfnorm`` prediction is the coarse probability times the cosine, and a coarse probability
 is about 1 / (coarse cells), so the loss is nearly ``-2 <prediction, target>``: it rewards a
 high cosine at the target and hardly penalises a high cosine anywhere else, which fine
-features can meet by becoming alike (docs/training.md).
+features can meet by becoming alike (docs/training.md). A second optional term
+(``coarse_contrast`` > 0) is the cross-entropy of the query's normalised coarse map against
+the target summed per coarse cell: measured on the demo model, the maps' largest value is
+about 1 / (coarse cells), a flat coarse stage.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from xres.model.reweight import fine_correlation, reweighted_correlation
+from xres.model.reweight import coarse_maps, fine_correlation, reweighted_correlation
 
 CONTRAST_TEMPERATURE = 0.05  # default: cosines / 0.05, a softmax that separates cosines 0.1 apart
 GAUSS_3 = torch.tensor([[1.0, 2.0, 1.0], [2.0, 4.0, 2.0], [1.0, 2.0, 1.0]]) / 16.0
@@ -93,9 +96,11 @@ def direction_loss(
     source_is_A: bool,
     contrast: float = 0.0,
     temperature: float = CONTRAST_TEMPERATURE,
+    coarse_contrast: float = 0.0,
 ) -> torch.Tensor:
     """Mean F-norm between prediction and target over one pair's queries, one direction,
-    plus ``contrast`` times the fine contrast term (module docstring).
+    plus ``contrast`` times the fine contrast term and ``coarse_contrast`` times the coarse
+    one (module docstring).
 
     Args:
         corr: (1, 1, hA, wA, hB, wB); fine_S, fine_T: (1, C, H, W) L2-normalised.
@@ -109,7 +114,22 @@ def direction_loss(
     loss = (pred - target).reshape(pred.shape[0], -1).norm(dim=1).mean()
     if contrast > 0:
         loss = loss + contrast * contrast_loss(fine_S, fine_T, cells, target, temperature)
+    if coarse_contrast > 0:
+        maps = coarse_maps(corr, cells, ratio, source_is_A)
+        loss = loss + coarse_contrast * coarse_contrast_loss(maps, target, ratio)
     return loss
+
+
+def coarse_contrast_loss(maps: torch.Tensor, target: torch.Tensor, ratio: int) -> torch.Tensor:
+    """Cross-entropy of the queries' normalised coarse maps (N, hT, wT) against the fine
+    target (N, HT, WT) summed over each coarse cell's ratio x ratio fine cells (the cells
+    that the re-weighting's nearest up-sampling gives that coarse value). A map value is a
+    mutual-matching product that may be negative or 0: clamped to ``1e-8`` for the log."""
+    n, ht, wt = maps.shape
+    pooled = target[:, : ht * ratio, : wt * ratio].reshape(n, ht, ratio, wt, ratio)
+    pooled = pooled.sum(dim=(2, 4))
+    log_q = torch.log(maps.clamp(min=1e-8))
+    return -(pooled * log_q).sum(dim=(1, 2)).mean()
 
 
 def contrast_loss(
@@ -135,20 +155,21 @@ def strong_loss(
     stride: int = 4,
     contrast: float = 0.0,
     temperature: float = CONTRAST_TEMPERATURE,
+    coarse_contrast: float = 0.0,
 ) -> torch.Tensor:
     """Both directions, mean over the batch (``contrast``: weight of the fine contrast term,
-    ``temperature`` its softmax's).
+    ``temperature`` its softmax's; ``coarse_contrast``: weight of the coarse one).
 
     Args:
         corr: (B, 1, hA, wA, hB, wB); fine_A, fine_B: (B, C, H, W).
         correspondences: per pair ``(queries_A, targets_B, queries_B, targets_A)`` pixels.
     """
-    losses = []
+    losses, terms = [], (contrast, temperature, coarse_contrast)
     for b, (qA, tB, qB, tA) in enumerate(correspondences):
         c = corr[b : b + 1]
         fa, fb = fine_A[b : b + 1], fine_B[b : b + 1]
         losses.append(
-            direction_loss(c, fa, fb, qA, tB, ratio, stride, True, contrast, temperature)
-            + direction_loss(c, fb, fa, qB, tA, ratio, stride, False, contrast, temperature)
+            direction_loss(c, fa, fb, qA, tB, ratio, stride, True, *terms)
+            + direction_loss(c, fb, fa, qB, tA, ratio, stride, False, *terms)
         )
     return torch.stack(losses).mean()
