@@ -563,6 +563,24 @@ def test_rebuilt_c2_entries_have_the_whole_tensors_bits(monkeypatch, strip):
         assert_same_bits(getattr(tiled, name), getattr(whole, name))
 
 
+@pytest.mark.parametrize("cells_per_query", [1, 4, 40])
+def test_rebuilt_c2_blocks_are_the_same_in_chunks_of_any_size(monkeypatch, cells_per_query):
+    # the pair bounds ask for one or four cells of 100k+ queries: the rebuild goes a chunk of
+    # queries at a time (its padded operands within CACHE_TILE_BYTES), the same entries
+    g = torch.Generator().manual_seed(5)
+    coarse_A, coarse_B = _unit_rows(g, (18, 23)), _unit_rows(g, (17, 21))
+    tiled = fast.coarse_stats(coarse_A, coarse_B, 0, tile_bytes=5 * 4 * 17 * 21 * 4)
+    table = fast.coarse_stats(coarse_A, coarse_B, 1 << 30).full
+    corners = torch.randint(0, 18 * 23, (700, 4), generator=g)
+    cells = torch.randint(0, 17 * 21, (700, cells_per_query), generator=g)
+    at_once = fast.c2_block(tiled, corners, cells)  # 700 queries fit one 4 MB chunk
+    monkeypatch.setattr(fast, "CACHE_TILE_BYTES", 1)  # one query per chunk
+    chunked = fast.c2_block(tiled, corners, cells)
+    assert chunked.shape == (700, 4, cells_per_query)
+    assert_same_bits(chunked, at_once)
+    assert_same_bits(chunked, table[corners.unsqueeze(2), cells.unsqueeze(1)])
+
+
 def test_fewer_cells_than_gemm_rows_keep_c2_whole():
     # a product of fewer rows than GEMM_ROWS has no rebuilt twin of the same bits: such a C2
     # (a few kB) is kept whole even with no budget, with the reference's own product

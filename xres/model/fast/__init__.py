@@ -47,6 +47,7 @@ from xres.model.fast.coarse import (
 from xres.model.fast.gemm import GEMM_ROWS, gemm_rows, row_products
 from xres.model.fast.grid import FineGrid
 from xres.model.fast.knobs import (
+    CACHE_TILE_BYTES,
     DEFAULT_TILE_BYTES,
     FULL_CHUNK_GROUPS,
     GROUP_CELLS,
@@ -70,6 +71,7 @@ from xres.model.fast.search import (
 
 __all__ = [
     "BOUND_MARGIN",
+    "CACHE_TILE_BYTES",
     "DEFAULT_TILE_BYTES",
     "FULL_CHUNK_GROUPS",
     "GEMM_ROWS",

@@ -441,6 +441,26 @@ def c2_block(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) -> 
     whole (for B -> A, pass ``stats.transposed()``)."""
     if stats.full is not None:
         return _entries(stats.full, corners.unsqueeze(2), cells.unsqueeze(1))
+    # queries a chunk at a time: each query's product is padded to GEMM_ROWS rows, so for
+    # many queries of a few cells (the pair bounds: 121k queries of one cell at 2400 px) the
+    # padded operands would be 16x the entries (2 GB there), more than the whole C2
+    nq, m = cells.shape
+    per_query = (max(m, GEMM_ROWS) + 4) * stats.coarse_A.shape[1] * 4
+    chunk = max(1, knobs.CACHE_TILE_BYTES // per_query)
+    if nq <= chunk:
+        return _c2_block_rebuilt(stats, corners, cells)
+    # one output, written chunk by chunk: small results kept between the chunks' large
+    # temporaries would pin the allocator's heap (measured: +600 MB of RSS at 2400 px)
+    out = torch.empty(nq, corners.shape[1], m, dtype=stats.coarse_A.dtype, device=cells.device)
+    for q0 in range(0, nq, chunk):
+        out[q0 : q0 + chunk] = _c2_block_rebuilt(
+            stats, corners[q0 : q0 + chunk], cells[q0 : q0 + chunk]
+        )
+    return out
+
+
+def _c2_block_rebuilt(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor):
+    """``c2_block`` of a few queries, rebuilt from the coarse features and the maxima."""
     # the target cells as the product's rows (a query has many, its corners 4): no padding
     # where there are GEMM_ROWS of them, and the same bits either way round (``gemm``)
     c = row_products(stats.coarse_B[cells], stats.coarse_A[corners].transpose(1, 2))
