@@ -8,7 +8,9 @@ Run folder ``OUT``:
   validation area (overall, mean over those resolutions), else the lowest validation loss;
 - ``state.pt``: model, optimiser and schedule after the last finished epoch (for resume);
 - ``log.txt``: one plain-text line per epoch (train and validation loss, lr, seconds, and the
-  per-split validation areas when measured);
+  per-split validation areas when measured); the train loss includes the optional contrast
+  terms (``fine_contrast``, ``coarse_contrast``), the validation loss is the official term
+  alone, so that runs with and without them compare;
 - ``val_mma.jsonl``: with ``val_resolutions``, one JSON line per epoch: MMA@3 and area per
   split (``i``, ``v``, ``overall``) at each resolution (:mod:`xres.train.validate`).
 

@@ -21,10 +21,12 @@ For each ground-truth correspondence (query q in the source S, point p in the ta
 An optional term that is not the official one (``contrast`` > 0, xres's demo model): the
 cross-entropy of the softmax of the query's fine cosines over the whole target grid
 (temperature ``CONTRAST_TEMPERATURE``) against the same target distribution. Why: the
-``meanfnorm`` prediction is the coarse probability times the cosine, and a coarse probability
-is about 1 / (coarse cells), so the loss is nearly ``-2 <prediction, target>``: it rewards a
-high cosine at the target and hardly penalises a high cosine anywhere else, which fine
-features can meet by becoming alike (docs/training.md). A second optional term
+``meanfnorm`` prediction is the coarse probability times the cosine, and with a flat coarse
+stage a coarse probability is about 1 / (coarse cells), so the loss is mostly the target's
+own norm; on a cosine its gradient is a push down of the same weak size at every position
+(the coarse value squared) and a push up at the target: a weak contrast, which features
+that are all alike already nearly satisfy (measured values: docs/training.md section 9).
+A second optional term
 (``coarse_contrast`` > 0) is the cross-entropy of the query's normalised coarse map against
 the target summed per coarse cell: measured on the demo model, the maps' largest value is
 about 1 / (coarse cells), a flat coarse stage.
