@@ -541,13 +541,21 @@ def test_parameter_groups(settings, lrs):
         ]
 
 
-def test_heads_only_trains_the_two_heads_and_keeps_batchnorm_statistics(tmp_path):
-    cfg = TrainConfig(**{**TINY, "heads_only": True})
+def _one_epoch(tmp_path, **settings) -> tuple[dict, dict]:
+    """The state dicts before and after one tiny epoch with ``settings``."""
+    cfg = TrainConfig(**{**TINY, **settings})
     torch.manual_seed(cfg.seed)
     init = build_model(cfg).state_dict()
     train(cfg, tmp_path / "r")
-    e1 = _state(tmp_path / "r" / "epoch_001.pt")
-    changed = {k for k in init if not torch.equal(init[k].float(), e1[k].float())}
+    return init, _state(tmp_path / "r" / "epoch_001.pt")
+
+
+def _changed(init: dict, after: dict) -> set[str]:
+    return {k for k in init if not torch.equal(init[k].float(), after[k].float())}
+
+
+def test_heads_only_trains_the_two_heads_and_keeps_batchnorm_statistics(tmp_path):
+    changed = _changed(*_one_epoch(tmp_path, heads_only=True))
     assert changed == {
         f"FeatureExtraction.{h}_layer_block.{w}"
         for h in ("fine", "coarse")
@@ -556,12 +564,7 @@ def test_heads_only_trains_the_two_heads_and_keeps_batchnorm_statistics(tmp_path
 
 
 def test_fine_only_trains_the_fine_path_alone(tmp_path):
-    cfg = TrainConfig(**{**TINY, "fine_only": True, "fine_contrast": 1.0})
-    torch.manual_seed(cfg.seed)
-    init = build_model(cfg).state_dict()
-    train(cfg, tmp_path / "r")
-    e1 = _state(tmp_path / "r" / "epoch_001.pt")
-    changed = {k for k in init if not torch.equal(init[k].float(), e1[k].float())}
+    changed = _changed(*_one_epoch(tmp_path, fine_only=True, fine_contrast=1.0))
     assert changed == {
         f"FeatureExtraction.{layer}.{w}"
         for layer in ("inner_block_list.1", "inner_block_list.2", "fine_layer_block")
@@ -570,11 +573,7 @@ def test_fine_only_trains_the_fine_path_alone(tmp_path):
 
 
 def test_freeze_batchnorm_keeps_the_statistics_while_the_resnet_trains(tmp_path):
-    cfg = TrainConfig(**{**TINY, "train_backbone": True, "freeze_batchnorm": True})
-    torch.manual_seed(cfg.seed)
-    init = build_model(cfg).state_dict()
-    train(cfg, tmp_path / "r")
-    e1 = _state(tmp_path / "r" / "epoch_001.pt")
+    init, e1 = _one_epoch(tmp_path, train_backbone=True, freeze_batchnorm=True)
     stats = [k for k in init if k.endswith(("running_mean", "running_var"))]
     assert stats and all(torch.equal(init[k].float(), e1[k].float()) for k in stats)
     conv = "FeatureExtraction.extractor_list.0.0.weight"  # the stem trains
