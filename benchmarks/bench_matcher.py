@@ -12,11 +12,12 @@ measurement, which the larger match then sets). Printed
 per resolution: seconds per stage (backbone, coarse = correlation + mutual matching, fine =
 re-weighting + extraction), total, peak memory (CPU: resident-set growth during the match, and
 the process's peak RSS; CUDA: max allocated), the speed and memory ratios of the fast path
-against the reference, whether the matches were identical (same set, same scores to 1e-5),
-and the fine stage's share of the fast path's time. With ``--repeat N`` each (resolution, path)
-runs N times, each in a fresh process, and the medians are printed (the fine share: the
-median of the runs' shares, with their range in the JSON rows); on a shared machine single
-runs vary by tens of percent.
+against the reference, whether the matches were identical (same set, same scores to 1e-5;
+when not, the share of matches both hold, in the JSON rows as ``agreement``), and the fine
+stage's share of the fast path's time. With ``--repeat N`` each (resolution, path) runs N
+times, each in a fresh process, and the medians are printed (the fine share: the median of the
+runs' shares, with their range in the JSON rows); on a shared machine single runs vary by tens
+of percent.
 
 The pair is HPatches-sized (1024 x 768, 4:3): a photograph shipped with scikit-image and its
 warp by a homography. The checkpoint defaults to the official-format random checkpoint of
@@ -222,13 +223,34 @@ def summarise(runs: list[dict]) -> dict:
     }
 
 
+def _scored(f: Path) -> dict:
+    a = np.load(f)
+    return {tuple(m): s for m, s in zip(a["matches"].tolist(), a["scores"].tolist())}
+
+
+def _same_score(a: float, b: float) -> bool:
+    return abs(a - b) <= 1e-5 * abs(b) + 1e-12
+
+
 def same_matches(f: Path, d: Path) -> bool:
-    a, b = np.load(f), np.load(d)
-    ka = {tuple(m): s for m, s in zip(a["matches"].tolist(), a["scores"].tolist())}
-    kb = {tuple(m): s for m, s in zip(b["matches"].tolist(), b["scores"].tolist())}
-    return ka.keys() == kb.keys() and all(
-        abs(ka[k] - kb[k]) <= 1e-5 * abs(kb[k]) + 1e-12 for k in ka
-    )
+    """The same set of matches with the same scores (to 1e-5)."""
+    ka, kb = _scored(f), _scored(d)
+    return ka.keys() == kb.keys() and all(_same_score(ka[k], kb[k]) for k in ka)
+
+
+def agreement(f: Path, d: Path) -> float:
+    """The share of matches both files hold with the same score (to 1e-5), of the larger
+    set: 1.0 exactly when ``same_matches``; below it, how far near-ties moved them."""
+    ka, kb = _scored(f), _scored(d)
+    both = sum(1 for k in ka.keys() & kb.keys() if _same_score(ka[k], kb[k]))
+    return both / max(len(ka), len(kb), 1)
+
+
+def _identity(row: dict) -> str:
+    """The table's identity column: True, or the agreement when the sets differ."""
+    if "identical" not in row:
+        return "-"
+    return "True" if row["identical"] else f"{100 * row['agreement']:.2f}%"
 
 
 def floor_rows(
@@ -270,6 +292,7 @@ def floor_rows(
         if runs:
             limited = summarise(runs)
             same = all(same_matches(r["out"], fast_runs[0]["out"]) for r in runs)
+            agree = min(agreement(r["out"], fast_runs[0]["out"]) for r in runs)
             row = {
                 "resolution": res,
                 "path": "fast-budget",
@@ -282,6 +305,7 @@ def floor_rows(
                 "runs": args.repeat,
                 "time_vs_in_memory": limited["total"] / max(fast["total"], 1e-9),
                 "identical_to_in_memory": same,
+                "agreement_with_in_memory": agree,
             }
             out.append(row)
             lt = limited["timings"]
@@ -290,7 +314,7 @@ def floor_rows(
                 f" {lt.get('fine', 0):>8.2f} {limited['total']:>8.2f} {row['peak_mb']:>8.0f}"
                 f" {row['rss_mb']:>8.0f}   ({args.memory_budget:g} GB budget:"
                 f" {row['time_vs_in_memory']:.2f}x the in-memory time; targets <= 1.5x and"
-                f" RSS <= 4096 MB; identical: {same})",
+                f" RSS <= 4096 MB; identical: {same}, agreement {100 * agree:.3f}%)",
                 flush=True,
             )
     return out
@@ -403,6 +427,7 @@ def main() -> None:
                 row["identical"] = all(
                     same_matches(f["out"], dense_runs[0]["out"]) for f in fast_runs
                 )
+                row["agreement"] = min(agreement(f["out"], dense_runs[0]["out"]) for f in fast_runs)
             row["fine_share"] = statistics.median(r["shares"])
             row["fine_share_range"] = [min(r["shares"]), max(r["shares"])]
             rows.append(row)
@@ -421,7 +446,7 @@ def main() -> None:
                     row["rss_mb"],
                     f"{row['speed_ratio']:.1f}" if "speed_ratio" in row else "-",
                     f"{1 / row['memory_ratio']:.2f}" if row.get("memory_ratio") else "-",
-                    str(row.get("identical", "-")),
+                    _identity(row),
                     100 * row["fine_share"],
                 ),
                 flush=True,

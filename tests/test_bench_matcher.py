@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
+import pytest
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_matcher.py"
 
@@ -35,6 +39,7 @@ def test_bench_matcher_repeats_and_compares(tmp_path):
     assert (fast["path"], dense["path"]) == ("fast", "dense")
     assert fast["runs"] == dense["runs"] == 2
     assert fast["identical"] is True and fast["matches"] == dense["matches"] > 0
+    assert fast["agreement"] == 1.0
     low, high = fast["fine_share_range"]
     assert 0 < low <= fast["fine_share"] <= high < 1
     # the rows' totals are rounded to 1 ms; the ratio comes from the unrounded ones
@@ -49,3 +54,36 @@ def test_bench_matcher_rejects_a_repeat_below_one():
         [sys.executable, str(BENCH), "--repeat", "0"], capture_output=True, text=True, timeout=120
     )
     assert p.returncode == 2 and "--repeat must be at least 1" in p.stderr
+
+
+def _bench_module():
+    spec = importlib.util.spec_from_file_location("bench_matcher", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize(
+    "other, same, share",
+    [
+        ([[0, 1, 1.0], [2, 3, 0.5], [4, 5, 0.25]], True, 1.0),
+        ([[0, 1, 1.0], [2, 3, 0.5], [4, 5, 0.25 + 1e-7]], True, 1.0),  # within 1e-5
+        ([[0, 1, 1.0], [2, 3, 0.5], [4, 6, 0.25]], False, 2 / 3),  # one target moved
+        ([[0, 1, 1.0], [2, 3, 0.5]], False, 2 / 3),  # one left out
+        ([[0, 1, 1.0], [2, 3, 0.5], [4, 5, 0.25], [6, 7, 0.1]], False, 3 / 4),  # one more
+        ([[0, 1, 1.0], [2, 3, 0.6], [4, 5, 0.25]], False, 2 / 3),  # a score moved
+    ],
+)
+def test_identity_and_agreement_of_two_match_files(tmp_path, other, same, share):
+    bench = _bench_module()
+
+    def write(name, rows):
+        rows = np.asarray(rows, dtype=np.float64)
+        path = tmp_path / name
+        np.savez(path, matches=rows[:, :2].astype(np.int64), scores=rows[:, 2])
+        return path
+
+    ref = write("ref.npz", [[0, 1, 1.0], [2, 3, 0.5], [4, 5, 0.25]])
+    out = write("out.npz", other)
+    assert bench.same_matches(out, ref) is same
+    assert bench.agreement(out, ref) == pytest.approx(share, abs=1e-12)
