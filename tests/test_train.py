@@ -641,3 +641,33 @@ def test_init_checkpoint_starts_from_its_weights(tmp_path):
     assert info["started_from"][0]["checkpoint"] == str(start)
     assert info["started_from"][0]["epochs"] == 1
     assert f"It started from `{start}`" in (tmp_path / "assets" / "xres_demo_card.md").read_text()
+
+
+def test_loss_terms_add_their_weights_times_each_term():
+    """direction_loss with ``LossTerms`` = the official loss + weight x each term, exactly."""
+    from xres.model.reweight import coarse_maps
+    from xres.train.loss import (
+        OFFICIAL,
+        LossTerms,
+        coarse_contrast_loss,
+        contrast_loss,
+        direction_loss,
+        query_cells,
+        target_distribution,
+    )
+
+    g = torch.Generator().manual_seed(0)
+    fine_S = torch.nn.functional.normalize(torch.randn(1, 8, 8, 8, generator=g), dim=1)
+    fine_T = torch.nn.functional.normalize(torch.randn(1, 8, 8, 8, generator=g), dim=1)
+    corr = torch.rand(1, 1, 2, 2, 2, 2, generator=g)
+    queries = torch.tensor([[5.0, 9.0], [20.0, 14.0]])
+    targets = torch.tensor([[6.0, 10.0], [18.0, 22.0]])
+    args = (corr, fine_S, fine_T, queries, targets, 4, 4, True)
+    cells = query_cells(queries, 8, 8, 4)
+    target = target_distribution(targets, 8, 8, 4)
+    fine = contrast_loss(fine_S, fine_T, cells, target, 0.1)
+    coarse = coarse_contrast_loss(coarse_maps(corr, cells, 4, True), target, 4)
+    official = direction_loss(*args, OFFICIAL)
+    both = direction_loss(*args, LossTerms(fine_contrast=2.0, temperature=0.1, coarse_contrast=0.5))
+    assert fine.item() > 0 and coarse.item() > 0
+    assert both.item() == pytest.approx((official + 2.0 * fine + 0.5 * coarse).item(), rel=1e-6)

@@ -38,7 +38,7 @@ from xres.model.checkpoint import save_xres_checkpoint
 from xres.model.xrcnet import XRCNet
 from xres.safeload import torch_load
 from xres.train import data as tdata
-from xres.train.loss import CONTRAST_TEMPERATURE, strong_loss
+from xres.train.loss import CONTRAST_TEMPERATURE, OFFICIAL, LossTerms, strong_loss
 
 OPTIMISERS = ("sgd", "adam")
 VAL_SEED = 10**6
@@ -489,9 +489,7 @@ def batch_loss(
     model: XRCNet,
     pairs: list[tdata.TrainPair],
     device: torch.device,
-    contrast: float = 0.0,
-    temperature: float = CONTRAST_TEMPERATURE,
-    coarse_contrast: float = 0.0,
+    terms: LossTerms = OFFICIAL,
 ) -> torch.Tensor:
     image_A = tdata.to_batch([p.image_A for p in pairs], device)
     image_B = tdata.to_batch([p.image_B for p in pairs], device)
@@ -503,8 +501,7 @@ def batch_loss(
     corrs = [(t(p.queries_A), t(p.targets_B), t(p.queries_B), t(p.targets_A)) for p in pairs]
     cfg = model.config
     ratio, stride = cfg.fine_coarse_ratio, cfg.fine_stride
-    terms = (contrast, temperature, coarse_contrast)
-    return strong_loss(corr, fine_A, fine_B, corrs, ratio, stride, *terms)
+    return strong_loss(corr, fine_A, fine_B, corrs, ratio, stride, terms)
 
 
 @torch.no_grad()
@@ -625,6 +622,7 @@ def train(
             f"# trainable parameters: {trainable}\n",
         )
     last = cfg.epochs if epochs is None else min(epochs, cfg.epochs)
+    terms = LossTerms(cfg.fine_contrast, cfg.contrast_temperature, cfg.coarse_contrast)
     for epoch in range(state.epoch + 1, last + 1):
         start = time.perf_counter()
         set_train_mode(model, cfg, epoch)
@@ -634,8 +632,7 @@ def train(
             for it in range(sources.iterations):
                 pairs = sources.train_batch(cfg, epoch, it)
                 opt.zero_grad(set_to_none=True)
-                terms = (cfg.fine_contrast, cfg.contrast_temperature, cfg.coarse_contrast)
-                loss = batch_loss(model, pairs, device, *terms)
+                loss = batch_loss(model, pairs, device, terms)
                 loss.backward()
                 opt.step()
                 running += loss.item()

@@ -34,12 +34,26 @@ about 1 / (coarse cells), a flat coarse stage.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 
 from xres.model.reweight import coarse_maps, fine_correlation, reweighted_correlation
 
 CONTRAST_TEMPERATURE = 0.05  # default: cosines / 0.05, a softmax that separates cosines 0.1 apart
+
+
+@dataclass(frozen=True)
+class LossTerms:
+    """The weights of the terms added to the official loss (all 0: the official loss)."""
+
+    fine_contrast: float = 0.0  # weight of the fine contrast term (``contrast_loss``)
+    temperature: float = CONTRAST_TEMPERATURE  # its softmax's
+    coarse_contrast: float = 0.0  # weight of the coarse one (``coarse_contrast_loss``)
+
+
+OFFICIAL = LossTerms()
 GAUSS_3 = torch.tensor([[1.0, 2.0, 1.0], [2.0, 4.0, 2.0], [1.0, 2.0, 1.0]]) / 16.0
 
 
@@ -96,13 +110,10 @@ def direction_loss(
     ratio: int,
     stride: int,
     source_is_A: bool,
-    contrast: float = 0.0,
-    temperature: float = CONTRAST_TEMPERATURE,
-    coarse_contrast: float = 0.0,
+    terms: LossTerms = OFFICIAL,
 ) -> torch.Tensor:
     """Mean F-norm between prediction and target over one pair's queries, one direction,
-    plus ``contrast`` times the fine contrast term and ``coarse_contrast`` times the coarse
-    one (module docstring).
+    plus the fine and coarse contrast terms at their ``terms`` weights (module docstring).
 
     Args:
         corr: (1, 1, hA, wA, hB, wB); fine_S, fine_T: (1, C, H, W) L2-normalised.
@@ -114,11 +125,12 @@ def direction_loss(
     pred = reweighted_correlation(corr, fine_S, fine_T, cells, ratio, source_is_A)
     target = target_distribution(targets.to(pred.device), ht, wt, stride)
     loss = (pred - target).reshape(pred.shape[0], -1).norm(dim=1).mean()
-    if contrast > 0:
-        loss = loss + contrast * contrast_loss(fine_S, fine_T, cells, target, temperature)
-    if coarse_contrast > 0:
+    if terms.fine_contrast > 0:
+        fine = contrast_loss(fine_S, fine_T, cells, target, terms.temperature)
+        loss = loss + terms.fine_contrast * fine
+    if terms.coarse_contrast > 0:
         maps = coarse_maps(corr, cells, ratio, source_is_A)
-        loss = loss + coarse_contrast * coarse_contrast_loss(maps, target, ratio)
+        loss = loss + terms.coarse_contrast * coarse_contrast_loss(maps, target, ratio)
     return loss
 
 
@@ -155,23 +167,20 @@ def strong_loss(
     correspondences: list[tuple[torch.Tensor, ...]],
     ratio: int = 4,
     stride: int = 4,
-    contrast: float = 0.0,
-    temperature: float = CONTRAST_TEMPERATURE,
-    coarse_contrast: float = 0.0,
+    terms: LossTerms = OFFICIAL,
 ) -> torch.Tensor:
-    """Both directions, mean over the batch (``contrast``: weight of the fine contrast term,
-    ``temperature`` its softmax's; ``coarse_contrast``: weight of the coarse one).
+    """Both directions, mean over the batch (``terms``: the weights of the added terms).
 
     Args:
         corr: (B, 1, hA, wA, hB, wB); fine_A, fine_B: (B, C, H, W).
         correspondences: per pair ``(queries_A, targets_B, queries_B, targets_A)`` pixels.
     """
-    losses, terms = [], (contrast, temperature, coarse_contrast)
+    losses = []
     for b, (qA, tB, qB, tA) in enumerate(correspondences):
         c = corr[b : b + 1]
         fa, fb = fine_A[b : b + 1], fine_B[b : b + 1]
         losses.append(
-            direction_loss(c, fa, fb, qA, tB, ratio, stride, True, *terms)
-            + direction_loss(c, fb, fa, qB, tA, ratio, stride, False, *terms)
+            direction_loss(c, fa, fb, qA, tB, ratio, stride, True, terms)
+            + direction_loss(c, fb, fa, qB, tA, ratio, stride, False, terms)
         )
     return torch.stack(losses).mean()
