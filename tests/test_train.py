@@ -138,6 +138,43 @@ def test_view_pairs_show_the_same_content_at_correspondences():
     assert views >= 2
 
 
+def test_sequence_views_are_made_as_the_evaluation_makes_a_v_pair():
+    """Every pair is a view (points move), its content agrees at the correspondences, and
+    the same generator state gives the same pair."""
+    photo = tdata.SyntheticPairs(("jacksboro_dem",), 128).photos[0]
+    rng = np.random.default_rng(5)
+    for _ in range(4):
+        p = tdata.sequence_pair(photo, rng, 128, 64)
+        assert p is not None and p.image_A.shape == p.image_B.shape == (128, 128, 3)
+        assert len(p.queries_A) == len(p.targets_B) == 64
+        assert np.abs(p.targets_B - p.queries_A).max() > 1  # a view: points move
+        a = cv2.GaussianBlur(p.image_A.astype(np.float64).mean(axis=2), (0, 0), 1.0)
+        b = cv2.GaussianBlur(p.image_B.astype(np.float64).mean(axis=2), (0, 0), 1.0)
+        sample_a = a[p.queries_A[:, 1].astype(int), p.queries_A[:, 0].astype(int)]
+        t = np.clip(np.round(p.targets_B - 0.5).astype(int), 0, 127)
+        assert np.corrcoef(sample_a, b[t[:, 1], t[:, 0]])[0, 1] > 0.8
+    again = tdata.sequence_pair(photo, np.random.default_rng(5), 128, 64)
+    first = tdata.sequence_pair(photo, np.random.default_rng(5), 128, 64)
+    assert np.array_equal(again.image_B, first.image_B)
+
+
+@pytest.mark.parametrize("share, identity", [(1.0, 8), (0.0, 0)])
+def test_sequence_views_keep_the_illumination_share(share, identity):
+    source = tdata.SyntheticPairs(
+        tdata.photo_split()[0][:1], 64, 16, illumination_share=share, views="sequence"
+    )
+    rng = np.random.default_rng(2)
+    pairs = [source.sample(rng) for _ in range(8)]
+    assert sum(np.allclose(p.queries_A, p.targets_B) for p in pairs) == identity
+
+
+def test_unknown_views_are_refused():
+    from xres.errors import XresError
+
+    with pytest.raises(XresError, match="unknown views 'tilted'"):
+        tdata.SyntheticPairs(tdata.photo_split()[0][:1], 64, views="tilted")
+
+
 @pytest.mark.parametrize("name", ["astronaut", "coffee", "chelsea", "rocket", "lena"])
 def test_training_photographs_never_include_the_evaluation_ones(name):
     from xres.errors import XresError

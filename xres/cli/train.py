@@ -121,6 +121,13 @@ def _best_note(state, folder: Path) -> str:
     "change [default: 0.3].",
 )
 @click.option(
+    "--views",
+    type=click.Choice(["crop", "sequence"]),
+    default=None,
+    help="How synthetic viewpoint pairs are made: 'crop' (a square crop and a view around it) "
+    "or 'sequence' (as the evaluation makes a v_ sequence's pair 1-k) [default: crop].",
+)
+@click.option(
     "--milestones",
     callback=_milestones,
     default=None,

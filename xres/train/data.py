@@ -40,6 +40,8 @@ MIN_POINTS = 16
 ILLUMINATION_SHARE = 0.3  # pairs with identity geometry (the evaluation: half are i_ pairs)
 VIEW_STRENGTH = (0.3, 1.15)  # the evaluation's views have strength 0.6 .. 1.0
 ZOOM = (0.7, 2.6)  # output px per photograph px of image A
+VIEWS = ("crop", "sequence")  # how viewpoint pairs are made (synthetic_pair, sequence_pair)
+SEQUENCE_STRENGTH = (0.5, 1.0)  # the evaluation's view strengths (images 2..6)
 
 
 @dataclass
@@ -86,6 +88,7 @@ class SyntheticPairs:
         size: int,
         num_key: int = 128,
         illumination_share: float = ILLUMINATION_SHARE,
+        views: str = "crop",
     ):
         from xres.train.photos import load
 
@@ -96,11 +99,20 @@ class SyntheticPairs:
         self.size = check_size(size)
         self.num_key = int(num_key)
         self.illumination_share = float(illumination_share)
+        if views not in VIEWS:
+            raise XresError(f"unknown views {views!r}: not in {{{', '.join(VIEWS)}}}")
+        self.views = views
 
     def sample(self, rng: np.random.Generator) -> TrainPair:
+        share = self.illumination_share
         for _ in range(100):
             photo = self.photos[int(rng.integers(len(self.photos)))]
-            pair = synthetic_pair(photo, rng, self.size, self.num_key, self.illumination_share)
+            if self.views == "crop":
+                pair = synthetic_pair(photo, rng, self.size, self.num_key, share)
+            elif rng.random() >= share:
+                pair = sequence_pair(photo, rng, self.size, self.num_key)
+            else:  # a share of 1: synthetic_pair's illumination pair
+                pair = synthetic_pair(photo, rng, self.size, self.num_key, 1.0)
             if pair is not None:
                 return pair
         raise RuntimeError("could not sample a synthetic pair with enough correspondences")
@@ -153,6 +165,40 @@ def synthetic_pair(
     H_AB = np.linalg.inv(to_photo_B) @ to_photo_A
     if rng.random() < 0.5:  # either image may be the changed one
         image_A, image_B, H_AB = image_B, image_A, np.linalg.inv(H_AB)
+    qA, tB = exact_correspondences(H_AB, size, num_key, rng)
+    qB, tA = exact_correspondences(np.linalg.inv(H_AB), size, num_key, rng)
+    need = min(MIN_POINTS, num_key)
+    if len(qA) < need or len(qB) < need:
+        return None
+    return TrainPair(image_A, image_B, qA, tB, qB, tA)
+
+
+def sequence_pair(
+    photo: np.ndarray, rng: np.random.Generator, size: int, num_key: int
+) -> TrainPair | None:
+    """A viewpoint pair made as the evaluation makes a ``v_`` sequence's pair 1 -> k
+    (:func:`xres.data.synthetic.sequence_images`), of a square region of the photograph
+    standing in for the whole photograph: A is the frontal central crop of 0.55-0.65 of the
+    region, B a view of strength ``SEQUENCE_STRENGTH`` whose quadrilateral stays inside the
+    region (as the evaluation's stays inside its photograph), no illumination change, A is
+    always the frontal image. The region's side is chosen so that A shows the photograph at a
+    zoom log-uniform in ``ZOOM``, within the photograph."""
+    hs, ws = photo.shape[:2]
+    f1 = rng.uniform(0.55, 0.65)
+    zoom = np.exp(rng.uniform(np.log(ZOOM[0]), np.log(ZOOM[1])))
+    side = int(min(size / zoom / f1, hs, ws))
+    x0 = int(rng.integers(0, ws - side + 1))
+    y0 = int(rng.integers(0, hs - side + 1))
+    region = photo[y0 : y0 + side, x0 : x0 + side]
+    frame = synth.frame_corners(size, size)
+    half = f1 * (side - 1) / 2
+    to_photo_A = synth.homography(frame, synth.rect((side - 1) / 2, (side - 1) / 2, half, half))
+    strength = rng.uniform(*SEQUENCE_STRENGTH)
+    quad_B = synth.view_quad(rng, side, side, (half, half), strength)
+    to_photo_B = synth.homography(frame, quad_B)
+    image_A = synth.warp(region, to_photo_A, size, size)
+    image_B = synth.warp(region, to_photo_B, size, size)
+    H_AB = np.linalg.inv(to_photo_B) @ to_photo_A
     qA, tB = exact_correspondences(H_AB, size, num_key, rng)
     qB, tA = exact_correspondences(np.linalg.inv(H_AB), size, num_key, rng)
     need = min(MIN_POINTS, num_key)

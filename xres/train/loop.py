@@ -78,6 +78,7 @@ class TrainConfig:
     coarse_contrast: float = 0.0  # weight of the coarse contrast term (loss.coarse_contrast_loss)
     freeze_batchnorm: bool = False  # BatchNorm layers keep their statistics while others train
     illumination_share: float = tdata.ILLUMINATION_SHARE  # synthetic pairs of identity geometry
+    views: str = "crop"  # synthetic viewpoint pairs: "crop" (synthetic_pair) or "sequence"
     extra: dict = field(default_factory=dict, compare=False)
 
     def validate(self) -> TrainConfig:
@@ -114,6 +115,8 @@ class TrainConfig:
             raise XresError(
                 f"illumination-share must be between 0 and 1, got {self.illumination_share}"
             )
+        if self.views not in tdata.VIEWS:
+            raise XresError(f"unknown views {self.views!r}: not in {{{', '.join(tdata.VIEWS)}}}")
         if self.dataset not in ("synthetic", "megadepth"):
             raise XresError(f"unknown dataset {self.dataset!r}: not in {{synthetic, megadepth}}")
         if self.dataset == "megadepth" and not (self.pairs and self.images):
@@ -446,8 +449,10 @@ class Sources:
         if cfg.dataset == "synthetic":
             train_photos, val_photos = tdata.photo_split()
             share = cfg.illumination_share
-            self.train = tdata.SyntheticPairs(train_photos, cfg.image_size, cfg.num_key, share)
-            self.val = tdata.SyntheticPairs(val_photos, cfg.image_size, cfg.num_key, share)
+            size, key, views = cfg.image_size, cfg.num_key, cfg.views
+            self.train = tdata.SyntheticPairs(train_photos, size, key, share, views)
+            # the validation loss's pairs stay the crop views: comparable between runs
+            self.val = tdata.SyntheticPairs(val_photos, size, key, share)
             self.iterations = cfg.iterations
             self.val_count = cfg.val_pairs
             self.describe = (
