@@ -708,3 +708,51 @@ def test_loss_terms_add_their_weights_times_each_term():
     both = direction_loss(*args, LossTerms(fine_contrast=2.0, temperature=0.1, coarse_contrast=0.5))
     assert fine.item() > 0 and coarse.item() > 0
     assert both.item() == pytest.approx((official + 2.0 * fine + 0.5 * coarse).item(), rel=1e-6)
+
+
+def test_ship_blend_averages_the_weights_and_names_both_models(tmp_path):
+    from xres.model.checkpoint import file_sha256
+    from xres.train.ship import ship
+
+    assets = tmp_path / "assets"
+    train(TrainConfig(**TINY), tmp_path / "a", command="xres train --first")
+    partner = ship(tmp_path / "a", assets)
+    before, partner_sha = load_checkpoint(partner).model.state_dict(), file_sha256(partner)
+    cfg = TrainConfig(**{**TINY, "seed": 3, "init_checkpoint": str(partner)})
+    train(cfg, tmp_path / "b", command="xres train --second")
+    run = load_checkpoint(tmp_path / "b" / "best.pt").model.state_dict()
+    # the partner is the file being replaced, as when the shipped model is blended
+    target = ship(tmp_path / "b", assets, blend_with=partner, blend_weight=0.25)
+    shipped = load_checkpoint(target).model.state_dict()
+    for key, value in shipped.items():
+        if value.is_floating_point():
+            expected = 0.25 * run[key] + 0.75 * before[key]
+            assert torch.allclose(value, expected, rtol=2e-3, atol=1e-4), key  # fp16 storage
+    conv = "FeatureExtraction.fine_layer_block.weight"
+    assert not torch.allclose(run[conv], before[conv])  # the test can tell the two apart
+    info = json.loads((assets / "xres_demo.json").read_text())
+    assert info["blend"]["sha256"] == partner_sha and info["blend"]["weight_of_run"] == 0.25
+    assert info["blend"]["command"] == "xres train --first"
+    assert info["started_from"][0]["sha256"] == partner_sha
+    assert info["random_start_seed"] == TINY["seed"]  # the partner trained from it
+    card = (assets / "xres_demo_card.md").read_text()
+    assert "0.25 x that epoch + 0.75 x" in card and partner_sha[:12] in card
+    assert "xres train --first" in card and "xres train --second" in card
+
+
+@pytest.mark.parametrize(
+    "kwargs, needle",
+    [
+        ({"blend_weight": 0.0}, "blend-weight must be in"),
+        ({"blend_weight": 1.5}, "blend-weight must be in"),
+        ({"blend_weight": None}, "go together"),
+    ],
+    ids=["weight-0", "weight-above-1", "no-weight"],
+)
+def test_ship_blend_bad_settings(tmp_path, kwargs, needle):
+    from xres.errors import XresError
+    from xres.train.ship import ship
+
+    train(TrainConfig(**TINY), tmp_path / "a")
+    with pytest.raises(XresError, match=needle):
+        ship(tmp_path / "a", tmp_path / "assets", blend_with=tmp_path / "a" / "best.pt", **kwargs)

@@ -1,13 +1,17 @@
 """Copy a training run's model into the package as the shipped demo checkpoint.
 
     python -m xres.train.ship RUN_DIR [--epoch N] [--assets xres/assets]
+        [--blend-with CHECKPOINT --blend-weight W]
 
 Writes ``xres_demo.pt`` (fp16 storage, loaded as fp32), ``xres_demo.json`` (training
 settings, the command, the chosen epoch, its losses and validation MMA),
 ``xres_demo_log.txt`` (the run's ``log.txt``), ``xres_demo_val_mma.jsonl`` (the per-split
 validation curves, when measured) and ``xres_demo_card.md``, the model card (data, command,
 budget, what it is not). Default epoch: ``best.pt`` (highest validation area when measured,
-else lowest validation loss).
+else lowest validation loss). With ``--blend-with``, the shipped weights are the average
+``W * run + (1 - W) * CHECKPOINT`` of two models of the same architecture (a weight average
+of a fine-tuned model and the model it started from, as WiSE-FT does: it can keep what
+each is good at); the card names both and the weight.
 """
 
 from __future__ import annotations
@@ -17,6 +21,9 @@ import json
 import shutil
 from pathlib import Path
 
+import torch
+
+from xres.errors import XresError
 from xres.model.checkpoint import file_sha256, load_checkpoint, save_xres_checkpoint
 from xres.train.loop import read_run_config
 
@@ -42,8 +49,7 @@ Never the photographs of the synthetic evaluation set ({eval_images}).
     {command}
 
 then `python -m xres.train.ship RUN` (epoch {epoch} of {epochs_run}, `{source}`).
-{lineage}
-
+{lineage}{blend}
 **Budget.** {epochs_run} epochs of {iterations} batches of {batch_size} pairs at {image_size} px
 ({steps} batches), {minutes:.0f} minutes of one CPU thread shared with other jobs{phase}.
 Validation per epoch: the evaluation's
@@ -59,12 +65,55 @@ results use `--checkpoint xrcnet.pth`.
 """
 
 
-def ship(run: str | Path, assets: str | Path, epoch: int | None = None) -> Path:
+def blend(model, partner, weight: float) -> dict:
+    """Set ``model``'s floating-point weights (BatchNorm statistics included) to
+    ``weight * model + (1 - weight) * partner``, in place; the partner's description."""
+    if not 0 < weight <= 1:
+        raise XresError(f"blend-weight must be in (0, 1], got {weight}")
+    if partner.config.to_dict() != model.config.to_dict():
+        raise XresError("the blend's checkpoints have different architectures")
+    mine, theirs = model.state_dict(), partner.state_dict()
+    with torch.no_grad():
+        for key, value in mine.items():
+            if value.is_floating_point():
+                value.mul_(weight).add_(theirs[key].to(value.dtype), alpha=1 - weight)
+    return mine
+
+
+def _describe(path: Path) -> dict:
+    """A checkpoint outside a run folder: its hash and the command stored in it, read now
+    (before shipping may overwrite it)."""
+    about = {"checkpoint": str(path)}
+    if path.is_file():
+        about["sha256"] = file_sha256(path)
+        meta = load_checkpoint(path).meta
+        if meta.get("command"):
+            about["command"] = meta["command"]
+        trained = meta.get("train_config")
+        if isinstance(trained, dict) and not trained.get("init_checkpoint"):
+            about["seed"] = trained.get("seed")  # it trained from its random start
+    return about
+
+
+def ship(
+    run: str | Path,
+    assets: str | Path,
+    epoch: int | None = None,
+    blend_with: str | Path | None = None,
+    blend_weight: float | None = None,
+) -> Path:
     run, assets = Path(run), Path(assets)
+    if (blend_with is None) != (blend_weight is None):
+        raise XresError("--blend-with and --blend-weight go together")
     source = run / (f"epoch_{epoch:03d}.pt" if epoch else "best.pt")
     loaded = load_checkpoint(source)
     cfg, command = read_run_config(run)
+    lineage = started_from(cfg.init_checkpoint)  # before the target may be overwritten
     meta = {**loaded.meta, "note": NOTE, "command": command, "source": source.name}
+    if blend_with is not None:
+        partner = _describe(Path(blend_with))
+        blend(loaded.model, load_checkpoint(blend_with).model, float(blend_weight))
+        meta["blend"] = {**partner, "weight_of_run": float(blend_weight)}
     assets.mkdir(parents=True, exist_ok=True)
     target = assets / "xres_demo.pt"
     save_xres_checkpoint(target, loaded.model, meta, half=True)
@@ -87,11 +136,12 @@ def ship(run: str | Path, assets: str | Path, epoch: int | None = None) -> Path:
         "sha256": file_sha256(target),
     }
     if meta.get("val_mma"):
-        info["val_mma"] = meta["val_mma"]
-    lineage = started_from(cfg.init_checkpoint)
+        info["val_mma"] = meta["val_mma"]  # of the run's epoch, not of a blend
+    if "blend" in meta:
+        info["blend"] = meta["blend"]
     if lineage:
         info["started_from"] = lineage
-    info["random_start_seed"] = lineage[-1]["seed"] if lineage else cfg.seed
+    info["random_start_seed"] = lineage[-1].get("seed", "unknown") if lineage else cfg.seed
     (assets / "xres_demo.json").write_text(json.dumps(info, indent=1) + "\n")
     shutil.copyfile(run / "log.txt", assets / "xres_demo_log.txt")
     if (run / "val_mma.jsonl").is_file():
@@ -109,7 +159,7 @@ def started_from(init: str | None) -> list[dict]:
         try:
             cfg, command = read_run_config(folder)
         except (OSError, ValueError):  # not an xres run folder: the chain ends here
-            chain.append({"checkpoint": str(init)})
+            chain.append(_describe(Path(init)))
             break
         chain.append(
             {
@@ -151,8 +201,23 @@ def card(info: dict, run: Path, model, target: Path) -> str:
         )
         for x in info.get("started_from", [])
     )
+    mix = info.get("blend")
+    blend_text = (
+        f"\n**Blend.** The shipped weights are {mix['weight_of_run']:g} x that epoch + "
+        f"{1 - mix['weight_of_run']:g} x `{mix['checkpoint']}` (sha256 "
+        f"{mix.get('sha256', '?')[:12]}...), every weight and BatchNorm statistic"
+        + (
+            f"; that checkpoint was made by:\n\n    {mix['command']}\n"
+            if mix.get("command")
+            else ".\n"
+        )
+        + "The validation line below is the run's epoch alone, not the blend.\n"
+        if mix
+        else ""
+    )
     return CARD.format(
         lineage=lineage,
+        blend=blend_text,
         backbone=cfg["backbone"],
         seed=info["random_start_seed"],
         params=sum(p.numel() for p in model.parameters()),
@@ -192,8 +257,10 @@ def main() -> None:
     parser.add_argument("run")
     parser.add_argument("--epoch", type=int, default=None)
     parser.add_argument("--assets", default=str(Path(__file__).resolve().parents[1] / "assets"))
+    parser.add_argument("--blend-with", default=None, help="a checkpoint to average with")
+    parser.add_argument("--blend-weight", type=float, default=None, help="the run's weight")
     args = parser.parse_args()
-    target = ship(args.run, args.assets, args.epoch)
+    target = ship(args.run, args.assets, args.epoch, args.blend_with, args.blend_weight)
     print(f"{target} ({target.stat().st_size / 1e6:.1f} MB)")
 
 
