@@ -432,3 +432,15 @@ def test_cli_bootstrap_options(run_dir, tmp_path):
     assert float(overall[480][0]) == pytest.approx((4 * 4.8 + 5 * 3.95) / 9)
     assert overall[640][:2] == ["4.35", "True"] and overall[640][2] == "False"
     assert (out / "xdist.png").stat().st_size > 0
+
+
+def test_area_figure_of_two_runs_marks_the_best_in_the_legend_not_in_text(run, tmp_path):
+    """Adjacent bars' labels overlapped: with several runs each best bar keeps its star, and
+    one legend entry explains the stars."""
+    other = load_run(make_run(tmp_path / "runB", checkpoint=None))
+    axes = F.area_figure([run, other]).figure.axes
+    for ax, split in zip(axes, SPLITS):
+        assert len(lines(ax, f"best:runA:{split}")) == len(lines(ax, f"best:runB:{split}")) == 1
+        assert not [t for t in ax.texts if t.get_text().startswith(("best", "X ="))]
+    legend = [t.get_text() for t in axes[2].get_legend().get_texts()]
+    assert legend == ["runA", "runB", "best resolution (Overall: X)"]

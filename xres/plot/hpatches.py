@@ -111,9 +111,11 @@ def mma_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plott
 def area_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plotted:
     """A bar per resolution of the area under the MMA curve (1..6 px), one panel per split,
     with the 95% paired-bootstrap interval as an error bar where the run has one; the best
-    resolution of each panel is starred, the optimal X labelled on the overall one; an
-    incomplete resolution is faded and labelled."""
+    resolution of each panel is starred and labelled (the optimal X on the overall one; with
+    several runs one legend entry explains the stars instead, whose labels would overlap);
+    an incomplete resolution is faded and labelled."""
     plt = pyplot()
+    from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
     palette = palette or Palette([r for run in runs for r in run.resolutions])
@@ -193,10 +195,11 @@ def area_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plot
                         ls="none",
                         gid=f"best:{run.name}:{split}",
                     )
-                    text = f"X = {res}" if split == "overall" else f"best {res}"
-                    ax.annotate(
-                        text, (x, tip + lift + 0.17), ha="center", fontsize=8, color="crimson"
-                    )
+                    if len(runs) == 1:  # several runs' labels would overlap: the legend says
+                        text = f"X = {res}" if split == "overall" else f"best {res}"
+                        ax.annotate(
+                            text, (x, tip + lift + 0.17), ha="center", fontsize=8, color="crimson"
+                        )
     for ax, split in zip(axes, SPLITS):
         ax.set_title(SPLIT_TITLES[split])
         ax.set_xticks(
@@ -218,6 +221,18 @@ def area_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plot
                     label=run.name,
                 )
                 for k, run in enumerate(runs)
+            ]
+            + [
+                Line2D(
+                    [],
+                    [],
+                    marker="*",
+                    ms=11,
+                    color="crimson",
+                    markeredgecolor="black",
+                    ls="none",
+                    label="best resolution (Overall: X)",
+                )
             ],
             fontsize=8,
             loc="lower right",
