@@ -39,7 +39,9 @@ class XRCNet(nn.Module):
             corr = self.NeighConsensus(corr.to(self.NeighConsensus.conv[0].weight.dtype))
         return mutual_matching(corr)
 
-    def forward(self, image_A: torch.Tensor, image_B: torch.Tensor, half: bool = False):
+    def forward(
+        self, image_A: torch.Tensor, image_B: torch.Tensor, half: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Returns (final 4D correlation, fine features A, fine features B)."""
         fine_A, coarse_A = self.features(image_A)
         fine_B, coarse_B = self.features(image_B)

@@ -430,7 +430,9 @@ def parameter_groups(model: XRCNet, cfg: TrainConfig) -> list[dict]:
     return [{"params": head, "lr": cfg.coarse_head_lr}, {"params": rest, "lr": cfg.lr}]
 
 
-def build_optimiser(model: XRCNet, cfg: TrainConfig):
+def build_optimiser(
+    model: XRCNet, cfg: TrainConfig
+) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.MultiStepLR]:
     params = parameter_groups(model, cfg)
     if cfg.optimizer == "adam":
         opt = torch.optim.Adam(params, lr=cfg.lr)

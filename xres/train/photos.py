@@ -76,7 +76,9 @@ def _rgb(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image[:, :, :3])
 
 
-def hill_shade(elevation: np.ndarray, azimuth_deg: float = 315, altitude_deg: float = 45):
+def hill_shade(
+    elevation: np.ndarray, azimuth_deg: float = 315, altitude_deg: float = 45
+) -> np.ndarray:
     """An elevation map lit from ``azimuth_deg`` at ``altitude_deg``, as uint8 RGB."""
     gy, gx = np.gradient(elevation)
     # the mean slope made 4 (about 76 deg): relief shows whatever the elevation unit
@@ -90,7 +92,9 @@ def hill_shade(elevation: np.ndarray, azimuth_deg: float = 315, altitude_deg: fl
     return _rgb(shade)
 
 
-def dead_leaves(rng: np.random.Generator, size: int = DEAD_LEAVES_SIZE, shapes: int = 10000):
+def dead_leaves(
+    rng: np.random.Generator, size: int = DEAD_LEAVES_SIZE, shapes: int = 10000
+) -> np.ndarray:
     """A dead-leaves image: shapes drawn over each other, radius density ~ r^-3 in
     [2, size / 4] px (the scale-invariant model), random colours, mild noise. uint8 RGB."""
     import cv2
