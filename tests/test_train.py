@@ -677,7 +677,8 @@ def test_init_checkpoint_starts_from_its_weights(tmp_path):
     assert info["random_start_seed"] == TINY["seed"] and info["train_config"]["seed"] == 9
     assert info["started_from"][0]["checkpoint"] == str(start)
     assert info["started_from"][0]["epochs"] == 1
-    assert f"It started from `{start}`" in (tmp_path / "assets" / "xres_demo_card.md").read_text()
+    card = (tmp_path / "assets" / "xres_demo_card.md").read_text()
+    assert f"It started from `{start}` (its run finished 1 epochs in " in card
 
 
 def test_loss_terms_add_their_weights_times_each_term():
@@ -738,6 +739,8 @@ def test_ship_blend_averages_the_weights_and_names_both_models(tmp_path):
     card = (assets / "xres_demo_card.md").read_text()
     assert "0.25 x that epoch + 0.75 x" in card and partner_sha[:12] in card
     assert "xres train --first" in card and "xres train --second" in card
+    assert f"ship RUN --blend-with {partner} --blend-weight 0.25`" in card
+    assert f"It started from `{partner}` (sha256 {partner_sha[:12]}...)" in card
 
 
 @pytest.mark.parametrize(

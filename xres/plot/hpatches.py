@@ -235,7 +235,8 @@ def area_figure(runs: Sequence[RunData], palette: Palette | None = None) -> Plot
                 )
             ],
             fontsize=8,
-            loc="lower right",
+            loc="upper left",
+            bbox_to_anchor=(1.02, 1.0),  # beside the panel: inside, it hid the bars
         )
     what = "Area under the MMA curve per test resolution (optimal X: largest overall area"
     booted = [run.bootstrap for run in runs if run.bootstrap]

@@ -48,7 +48,7 @@ Never the photographs of the synthetic evaluation set ({eval_images}).
 
     {command}
 
-then `python -m xres.train.ship RUN` (epoch {epoch} of {epochs_run}, `{source}`).
+then `python -m xres.train.ship RUN{ship_flags}` (epoch {epoch} of {epochs_run}, `{source}`).
 {lineage}{blend}
 **Budget.** {epochs_run} epochs of {iterations} batches of {batch_size} pairs at {image_size} px
 ({steps} batches), {minutes:.0f} minutes of one CPU thread shared with other jobs{phase}.
@@ -128,9 +128,7 @@ def ship(
         "train_loss": meta.get("train_loss"),
         "val_loss": meta.get("val_loss"),
         "epochs_run": len(_epoch_lines(run)),
-        "train_seconds": round(
-            sum(float(line.split("seconds ")[1].split()[0]) for line in _epoch_lines(run)), 1
-        ),
+        "train_seconds": round(_seconds(run), 1),
         "storage": "fp16",
         "source": source.name,
         "sha256": file_sha256(target),
@@ -167,10 +165,16 @@ def started_from(init: str | None) -> list[dict]:
                 "command": command,
                 "seed": cfg.seed,
                 "epochs": _epochs(folder),
+                "minutes": round(_seconds(folder) / 60, 1),
             }
         )
         init = cfg.init_checkpoint
     return chain
+
+
+def _seconds(run: Path) -> float:
+    """Training seconds of a run folder, from its log's epoch lines."""
+    return sum(float(line.split("seconds ")[1].split()[0]) for line in _epoch_lines(run))
 
 
 def _epochs(run: Path) -> int:
@@ -193,12 +197,8 @@ def card(info: dict, run: Path, model, target: Path) -> str:
     )
     val_mma = info.get("val_mma") or {}
     lineage = "".join(
-        f"\nIt started from `{x['checkpoint']}`"
-        + (
-            f" (its run finished {x.get('epochs', '?')} epochs), made by:\n\n    {x['command']}\n"
-            if "command" in x
-            else ".\n"
-        )
+        f"\nIt started from `{x['checkpoint']}` ({_provenance(x)})"
+        + (f", made by:\n\n    {x['command']}\n" if "command" in x else ".\n")
         for x in info.get("started_from", [])
     )
     mix = info.get("blend")
@@ -211,11 +211,15 @@ def card(info: dict, run: Path, model, target: Path) -> str:
             if mix.get("command")
             else ".\n"
         )
-        + "The validation line below is the run's epoch alone, not the blend.\n"
+        + "\nThe validation line below is the run's epoch alone, not the blend.\n"
         if mix
         else ""
     )
+    ship_flags = f" --epoch {info['epoch']}" if info.get("source", "best.pt") != "best.pt" else ""
+    if mix:
+        ship_flags += f" --blend-with {mix['checkpoint']} --blend-weight {mix['weight_of_run']:g}"
     return CARD.format(
+        ship_flags=ship_flags,
         lineage=lineage,
         blend=blend_text,
         backbone=cfg["backbone"],
@@ -242,6 +246,14 @@ def card(info: dict, run: Path, model, target: Path) -> str:
         val_resolutions=", ".join(map(str, cfg.get("val_resolutions", []))) or "none",
         val_line=format_mma({int(k): v for k, v in val_mma.items()}) if val_mma else "-",
     )
+
+
+def _provenance(start: dict) -> str:
+    """How a start of the lineage is known: its run folder's epochs and minutes, or the
+    file's hash (a checkpoint outside a run folder, e.g. the model shipped before)."""
+    if "epochs" in start:
+        return f"its run finished {start['epochs']} epochs in {start.get('minutes', '?')} minutes"
+    return f"sha256 {start['sha256'][:12]}..." if "sha256" in start else "not a run folder"
 
 
 def _epoch_lines(run: Path) -> list[str]:
