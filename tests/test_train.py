@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import cv2
 import numpy as np
@@ -759,3 +760,25 @@ def test_ship_blend_bad_settings(tmp_path, kwargs, needle):
     train(TrainConfig(**TINY), tmp_path / "a")
     with pytest.raises(XresError, match=needle):
         ship(tmp_path / "a", tmp_path / "assets", blend_with=tmp_path / "a" / "best.pt", **kwargs)
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--blend-with", "missing.pt", "--blend-weight", "0.5"], "checkpoint not found"),
+        (["--blend-with", "missing.pt", "--blend-weight", "2"], "blend-weight must be in"),
+        (["--blend-weight", "0.5"], "go together"),
+    ],
+    ids=["missing-partner", "weight-above-1", "weight-alone"],
+)
+def test_ship_command_bad_input_is_one_line(tmp_path, monkeypatch, capsys, extra, needle):
+    from xres.train import ship as ship_module
+
+    train(TrainConfig(**TINY), tmp_path / "a")
+    argv = ["ship", str(tmp_path / "a"), "--assets", str(tmp_path / "assets"), *extra]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as exited:
+        ship_module.main()
+    err = capsys.readouterr().err
+    assert exited.value.code == 2 and err.startswith("error: ") and needle in err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "assets").exists()

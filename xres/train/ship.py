@@ -65,9 +65,9 @@ results use `--checkpoint xrcnet.pth`.
 """
 
 
-def blend(model, partner, weight: float) -> dict:
+def blend(model, partner, weight: float) -> None:
     """Set ``model``'s floating-point weights (BatchNorm statistics included) to
-    ``weight * model + (1 - weight) * partner``, in place; the partner's description."""
+    ``weight * model + (1 - weight) * partner``, in place."""
     if not 0 < weight <= 1:
         raise XresError(f"blend-weight must be in (0, 1], got {weight}")
     if partner.config.to_dict() != model.config.to_dict():
@@ -77,7 +77,6 @@ def blend(model, partner, weight: float) -> dict:
         for key, value in mine.items():
             if value.is_floating_point():
                 value.mul_(weight).add_(theirs[key].to(value.dtype), alpha=1 - weight)
-    return mine
 
 
 def _describe(path: Path) -> dict:
@@ -105,6 +104,8 @@ def ship(
     run, assets = Path(run), Path(assets)
     if (blend_with is None) != (blend_weight is None):
         raise XresError("--blend-with and --blend-weight go together")
+    if blend_weight is not None and not 0 < blend_weight <= 1:
+        raise XresError(f"blend-weight must be in (0, 1], got {blend_weight}")
     source = run / (f"epoch_{epoch:03d}.pt" if epoch else "best.pt")
     loaded = load_checkpoint(source)
     cfg, command = read_run_config(run)
@@ -272,7 +273,10 @@ def main() -> None:
     parser.add_argument("--blend-with", default=None, help="a checkpoint to average with")
     parser.add_argument("--blend-weight", type=float, default=None, help="the run's weight")
     args = parser.parse_args()
-    target = ship(args.run, args.assets, args.epoch, args.blend_with, args.blend_weight)
+    try:
+        target = ship(args.run, args.assets, args.epoch, args.blend_with, args.blend_weight)
+    except (XresError, OSError) as error:  # a bad setting or a missing file: one line
+        parser.exit(2, f"error: {error}\n")
     print(f"{target} ({target.stat().st_size / 1e6:.1f} MB)")
 
 
