@@ -232,18 +232,20 @@ def _same_score(a: float, b: float) -> bool:
     return abs(a - b) <= 1e-5 * abs(b) + 1e-12
 
 
-def same_matches(f: Path, d: Path) -> bool:
-    """The same set of matches with the same scores (to 1e-5)."""
-    ka, kb = _scored(f), _scored(d)
-    return ka.keys() == kb.keys() and all(_same_score(ka[k], kb[k]) for k in ka)
-
-
 def agreement(f: Path, d: Path) -> float:
     """The share of matches both files hold with the same score (to 1e-5), of the larger
-    set: 1.0 exactly when ``same_matches``; below it, how far near-ties moved them."""
+    set (two empty sets agree): 1.0 exactly when they are the same; below it, how far
+    near-ties moved them."""
     ka, kb = _scored(f), _scored(d)
+    if not ka and not kb:
+        return 1.0
     both = sum(1 for k in ka.keys() & kb.keys() if _same_score(ka[k], kb[k]))
-    return both / max(len(ka), len(kb), 1)
+    return both / max(len(ka), len(kb))
+
+
+def same_matches(f: Path, d: Path) -> bool:
+    """The same set of matches with the same scores (to 1e-5)."""
+    return agreement(f, d) == 1.0
 
 
 def _identity(row: dict) -> str:
@@ -291,8 +293,8 @@ def floor_rows(
         runs = run_repeated(args, "fast", res, tmp / f"fast_budget_{res}.npz", budget)
         if runs:
             limited = summarise(runs)
-            same = all(same_matches(r["out"], fast_runs[0]["out"]) for r in runs)
             agree = min(agreement(r["out"], fast_runs[0]["out"]) for r in runs)
+            same = agree == 1.0
             row = {
                 "resolution": res,
                 "path": "fast-budget",
@@ -424,10 +426,8 @@ def main() -> None:
                 row["speed_ratio"] = dense["total"] / r["total"]
                 row["memory_ratio"] = (dense["peak"] or 0) / max(r["peak"] or 1, 1)
                 # every fast run against the first reference run
-                row["identical"] = all(
-                    same_matches(f["out"], dense_runs[0]["out"]) for f in fast_runs
-                )
                 row["agreement"] = min(agreement(f["out"], dense_runs[0]["out"]) for f in fast_runs)
+                row["identical"] = row["agreement"] == 1.0
             row["fine_share"] = statistics.median(r["shares"])
             row["fine_share_range"] = [min(r["shares"]), max(r["shares"])]
             rows.append(row)

@@ -165,12 +165,7 @@ def synthetic_pair(
     H_AB = np.linalg.inv(to_photo_B) @ to_photo_A
     if rng.random() < 0.5:  # either image may be the changed one
         image_A, image_B, H_AB = image_B, image_A, np.linalg.inv(H_AB)
-    qA, tB = exact_correspondences(H_AB, size, num_key, rng)
-    qB, tA = exact_correspondences(np.linalg.inv(H_AB), size, num_key, rng)
-    need = min(MIN_POINTS, num_key)
-    if len(qA) < need or len(qB) < need:
-        return None
-    return TrainPair(image_A, image_B, qA, tB, qB, tA)
+    return pair_with_correspondences(image_A, image_B, H_AB, size, num_key, rng)
 
 
 def sequence_pair(
@@ -199,6 +194,19 @@ def sequence_pair(
     image_A = synth.warp(region, to_photo_A, size, size)
     image_B = synth.warp(region, to_photo_B, size, size)
     H_AB = np.linalg.inv(to_photo_B) @ to_photo_A
+    return pair_with_correspondences(image_A, image_B, H_AB, size, num_key, rng)
+
+
+def pair_with_correspondences(
+    image_A: np.ndarray,
+    image_B: np.ndarray,
+    H_AB: np.ndarray,
+    size: int,
+    num_key: int,
+    rng: np.random.Generator,
+) -> TrainPair | None:
+    """The pair with its exact correspondences both ways, or None when fewer than
+    ``MIN_POINTS`` (or ``num_key``) survive in either direction."""
     qA, tB = exact_correspondences(H_AB, size, num_key, rng)
     qB, tA = exact_correspondences(np.linalg.inv(H_AB), size, num_key, rng)
     need = min(MIN_POINTS, num_key)

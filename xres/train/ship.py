@@ -79,13 +79,13 @@ def blend(model, partner, weight: float) -> None:
                 value.mul_(weight).add_(theirs[key].to(value.dtype), alpha=1 - weight)
 
 
-def _describe(path: Path) -> dict:
+def _describe(path: Path, meta: dict | None = None) -> dict:
     """A checkpoint outside a run folder: its hash and the command stored in it, read now
-    (before shipping may overwrite it)."""
+    (before shipping may overwrite it); ``meta``: its metadata when already loaded."""
     about = {"checkpoint": str(path)}
     if path.is_file():
         about["sha256"] = file_sha256(path)
-        meta = load_checkpoint(path).meta
+        meta = load_checkpoint(path).meta if meta is None else meta
         if meta.get("command"):
             about["command"] = meta["command"]
         trained = meta.get("train_config")
@@ -112,9 +112,10 @@ def ship(
     lineage = started_from(cfg.init_checkpoint)  # before the target may be overwritten
     meta = {**loaded.meta, "note": NOTE, "command": command, "source": source.name}
     if blend_with is not None:
-        partner = _describe(Path(blend_with))
-        blend(loaded.model, load_checkpoint(blend_with).model, float(blend_weight))
-        meta["blend"] = {**partner, "weight_of_run": float(blend_weight)}
+        partner = load_checkpoint(blend_with)
+        blend(loaded.model, partner.model, float(blend_weight))
+        about = _describe(Path(blend_with), partner.meta)
+        meta["blend"] = {**about, "weight_of_run": float(blend_weight)}
     assets.mkdir(parents=True, exist_ok=True)
     target = assets / "xres_demo.pt"
     save_xres_checkpoint(target, loaded.model, meta, half=True)
