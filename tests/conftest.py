@@ -57,41 +57,10 @@ def dtype(request) -> torch.dtype:
 
 
 @functools.cache
-def blas_keeps_row_bits() -> bool:
-    """Whether this CPU's BLAS gives a product of a few rows (``GEMM_ROWS``, as the fast
-    path's rebuilt C2 entries) the bits of the same rows of a large product. It did on the
-    Intel Xeon machines the bit-for-bit tests were written on; on an AMD EPYC (same torch
-    2.13.0 wheel) the last bits differ. Where it does not, the tests that claim the whole
-    tensor's bits check agreement to rounding or to a near-tie instead."""
-    from xres.model import fast
-
-    g = torch.Generator().manual_seed(0)
-    queries = torch.randn(1200, 256, generator=g)
-    targets = torch.randn(400, 256, generator=g)
-    large = queries @ targets.t()
-    rows = fast.GEMM_ROWS
-    picked = torch.randint(0, 400, (50, 5), generator=g)
-    checks = [
-        torch.equal(queries[s : s + rows] @ targets.t(), large[s : s + rows]) for s in (0, 7, 500)
-    ]
-    for n in (1, 7):  # padded to GEMM_ROWS by row_products, as each rebuilt C2 entry
-        checks.append(torch.equal(fast.row_products(queries[:n], targets.t()), large[:n]))
-        batch = queries[torch.arange(50 * n).view(50, n)]
-        got = fast.row_products(batch, targets[picked].transpose(1, 2))
-        want = large[torch.arange(50 * n).view(50, n, 1), picked.unsqueeze(1)]
-        checks.append(torch.equal(got, want))
-    return all(checks)
-
-
-def assert_same_bits(got: torch.Tensor, want: torch.Tensor, rtol: float = 1e-5) -> None:
-    """``torch.equal`` where this CPU's BLAS keeps row bits (:func:`blas_keeps_row_bits`),
-    else equal to ``rtol`` (relative to the largest magnitude: products of unit vectors)."""
-    if blas_keeps_row_bits():
-        assert torch.equal(got, want)
-    else:
-        assert got.shape == want.shape
-        scale = want.abs().max().clamp(min=1e-30)
-        assert torch.all((got - want).abs() <= rtol * scale)
+def assert_same_bits(got: torch.Tensor, want: torch.Tensor) -> None:
+    """The same shape and every entry the same float (the products of ``fast.gemm``)."""
+    assert got.shape == want.shape
+    assert torch.equal(got, want), f"{int((got != want).sum())} of {got.numel()} entries differ"
 
 
 def agreement(golden_matches, golden_scores, matches, scores, px=0.01, rel=1e-4):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import assert_matches_agree, assert_same_bits, blas_keeps_row_bits
+from conftest import assert_same_bits
 
 from xres.data.images import read_image
 from xres.model import extract, fast, reweight
@@ -244,16 +244,18 @@ def test_products_of_gemm_rows_rows_have_the_bits_of_large_products():
         assert_same_bits(rows @ targets.t(), large[start : start + fast.GEMM_ROWS])
         batched = torch.bmm(rows.unsqueeze(0), targets[:48].t().unsqueeze(0))[0]
         assert_same_bits(batched, large[start : start + fast.GEMM_ROWS, :48])
-    # fewer rows, padded by row_products (as every rebuilt C2 entry), batched or not, with
-    # targets gathered anywhere and as few as one
-    picked = torch.randint(0, targets.shape[0], (50, 5), generator=g)
+    # fewer rows or columns, padded by row_products (as every rebuilt C2 entry), batched or
+    # not, with targets gathered anywhere and as few as one: 2 columns were padding enough
+    # on the Xeons, not on the EPYC (``gemm``)
     for n in (1, 4, 7, 15):
         rows = queries[3 : 3 + n]
         assert_same_bits(fast.row_products(rows, targets.t()), large[3 : 3 + n])
-        batch = queries[torch.arange(50 * n).view(50, n)]
-        got = fast.row_products(batch, targets[picked].transpose(1, 2))
-        want = large[torch.arange(50 * n).view(50, n, 1), picked.unsqueeze(1)]
-        assert_same_bits(got, want)
+        for columns in (1, 2, 5, 15):
+            picked = torch.randint(0, targets.shape[0], (50, columns), generator=g)
+            chosen = torch.randint(0, queries.shape[0], (50, n), generator=g)
+            got = fast.row_products(queries[chosen], targets[picked].transpose(1, 2))
+            want = large[chosen.unsqueeze(2), picked.unsqueeze(1)]
+            assert_same_bits(got, want)
 
 
 def test_bound_margin_covers_the_rounding_of_cosines():
@@ -507,20 +509,10 @@ def test_tiled_mode_gives_the_whole_modes_matches_bit_for_bit(official_dir, chec
     b = read_image(official_dir / "coffee_2.png")
     whole = match_pair(model, a, b, 640, path="fast", memory_budget=1 << 34)
     tiled = match_pair(model, a, b, 640, path="fast", memory_budget=64 << 10)
-    if blas_keeps_row_bits():
-        assert np.array_equal(tiled.matches_resized, whole.matches_resized)
-        assert np.array_equal(tiled.scores, whole.scores)
-    else:  # this CPU's BLAS rounds a few rows' product otherwise: the same to a near-tie
-        assert_matches_agree(
-            tiled.matches_resized, tiled.scores, whole.matches_resized, whole.scores, 0.995
-        )
+    assert np.array_equal(tiled.matches_resized, whole.matches_resized)
+    assert np.array_equal(tiled.scores, whole.scores)
     dense = match_pair(model, a, b, 640, path="dense")
-    if blas_keeps_row_bits():
-        assert_same_matches(tiled, dense)
-    else:
-        assert_matches_agree(
-            tiled.matches_resized, tiled.scores, dense.matches_resized, dense.scores, 0.995
-        )
+    assert_same_matches(tiled, dense)
     assert len(dense.scores) > 1000
 
 
@@ -531,8 +523,7 @@ def _unit_rows(g, cells, c=256):
 @pytest.mark.parametrize("strip", [16, 5])
 def test_rebuilt_c2_entries_have_the_whole_tensors_bits(monkeypatch, strip):
     # every reader of a tiled C2 (blocks of corners, shared targets, whole rows, both ways,
-    # the column tops) returns exactly the whole tensor's entries (where this CPU's BLAS
-    # keeps row bits, conftest.blas_keeps_row_bits; else to rounding); tiles of 5 rows (fewer
+    # the column tops) returns exactly the whole tensor's entries; tiles of 5 rows (fewer
     # than GEMM_ROWS) and strips of 5 cells take the padded products
     monkeypatch.setattr(fast, "STRIP", strip)
     g = torch.Generator().manual_seed(3)

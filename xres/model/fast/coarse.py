@@ -24,6 +24,7 @@ import enum
 from dataclasses import dataclass, fields
 
 import torch
+import torch.nn.functional as F
 
 from xres.model.correlation import correlation_4d
 from xres.model.fast import knobs
@@ -274,17 +275,19 @@ def _summaries(stats: CoarseStats, tiles, k: int) -> None:
     stats.row_strip = torch.empty(la, -(-lb // strip), device=dev)
     col_strip = _StripRows(-(-la // strip), lb, dev)
     col_sum = torch.zeros(lb, dtype=torch.float64, device=dev)
-    mag_buffer = None
+    mag_buffer = wide_buffer = None
     for r0, tile in tiles:
         r1 = r0 + tile.shape[0]
         block = tile.float()
         stats.max2_row[r0:r1] = block.amax(dim=1)
-        wide = block.double()  # one copy for both sums (the same bits as sum(dtype=...))
-        torch.sum(wide, dim=1, out=stats.row_sum[r0:r1])
-        col_sum += wide.sum(dim=0)
-        del wide
         if mag_buffer is None or mag_buffer.shape[0] < block.shape[0]:
             mag_buffer = torch.empty_like(block)
+            wide_buffer = torch.empty_like(block, dtype=torch.float64)
+        # one copy for both sums (the same bits as sum(dtype=...)), into a buffer kept
+        # between tiles (a fresh one per tile cost page faults: 1 GB of them at 2400 px)
+        wide = wide_buffer[: block.shape[0]].copy_(block)
+        torch.sum(wide, dim=1, out=stats.row_sum[r0:r1])
+        col_sum += wide.sum(dim=0)
         mag = torch.abs(block, out=mag_buffer[: block.shape[0]])
         strips = strip_max(mag, 1)
         stats.row_strip[r0:r1] = strips
@@ -374,6 +377,10 @@ def strip_max(mag: torch.Tensor, dim: int) -> torch.Tensor:
     """Max of (n, m) values over consecutive runs of ``STRIP`` along ``dim`` (the last run may
     be shorter); no copy of ``mag``."""
     strip, size = knobs.STRIP, mag.shape[dim]
+    if dim == mag.dim() - 1 == 1 and size and mag.shape[0]:
+        # along rows: the pooling kernel, twice as fast as a reduction over 16 contiguous
+        # values (measured at 2400 px), the same maxima
+        return F.max_pool1d(mag.unsqueeze(0), strip, ceil_mode=True)[0]
     whole = size // strip * strip
     parts = []
     if whole:
