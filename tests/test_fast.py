@@ -520,20 +520,24 @@ def _unit_rows(g, cells, c=256):
     return l2_normalise(torch.randn(1, c, *cells, generator=g))
 
 
+@pytest.mark.parametrize("gemm_tiles", [1, 3, 4])
 @pytest.mark.parametrize("strip", [16, 5])
-def test_rebuilt_c2_entries_have_the_whole_tensors_bits(monkeypatch, strip):
+def test_rebuilt_c2_entries_have_the_whole_tensors_bits(monkeypatch, strip, gemm_tiles):
     # every reader of a tiled C2 (blocks of corners, shared targets, whole rows, both ways,
     # the column tops) returns exactly the whole tensor's entries; tiles of 5 rows (fewer
-    # than GEMM_ROWS) and strips of 5 cells take the padded products
+    # than GEMM_ROWS) and strips of 5 cells take the padded products. The budget holds
+    # three blocks of 1, 3 or 4 tiles: each GEMM makes that many (15 rows: padded; 20: the
+    # product's own kernel), the last one fewer (414 rows = 27 x 15 + 9 = 20 x 20 + 14)
     monkeypatch.setattr(fast, "STRIP", strip)
     g = torch.Generator().manual_seed(3)
     coarse_A, coarse_B = _unit_rows(g, (18, 23)), _unit_rows(g, (17, 21))
     la, lb = 18 * 23, 17 * 21
     tile = 5 * 4 * lb * 4  # the same tiles both ways: the sums add the same partial sums
     whole = fast.coarse_stats(coarse_A, coarse_B, 1 << 30, tile_bytes=tile)
-    tiled = fast.coarse_stats(coarse_A, coarse_B, 0, tile_bytes=tile)
+    budget = 0 if gemm_tiles == 1 else 3 * gemm_tiles * 5 * lb * 4
+    tiled = fast.coarse_stats(coarse_A, coarse_B, budget, tile_bytes=tile)
     assert whole.mode is fast.CoarseMode.IN_PLACE and tiled.mode is fast.CoarseMode.TILED
-    assert tiled.tile_rows == 5
+    assert (tiled.tile_rows, tiled.gemm_rows) == (5, 5 * gemm_tiles)
     table = whole.full
     corners = torch.randint(0, la, (300, 4), generator=g)
     cells = torch.randint(0, lb, (300, 9), generator=g)
@@ -556,20 +560,27 @@ def test_rebuilt_c2_entries_have_the_whole_tensors_bits(monkeypatch, strip):
 
 @pytest.mark.parametrize("cells_per_query", [1, 4, 40])
 def test_rebuilt_c2_blocks_are_the_same_in_chunks_of_any_size(monkeypatch, cells_per_query):
-    # the pair bounds ask for one or four cells of 100k+ queries: the rebuild goes a chunk of
-    # queries at a time (its padded operands within CACHE_TILE_BYTES), the same entries
+    # the rebuild goes a chunk of queries at a time (its padded operands within
+    # CACHE_TILE_BYTES); the pair bounds ask for one or four cells of 100k+ queries, rebuilt
+    # by strips of A instead (``c2_pairs``) where there are at least as many queries as
+    # strips of A (26 here) and fewer cells than GEMM_ROWS: the same entries every way
     g = torch.Generator().manual_seed(5)
     coarse_A, coarse_B = _unit_rows(g, (18, 23)), _unit_rows(g, (17, 21))
     tiled = fast.coarse_stats(coarse_A, coarse_B, 0, tile_bytes=5 * 4 * 17 * 21 * 4)
     table = fast.coarse_stats(coarse_A, coarse_B, 1 << 30).full
     corners = torch.randint(0, 18 * 23, (700, 4), generator=g)
     cells = torch.randint(0, 17 * 21, (700, cells_per_query), generator=g)
-    at_once = fast.c2_block(tiled, corners, cells)  # 700 queries fit one 4 MB chunk
+    many = fast.c2_block(tiled, corners, cells)  # by strips of A, or one 4 MB chunk (40)
+    few = fast.c2_block(tiled, corners[:20], cells[:20])  # per query: fewer than 26
     monkeypatch.setattr(fast, "CACHE_TILE_BYTES", 1)  # one query per chunk
-    chunked = fast.c2_block(tiled, corners, cells)
-    assert chunked.shape == (700, 4, cells_per_query)
-    assert_same_bits(chunked, at_once)
-    assert_same_bits(chunked, table[corners.unsqueeze(2), cells.unsqueeze(1)])
+    chunked = fast.c2_block(tiled, corners[:20], cells[:20])
+    assert many.shape == (700, 4, cells_per_query)
+    assert_same_bits(many, table[corners.unsqueeze(2), cells.unsqueeze(1)])
+    assert_same_bits(few, many[:20])
+    assert_same_bits(chunked, many[:20])
+    # and the other way round (B as the source: the transposed view)
+    back = fast.c2_pairs(tiled.transposed(), cells[:, :1], corners)
+    assert_same_bits(back.view(700, 4), table.t()[cells[:, :1], corners])
 
 
 def test_fewer_cells_than_gemm_rows_keep_c2_whole():

@@ -36,6 +36,7 @@ from xres.model.fast.coarse import (
     CoarseMode,
     CoarseStats,
     c2_block,
+    c2_pairs,
     c2_rows,
     c2_shared,
     coarse_stats,
@@ -58,6 +59,7 @@ from xres.model.fast.knobs import (
     QUERY_BATCH,
     STRIP,
     TIGHTEN_SHARE,
+    TILED_GEMM_ROWS,
     TOP_K,
 )
 from xres.model.fast.search import (
@@ -87,6 +89,7 @@ __all__ = [
     "STRIP",
     "TF32_UNIT",
     "TIGHTEN_SHARE",
+    "TILED_GEMM_ROWS",
     "TOP_K",
     "CoarseMode",
     "CoarseStats",
@@ -98,6 +101,7 @@ __all__ = [
     "_unique_by_cell",
     "bound_margin",
     "c2_block",
+    "c2_pairs",
     "c2_rows",
     "c2_shared",
     "coarse_stats",

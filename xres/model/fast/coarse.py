@@ -66,6 +66,7 @@ class CoarseStats:
     col_strip: torch.Tensor | None = None  # (Lb, ceil(La / STRIP)) max |C2| per strip of A
     mode: CoarseMode = CoarseMode.TILED
     tile_rows: int = 0  # rows of A per tile of the coarse passes
+    gemm_rows: int = 0  # rows of A per GEMM where C2 is rebuilt (whole tiles)
 
     @property
     def info(self) -> dict:
@@ -75,6 +76,7 @@ class CoarseStats:
             "cells_A": self.coarse_A.shape[0],
             "cells_B": self.coarse_B.shape[0],
             "tile_rows": self.tile_rows,
+            "gemm_rows": self.gemm_rows,
             "bytes": self.nbytes(),
         }
 
@@ -116,6 +118,7 @@ class CoarseStats:
             col_strip=self.row_strip,
             mode=self.mode,
             tile_rows=self.tile_rows,
+            gemm_rows=self.gemm_rows,
         )
 
 
@@ -152,8 +155,10 @@ def coarse_stats(
     Args:
         coarse_A, coarse_B: (1, C, h, w) L2-normalised coarse features.
         budget_bytes: the most bytes of correlation to hold at once; the whole C2 is kept
-            when it fits (with one tile of temporaries), else it is processed tile by tile.
-            The strip maxima (1/8 of C2's size in float32) are kept in either case.
+            when it fits (with one tile of temporaries), else it is processed tile by tile,
+            each GEMM making as many whole tiles as the budget holds three times (the block
+            and its two ratios), up to ``knobs.TILED_GEMM_ROWS`` rows. The strip maxima (1/8
+            of C2's size in float32) are kept in either case.
         tile_bytes: temporaries per tile (default ``knobs.DEFAULT_TILE_BYTES``).
         filtered: an already filtered C2 (e.g. after learned consensus), kept whole.
         top_k: cells kept per row and column (default ``knobs.TOP_K``).
@@ -187,6 +192,11 @@ def coarse_stats(
     else:
         full = None
         stats.mode = CoarseMode.TILED
+        # a GEMM of few rows is slow (124 rows took 1.45x a whole product's time per row at
+        # 2400 px, 512 rows 1.1x), so each takes several tiles: the tiles, hence every sum,
+        # stay those of the whole mode
+        room = budget_bytes // max(1, 3 * lb * elem)
+        stats.gemm_rows = max(1, min(knobs.TILED_GEMM_ROWS, room) // rows_per_tile) * rows_per_tile
     for level in (0, 1):
         max_row, max_col = fa.new_empty(la), fa.new_full((lb,), float("-inf"))
         for r0, tile in _level_tiles(stats, full, level, rows_per_tile, sub_rows):
@@ -203,17 +213,12 @@ def _level_tiles(stats: CoarseStats, full, level: int, rows_per_tile: int, sub_r
     """Tiles (first row, rows r0:r0+n of C_level) over every row of A, ``sub_rows`` rows at a
     time. With the whole tensor ``full``, which holds C_{level-1}, each tile is filtered in
     place by that level's maxima as it goes (C0 as it is); else recomputed from the coarse
-    features, ``rows_per_tile`` rows per GEMM. Both ways the tiles are the same rows
-    (``_row_ranges``), so the float64 column sums add the same partial sums in the same order:
-    the tiled mode's statistics are the whole mode's, bit for bit."""
+    features, ``stats.gemm_rows`` rows per GEMM (``_rebuilt_tiles``). Both ways the tiles
+    are the same rows (``_row_ranges``), so the float64 column sums add the same partial
+    sums in the same order: the tiled mode's statistics are the whole mode's, bit for bit."""
     la = stats.coarse_A.shape[0]
     if full is None:
-        block, t0 = None, -1
-        for r0, r1 in _row_ranges(la, rows_per_tile, sub_rows):
-            if block is None or r0 >= t0 + block.shape[0]:
-                t0 = r0
-                block = rows_block(stats, t0, min(la, t0 + rows_per_tile), level)
-            yield r0, block[r0 - t0 : r1 - t0]
+        yield from _rebuilt_tiles(stats, level, rows_per_tile, sub_rows)
         return
     if level == 0:
         for r0, r1 in _row_ranges(la, rows_per_tile, sub_rows):
@@ -228,6 +233,31 @@ def _level_tiles(stats: CoarseStats, full, level: int, rows_per_tile: int, sub_r
         n = tile.shape[0]
         _mm_in_place(tile, max_row[r0 : r0 + n], col_eps, ratio_a[:n], ratio_b[:n])
         yield r0, tile
+
+
+def _rebuilt_tiles(stats: CoarseStats, level: int, rows_per_tile: int, sub_rows: int):
+    """``_level_tiles`` where C2 is not kept: ``stats.gemm_rows`` rows (whole tiles) per
+    GEMM, into one block kept for the whole pass and filtered in place (no temporaries per
+    GEMM: fresh ones of tens of MB cost page faults). Each tile is a view of that block,
+    valid until the next one is yielded."""
+    la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
+    step = max(rows_per_tile, stats.gemm_rows)
+    block = stats.coarse_A.new_empty(min(la, step), lb)
+    ratio_a, ratio_b = torch.empty_like(block), torch.empty_like(block)
+    targets_t = stats.coarse_B.t()
+    col_eps = [getattr(stats, f"max{lv}_col") + MUTUAL_EPS for lv in range(level)]
+    for t0 in range(0, la, step):
+        t1 = min(la, t0 + step)
+        rows = block[: t1 - t0]
+        if t1 - t0 >= GEMM_ROWS:  # the product's own kernel, the whole tensor's bits (``gemm``)
+            torch.matmul(stats.coarse_A[t0:t1], targets_t, out=rows)
+        else:
+            rows.copy_(row_products(stats.coarse_A[t0:t1], targets_t))
+        for lv in range(level):
+            max_row = getattr(stats, f"max{lv}_row")[t0:t1]
+            _mm_in_place(rows, max_row, col_eps[lv], ratio_a[: t1 - t0], ratio_b[: t1 - t0])
+        for r0, r1 in _row_ranges(t1 - t0, rows_per_tile, sub_rows):
+            yield t0 + r0, rows[r0:r1]
 
 
 def _row_ranges(la: int, rows_per_tile: int, sub_rows: int):
@@ -452,6 +482,11 @@ def c2_block(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) -> 
     # many queries of a few cells (the pair bounds: 121k queries of one cell at 2400 px) the
     # padded operands would be 16x the entries (2 GB there), more than the whole C2
     nq, m = cells.shape
+    if m < GEMM_ROWS and nq >= -(-stats.coarse_A.shape[0] // GEMM_ROWS):
+        # many queries of a few cells (the pair bounds): by strips of A rather than padded
+        # per query (16 x 16 products for 4 entries)
+        pairs = c2_pairs(stats, corners.unsqueeze(2).expand(-1, -1, m), cells.unsqueeze(1))
+        return pairs.view(nq, corners.shape[1], m)
     per_query = (max(m, GEMM_ROWS) + 4) * stats.coarse_A.shape[1] * 4
     chunk = max(1, knobs.CACHE_TILE_BYTES // per_query)
     if nq <= chunk:
@@ -477,6 +512,32 @@ def _c2_block_rebuilt(stats: CoarseStats, corners: torch.Tensor, cells: torch.Te
         max_col = getattr(stats, f"max{level}_col")[cells]  # (nq, m)
         c = mm_block(c, max_row, max_col)
     return c
+
+
+def c2_pairs(stats: CoarseStats, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+    """C2[rows, cols] rebuilt for broadcastable index tensors of A and B cells (flattened
+    result), one product per strip of ``GEMM_ROWS`` consecutive A cells over the distinct B
+    cells its pairs need: a neighbourhood's corners share strips, so few of each product's
+    entries are wasted."""
+    la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
+    rows, cols = torch.broadcast_tensors(rows, cols)
+    rows, cols = rows.reshape(-1), cols.reshape(-1)
+    strip = GEMM_ROWS
+    keys, inverse = torch.unique((rows // strip) * lb + cols, return_inverse=True)
+    key_strip, key_col = keys // lb, keys % lb
+    out = stats.coarse_A.new_zeros(keys.shape[0], strip)
+    start = 0
+    for s, n in enumerate(torch.bincount(key_strip, minlength=-(-la // strip)).tolist()):
+        if n == 0:
+            continue
+        b = key_col[start : start + n]
+        a0, a1 = s * strip, min(la, (s + 1) * strip)
+        c = row_products(stats.coarse_A[a0:a1], stats.coarse_B[b].t())  # (strip rows, n)
+        c = mm_block(c, stats.max0_row[a0:a1], stats.max0_col[b])
+        c = mm_block(c, stats.max1_row[a0:a1], stats.max1_col[b])
+        out[start : start + n, : a1 - a0] = c.t()
+        start += n
+    return out[inverse, rows % strip]
 
 
 def c2_shared(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:

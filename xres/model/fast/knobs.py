@@ -15,6 +15,7 @@ from __future__ import annotations
 TOP_K = 32  # top cells kept per row / column of C2: step 1's candidate lists
 STRIP = 16  # consecutive target cells (flat order) whose max |C2| is kept per row / column
 DEFAULT_TILE_BYTES = 32 << 20  # rows per GEMM where C2 is not kept whole (and their temporaries)
+TILED_GEMM_ROWS = 512  # rows per GEMM where C2 is rebuilt, as the budget allows
 CACHE_TILE_BYTES = 4 << 20  # rows a coarse pass works on at once (they stay in cache); also
 # the queries of one chunk of rebuilt C2 blocks (``c2_block``: its padded operands)
 
