@@ -314,7 +314,7 @@ def _summaries(stats: CoarseStats, tiles, k: int) -> None:
             mag_buffer = torch.empty_like(block)
             wide_buffer = torch.empty_like(block, dtype=torch.float64)
         # one copy for both sums (the same bits as sum(dtype=...)), into a buffer kept
-        # between tiles (a fresh one per tile cost page faults: 1 GB of them at 2400 px)
+        # between tiles (0.1 s per GB of C2 at 2400 px, a fresh copy 0.2 s)
         wide = wide_buffer[: block.shape[0]].copy_(block)
         torch.sum(wide, dim=1, out=stats.row_sum[r0:r1])
         col_sum += wide.sum(dim=0)
@@ -382,25 +382,33 @@ def _rebuilt_by_strip(stats: CoarseStats, chosen: torch.Tensor) -> torch.Tensor:
     """C2 of every B cell b against the A cells of its chosen strips (lb, s): (lb, s, STRIP)
     (0 beyond the last A cell), one small GEMM per strip of A over the B cells that chose
     it."""
-    la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
-    strip, count = knobs.STRIP, chosen.shape[1]
-    out = stats.coarse_A.new_zeros(lb * count, strip, dtype=torch.float32)
+    lb, strip, count = stats.coarse_B.shape[0], knobs.STRIP, chosen.shape[1]
     flat = chosen.reshape(-1)
-    order = torch.argsort(flat, stable=True)
-    per_strip = torch.bincount(flat, minlength=-(-la // strip)).tolist()
+    order = torch.argsort(flat, stable=True)  # positions in (lb, count) flat, by strip
+    entries = _strip_entries(stats, flat[order], order // count, strip)
+    out = stats.coarse_A.new_zeros(lb * count, strip, dtype=torch.float32)
+    out[order] = entries.float()
+    return out.view(lb, count, strip)
+
+
+def _strip_entries(stats: CoarseStats, strips: torch.Tensor, cells: torch.Tensor, strip: int):
+    """C2 between the A cells of strip ``strips[i]`` (``strip`` consecutive cells) and the B
+    cell ``cells[i]``, for keys sorted by strip: (n, strip), 0 beyond the last A cell. One
+    product per strip of A over the B cells of its keys."""
+    la = stats.coarse_A.shape[0]
+    out = stats.coarse_A.new_zeros(strips.shape[0], strip)
     start = 0
-    for s, n in enumerate(per_strip):
+    for s, n in enumerate(torch.bincount(strips, minlength=-(-la // strip)).tolist()):
         if n == 0:
             continue
-        slots = order[start : start + n]  # positions in (lb, count) flat
-        start += n
-        b = slots // count
+        b = cells[start : start + n]
         a0, a1 = s * strip, min(la, (s + 1) * strip)
         c = row_products(stats.coarse_A[a0:a1], stats.coarse_B[b].t())  # (strip rows, n)
         c = mm_block(c, stats.max0_row[a0:a1], stats.max0_col[b])
         c = mm_block(c, stats.max1_row[a0:a1], stats.max1_col[b])
-        out[slots, : a1 - a0] = c.t().float()
-    return out.view(lb, count, strip)
+        out[start : start + n, : a1 - a0] = c.t()
+        start += n
+    return out
 
 
 def strip_max(mag: torch.Tensor, dim: int) -> torch.Tensor:
@@ -478,15 +486,14 @@ def c2_block(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) -> 
     whole (for B -> A, pass ``stats.transposed()``)."""
     if stats.full is not None:
         return _entries(stats.full, corners.unsqueeze(2), cells.unsqueeze(1))
-    # queries a chunk at a time: each query's product is padded to GEMM_ROWS rows, so for
-    # many queries of a few cells (the pair bounds: 121k queries of one cell at 2400 px) the
-    # padded operands would be 16x the entries (2 GB there), more than the whole C2
     nq, m = cells.shape
     if m < GEMM_ROWS and nq >= -(-stats.coarse_A.shape[0] // GEMM_ROWS):
-        # many queries of a few cells (the pair bounds): by strips of A rather than padded
-        # per query (16 x 16 products for 4 entries)
+        # many queries of a few cells (the pair bounds: 121k queries of one cell at 2400 px):
+        # by strips of A rather than padded per query (16 x 16 products for 4 entries)
         pairs = c2_pairs(stats, corners.unsqueeze(2).expand(-1, -1, m), cells.unsqueeze(1))
         return pairs.view(nq, corners.shape[1], m)
+    # queries a chunk at a time: each query's product is padded to GEMM_ROWS rows and
+    # GEMM_COLUMNS columns, so the padded operands of many queries could outgrow C2
     per_query = (max(m, GEMM_ROWS) + 4) * stats.coarse_A.shape[1] * 4
     chunk = max(1, knobs.CACHE_TILE_BYTES // per_query)
     if nq <= chunk:
@@ -519,25 +526,12 @@ def c2_pairs(stats: CoarseStats, rows: torch.Tensor, cols: torch.Tensor) -> torc
     result), one product per strip of ``GEMM_ROWS`` consecutive A cells over the distinct B
     cells its pairs need: a neighbourhood's corners share strips, so few of each product's
     entries are wasted."""
-    la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
+    lb = stats.coarse_B.shape[0]
     rows, cols = torch.broadcast_tensors(rows, cols)
     rows, cols = rows.reshape(-1), cols.reshape(-1)
-    strip = GEMM_ROWS
-    keys, inverse = torch.unique((rows // strip) * lb + cols, return_inverse=True)
-    key_strip, key_col = keys // lb, keys % lb
-    out = stats.coarse_A.new_zeros(keys.shape[0], strip)
-    start = 0
-    for s, n in enumerate(torch.bincount(key_strip, minlength=-(-la // strip)).tolist()):
-        if n == 0:
-            continue
-        b = key_col[start : start + n]
-        a0, a1 = s * strip, min(la, (s + 1) * strip)
-        c = row_products(stats.coarse_A[a0:a1], stats.coarse_B[b].t())  # (strip rows, n)
-        c = mm_block(c, stats.max0_row[a0:a1], stats.max0_col[b])
-        c = mm_block(c, stats.max1_row[a0:a1], stats.max1_col[b])
-        out[start : start + n, : a1 - a0] = c.t()
-        start += n
-    return out[inverse, rows % strip]
+    keys, inverse = torch.unique((rows // GEMM_ROWS) * lb + cols, return_inverse=True)
+    entries = _strip_entries(stats, keys // lb, keys % lb, GEMM_ROWS)  # keys sorted by strip
+    return entries[inverse, rows % GEMM_ROWS]
 
 
 def c2_shared(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
