@@ -682,6 +682,19 @@ def test_init_checkpoint_starts_from_its_weights(tmp_path):
     assert f"It started from `{start}` (its run finished 1 epochs in " in card
 
 
+def test_lineage_of_a_start_whose_run_folder_has_no_log(tmp_path):
+    # a start whose run folder lost its log (or never finished an epoch) counts 0 epochs
+    # and 0 minutes; before, the minutes read the missing log and the ship failed
+    from xres.train.ship import started_from
+
+    train(TrainConfig(**TINY), tmp_path / "a")
+    (tmp_path / "a" / "log.txt").unlink()
+    start = tmp_path / "a" / "epoch_001.pt"
+    [entry] = started_from(str(start))
+    assert (entry["epochs"], entry["minutes"]) == (0, 0.0)
+    assert entry["checkpoint"] == str(start)
+
+
 def test_loss_terms_add_their_weights_times_each_term():
     """direction_loss with ``LossTerms`` = the official loss + weight x each term, exactly."""
     from xres.model.reweight import coarse_maps

@@ -68,8 +68,7 @@ results use `--checkpoint xrcnet.pth`.
 def blend(model, partner, weight: float) -> None:
     """Set ``model``'s floating-point weights (BatchNorm statistics included) to
     ``weight * model + (1 - weight) * partner``, in place."""
-    if not 0 < weight <= 1:
-        raise XresError(f"blend-weight must be in (0, 1], got {weight}")
+    _check_weight(weight)
     if partner.config.to_dict() != model.config.to_dict():
         raise XresError("the blend's checkpoints have different architectures")
     mine, theirs = model.state_dict(), partner.state_dict()
@@ -77,6 +76,11 @@ def blend(model, partner, weight: float) -> None:
         for key, value in mine.items():
             if value.is_floating_point():
                 value.mul_(weight).add_(theirs[key].to(value.dtype), alpha=1 - weight)
+
+
+def _check_weight(weight: float) -> None:
+    if not 0 < weight <= 1:
+        raise XresError(f"blend-weight must be in (0, 1], got {weight}")
 
 
 def _describe(path: Path, meta: dict | None = None) -> dict:
@@ -104,8 +108,8 @@ def ship(
     run, assets = Path(run), Path(assets)
     if (blend_with is None) != (blend_weight is None):
         raise XresError("--blend-with and --blend-weight go together")
-    if blend_weight is not None and not 0 < blend_weight <= 1:
-        raise XresError(f"blend-weight must be in (0, 1], got {blend_weight}")
+    if blend_weight is not None:  # before anything is loaded
+        _check_weight(blend_weight)
     source = run / (f"epoch_{epoch:03d}.pt" if epoch else "best.pt")
     loaded = load_checkpoint(source)
     cfg, command = read_run_config(run)
@@ -180,7 +184,7 @@ def _seconds(run: Path) -> float:
 
 
 def _epochs(run: Path) -> int:
-    return len(_epoch_lines(run)) if (run / "log.txt").is_file() else 0
+    return len(_epoch_lines(run))
 
 
 def card(info: dict, run: Path, model, target: Path) -> str:
@@ -259,6 +263,9 @@ def _provenance(start: dict) -> str:
 
 
 def _epoch_lines(run: Path) -> list[str]:
+    """The log's finished-epoch lines (none where the run has no log yet)."""
+    if not (run / "log.txt").is_file():
+        return []
     return [
         line
         for line in (run / "log.txt").read_text().splitlines()
