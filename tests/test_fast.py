@@ -150,11 +150,15 @@ def test_partial_selection_from_stats_matches_dense():
 @pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
 @pytest.mark.parametrize("tighten", [1.0, 0.0], ids=["weight-bound", "cosine-bound"])
 @pytest.mark.parametrize("rounds", [0, 1])
-@pytest.mark.parametrize("probe", [1 << 30, 0], ids=["unprobed", "probed"])
-def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, probe, dtype):
+@pytest.mark.parametrize(
+    "probe,dims", [(1 << 30, 0), (0, 0), (0, 3)], ids=["unprobed", "probed", "projected"]
+)
+def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, probe, dims, dtype):
     # one top cell per row and (almost) no group rounds: most queries go to the full search,
     # with no best yet (0 rounds) or one to prune with; small blocks of queries, both bounds,
-    # with and without the probe of each query's most promising cells
+    # with and without the probe of each query's most promising cells, ordered by the cell
+    # mean's estimate or by the projection's bound (3 of the 8 channels)
+    monkeypatch.setattr(fast, "PROJECTION_DIMS", dims)
     monkeypatch.setattr(fast, "TOP_K", 1)
     monkeypatch.setattr(fast, "GROUP_ROUNDS", rounds)
     monkeypatch.setattr(fast, "TIGHTEN_SHARE", tighten)
@@ -174,6 +178,84 @@ def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, probe, d
         assert counters["full"] > q.shape[0] // 8  # step 2 runs for many queries
         assert torch.equal(m_fast, m_dense)
         assert torch.allclose(s_fast.double(), s_dense.double(), rtol=1e-4, atol=1e-9)
+
+
+def _subspace_rows(g, n, c, rank, noise):
+    """Unit rows (n, c) in a random ``rank``-dimensional subspace, plus ``noise``."""
+    basis = torch.linalg.qr(torch.randn(c, rank, generator=g, dtype=torch.float64))[0]
+    rows = torch.randn(n, rank, generator=g, dtype=torch.float64) @ basis.t()
+    rows += noise * torch.randn(n, c, generator=g, dtype=torch.float64)
+    return rows / rows.norm(dim=1, keepdim=True)
+
+
+@pytest.mark.parametrize(
+    "case,c,dims,rank,noise,dtype",
+    [
+        ("random unit features", 16, 4, 16, 0.0, torch.float32),
+        ("features in the projection's subspace", 16, 4, 4, 0.0, torch.float32),
+        ("features near that subspace", 64, 8, 8, 1e-3, torch.float32),
+        ("a subspace larger than the projection", 64, 8, 12, 0.0, torch.float32),
+        ("float64 features", 16, 4, 4, 0.0, torch.float64),
+        ("fp16 features", 16, 4, 4, 0.0, torch.float16),
+    ],
+)
+def test_projection_bounds_every_scored_product(case, c, dims, rank, noise, dtype):
+    # the bound of stage f is at least every product the search would score (the float
+    # product map * cos of the GEMM of gemm_rows rows), for positive and negative map values;
+    # in the subspace (no residual) it is also tight, up to its slack
+    g = torch.Generator().manual_seed(5)
+    features = _subspace_rows(g, 40 * 16, c, rank, noise).to(dtype).view(40, 16, c)
+    queries = _subspace_rows(g, 37, c, rank, noise).to(dtype)
+    scored = fast.bounds.unit_roundoff(queries, features)
+    projection = fast.CellProjection(features, dims, scored)
+    cells = torch.randperm(40, generator=g)[:30]
+    maps = torch.randn(37, 30, generator=g) * 1e-3
+    maps[:, :5] = -maps[:, :5].abs()  # negative map values: the lowest cosine counts
+    bound = projection.cell_bounds(queries, cells, maps)
+    panel = features[cells].reshape(-1, c)
+    cos = (fast.gemm_rows(queries) @ panel.t())[:37].view(37, 30, 16)
+    products = (cos * maps.unsqueeze(2)).amax(dim=2)  # in the dtype the search scores in
+    assert not fast.bounds._beats(products, bound).any(), case  # what the search relies on
+    if dtype == torch.float32:  # no rounding to the bound's dtype: exactly above
+        assert torch.all(bound >= products), case
+    if rank <= dims and noise == 0 and dtype != torch.float16:
+        tight = products.float().clamp(min=0) + maps.abs() * 2 * projection.slack
+        assert torch.all(bound <= tight * (1 + 1e-6)), case
+    assert projection.slack < (0.2 if dtype == torch.float16 else 1e-3)
+
+
+def test_projection_prunes_the_full_search_of_flat_maps_with_the_dense_matches(
+    monkeypatch, official_dir
+):
+    # the demo model's maps are flat: its full search screens unions by the projection
+    # (stage f); the answers are the dense search's, and bit for bit those without stage f
+    from xres.assets import demo_checkpoint
+    from xres.model.matcher import extract_features
+
+    model = load_checkpoint(demo_checkpoint()).model
+    a = read_image(official_dir / "coffee_1.png")
+    b = read_image(official_dir / "coffee_2.png")
+    dense_A, dense_B = (extract_features(model, x, 160, path="dense") for x in (a, b))
+    corr = mutual_matching(mutual_matching(correlation_4d(dense_A.coarse, dense_B.coarse)))
+    h, w = dense_A.fine_shape
+    q = torch.stack([torch.arange(w).repeat_interleave(h), torch.arange(h).repeat(w)], 1)
+    m_dense, s_dense = reweight.dense_best_matches(corr, dense_A.fine, dense_B.fine, q, 4, True)
+    monkeypatch.setattr(fast, "PROBE_UNION", 16)  # every union of more than 16 cells
+    answers = {}
+    for dims in (0, 32):
+        monkeypatch.setattr(fast, "PROJECTION_DIMS", dims)
+        fast_A, fast_B = (extract_features(model, x, 160) for x in (a, b))
+        stats = fast.coarse_stats(fast_A.coarse, fast_B.coarse, 1 << 30)
+        counters = {}
+        answers[dims] = fast.fast_best_matches(
+            stats, fast_A.fine, fast_B.fine, q, 4, True, counters
+        )
+        assert counters["full"] > q.shape[0] // 4
+        assert bool(fast_B.fine._projections) == (dims > 0)  # built, and used, with dims only
+    for m_fast, s_fast in answers.values():
+        assert torch.equal(m_fast, m_dense)
+        assert torch.allclose(s_fast, s_dense, rtol=1e-5, atol=0)
+    assert torch.equal(answers[0][1], answers[32][1])
 
 
 @pytest.mark.parametrize("rounds", [1, 2])

@@ -7,7 +7,7 @@ Read in the order the algorithm runs:
   rebuilt on demand;
 - ``grid``: each image's fine features laid out cell by cell (``FineGrid``);
 - ``search``: the staged search of each query's argmax (step 1, the group search; step 2,
-  the full search and its five pruning stages);
+  the full search and its six pruning stages);
 - ``bounds``: every bound and margin, and why the answers are exact (its docstring);
 - ``knobs``: the speed knobs, which never change a result.
 
@@ -28,6 +28,7 @@ from xres.model.fast.bounds import (
     BOUND_MARGIN,
     MARGIN_UNITS,
     TF32_UNIT,
+    CellProjection,
     bound_margin,
     pair_bounds,
     unit_roundoff,
@@ -56,6 +57,7 @@ from xres.model.fast.knobs import (
     NEEDED_BLOCK,
     PROBE_CELLS,
     PROBE_UNION,
+    PROJECTION_DIMS,
     QUERY_BATCH,
     STRIP,
     TIGHTEN_SHARE,
@@ -85,12 +87,14 @@ __all__ = [
     "NEEDED_BLOCK",
     "PROBE_CELLS",
     "PROBE_UNION",
+    "PROJECTION_DIMS",
     "QUERY_BATCH",
     "STRIP",
     "TF32_UNIT",
     "TIGHTEN_SHARE",
     "TILED_GEMM_ROWS",
     "TOP_K",
+    "CellProjection",
     "CoarseMode",
     "CoarseStats",
     "FineGrid",

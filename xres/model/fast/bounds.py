@@ -10,7 +10,9 @@ scoring every position, from four facts:
 1. **Cosines are at most 1.** Fine features are unit vectors, so no position of a target
    cell t scores more than ``|map_q(t)|``; with a cell's mean fine feature ``mean_t`` and the
    largest distance ``radius_t`` of its features from it, more tightly
-   ``|map_q(t)| * min(1, |q . mean_t| + radius_t)`` (``cell_cosine_bounds``).
+   ``|map_q(t)| * min(1, |q . mean_t| + radius_t)`` (``cell_cosine_bounds``); where a
+   flat map leaves many cells, per fine position from the features' projection on a few
+   principal directions and the norm of what the projection leaves (``CellProjection``).
 2. **Map values are bounded from the coarse statistics alone.** ``|map_q(t)| <=
    sum_k w_k |C2[corner_k, t]| / |total|``; every cell outside a row's ``TOP_K`` largest has
    ``|C2| <=`` the row's (K+1)-th largest, and every cell of a strip of ``STRIP`` cells is at
@@ -135,6 +137,81 @@ def cell_cosine_bounds(blocks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     scale = f2.amax(dim=1) + m2.squeeze(1)
     radius = (d2.clamp(min=0) + RADIUS_MARGIN * scale).sqrt()
     return mean, radius
+
+
+# ``CellProjection``: the rounding of its bound, in roundoffs of its products (see there), is
+# at most C + 4 sqrt(k) C + 2 k^1.5 + 2 C + k + 3 of them; doubled for the second-order terms.
+PROJECTION_SAFETY = 2.0
+# Rows of the fine features whose Gram matrix gives the principal directions (a sample: any
+# basis gives a valid bound, a better one only prunes more).
+PROJECTION_SAMPLE_ROWS = 1 << 16
+
+
+class CellProjection:
+    """A bound on a query's cosines with every fine feature of a cell that costs ``k + 1``
+    multiply-adds per feature instead of C: where the coarse map is flat, the cell-mean bound
+    (``cell_cosine_bounds``) leaves a third of the cells and the exact products of the union
+    of a block of queries are most of a match; this one leaves a few percent (measured with
+    the demo model at 640 px: docs/performance.md).
+
+    With ``U`` (C, k) the target's ``k`` principal directions (from a sample of its fine
+    features; any ``U`` keeps the bound valid), ``P = U U^T`` and ``d = |U^T U - I|_F``, for
+    any q and f::
+
+        q . f = (U^T q) . (U^T f) + ((I - P) q) . ((I - P) f) + q^T (P^2 - P) f
+             <= qk . fk + |q - U qk| |f - U fk| + d (1 + d)
+
+    (Cauchy-Schwarz; ``|P^2 - P| <= |U|^2 d``). Each position keeps ``[fk, |f - U fk|]``
+    (``reduced``); one product with ``[qk, |q - U qk|]`` gives the bound at every position of
+    the cells, and ``[qk, -|q - U qk|]`` a lower one (for negative map values). ``slack``
+    adds the rounding, for unit vectors (``PROJECTION_SAFETY``): the scored cosine's own
+    (C roundoffs of its product), that of qk . fk (2 sqrt(k) C + k + 1), of the two residual
+    norms (sqrt(k) C + k^1.5 + C + 1 each) and ``d (1 + d)``."""
+
+    def __init__(self, blocks: torch.Tensor, dims: int, scored_unit: float):
+        """blocks (L, r*r, C): the target's fine features cell by cell; dims: k;
+        scored_unit: the roundoff of the fine products that are scored (``unit_roundoff``)."""
+        channels = blocks.shape[-1]
+        dtype = torch.promote_types(blocks.dtype, torch.float32)
+        flat = blocks.reshape(-1, channels)
+        sample = flat[:: max(1, flat.shape[0] // PROJECTION_SAMPLE_ROWS)].to(dtype)
+        _, vectors = torch.linalg.eigh((sample.t() @ sample).double())
+        self.basis = vectors[:, -dims:].flip(1).to(dtype).contiguous()  # (C, k)
+        u = self.basis.double()
+        eye = torch.eye(dims, dtype=torch.float64, device=u.device)
+        d = float(torch.linalg.matrix_norm(u.t() @ u - eye))
+        self.reduced = blocks.new_empty(blocks.shape[:-1] + (dims + 1,), dtype=dtype)
+        out = self.reduced.view(-1, dims + 1)
+        step = max(1, (4 << 20) // (channels * out.element_size()))  # 4 MB of rows at a time
+        for start in range(0, flat.shape[0], step):
+            out[start : start + step] = self._reduced(flat[start : start + step].to(dtype), 1.0)
+        unit = unit_roundoff(self.basis)
+        k, c = float(dims), float(channels)
+        rounding = c * scored_unit + unit * (4 * k**0.5 * c + 2 * k**1.5 + 2 * c + k + 3)
+        self.slack = PROJECTION_SAFETY * rounding + 2 * d * (1 + d)
+
+    def _reduced(self, rows: torch.Tensor, sign: float) -> torch.Tensor:
+        """[rows U, sign * |rows - rows U U^T|] (n, k + 1)."""
+        projected = rows @ self.basis
+        residual = torch.linalg.vector_norm(rows - projected @ self.basis.t(), dim=1)
+        return torch.cat([projected, residual.mul_(sign).unsqueeze(1)], dim=1)
+
+    def nbytes(self) -> int:
+        return self.reduced.numel() * self.reduced.element_size()
+
+    def cell_bounds(self, queries: torch.Tensor, cells: torch.Tensor, maps: torch.Tensor):
+        """An upper bound (n, m), >= 0, on ``maps * cos(q, f)`` over the fine features f of
+        each of ``cells`` (m,), for queries (n, C) with map values ``maps`` (n, m) there."""
+        q = queries.to(self.basis.dtype)
+        panel = self.reduced.index_select(0, cells).view(-1, self.reduced.shape[-1]).t()
+        shape = (q.shape[0], cells.shape[0], self.reduced.shape[1])
+        upper = (self._reduced(q, 1.0) @ panel).view(shape).amax(dim=2).add_(self.slack)
+        bound = maps * upper
+        negative = maps < 0
+        if negative.any():  # there the lowest cosine gives the largest product
+            lower = (self._reduced(q, -1.0) @ panel).view(shape).amin(dim=2).sub_(self.slack)
+            bound = torch.where(negative, maps * lower, bound)
+        return bound.clamp_(min=0).to(maps.dtype)  # its rounding: inside ``_beats``'s margin
 
 
 def _map_totals(weights: torch.Tensor, sums: torch.Tensor) -> torch.Tensor:

@@ -25,6 +25,7 @@ class FineGrid:
         positions = torch.arange(ratio, device=features.device)
         self.offsets = positions.repeat_interleave(ratio) * wf + positions.repeat(ratio)
         self._bounds = None
+        self._projections = {}
 
     def to(self, device: torch.device) -> FineGrid:
         moved = object.__new__(FineGrid)
@@ -33,6 +34,7 @@ class FineGrid:
             cells=self.cells.to(device),
             offsets=self.offsets.to(device),
             _bounds=None,
+            _projections={},
         )
         return moved
 
@@ -69,3 +71,14 @@ class FineGrid:
         if self._bounds is None:
             self._bounds = bounds.cell_cosine_bounds(self.cells[:-1])
         return self._bounds
+
+    def projection(self, dims: int, scored_unit: float) -> bounds.CellProjection | None:
+        """The cells' bound from ``dims`` principal directions (``bounds.CellProjection``),
+        built on first use; None where it cannot save work (``dims`` < 1, or more than half
+        the channels)."""
+        if dims < 1 or 2 * dims > self.cells.shape[-1]:
+            return None
+        key = (dims, scored_unit)
+        if key not in self._projections:
+            self._projections[key] = bounds.CellProjection(self.cells, dims, scored_unit)
+        return self._projections[key]

@@ -30,3 +30,4 @@ TIGHTEN_SHARE = 1 / 8  # the cosine bound too when |weight| leaves more than thi
 NEEDED_BLOCK = 64  # queries scored together over the union of their needed cells
 PROBE_UNION = 512  # a union of more needed cells than this is first probed (flat maps)
 PROBE_CELLS = 4  # cells per query in that probe
+PROJECTION_DIMS = 32  # principal directions of the bound such a union is screened by (0: off)

@@ -13,7 +13,7 @@ then
    candidates of largest |weight| that one of its queries still needs, in one matrix product;
    a query is settled as soon as its own best product beats all its remaining bounds.
 2. ``_full_search``, for the queries left open (flat or broad maps), a chunk of groups at a
-   time, through five pruning stages:
+   time, through six pruning stages:
    a. ``_prune_strips``: whole strips of target cells, from the corner rows' strip maxima;
    b. ``_prune_cells``: the cells of the strips left, from the corner rows' exact values;
    c. ``_needed_by_weight``: per query, the cells whose |map value| its best does not beat;
@@ -21,7 +21,10 @@ then
    e. ``_tighten_by_cosine``: where many cells are left, the cosine bound from each cell's
       mean fine feature and radius;
    then ``_needed_cells`` scores what is left, a block of queries in one matrix product over
-   the union of their cells (first probing a few cells per query where that union is large).
+   the union of their cells. Where that union is large (a flat map), first
+   f. the bound from the cells' projection on a few principal directions of the target's
+      fine features (``bounds.CellProjection``), per fine position, and a probe of each
+      query's cells of largest bound.
 
 The argmax is therefore that of the dense search; ties go to the lowest flat index, as
 ``torch.max`` does.
@@ -42,6 +45,7 @@ from xres.model.fast.bounds import (
     _reach,
     _Relevance,
     bound_margin,
+    unit_roundoff,
 )
 from xres.model.fast.coarse import CoarseStats, c2_block, c2_shared, strip_cells
 from xres.model.fast.gemm import gemm_rows
@@ -381,7 +385,7 @@ def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance
     """Step 2, for the queries step 1 left open (flat maps), a chunk of ``FULL_CHUNK_GROUPS``
     groups at a time: every cell whose bound is not beaten by the query's best so far is
     scored (``_needed_cells``), from the exact values of the query's coarse map there, after
-    the five pruning stages of the module docstring.
+    the six pruning stages of the module docstring.
 
     With ``relevance``, a query whose pair cannot reach its threshold is left out (dropped,
     returned True) before any scoring."""
@@ -496,18 +500,27 @@ def _needed_cells(
     there), in one matrix product over the union of those cells (a plain dense product where
     that union is the whole map, as for a flat map over a textureless region).
 
-    Where that union is large, each query first scores its ``PROBE_CELLS`` needed cells of
-    largest estimate ``w * (q . cell mean)`` (``qmean``: q . cell mean (n, m), if known): in
-    a flat map the best product is set by the cosines, so a best found this way prunes far
-    more of the union than the |w| order would."""
+    Where that union is large (a flat map), the bounds are first tightened by the cells'
+    projection on ``PROJECTION_DIMS`` principal directions (``bounds.CellProjection``, stage
+    f), and each query scores its ``PROBE_CELLS`` needed cells of largest bound: in a flat
+    map the best product is set by the cosines, so a best found this way prunes far more of
+    the union than the |w| order would. Without a projection the probe's order is the
+    estimate ``w * (q . cell mean)`` (``qmean``: q . cell mean (n, m), if known)."""
     used = need.any(dim=0).nonzero().squeeze(1)
     n, rows = qfeat.shape[0], gemm_rows(qfeat)
     if used.numel() > knobs.PROBE_UNION:
-        if qmean is None:
+        projection = grid.projection(knobs.PROJECTION_DIMS, unit_roundoff(qfeat, grid.cells))
+        if projection is not None:
+            estimate = projection.cell_bounds(qfeat, cells[used], maps[:, used])
+            bound[:, used] = torch.minimum(bound[:, used], estimate)
+            need[:, used] &= ~_beats(val.unsqueeze(1), estimate, margin)
+        elif qmean is None:
             estimate = qfeat @ grid.bounds()[0][cells[used]].t()
         else:
             estimate = qmean[:, used]
-        estimate = estimate.mul_(maps[:, used]).masked_fill_(~need[:, used], float("-inf"))
+        if projection is None:
+            estimate = estimate.mul_(maps[:, used])
+        estimate = estimate.masked_fill_(~need[:, used], float("-inf"))
         top, pick = estimate.topk(min(knobs.PROBE_CELLS, used.numel()), dim=1)
         probe = used[torch.unique(pick[top > float("-inf")])]
         v, i = _score_cells(rows, n, cells[probe], maps[:, probe], grid)
