@@ -38,3 +38,11 @@ def test_bench_estimate_prints_predicted_actual_and_ratio():
     cells = [line.split("|")[1].strip() for line in out.splitlines() if line.startswith("| ")]
     assert cells == ["px", "64", "96", "all"]
     assert "actual/predicted" in out and "drift check: the calibration repeated" in out
+
+
+@pytest.mark.slow
+def test_bench_fine_search_compares_stage_f_and_checks_the_answers():
+    out = run("bench_fine_search.py", "--resolutions", "96")
+    rows = [line for line in out.splitlines() if line.startswith("| 96 |")]
+    assert len(rows) == 5 and all(line.rstrip().endswith("| yes |") for line in rows)
+    assert "identical: yes" in out
