@@ -196,9 +196,6 @@ class CellProjection:
         residual = torch.linalg.vector_norm(rows - projected @ self.basis.t(), dim=1)
         return torch.cat([projected, residual.mul_(sign).unsqueeze(1)], dim=1)
 
-    def nbytes(self) -> int:
-        return self.reduced.numel() * self.reduced.element_size()
-
     def cell_bounds(self, queries: torch.Tensor, cells: torch.Tensor, maps: torch.Tensor):
         """An upper bound (n, m), >= 0, on ``maps * cos(q, f)`` over the fine features f of
         each of ``cells`` (m,), for queries (n, C) with map values ``maps`` (n, m) there."""

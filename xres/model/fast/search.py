@@ -510,16 +510,13 @@ def _needed_cells(
     n, rows = qfeat.shape[0], gemm_rows(qfeat)
     if used.numel() > knobs.PROBE_UNION:
         projection = grid.projection(knobs.PROJECTION_DIMS, unit_roundoff(qfeat, grid.cells))
-        if projection is not None:
+        if projection is not None:  # stage f; its bound is also the probe's order
             estimate = projection.cell_bounds(qfeat, cells[used], maps[:, used])
             bound[:, used] = torch.minimum(bound[:, used], estimate)
             need[:, used] &= ~_beats(val.unsqueeze(1), estimate, margin)
-        elif qmean is None:
-            estimate = qfeat @ grid.bounds()[0][cells[used]].t()
         else:
-            estimate = qmean[:, used]
-        if projection is None:
-            estimate = estimate.mul_(maps[:, used])
+            cosine = qfeat @ grid.bounds()[0][cells[used]].t() if qmean is None else qmean[:, used]
+            estimate = cosine.mul(maps[:, used])
         estimate = estimate.masked_fill_(~need[:, used], float("-inf"))
         top, pick = estimate.topk(min(knobs.PROBE_CELLS, used.numel()), dim=1)
         probe = used[torch.unique(pick[top > float("-inf")])]
