@@ -183,6 +183,41 @@ def test_calibration_pairs_are_spread_over_the_dataset(n_pairs, expected):
     assert cost.calibration_pairs(list(range(n_pairs))) == expected
 
 
+class _Named:
+    def __init__(self, name):
+        self.name = name
+
+
+def test_level_pairs_are_the_others_spread_over_the_dataset():
+    pairs = [_Named(f"p{i}") for i in range(40)]
+    scaling = cost.calibration_pairs(pairs)
+    level = cost.level_pairs(pairs, scaling, n=5)
+    assert [p.name for p in scaling] == ["p0", "p13", "p26", "p39"]
+    assert [p.name for p in level] == ["p1", "p10", "p20", "p29", "p38"]
+    assert cost.level_pairs(scaling, scaling) == []  # no pair left over
+
+
+def _point(pixels, fine, outside=0.5):
+    return {"pixels": pixels, "stages": {"fine": fine}, "outside": outside, "peak_bytes": 10}
+
+
+def test_level_pairs_set_the_level_and_keep_the_measured_scaling():
+    # two scaling pairs cost 1 s at 1000 px and 4 s at 4000 (k = 1); two level pairs cost
+    # 4 s at 1000: the level of all is 2.5 s there, and the larger point is scaled by 2.5
+    low = [_point(1000, 1.0), _point(1000, 1.0)]
+    high = cost._mean_point([_point(4000, 4.0), _point(4000, 4.0)])
+    measured = cost._mean_point(low)
+    level = cost._mean_point(low + [_point(1000, 4.0, 1.0), _point(1000, 4.0, 1.0)])
+    cost._rescale(high, level, measured)
+    assert level["stages"]["fine"] == pytest.approx(2.5) and level["outside"] == 0.75
+    assert high["stages"]["fine"] == pytest.approx(10.0) and high["pixels"] == 4000
+    assert high["outside"] == pytest.approx(0.75)
+    cal = cost.Calibration((8, 8), (8, 8), points={64: level, 128: high})
+    stages, _ = cal.fits()
+    assert stages["fine"].exponent == pytest.approx(1.0)  # the scaling pairs' own
+    assert stages["fine"].at(2000) == pytest.approx(5.0)
+
+
 def test_a_calibration_pair_that_fails_is_left_out(tmp_path):
     """v_tiny/1-6 (the last pair, one of the four calibrated) has a corrupt image: the
     estimate is made from the other three; with every pair corrupt, one clear error."""
@@ -197,6 +232,14 @@ def test_a_calibration_pair_that_fails_is_left_out(tmp_path):
     prepared = runner.prepare(settings)
     record = runner.estimate(settings, prepared)
     assert record["calibration_pairs"] == ["i_tiny/1-2", "i_tiny/1-5", "v_tiny/1-3"]
+    assert record["level_pairs"] == [  # the six others, at the smaller resolution
+        "i_tiny/1-3",
+        "i_tiny/1-4",
+        "i_tiny/1-6",
+        "v_tiny/1-2",
+        "v_tiny/1-4",
+        "v_tiny/1-5",
+    ]
     assert record["resolutions"]["64"]["pairs"] == 10
     for k in range(1, 7):
         (root / "i_tiny" / f"{k}.ppm").write_bytes(b"")
@@ -213,7 +256,8 @@ def test_sweep_estimate_prints_and_stores_nothing(tmp_path):
     result = CliRunner().invoke(cli, [*args, "--estimate"])
     assert result.exit_code == 0, result.output
     assert "estimate, cpu, calibrated at 64/128 px" in result.output
-    assert "(calibrated on 4 pair(s);" in result.output
+    said = " ".join(result.output.split())  # as wrapped to the terminal
+    assert "(calibrated on 4 pair(s) and 1 more at the smaller resolution;" in said
     assert "over N processes" in result.output
     assert not runs.exists()
 

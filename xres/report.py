@@ -158,8 +158,10 @@ def print_estimate(record: dict, console=None) -> None:
         for n, s in sorted(record["split"].items(), key=lambda x: int(x[0]))
     )
     console.print(f"in all: {format_duration(total)}; over N processes (GPUs alike) {split}")
+    level = len(record.get("level_pairs", []))  # runs from before level pairs have none
+    more = f" and {level} more at the smaller resolution" if level else ""
     console.print(
-        f"(calibrated on {len(record.get('calibration_pairs', [])) or 1} pair(s); "
+        f"(calibrated on {len(record.get('calibration_pairs', [])) or 1} pair(s){more}; "
         "extrapolated per stage with the scaling measured between the two calibration "
         "resolutions, at least ~ pixels, the coarse stage ~ pixels^2; each pair at its size; "
         "feature reuse " + ("on" if record.get("reuse") else "off") + "; nothing was stored)"

@@ -257,8 +257,8 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
     "--estimate",
     is_flag=True,
     help="Print the predicted seconds and peak memory per resolution and in all, and over "
-    "N processes, calibrated on one pair at two small resolutions; compute and store "
-    "nothing else.",
+    "N processes, calibrated on 4 pairs at two small resolutions and 12 more at the "
+    "smaller one; compute and store nothing else.",
 )
 @click.option(
     "--json",

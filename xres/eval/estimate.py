@@ -53,7 +53,8 @@ MAX_EXPONENT = 2.0  # no stage is worse than all cells against all cells
 # the calibration: the sweep's smallest resolution, within these, and twice it
 CALIBRATION_MAX = 720
 CALIBRATION_MIN = 32
-CALIBRATION_PAIRS = 4  # spread over the dataset's pairs
+CALIBRATION_PAIRS = 4  # spread over the dataset's pairs, at both resolutions: the scaling
+LEVEL_PAIRS = 12  # more, at the smaller resolution only (cheap): the level of the costs
 
 
 @dataclass(frozen=True)
@@ -123,6 +124,7 @@ class Calibration:
     points: dict[int, dict] = field(default_factory=dict)
     device: str = "cpu"
     pairs: list[str] = field(default_factory=list)  # the pairs measured
+    level_pairs: list[str] = field(default_factory=list)  # at the smaller resolution only
 
     def fits(self) -> tuple[dict[str, StageFit], StageFit | None]:
         (r1, m1), (r2, m2) = sorted(self.points.items())
@@ -152,6 +154,15 @@ def calibration_pairs(pairs: Sequence, n: int = CALIBRATION_PAIRS) -> list:
     return [pairs[round(i * step)] for i in range(n)]
 
 
+def level_pairs(pairs: Sequence, scaling: Sequence, n: int = LEVEL_PAIRS) -> list:
+    """Up to ``n`` more pairs spread over ``pairs``, other than the ``scaling`` ones, matched
+    at the smaller calibration resolution only: how much a pair costs varies by 10x over a
+    dataset (with the demo model, 1.5 to 16 s at 720 px on the synthetic set), and four pairs
+    missed the mean by 30% there; these set the level, the four the scaling."""
+    names = {p.name for p in scaling}
+    return calibration_pairs([p for p in pairs if p.name not in names], n)
+
+
 def calibrate(
     method,
     pairs: Sequence,
@@ -159,78 +170,122 @@ def calibrate(
     device: str = "cpu",
     top: int = 2000,
     repeats: int = 1,
+    level: Sequence = (),
 ) -> Calibration:
     """Match each of ``pairs`` (:func:`calibration_pairs`) at :func:`calibration_resolutions`
     ``repeats`` times, timing each stage: per resolution, the mean over the pairs (of each
     pair's median over the repeats) of the pixels and of each stage's seconds, and the
     largest peak memory (see the module docstring). A pair that fails is left out.
 
+    ``level`` (:func:`level_pairs`): more pairs, matched at the smaller resolution only. The
+    smaller point is then the mean over every pair, and each stage of the larger point is
+    scaled by as much (its mean over all pairs / over ``pairs`` at the smaller resolution):
+    the level of all, the scaling measured on ``pairs``.
+
     Raises:
         XresError: every pair failed (the first one's reason); out of memory propagates."""
-    from xres.eval.prefetch import Loaded
-    from xres.eval.sweep import load_pair, score_pair, warm_up
+    from xres.eval.sweep import warm_up
 
     warm_up(method)
     cal: Calibration | None = None
     failed: list[str] = []
-    per_resolution: dict[int, list[dict]] = {r: [] for r in calibration_resolutions(resolutions)}
+    low, high = calibration_resolutions(resolutions)
+    per_resolution: dict[int, list[dict]] = {low: [], high: []}
     for pair in pairs:
-        try:
-            image_A, image_B, _ = pair.load()
-        except Exception as exc:  # noqa: BLE001 - a bad file is that pair's problem
-            failed.append(f"{pair.name}: {exc}")
+        measured = _measure_pair(method, pair, (low, high), device, top, repeats, failed)
+        if measured is None:
             continue
-        shapes = tuple(image_A.shape[:2]), tuple(image_B.shape[:2])
-        measured = {}
-        for resolution in per_resolution:
-            runs = []
-            for _ in range(max(1, repeats)):
-                start = time.perf_counter()
-                loaded = Loaded(value=load_pair(method, pair, resolution))
-                row = score_pair(method, pair, loaded, resolution, top, device)
-                if row.status != "ok":
-                    break
-                timings = dict(getattr(method, "last_timings", None) or {})
-                stages = {
-                    k: float(timings[k]) for k in ("backbone", "coarse", "fine") if k in timings
-                }
-                if stages:
-                    stages["other"] = max(0.0, row.seconds - sum(stages.values()))
-                else:
-                    stages = {"match": row.seconds}
-                runs.append((stages, time.perf_counter() - start - row.seconds, row.peak_mem_bytes))
-            if len(runs) < max(1, repeats):
-                failed.append(f"{pair.name} at {resolution} px: {row.reason}")
-                break
-            peaks = [p for _, _, p in runs if p is not None]
-            measured[resolution] = {
-                "pixels": pair_pixels(*shapes, resolution),
-                # the median of each stage: a sweep's pairs see the machine's typical speed
-                "stages": {k: statistics.median(s[k] for s, _, _ in runs) for k in runs[0][0]},
-                "outside": statistics.median(o for _, o, _ in runs),
-                "peak_bytes": max(peaks) if peaks else None,
-            }
-        if len(measured) < len(per_resolution):
-            continue
+        shapes, points = measured
         if cal is None:
             cal = Calibration(*shapes, device=device)
         cal.pairs.append(pair.name)
-        for resolution, point in measured.items():
+        for resolution, point in points.items():
             per_resolution[resolution].append(point)
     if cal is None:
         why = failed[0] if failed else "no pairs"
         raise XresError(f"the calibration failed: {why}")
     for resolution, points in per_resolution.items():
-        peaks = [p["peak_bytes"] for p in points if p["peak_bytes"] is not None]
-        cal.points[resolution] = {
-            "pixels": statistics.fmean(p["pixels"] for p in points),
-            "stages": {
-                k: statistics.fmean(p["stages"][k] for p in points) for k in points[0]["stages"]
-            },
-            "outside": statistics.fmean(p["outside"] for p in points),
-            "peak_bytes": max(peaks) if len(peaks) == len(points) else None,
-        }
+        cal.points[resolution] = _mean_point(points)
+    more = []
+    for pair in level:
+        measured = _measure_pair(method, pair, (low,), device, top, repeats, [])
+        if measured is not None:
+            cal.level_pairs.append(pair.name)
+            more.append(measured[1][low])
+    if more:
+        scaled = _mean_point(per_resolution[low] + more)
+        _rescale(cal.points[high], scaled, cal.points[low])
+        cal.points[low] = scaled
     return cal
+
+
+def _measure_pair(method, pair, resolutions, device, top, repeats, failed: list):
+    """One pair's image shapes and, per resolution, its pixels, stage seconds (the median
+    over ``repeats``), the time around the match and the peak memory; None (and the reason
+    appended to ``failed``) where it does not load or a match fails."""
+    from xres.eval.prefetch import Loaded
+    from xres.eval.sweep import load_pair, score_pair
+
+    try:
+        image_A, image_B, _ = pair.load()
+    except Exception as exc:  # noqa: BLE001 - a bad file is that pair's problem
+        failed.append(f"{pair.name}: {exc}")
+        return None
+    shapes = tuple(image_A.shape[:2]), tuple(image_B.shape[:2])
+    measured = {}
+    for resolution in resolutions:
+        runs = []
+        for _ in range(max(1, repeats)):
+            start = time.perf_counter()
+            loaded = Loaded(value=load_pair(method, pair, resolution))
+            row = score_pair(method, pair, loaded, resolution, top, device)
+            if row.status != "ok":
+                failed.append(f"{pair.name} at {resolution} px: {row.reason}")
+                return None
+            timings = dict(getattr(method, "last_timings", None) or {})
+            stages = {k: float(timings[k]) for k in ("backbone", "coarse", "fine") if k in timings}
+            if stages:
+                stages["other"] = max(0.0, row.seconds - sum(stages.values()))
+            else:
+                stages = {"match": row.seconds}
+            runs.append((stages, time.perf_counter() - start - row.seconds, row.peak_mem_bytes))
+        peaks = [p for _, _, p in runs if p is not None]
+        measured[resolution] = {
+            "pixels": pair_pixels(*shapes, resolution),
+            # the median of each stage: a sweep's pairs see the machine's typical speed
+            "stages": {k: statistics.median(s[k] for s, _, _ in runs) for k in runs[0][0]},
+            "outside": statistics.median(o for _, o, _ in runs),
+            "peak_bytes": max(peaks) if peaks else None,
+        }
+    return shapes, measured
+
+
+def _mean_point(points: list[dict]) -> dict:
+    """The mean of pairs' points at one resolution (the largest peak memory, where every
+    pair has one)."""
+    peaks = [p["peak_bytes"] for p in points if p["peak_bytes"] is not None]
+    return {
+        "pixels": statistics.fmean(p["pixels"] for p in points),
+        "stages": {
+            k: statistics.fmean(p["stages"][k] for p in points) for k in points[0]["stages"]
+        },
+        "outside": statistics.fmean(p["outside"] for p in points),
+        "peak_bytes": max(peaks) if len(peaks) == len(points) else None,
+    }
+
+
+def _rescale(point: dict, level: dict, measured: dict) -> None:
+    """Scale the larger point's pixels, stages and outside time (in place) by the ratio of
+    the smaller point over every pair (``level``) to the one over the scaling pairs
+    (``measured``): the scaling between the two points is unchanged."""
+
+    def ratio(a: float, b: float) -> float:
+        return a / b if b > 0 else 1.0
+
+    point["pixels"] *= ratio(level["pixels"], measured["pixels"])
+    point["outside"] *= ratio(level["outside"], measured["outside"])
+    for k in point["stages"]:
+        point["stages"][k] *= ratio(level["stages"].get(k, 0.0), measured["stages"][k])
 
 
 @dataclass
@@ -328,5 +383,6 @@ def to_record(estimates: Sequence[ResolutionEstimate], cal: Calibration) -> dict
         "device": cal.device,
         "calibration_px": sorted(cal.points),
         "calibration_pairs": list(cal.pairs),
+        "level_pairs": list(cal.level_pairs),
         "resolutions": {str(e.resolution): asdict(e) for e in estimates},
     }

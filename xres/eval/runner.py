@@ -395,9 +395,9 @@ SPLIT_PROCESSES = (1, 2, 4, 8)
 
 def estimate(settings: SweepSettings, prepared: Prepared, repeats: int = 1) -> dict:
     """The predicted cost of the sweep (:mod:`xres.eval.estimate`), calibrated on a few of
-    its pairs (``calibration_pairs``): the record a run stores (``estimate``), with
-    ``split``: the seconds of the longest share on each of ``SPLIT_PROCESSES`` processes
-    (GPUs).
+    its pairs (``calibration_pairs``, and ``level_pairs`` at the smaller resolution): the
+    record a run stores (``estimate``), with ``split``: the seconds of the longest share on
+    each of ``SPLIT_PROCESSES`` processes (GPUs).
 
     Raises:
         XresError: an InLoc sweep (not estimated), or every calibration pair failed.
@@ -411,13 +411,15 @@ def estimate(settings: SweepSettings, prepared: Prepared, repeats: int = 1) -> d
         )
     pairs = prepared.pairs
     method = prepared.method
+    scaling = cost.calibration_pairs(pairs)
     cal = cost.calibrate(
         method,
-        cost.calibration_pairs(pairs),
+        scaling,
         settings.resolutions,
         settings.used_devices,
         settings.top,
         repeats,
+        level=cost.level_pairs(pairs, scaling),
     )
     reuse = bool(getattr(method, "reuses_features", False))
     shapes = cost.pair_shapes(pairs, fallback=(cal.shape_A, cal.shape_B))
