@@ -214,6 +214,8 @@ def calibrate(
             more.append(measured[1][low])
     if more:
         scaled = _mean_point(per_resolution[low] + more)
+        # the peak memory keeps the scaling pairs' (its fit needs both points from them)
+        scaled["peak_bytes"] = cal.points[low]["peak_bytes"]
         _rescale(cal.points[high], scaled, cal.points[low])
         cal.points[low] = scaled
     return cal
