@@ -151,14 +151,19 @@ def test_partial_selection_from_stats_matches_dense():
 @pytest.mark.parametrize("tighten", [1.0, 0.0], ids=["weight-bound", "cosine-bound"])
 @pytest.mark.parametrize("rounds", [0, 1])
 @pytest.mark.parametrize(
-    "probe,dims", [(1 << 30, 0), (0, 0), (0, 3)], ids=["unprobed", "probed", "projected"]
+    "probe,dims,trials",
+    [(1 << 30, 0, 4), (0, 0, 4), (0, 3, 1 << 30), (0, 3, 0)],
+    ids=["unprobed", "probed", "projected", "screened-first"],
 )
-def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, probe, dims, dtype):
+def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, probe, dims, trials, dtype):
     # one top cell per row and (almost) no group rounds: most queries go to the full search,
     # with no best yet (0 rounds) or one to prune with; small blocks of queries, both bounds,
     # with and without the probe of each query's most promising cells, ordered by the cell
-    # mean's estimate or by the projection's bound (3 of the 8 channels)
+    # mean's estimate, then by the projection's bound (3 of the 8 channels), or by that
+    # bound first (from the second block on: a share of 2 is never reached)
     monkeypatch.setattr(fast, "PROJECTION_DIMS", dims)
+    monkeypatch.setattr(fast, "CHEAP_PROBE_TRIALS", trials)
+    monkeypatch.setattr(fast, "CHEAP_PROBE_SHARE", 2.0 if trials == 0 else 0.5)
     monkeypatch.setattr(fast, "TOP_K", 1)
     monkeypatch.setattr(fast, "GROUP_ROUNDS", rounds)
     monkeypatch.setattr(fast, "TIGHTEN_SHARE", tighten)

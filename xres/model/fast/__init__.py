@@ -50,6 +50,8 @@ from xres.model.fast.gemm import GEMM_ROWS, gemm_rows, row_products
 from xres.model.fast.grid import FineGrid
 from xres.model.fast.knobs import (
     CACHE_TILE_BYTES,
+    CHEAP_PROBE_SHARE,
+    CHEAP_PROBE_TRIALS,
     DEFAULT_TILE_BYTES,
     FULL_CHUNK_GROUPS,
     GROUP_CELLS,
@@ -76,6 +78,8 @@ from xres.model.fast.search import (
 __all__ = [
     "BOUND_MARGIN",
     "CACHE_TILE_BYTES",
+    "CHEAP_PROBE_SHARE",
+    "CHEAP_PROBE_TRIALS",
     "DEFAULT_TILE_BYTES",
     "FULL_CHUNK_GROUPS",
     "GEMM_ROWS",

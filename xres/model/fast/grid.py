@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from xres.model.fast import bounds
+from xres.model.fast import bounds, knobs
 
 
 class FineGrid:
@@ -26,6 +26,10 @@ class FineGrid:
         self.offsets = positions.repeat_interleave(ratio) * wf + positions.repeat(ratio)
         self._bounds = None
         self._projections = {}
+        self._cheap_probes = [
+            0,
+            0,
+        ]  # full-search blocks that probed first, and how many it resolved
 
     def to(self, device: torch.device) -> FineGrid:
         moved = object.__new__(FineGrid)
@@ -35,6 +39,7 @@ class FineGrid:
             offsets=self.offsets.to(device),
             _bounds=None,
             _projections={},
+            _cheap_probes=[0, 0],
         )
         return moved
 
@@ -82,3 +87,15 @@ class FineGrid:
         if key not in self._projections:
             self._projections[key] = bounds.CellProjection(self.cells, dims, scored_unit)
         return self._projections[key]
+
+    def cheap_probe_pays(self) -> bool:
+        """Whether the full search should probe a large union by the cell-mean estimate before
+        the projection's screen (``search._needed_cells``): yes for the first
+        ``knobs.CHEAP_PROBE_TRIALS`` blocks, then while at least ``knobs.CHEAP_PROBE_SHARE`` of
+        those probes left a small union. Only the order of the work depends on it."""
+        tries, resolved = self._cheap_probes
+        return tries < knobs.CHEAP_PROBE_TRIALS or resolved >= knobs.CHEAP_PROBE_SHARE * tries
+
+    def record_cheap_probe(self, resolved: bool) -> None:
+        self._cheap_probes[0] += 1
+        self._cheap_probes[1] += int(resolved)

@@ -31,3 +31,6 @@ NEEDED_BLOCK = 64  # queries scored together over the union of their needed cell
 PROBE_UNION = 512  # a union of more needed cells than this is first probed (flat maps)
 PROBE_CELLS = 4  # cells per query in that probe
 PROJECTION_DIMS = 32  # principal directions of the bound such a union is screened by (0: off)
+CHEAP_PROBE_TRIALS = 4  # blocks of a target that probe by the cell-mean estimate first, and
+CHEAP_PROBE_SHARE = 0.5  # the share of them that must leave a small union for the rest to
+# keep that order (else stage f's screen comes first: broad maps of a trained model)

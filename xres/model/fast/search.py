@@ -21,10 +21,12 @@ then
    e. ``_tighten_by_cosine``: where many cells are left, the cosine bound from each cell's
       mean fine feature and radius;
    then ``_needed_cells`` scores what is left, a block of queries in one matrix product over
-   the union of their cells. Where that union is large (a flat map), first
+   the union of their cells. Where that union is large (a flat map), each query first probes
+   its cells of largest estimate (map value times the cosine with the cell's mean), and
+   where the union is still large after that,
    f. the bound from the cells' projection on a few principal directions of the target's
-      fine features (``bounds.CellProjection``), per fine position, and a probe of each
-      query's cells of largest bound.
+      fine features (``bounds.CellProjection``), per fine position, and a second probe of
+      each query's cells of largest bound.
 
 The argmax is therefore that of the dense search; ties go to the lowest flat index, as
 ``torch.max`` does.
@@ -500,35 +502,59 @@ def _needed_cells(
     there), in one matrix product over the union of those cells (a plain dense product where
     that union is the whole map, as for a flat map over a textureless region).
 
-    Where that union is large (a flat map), the bounds are first tightened by the cells'
-    projection on ``PROJECTION_DIMS`` principal directions (``bounds.CellProjection``, stage
-    f), and each query scores its ``PROBE_CELLS`` needed cells of largest bound: in a flat
-    map the best product is set by the cosines, so a best found this way prunes far more of
-    the union than the |w| order would. Without a projection the probe's order is the
-    estimate ``w * (q . cell mean)`` (``qmean``: q . cell mean (n, m), if known)."""
-    used = need.any(dim=0).nonzero().squeeze(1)
+    Where that union is large (a flat map), each query first scores its ``PROBE_CELLS``
+    needed cells of largest estimate ``w * (q . cell mean)`` (``qmean``: q . cell mean
+    (n, m), if known): in a flat map the best product is set by the cosines, so a best found
+    this way prunes far more of the union than the |w| order would. Only where the union is
+    still large after that are the bounds tightened by the cells' projection on
+    ``PROJECTION_DIMS`` principal directions (``bounds.CellProjection``, stage f), and each
+    query probes its cells of largest such bound: features that are all alike (a random
+    network's) leave a few cells after the first probe, and neither the projection nor its
+    screen is paid for there. Where the first probe seldom leaves a small union on this
+    target (``FineGrid.cheap_probe_pays``: a trained model's broad maps), stage f comes
+    first. Either order scores every cell that can hold the best: the same answers."""
     n, rows = qfeat.shape[0], gemm_rows(qfeat)
-    if used.numel() > knobs.PROBE_UNION:
-        projection = grid.projection(knobs.PROJECTION_DIMS, unit_roundoff(qfeat, grid.cells))
-        if projection is not None:  # stage f; its bound is also the probe's order
-            estimate = projection.cell_bounds(qfeat, cells[used], maps[:, used])
-            bound[:, used] = torch.minimum(bound[:, used], estimate)
-            need[:, used] &= ~_beats(val.unsqueeze(1), estimate, margin)
-        else:
-            cosine = qfeat @ grid.bounds()[0][cells[used]].t() if qmean is None else qmean[:, used]
-            estimate = cosine.mul(maps[:, used])
-        estimate = estimate.masked_fill_(~need[:, used], float("-inf"))
-        top, pick = estimate.topk(min(knobs.PROBE_CELLS, used.numel()), dim=1)
-        probe = used[torch.unique(pick[top > float("-inf")])]
-        v, i = _score_cells(rows, n, cells[probe], maps[:, probe], grid)
-        val, idx = _better(v, i, val, idx)
-        need[:, probe] = False
-        need &= ~_beats(val.unsqueeze(1), bound, margin)
+    used = need.any(dim=0).nonzero().squeeze(1)
+    large = used.numel() > knobs.PROBE_UNION
+    unit = unit_roundoff(qfeat, grid.cells)
+    projection = None
+    if large and not grid.cheap_probe_pays():  # it seldom resolved this grid's unions
+        projection = grid.projection(knobs.PROJECTION_DIMS, unit)  # None: stage f is off
+    if large and projection is None:
+        cosine = qfeat @ grid.bounds()[0][cells[used]].t() if qmean is None else qmean[:, used]
+        estimate = cosine.mul(maps[:, used])
+        val, idx = _probe(rows, estimate, used, maps, bound, need, cells, val, idx, grid, margin)
+        used = need.any(dim=0).nonzero().squeeze(1)
+        large = used.numel() > knobs.PROBE_UNION
+        grid.record_cheap_probe(resolved=not large)
+        if large:
+            projection = grid.projection(knobs.PROJECTION_DIMS, unit)
+    if large and projection is not None:  # stage f; its bound is also this probe's order
+        estimate = projection.cell_bounds(qfeat, cells[used], maps[:, used])
+        bound[:, used] = torch.minimum(bound[:, used], estimate)
+        need[:, used] &= ~_beats(val.unsqueeze(1), estimate, margin)
+        val, idx = _probe(rows, estimate, used, maps, bound, need, cells, val, idx, grid, margin)
         used = need.any(dim=0).nonzero().squeeze(1)
     if used.numel() == 0:
         return val, idx
     v, i = _score_cells(rows, n, cells[used], maps[:, used], grid)
     return _better(v, i, val, idx)
+
+
+def _probe(rows, estimate, used, maps, bound, need, cells, val, idx, grid, margin):
+    """Each query scores its ``PROBE_CELLS`` needed cells of ``used`` (u,) of largest
+    ``estimate`` (n, u); those cells are then no longer needed, nor are the cells whose bound
+    the new best beats (``need`` updated in place). Returns the new best (val, idx)."""
+    estimate = estimate.masked_fill(~need[:, used], float("-inf"))
+    top, pick = estimate.topk(min(knobs.PROBE_CELLS, used.numel()), dim=1)
+    probe = used[torch.unique(pick[top > float("-inf")])]
+    if probe.numel() == 0:  # the bound left no cell needed
+        return val, idx
+    v, i = _score_cells(rows, need.shape[0], cells[probe], maps[:, probe], grid)
+    val, idx = _better(v, i, val, idx)
+    need[:, probe] = False
+    need &= ~_beats(val.unsqueeze(1), bound, margin)
+    return val, idx
 
 
 def _score_cells(rows, n, ids, maps, grid: FineGrid):
