@@ -26,10 +26,9 @@ class FineGrid:
         self.offsets = positions.repeat_interleave(ratio) * wf + positions.repeat(ratio)
         self._bounds = None
         self._projections = {}
-        self._cheap_probes = [
-            0,
-            0,
-        ]  # full-search blocks that probed first, and how many it resolved
+        # full-search blocks that probed by the cell-mean estimate first, and how many that
+        # probe resolved (``cheap_probe_pays``)
+        self._cheap_probes = [0, 0]
 
     def to(self, device: torch.device) -> FineGrid:
         moved = object.__new__(FineGrid)
