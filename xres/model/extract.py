@@ -17,6 +17,8 @@ from typing import Any
 
 import torch
 
+from xres.model.masks import all_along
+
 BestMatches = Callable[..., tuple[torch.Tensor, torch.Tensor]]
 PairBound = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -87,7 +89,7 @@ def mutual_matches(
     if pair_bound is None or top <= 0:
         to_B, score_AB = best(queries, True)
         back_to_A, score_BA = best(to_B, False)
-        mutual = (back_to_A == queries).all(dim=1)
+        mutual = all_along(back_to_A == queries, 1)
     elif staged is None:
         to_B, score_AB = best(queries, True)
         mutual, score_BA, _ = _pruned_backward(
@@ -205,7 +207,7 @@ def _pruned_backward(
         chunk = order[start:end]
         if chunk.numel():
             back, score = best(to_B[chunk], False)
-            hit = (back == queries[chunk]).all(dim=1)
+            hit = all_along(back == queries[chunk], 1)
             mutual[chunk], score_BA[chunk] = hit, score
             found = torch.cat([found, (score + score_AB[chunk])[hit]])
         start = end

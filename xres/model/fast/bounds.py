@@ -48,6 +48,7 @@ import torch
 
 from xres.model.fast.coarse import CoarseStats, c2_block, c2_shared
 from xres.model.fast.gemm import GEMM_ROWS as GEMM_ROWS
+from xres.model.masks import any_along
 from xres.model.reweight import ROW_EPS, bilinear_corners
 
 # -- safety margins ---------------------------------------------------------------------------
@@ -121,7 +122,7 @@ def _reach(bound: torch.Tensor, margin: float) -> torch.Tensor:
 def _kept(lowest: torch.Tensor, bounds: torch.Tensor, margin: float = BOUND_MARGIN) -> torch.Tensor:
     """Indices of the columns of bounds (ng, m) that some group's lowest best (ng, 1) does
     not beat."""
-    return (~_beats(lowest, bounds, margin)).any(dim=0).nonzero().squeeze(1)
+    return any_along(~_beats(lowest, bounds, margin), 0).nonzero().squeeze(1)
 
 
 def cell_cosine_bounds(blocks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -205,7 +206,7 @@ class CellProjection:
         upper = (self._reduced(q, 1.0) @ panel).view(shape).amax(dim=2).add_(self.slack)
         bound = maps * upper
         negative = maps < 0
-        if negative.any():  # there the lowest cosine gives the largest product
+        if any_along(negative):  # there the lowest cosine gives the largest product
             lower = (self._reduced(q, -1.0) @ panel).view(shape).amin(dim=2).sub_(self.slack)
             bound = torch.where(negative, maps * lower, bound)
         return bound.clamp_(min=0).to(maps.dtype)  # its rounding: inside ``_beats``'s margin
@@ -350,4 +351,4 @@ class _Relevance:
         bound = (maps.abs() + reverse).masked_fill_(~need, float("-inf")).amax(dim=1)
         bound = torch.maximum(bound, val + at_best * self.beta[best_cell])
         margin = max(RELEVANCE_MARGIN, side.margin)
-        return (bound + bound.abs() * margin + TINY >= self.threshold) | ~need.any(dim=1)
+        return (bound + bound.abs() * margin + TINY >= self.threshold) | ~any_along(need, 1)

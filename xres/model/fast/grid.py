@@ -25,6 +25,7 @@ class FineGrid:
         positions = torch.arange(ratio, device=features.device)
         self.offsets = positions.repeat_interleave(ratio) * wf + positions.repeat(ratio)
         self._bounds = None
+        self._means_t = None  # (C, L) the cells' means, transposed (``mean_products``)
         self._projections = {}
         # full-search blocks that probed by the cell-mean estimate first, and how many that
         # probe resolved (``cheap_probe_pays``)
@@ -37,6 +38,7 @@ class FineGrid:
             cells=self.cells.to(device),
             offsets=self.offsets.to(device),
             _bounds=None,
+            _means_t=None,
             _projections={},
             _cheap_probes=[0, 0],
         )
@@ -75,6 +77,20 @@ class FineGrid:
         if self._bounds is None:
             self._bounds = bounds.cell_cosine_bounds(self.cells[:-1])
         return self._bounds
+
+    def mean_products(self, queries: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """``q . mean`` of each of ``cells`` (m,) for queries (n, C): (n, m). Where the cells
+        are at least half the grid, one product with every cell's mean (kept transposed, the
+        product's fast layout) and its columns picked (100 queries, 43k cells as at 3840 px:
+        23 ms against 51 ms for the gathered means, in a microbenchmark). Either way every
+        entry is a float32 dot product of C terms: its rounding is inside the bounds' margin
+        (``bounds._beats``)."""
+        mean = self.bounds()[0]
+        if 2 * cells.numel() < mean.shape[0]:
+            return queries @ mean[cells].t()
+        if self._means_t is None:
+            self._means_t = mean.t().contiguous()
+        return (queries @ self._means_t).index_select(1, cells)
 
     def projection(self, dims: int, scored_unit: float) -> bounds.CellProjection | None:
         """The cells' bound from ``dims`` principal directions (``bounds.CellProjection``),

@@ -52,6 +52,7 @@ from xres.model.fast.bounds import (
 from xres.model.fast.coarse import CoarseStats, c2_block, c2_shared, strip_cells
 from xres.model.fast.gemm import gemm_rows
 from xres.model.fast.grid import FineGrid
+from xres.model.masks import all_along, any_along
 from xres.model.reweight import bilinear_corners
 
 NO_INDEX = 1 << 62  # the flat index of "no best yet": above every real one, so it loses ties
@@ -356,7 +357,7 @@ def _rounds(
             return ~open_ & _beats(val, outside, side.margin)
         top, pick = needed.amax(dim=1).topk(min(per_round, u), dim=1)
         on = top >= 0
-        going = on.any(dim=1)
+        going = any_along(on, 1)
         live, g, pick, on = live[going], g[going], pick[going], on[going]
         if live.numel() == 0:
             break
@@ -451,8 +452,8 @@ def _prune_cells(side: _Side, part: _Groups, beta, lowest, cells):
     (ng, 4, m) and which group keeps which (ng, m)."""
     rows = c2_shared(side.stats, part.corners, cells).float()  # (ng, 4, m)
     kept = ~_beats(lowest, rows.abs().amax(dim=1).mul_(beta), side.margin)  # (ng, m)
-    used = kept.any(dim=0)
-    if not used.all():
+    used = any_along(kept, 0)
+    if not all_along(used):
         cells, rows, kept = cells[used], rows[:, :, used], kept[:, used]
     return cells, rows, kept
 
@@ -477,10 +478,10 @@ def _tighten_by_cosine(side: _Side, feats, cells, maps, val, bound, need):
     the bound ``|weight| * min(1, |q . mean| + radius)`` (``FineGrid.bounds``). Returns bound,
     need and q . mean (n, m) (None where not computed)."""
     grid = side.target
-    if need.any(dim=0).sum() <= grid.no_cell * knobs.TIGHTEN_SHARE:
+    if any_along(need, 0).sum() <= grid.no_cell * knobs.TIGHTEN_SHARE:
         return bound, need, None
-    mean, radius = grid.bounds()
-    qmean = feats @ mean[cells].t()
+    radius = grid.bounds()[1]
+    qmean = grid.mean_products(feats, cells)
     bound = qmean.abs().add_(radius[cells]).clamp_(max=1.0).mul_(maps).abs_()
     return bound, need & ~_beats(val.unsqueeze(1), bound, side.margin), qmean
 
@@ -514,17 +515,17 @@ def _needed_cells(
     target (``FineGrid.cheap_probe_pays``: a trained model's broad maps), stage f comes
     first. Either order scores every cell that can hold the best: the same answers."""
     n, rows = qfeat.shape[0], gemm_rows(qfeat)
-    used = need.any(dim=0).nonzero().squeeze(1)
+    used = any_along(need, 0).nonzero().squeeze(1)
     large = used.numel() > knobs.PROBE_UNION
     unit = unit_roundoff(qfeat, grid.cells)
     projection = None
     if large and not grid.cheap_probe_pays():  # it seldom resolved this grid's unions
         projection = grid.projection(knobs.PROJECTION_DIMS, unit)  # None: stage f is off
     if large and projection is None:
-        cosine = qfeat @ grid.bounds()[0][cells[used]].t() if qmean is None else qmean[:, used]
+        cosine = grid.mean_products(qfeat, cells[used]) if qmean is None else qmean[:, used]
         estimate = cosine.mul(maps[:, used])
         val, idx = _probe(rows, estimate, used, maps, bound, need, cells, val, idx, grid, margin)
-        used = need.any(dim=0).nonzero().squeeze(1)
+        used = any_along(need, 0).nonzero().squeeze(1)
         large = used.numel() > knobs.PROBE_UNION
         grid.record_cheap_probe(resolved=not large)
         if large:
@@ -534,7 +535,7 @@ def _needed_cells(
         bound[:, used] = torch.minimum(bound[:, used], estimate)
         need[:, used] &= ~_beats(val.unsqueeze(1), estimate, margin)
         val, idx = _probe(rows, estimate, used, maps, bound, need, cells, val, idx, grid, margin)
-        used = need.any(dim=0).nonzero().squeeze(1)
+        used = any_along(need, 0).nonzero().squeeze(1)
     if used.numel() == 0:
         return val, idx
     v, i = _score_cells(rows, n, cells[used], maps[:, used], grid)
