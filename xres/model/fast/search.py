@@ -517,7 +517,7 @@ def _needed_cells(
     n, rows = qfeat.shape[0], gemm_rows(qfeat)
     used = any_along(need, 0).nonzero().squeeze(1)
     large = used.numel() > knobs.PROBE_UNION
-    unit = unit_roundoff(qfeat, grid.cells)
+    unit = unit_roundoff(qfeat, grid.cells) if large else None  # only stage f reads it
     projection = None
     if large and not grid.cheap_probe_pays():  # it seldom resolved this grid's unions
         projection = grid.projection(knobs.PROJECTION_DIMS, unit)  # None: stage f is off
