@@ -66,8 +66,11 @@ def run_child(args, setting: str) -> dict:
     if args.threads:
         cmd += ["--threads", str(args.threads)]
     env = {**os.environ, "THP_MEM_ALLOC_ENABLE": setting}
-    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
-    return json.loads(out.strip().splitlines()[-1])
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if p.returncode != 0:  # the child's own last line, not a traceback of this process
+        last = (p.stderr.strip().splitlines() or ["(no output)"])[-1]
+        sys.exit(f"bench_huge_pages: a match with THP_MEM_ALLOC_ENABLE={setting} failed: {last}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
 
 
 def _stages(m: dict) -> str:
@@ -89,6 +92,10 @@ def main() -> None:
         return child(args)
     if args.matches < 2 or args.rounds < 1:
         parser.error("--matches must be at least 2 and --rounds at least 1")
+    if args.resolution < 1:
+        parser.error("--resolution must be positive (px)")
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        parser.error(f"--checkpoint {args.checkpoint}: no such file")
     tmp = Path(tempfile.mkdtemp(prefix="xres-thp-"))
     args.image_a, args.image_b = make_pair(tmp)
     args.checkpoint = args.checkpoint or default_checkpoint(tmp)

@@ -32,6 +32,29 @@ def test_import_sets_huge_pages_unless_set(preset, expected):
     assert p.stdout.strip() == expected
 
 
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--matches", "1"], "--matches must be at least 2"),
+        (["--rounds", "0"], "--rounds at least 1"),
+        (["--resolution", "0"], "--resolution must be positive"),
+        (["--checkpoint", "missing.pt"], "missing.pt: no such file"),
+        (["--checkpoint", str(BENCH)], "failed:"),  # not a checkpoint: the child fails
+    ],
+    ids=["one match", "no round", "resolution 0", "missing checkpoint", "not a checkpoint"],
+)
+def test_bench_huge_pages_bad_input_is_one_line(args, message):
+    p = subprocess.run(
+        [sys.executable, str(BENCH), "--resolution", "160", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert p.returncode != 0
+    assert message in p.stderr
+    assert "Traceback" not in p.stderr
+
+
 def test_bench_huge_pages_runs_both_settings():
     p = subprocess.run(
         [sys.executable, str(BENCH), "--resolution", "160", "--matches", "2", "--rounds", "2"],
