@@ -14,6 +14,12 @@ Read in the order it runs:
    bits of the whole tensor's entry (products of at least ``GEMM_ROWS`` rows, ``gemm``), so
    the tiled mode's matches and scores are the whole mode's.
 
+On the CPU in float32 the three passes run fused (``_fused_passes``, ``kernels``): each block
+of rows is read once per pass, filtered in place and summarised row by row while in cache;
+elsewhere (a GPU, fp16) each step is a torch kernel over a tile (``_level_tiles``,
+``_summaries``). Both give the same float32 statistics bit for bit (``CPU_KERNELS`` picks;
+``tests/test_coarse_kernels.py`` compares them).
+
 Every function reads the statistics with A as the source side; a search from B reads
 ``stats.transposed()``, a view with the roles of A and B swapped.
 """
@@ -181,6 +187,12 @@ def coarse_stats(
     if filtered is not None:
         stats.full = filtered.reshape(la, lb)
         stats.mode = CoarseMode.GIVEN
+        if _fused(stats.full):
+            summaries = _FusedSummaries(stats, k)
+            for r0, block, eps in _fused_blocks(stats, stats.full, 0, tile_bytes):
+                summaries.add(r0, block, eps, filtered=False)
+            summaries.finish()
+            return stats
         tiles = ((r0, stats.full[r0:r1]) for r0, r1 in _row_ranges(la, rows_per_tile, sub_rows))
         _summaries(stats, tiles, k)
         return stats
@@ -197,6 +209,9 @@ def coarse_stats(
         # stay those of the whole mode
         room = budget_bytes // max(1, 3 * lb * elem)
         stats.gemm_rows = max(1, min(knobs.TILED_GEMM_ROWS, room) // rows_per_tile) * rows_per_tile
+    if _fused(fa):
+        _fused_passes(stats, full, k, tile_bytes)
+        return stats
     for level in (0, 1):
         max_row, max_col = fa.new_empty(la), fa.new_full((lb,), float("-inf"))
         for r0, tile in _level_tiles(stats, full, level, rows_per_tile, sub_rows):
@@ -207,6 +222,150 @@ def coarse_stats(
     stats.full = full
     _summaries(stats, _level_tiles(stats, full, 2, rows_per_tile, sub_rows), k)
     return stats
+
+
+# -- the passes fused (CPU, float32: ``kernels``) -------------------------------------------
+def _fused(features: torch.Tensor) -> bool:
+    """Whether the fused CPU passes run (else the torch passes, as on a GPU)."""
+    return (
+        knobs.CPU_KERNELS
+        and features.device.type == "cpu"
+        and features.dtype == torch.float32
+        and min(features.shape) > 0
+    )
+
+
+def _fused_passes(stats: CoarseStats, full, k: int, tile_bytes: int) -> None:
+    """``coarse_stats``'s three passes, each block of rows read once per pass (``kernels``):
+    the level's mutual filter, in place, and every statistic of the pass from each row."""
+    from xres.model.fast import kernels
+
+    la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
+    bands = kernels.threads()
+    col_part = torch.empty(bands, lb)
+    for level in (0, 1):
+        max_row, max_col = torch.empty(la), torch.full((lb,), float("-inf"))
+        for r0, block, eps in _fused_blocks(stats, full, level, tile_bytes):
+            c, row_eps, col_eps, row_max = (
+                kernels.as_numpy(t) for t in (block, *eps, max_row[r0 : r0 + block.shape[0]])
+            )
+            kernels.maxima(c, level > 0, row_eps, col_eps, row_max, kernels.as_numpy(col_part))
+            torch.maximum(max_col, col_part.amax(dim=0), out=max_col)
+        setattr(stats, f"max{level}_row", max_row)
+        setattr(stats, f"max{level}_col", max_col)
+    stats.full = full
+    summaries = _FusedSummaries(stats, k)
+    for r0, block, eps in _fused_blocks(stats, full, 2, tile_bytes):
+        summaries.add(r0, block, eps, filtered=True)
+    summaries.finish()
+
+
+def _fused_blocks(stats: CoarseStats, full, level: int, tile_bytes: int):
+    """(first row, block of C_{level - 1} rows, the level's filter (row eps, column eps))
+    over every row of A: the block is filtered to C_level by its reader (level 0: C0 as it
+    is, empty eps). Blocks of the whole tensor, or rebuilt from the coarse features
+    (``stats.gemm_rows`` rows per GEMM, the earlier filters applied)."""
+    from xres.model.fast import kernels
+
+    la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
+    eps = [
+        (getattr(stats, f"max{lv}_row") + MUTUAL_EPS, getattr(stats, f"max{lv}_col") + MUTUAL_EPS)
+        for lv in range(level)
+    ]
+    none = torch.empty(0)
+    last = eps[-1] if eps else (none, none)
+    if full is not None:
+        # blocks whose temporaries (per strip of A, column sums and maxima: 12 bytes a cell)
+        # take about ``tile_bytes``
+        step = max(1, tile_bytes // max(1, 12 * lb) - 1) * knobs.STRIP
+        for r0 in range(0, la, step):
+            r1 = min(la, r0 + step)
+            yield r0, full[r0:r1], (last[0][r0:r1], last[1])
+        return
+    step = max(stats.tile_rows, stats.gemm_rows)
+    block = stats.coarse_A.new_empty(min(la, step), lb)
+    targets_t = stats.coarse_B.t()
+    for t0 in range(0, la, step):
+        t1 = min(la, t0 + step)
+        rows = block[: t1 - t0]
+        if t1 - t0 >= GEMM_ROWS:  # the product's own kernel, the whole tensor's bits (``gemm``)
+            torch.matmul(stats.coarse_A[t0:t1], targets_t, out=rows)
+        else:
+            rows.copy_(row_products(stats.coarse_A[t0:t1], targets_t))
+        for row_eps, col_eps in eps[:-1]:
+            kernels.filter_rows(*(kernels.as_numpy(t) for t in (rows, row_eps[t0:t1], col_eps)))
+        yield t0, rows, (last[0][t0:t1], last[1])
+
+
+class _FusedSummaries:
+    """``_summaries`` from blocks of C1 (filtered to C2 as they are read) or of C2, by the
+    fused kernel: the column sums of each strip of A in row order (a strip that a block
+    boundary cuts carries its partial sum into the next block), then the strips in order."""
+
+    def __init__(self, stats: CoarseStats, k: int):
+        la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
+        self.stats, self.k, self.la, self.lb = stats, k, la, lb
+        self.count = min(k + 1, lb)
+        stats.max2_row = torch.empty(la)
+        stats.row_sum = torch.empty(la, dtype=torch.float64)
+        stats.row_top = torch.empty(la, k, dtype=torch.long)
+        stats.row_bound = torch.zeros(la)
+        stats.row_strip = torch.empty(la, -(-lb // knobs.STRIP))
+        self.col_strip = _StripRows(-(-la // knobs.STRIP), lb, torch.device("cpu"))
+        self.col_sum = torch.zeros(lb, dtype=torch.float64)
+        self.carry = None  # the partial column sums of a strip the last block began
+
+    def add(self, r0: int, block: torch.Tensor, eps, filtered: bool) -> None:
+        from xres.model.fast import kernels
+
+        stats, strip, n = self.stats, knobs.STRIP, block.shape[0]
+        r1 = r0 + n
+        first, strips = r0 // strip, (r1 - 1) // strip - r0 // strip + 1
+        col_max = torch.zeros(strips, self.lb)
+        col_part = torch.zeros(strips, self.lb, dtype=torch.float64)
+        if r0 % strip:  # this block's first strip began in the last block
+            col_part[0] = self.carry
+        top_v = torch.empty(n, self.count)
+        top_i = torch.empty(n, self.count, dtype=torch.long)
+        outputs = (stats.max2_row, stats.row_sum, stats.row_strip)
+        kernels.summaries(
+            kernels.as_numpy(block),
+            r0,
+            filtered,
+            *(kernels.as_numpy(t) for t in eps),
+            strip,
+            *(kernels.as_numpy(t[r0:r1]) for t in outputs),
+            *(kernels.as_numpy(t) for t in (top_v, top_i, col_max, col_part)),
+        )
+        stats.row_top[r0:r1] = top_i[:, : self.k]
+        if self.lb > self.k:
+            stats.row_bound[r0:r1] = top_v[:, self.k]
+        self.col_strip.merge(first, col_max)
+        done = strips if r1 % strip == 0 or r1 == self.la else strips - 1
+        kernels.add_rows(kernels.as_numpy(self.col_sum), kernels.as_numpy(col_part), done)
+        self.carry = col_part[done].clone() if done < strips else None
+
+    def finish(self) -> None:
+        stats = self.stats
+        stats.col_sum = self.col_sum
+        stats.col_strip = self.col_strip.transposed()
+        if stats.full is None:  # rebuilt strip by strip from the features
+            stats.col_top, stats.col_bound = _column_tops(stats, self.k)
+            return
+        from xres.model.fast import kernels
+
+        count = min(self.k + 1, self.la)
+        top_v = torch.empty(self.lb, count)
+        top_i = torch.empty(self.lb, count, dtype=torch.long)
+        chunk = 64
+        kernels.column_tops(
+            *(kernels.as_numpy(t) for t in (stats.full, stats.col_strip)),
+            knobs.STRIP,
+            chunk,
+            *(kernels.as_numpy(t) for t in (top_v, top_i)),
+        )
+        stats.col_top = top_i[:, : self.k].contiguous()
+        stats.col_bound = top_v[:, self.k] if self.la > self.k else torch.zeros(self.lb)
 
 
 def _level_tiles(stats: CoarseStats, full, level: int, rows_per_tile: int, sub_rows: int):

@@ -12,6 +12,7 @@ The algorithm reads every knob as ``knobs.NAME`` when it runs, so setting one on
 from __future__ import annotations
 
 # -- coarse stage (coarse.py) -------------------------------------------------------------
+CPU_KERNELS = True  # on the CPU (float32), the passes fused by numba (``kernels.py``); else torch's
 TOP_K = 32  # top cells kept per row / column of C2: step 1's candidate lists
 STRIP = 16  # consecutive target cells (flat order) whose max |C2| is kept per row / column
 DEFAULT_TILE_BYTES = 32 << 20  # rows per GEMM where C2 is not kept whole (and their temporaries)

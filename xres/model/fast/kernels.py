@@ -1,0 +1,228 @@
+"""The coarse stage's passes fused into one read of each block of C (CPU, float32, numba).
+
+``coarse.coarse_stats`` makes three passes over the 4D correlation, C0, C1 and C2 in turn. In
+torch each statistic of a pass is one or two more kernels over the block (the two ratios of
+the mutual filter, the row maxima, the column maxima, a float64 copy, its sums, |C2|, the
+strip maxima, the top-K), so a pass reads C several times; here each block of rows is read
+once per pass, and every statistic of the pass is made from each row while it is in cache.
+
+What stays the same: every float32 value the torch passes compute, bit for bit. The mutual
+filter runs the same operations in the same order (``coarse.mm_block``); the numba flags
+``nnan``, ``ninf`` and ``nsz`` only let the compiler assume finite values, which no finite
+result depends on (the features are checked finite before any match), and ``reassoc`` is set
+only on the reductions where the order cannot change a result (maxima) or where it is not
+the torch path's anyway (float64 sums: see below). No ``contract`` (FMA) or reciprocal.
+
+What differs: the float64 row and column sums of C2 add the same float32 values in another
+order (vector lanes), so they agree with the torch path's to float64 rounding (about 1e-16 of
+the sum of |C2|), not always bit for bit; both modes here (whole or tiled) add in the same
+order, so the tiled mode's sums stay the whole mode's bit for bit: a row is always summed
+whole, and the column sums add each strip of ``STRIP`` rows of A in row order, then the
+strips in order, whatever the blocks (a strip cut by two blocks carries its partial sum).
+Which of several equal |C2| values a top-K keeps is the lowest cell (torch's ``topk`` may
+keep another); every bound built on it holds either way.
+
+Numba compiles these on first use (cached on disk next to this file, or in numba's user cache
+where that is read-only); ``knobs.CPU_KERNELS = False`` runs the torch passes instead, as on
+a GPU (the tests compare the two).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+from numba import njit, prange
+
+EXACT = {"nnan", "ninf", "nsz"}  # assume finite values: changes no finite result
+REDUCE = EXACT | {"reassoc"}  # vectorised maxima (exact in any order) and float64 sums
+LOWEST = np.float32(-3.0e38)  # below any entry of C (|C| <= 1): a finite start for maxima
+
+
+def threads() -> int:
+    """Numba's threads for the next kernel: torch's (``--threads``, ``torch.set_num_threads``)."""
+    count = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+    numba.set_num_threads(count)
+    return count
+
+
+# -- row reductions (reassoc: vectorised) ---------------------------------------------------
+@njit(cache=True, fastmath=REDUCE)
+def _row_max(row):
+    best = LOWEST
+    for j in range(row.shape[0]):
+        best = max(best, row[j])
+    return best
+
+
+@njit(cache=True, fastmath=REDUCE)
+def _row_sum(row):
+    total = 0.0
+    for j in range(row.shape[0]):
+        total += np.float64(row[j])
+    return total
+
+
+@njit(cache=True, fastmath=REDUCE)
+def _abs_max(values):
+    best = np.float32(0.0)
+    for j in range(values.shape[0]):
+        best = max(best, abs(values[j]))
+    return best
+
+
+@njit(cache=True, fastmath=EXACT)
+def _insert(vals, idx, size, value, cell):
+    """Put (value, cell) into the top list vals/idx of ``size`` entries (at most
+    ``vals.shape[0]``), ordered by decreasing value and, among equal values, increasing cell;
+    returns the new size. A value that ranks below a full list's last is left out."""
+    count = vals.shape[0]
+    if size == count and (
+        value < vals[count - 1] or (value == vals[count - 1] and cell > idx[count - 1])
+    ):
+        return size
+    p = size if size < count else count - 1
+    while p > 0 and (vals[p - 1] < value or (vals[p - 1] == value and idx[p - 1] > cell)):
+        vals[p] = vals[p - 1]
+        idx[p] = idx[p - 1]
+        p -= 1
+    vals[p] = value
+    idx[p] = cell
+    return min(size + 1, count)
+
+
+@njit(cache=True, fastmath=EXACT)
+def _row_top(row, strips, strip, vals, idx):
+    """The ``vals.shape[0]`` largest |row| values and their cells (``_insert``'s order),
+    scanning only the strips whose max (``strips``) could enter: a strip whose max is below
+    the smallest kept value has nothing that enters."""
+    count, m = vals.shape[0], row.shape[0]
+    size = 0
+    for t in range(strips.shape[0]):
+        if size == count and strips[t] < vals[count - 1]:
+            continue
+        for j in range(t * strip, min(m, (t + 1) * strip)):
+            a = abs(row[j])
+            if size < count or a >= vals[count - 1]:
+                size = _insert(vals, idx, size, a, j)
+
+
+@njit(parallel=True, cache=True, fastmath=EXACT)
+def column_tops(full, col_strip, strip, chunk, top_v, top_i):
+    """Per B cell b (a column of full (la, lb)): the ``top_v.shape[1]`` largest |C2| of the
+    column and their A cells (``_insert``'s order), read only in its strips of A of largest
+    max (``col_strip`` (lb, strips of A)), best first, until a strip's max is below the
+    smallest kept value. B cells ``chunk`` at a time, in order: neighbouring columns tend to
+    choose the same strips, whose cache lines they then share."""
+    la, lb = full.shape
+    count, strips = top_v.shape[1], col_strip.shape[1]
+    for c0 in prange((lb + chunk - 1) // chunk):
+        best_v = np.empty(min(count, strips), np.float32)
+        best_s = np.empty(min(count, strips), np.int64)
+        for b in range(c0 * chunk, min(lb, (c0 + 1) * chunk)):
+            chosen = 0
+            for t in range(strips):
+                chosen = _insert(best_v, best_s, chosen, col_strip[b, t], t)
+            vals, idx = top_v[b], top_i[b]
+            size = 0
+            for r in range(chosen):
+                if size == count and best_v[r] < vals[count - 1]:
+                    break
+                s = best_s[r]
+                for a in range(s * strip, min(la, (s + 1) * strip)):
+                    size = _insert(vals, idx, size, abs(full[a, b]), a)
+
+
+# -- the passes -----------------------------------------------------------------------------
+@njit(cache=True, fastmath=EXACT, inline="always")
+def _filter_row(row, row_eps, col_eps):
+    """``mm_block`` of one row, in place: c * ((c / row_eps) * (c / col_eps))."""
+    for j in range(row.shape[0]):
+        v = row[j]
+        row[j] = v * ((v / row_eps) * (v / col_eps[j]))
+
+
+@njit(parallel=True, cache=True, fastmath=EXACT)
+def filter_rows(c, row_eps, col_eps):
+    """The mutual filter of every row of c (n, m), in place."""
+    for i in prange(c.shape[0]):
+        _filter_row(c[i], row_eps[i], col_eps)
+
+
+@njit(parallel=True, cache=True, fastmath=EXACT)
+def maxima(c, filtered, row_eps, col_eps, row_max, col_part):
+    """Row maxima of c (n, m) into row_max (n,) and column maxima per band of rows into
+    col_part (bands, m) (the caller takes their max); with ``filtered``, each row is first
+    filtered in place (``_filter_row``), so the maxima are the next level's."""
+    n, m = c.shape
+    bands = col_part.shape[0]
+    for t in prange(bands):
+        part = col_part[t]
+        for j in range(m):
+            part[j] = LOWEST
+        for i in range(t * n // bands, (t + 1) * n // bands):
+            row = c[i]
+            if filtered:
+                _filter_row(row, row_eps[i], col_eps)
+            for j in range(m):
+                v = row[j]
+                part[j] = v if v > part[j] else part[j]
+            row_max[i] = _row_max(row)
+
+
+@njit(parallel=True, cache=True, fastmath=EXACT)
+def summaries(
+    c,
+    r0,
+    filtered,
+    row_eps,
+    col_eps,
+    strip,
+    row_max,
+    row_sum,
+    row_strip,
+    top_v,
+    top_i,
+    col_strip,
+    col_part,
+):
+    """Every summary of C2 from rows r0 .. r0 + n of it (c (n, m), filtered in place first
+    where ``filtered``), by strips of ``strip`` rows of A, one strip per task: per row its
+    max, float64 sum, strip maxima of |C2| (row_strip (n, ceil(m / strip))) and top values
+    and cells (top_v, top_i (n, count)); per strip of A its column maxima of |C2| (col_strip)
+    and float64 column sums (col_part, added to by row; row q of each is the q-th strip met,
+    the first one's partial sum carried in by the caller where a block before began it)."""
+    n, m = c.shape
+    first = r0 // strip
+    for q in prange((r0 + n - 1) // strip - first + 1):
+        s0 = max(r0, (first + q) * strip) - r0
+        s1 = min(r0 + n, (first + q + 1) * strip) - r0
+        col_max, col_sum = col_strip[q], col_part[q]
+        for i in range(s0, s1):
+            row = c[i]
+            if filtered:
+                _filter_row(row, row_eps[i], col_eps)
+            for j in range(m):
+                v = row[j]
+                a = abs(v)
+                col_max[j] = a if a > col_max[j] else col_max[j]
+                col_sum[j] += np.float64(v)
+            row_max[i] = _row_max(row)
+            row_sum[i] = _row_sum(row)
+            strips = row_strip[i]
+            for t in range(strips.shape[0]):
+                strips[t] = _abs_max(row[t * strip : min(m, (t + 1) * strip)])
+            _row_top(row, strips, strip, top_v[i], top_i[i])
+
+
+@njit(cache=True)
+def add_rows(total, parts, count):
+    """total += parts[0] + ... in order (float64, one row at a time: a fixed order)."""
+    for q in range(count):
+        for j in range(total.shape[0]):
+            total[j] += parts[q, j]
+
+
+def as_numpy(tensor: torch.Tensor) -> np.ndarray:
+    """The tensor's memory as a numpy array (no copy): CPU and contiguous."""
+    return tensor.detach().numpy()
