@@ -47,7 +47,15 @@ def _assert_same_statistics(torch_stats, fused, tops=True):
 
 
 @pytest.mark.parametrize(
-    "cells_a,cells_b", [((18, 23), (17, 21)), ((6, 7), (5, 8)), ((3, 4), (9, 11)), ((1, 1), (2, 3))]
+    "cells_a,cells_b",
+    # the last: more B cells than a segment of the summaries (``kernels.COLUMNS``)
+    [
+        ((18, 23), (17, 21)),
+        ((6, 7), (5, 8)),
+        ((3, 4), (9, 11)),
+        ((1, 1), (2, 3)),
+        ((4, 5), (50, 45)),
+    ],
 )
 @pytest.mark.parametrize("budget", ["whole", "tiled", "tiled-3"])
 @pytest.mark.parametrize("strip,top_k", [(16, 32), (5, 4), (3, 1)])

@@ -314,6 +314,7 @@ class _FusedSummaries:
         self.col_strip = _StripRows(-(-la // knobs.STRIP), lb, torch.device("cpu"))
         self.col_sum = torch.zeros(lb, dtype=torch.float64)
         self.carry = None  # the partial column sums of a strip the last block began
+        self.buffers = None  # per block: column maxima and sums per strip of A, top lists
 
     def add(self, r0: int, block: torch.Tensor, eps, filtered: bool) -> None:
         from xres.model.fast import kernels
@@ -321,17 +322,30 @@ class _FusedSummaries:
         stats, strip, n = self.stats, knobs.STRIP, block.shape[0]
         r1 = r0 + n
         first, strips = r0 // strip, (r1 - 1) // strip - r0 // strip + 1
-        col_max = torch.zeros(strips, self.lb)
-        col_part = torch.zeros(strips, self.lb, dtype=torch.float64)
-        if r0 % strip:  # this block's first strip began in the last block
+        if (
+            self.buffers is None
+            or self.buffers[0].shape[0] < strips
+            or self.buffers[2].shape[0] < n
+        ):
+            # kept between blocks (the kernel clears them): fresh ones of tens of MB per
+            # block cost page faults (0.7 s of a 3840 px match)
+            self.buffers = (
+                torch.empty(strips, self.lb),
+                torch.empty(strips, self.lb, dtype=torch.float64),
+                torch.empty(n, self.count),
+                torch.empty(n, self.count, dtype=torch.long),
+            )
+        col_max, col_part = self.buffers[0][:strips], self.buffers[1][:strips]
+        top_v, top_i = self.buffers[2][:n], self.buffers[3][:n]
+        carried = r0 % strip != 0  # this block's first strip began in the last block
+        if carried:
             col_part[0] = self.carry
-        top_v = torch.empty(n, self.count)
-        top_i = torch.empty(n, self.count, dtype=torch.long)
         outputs = (stats.max2_row, stats.row_sum, stats.row_strip)
         kernels.summaries(
             kernels.as_numpy(block),
             r0,
             filtered,
+            carried,
             *(kernels.as_numpy(t) for t in eps),
             strip,
             *(kernels.as_numpy(t[r0:r1]) for t in outputs),

@@ -37,6 +37,7 @@ from numba import njit, prange
 EXACT = {"nnan", "ninf", "nsz"}  # assume finite values: changes no finite result
 REDUCE = EXACT | {"reassoc"}  # vectorised maxima (exact in any order) and float64 sums
 LOWEST = np.float32(-3.0e38)  # below any entry of C (|C| <= 1): a finite start for maxima
+COLUMNS = 2048  # columns per segment of the summaries (fixed: the row sums add per segment)
 
 
 def threads() -> int:
@@ -92,19 +93,20 @@ def _insert(vals, idx, size, value, cell):
 
 
 @njit(cache=True, fastmath=EXACT)
-def _row_top(row, strips, strip, vals, idx):
-    """The ``vals.shape[0]`` largest |row| values and their cells (``_insert``'s order),
-    scanning only the strips whose max (``strips``) could enter: a strip whose max is below
-    the smallest kept value has nothing that enters."""
-    count, m = vals.shape[0], row.shape[0]
-    size = 0
+def _row_top(segment, first, strips, strip, vals, idx, size):
+    """Add the cells ``first`` .. of a segment of a row (``first`` a multiple of ``strip``)
+    to its top list of ``size`` entries (the largest |values|, ``_insert``'s order), scanning
+    only the strips whose max (``strips``, the segment's) could enter: a strip whose max is
+    below the list's last value has nothing that enters. Returns the new size."""
+    count, m = vals.shape[0], segment.shape[0]
     for t in range(strips.shape[0]):
         if size == count and strips[t] < vals[count - 1]:
             continue
         for j in range(t * strip, min(m, (t + 1) * strip)):
-            a = abs(row[j])
+            a = abs(segment[j])
             if size < count or a >= vals[count - 1]:
-                size = _insert(vals, idx, size, a, j)
+                size = _insert(vals, idx, size, a, first + j)
+    return size
 
 
 @njit(parallel=True, cache=True, fastmath=EXACT)
@@ -175,6 +177,7 @@ def summaries(
     c,
     r0,
     filtered,
+    carried,
     row_eps,
     col_eps,
     strip,
@@ -191,28 +194,43 @@ def summaries(
     max, float64 sum, strip maxima of |C2| (row_strip (n, ceil(m / strip))) and top values
     and cells (top_v, top_i (n, count)); per strip of A its column maxima of |C2| (col_strip)
     and float64 column sums (col_part, added to by row; row q of each is the q-th strip met,
-    the first one's partial sum carried in by the caller where a block before began it)."""
+    cleared here but for the first one's partial sum where ``carried``: a block before began
+    that strip)."""
     n, m = c.shape
     first = r0 // strip
+    step = max(1, COLUMNS // strip) * strip  # whole strips of B cells per segment
     for q in prange((r0 + n - 1) // strip - first + 1):
         s0 = max(r0, (first + q) * strip) - r0
         s1 = min(r0 + n, (first + q + 1) * strip) - r0
         col_max, col_sum = col_strip[q], col_part[q]
+        col_max[:] = 0.0
+        if q > 0 or not carried:
+            col_sum[:] = 0.0
+        sizes = np.zeros(s1 - s0, np.int64)
         for i in range(s0, s1):
-            row = c[i]
-            if filtered:
-                _filter_row(row, row_eps[i], col_eps)
-            for j in range(m):
-                v = row[j]
-                a = abs(v)
-                col_max[j] = a if a > col_max[j] else col_max[j]
-                col_sum[j] += np.float64(v)
-            row_max[i] = _row_max(row)
-            row_sum[i] = _row_sum(row)
-            strips = row_strip[i]
-            for t in range(strips.shape[0]):
-                strips[t] = _abs_max(row[t * strip : min(m, (t + 1) * strip)])
-            _row_top(row, strips, strip, top_v[i], top_i[i])
+            row_max[i] = LOWEST
+            row_sum[i] = 0.0
+        # a segment of columns at a time for all the strip's rows: the segment and its
+        # column statistics stay in cache (whole rows of 43k cells and their column sums
+        # and maxima would not fit a core's L2)
+        for j0 in range(0, m, step):
+            j1 = min(m, j0 + step)
+            seg_max, seg_sum = col_max[j0:j1], col_sum[j0:j1]
+            for i in range(s0, s1):
+                row = c[i, j0:j1]
+                if filtered:
+                    _filter_row(row, row_eps[i], col_eps[j0:j1])
+                for j in range(j1 - j0):
+                    v = row[j]
+                    a = abs(v)
+                    seg_max[j] = a if a > seg_max[j] else seg_max[j]
+                    seg_sum[j] += np.float64(v)
+                row_max[i] = max(row_max[i], _row_max(row))
+                row_sum[i] += _row_sum(row)
+                strips = row_strip[i, j0 // strip : (j1 + strip - 1) // strip]
+                for t in range(strips.shape[0]):
+                    strips[t] = _abs_max(row[t * strip : min(j1 - j0, (t + 1) * strip)])
+                sizes[i - s0] = _row_top(row, j0, strips, strip, top_v[i], top_i[i], sizes[i - s0])
 
 
 @njit(cache=True)

@@ -1,0 +1,49 @@
+"""``benchmarks/bench_coarse.py``: the coarse stage's two paths and the floor side by side."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BENCH = REPO / "benchmarks" / "bench_coarse.py"
+
+
+def _run(*args):
+    return subprocess.run(
+        [sys.executable, str(BENCH), *args], cwd=REPO, capture_output=True, text=True
+    )
+
+
+@pytest.mark.parametrize("budget", [[], ["--memory-budget", "0.0001"]], ids=["whole", "tiled"])
+def test_bench_coarse_prints_both_paths_against_the_floor(budget):
+    p = _run("--resolutions", "960", "--rounds", "2", "--threads", "1", *budget)
+    assert p.returncode == 0, p.stderr
+    number = r"\s+([\d.]+)"
+    row = re.search(rf"^\s+960\s+(\w+){number * 6}x (\w+)$", p.stdout, re.M)
+    assert row, p.stdout
+    assert row[1] == ("tiled" if budget else "in_place")
+    floor, torch_s, fused_s = (float(row[i]) for i in (2, 3, 4))
+    assert min(floor, torch_s, fused_s) > 0
+    assert abs(float(row[6]) - fused_s / floor) < 0.02 * fused_s / floor + 0.01
+    assert row[8] == "yes"
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--resolutions", "a,b"], "--resolutions takes comma-separated integers"),
+        (["--resolutions", "0"], "--resolutions must be positive"),
+        (["--rounds", "0"], "--rounds at least 1"),
+        (["--checkpoint", "no/such.pth"], "checkpoint not found: no/such.pth"),
+    ],
+)
+def test_bench_coarse_bad_input_is_one_line(args, message):
+    p = _run(*args)
+    assert p.returncode != 0
+    assert message in p.stderr and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
