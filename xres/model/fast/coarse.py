@@ -282,16 +282,7 @@ def _fused_blocks(stats: CoarseStats, full, level: int, tile_bytes: int):
             r1 = min(la, r0 + step)
             yield r0, full[r0:r1], (last[0][r0:r1], last[1])
         return
-    step = max(stats.tile_rows, stats.gemm_rows)
-    block = stats.coarse_A.new_empty(min(la, step), lb)
-    targets_t = stats.coarse_B.t()
-    for t0 in range(0, la, step):
-        t1 = min(la, t0 + step)
-        rows = block[: t1 - t0]
-        if t1 - t0 >= GEMM_ROWS:  # the product's own kernel, the whole tensor's bits (``gemm``)
-            torch.matmul(stats.coarse_A[t0:t1], targets_t, out=rows)
-        else:
-            rows.copy_(row_products(stats.coarse_A[t0:t1], targets_t))
+    for t0, t1, rows in _c0_blocks(stats, max(stats.tile_rows, stats.gemm_rows)):
         for row_eps, col_eps in eps[:-1]:
             kernels.filter_rows(*(kernels.as_numpy(t) for t in (rows, row_eps[t0:t1], col_eps)))
         yield t0, rows, (last[0][t0:t1], last[1])
@@ -415,10 +406,24 @@ def _rebuilt_tiles(stats: CoarseStats, level: int, rows_per_tile: int, sub_rows:
     valid until the next one is yielded."""
     la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
     step = max(rows_per_tile, stats.gemm_rows)
-    block = stats.coarse_A.new_empty(min(la, step), lb)
-    ratio_a, ratio_b = torch.empty_like(block), torch.empty_like(block)
-    targets_t = stats.coarse_B.t()
+    ratio_a = stats.coarse_A.new_empty(min(la, step), lb)
+    ratio_b = torch.empty_like(ratio_a)
     col_eps = [getattr(stats, f"max{lv}_col") + MUTUAL_EPS for lv in range(level)]
+    for t0, t1, rows in _c0_blocks(stats, step):
+        for lv in range(level):
+            max_row = getattr(stats, f"max{lv}_row")[t0:t1]
+            _mm_in_place(rows, max_row, col_eps[lv], ratio_a[: t1 - t0], ratio_b[: t1 - t0])
+        for r0, r1 in _row_ranges(t1 - t0, rows_per_tile, sub_rows):
+            yield t0 + r0, rows[r0:r1]
+
+
+def _c0_blocks(stats: CoarseStats, step: int):
+    """(t0, t1, rows t0:t1 of C0) over every row of A, ``step`` rows per GEMM, into one
+    block kept for the whole pass (fresh ones of tens of MB cost page faults); each is a view
+    of that block, valid until the next one is yielded."""
+    la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
+    block = stats.coarse_A.new_empty(min(la, step), lb)
+    targets_t = stats.coarse_B.t()
     for t0 in range(0, la, step):
         t1 = min(la, t0 + step)
         rows = block[: t1 - t0]
@@ -426,11 +431,7 @@ def _rebuilt_tiles(stats: CoarseStats, level: int, rows_per_tile: int, sub_rows:
             torch.matmul(stats.coarse_A[t0:t1], targets_t, out=rows)
         else:
             rows.copy_(row_products(stats.coarse_A[t0:t1], targets_t))
-        for lv in range(level):
-            max_row = getattr(stats, f"max{lv}_row")[t0:t1]
-            _mm_in_place(rows, max_row, col_eps[lv], ratio_a[: t1 - t0], ratio_b[: t1 - t0])
-        for r0, r1 in _row_ranges(t1 - t0, rows_per_tile, sub_rows):
-            yield t0 + r0, rows[r0:r1]
+        yield t0, t1, rows
 
 
 def _row_ranges(la: int, rows_per_tile: int, sub_rows: int):
