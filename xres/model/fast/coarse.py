@@ -362,11 +362,10 @@ class _FusedSummaries:
         count = min(self.k + 1, self.la)
         top_v = torch.empty(self.lb, count)
         top_i = torch.empty(self.lb, count, dtype=torch.long)
-        chunk = 64
         kernels.column_tops(
             *(kernels.as_numpy(t) for t in (stats.full, stats.col_strip)),
             knobs.STRIP,
-            chunk,
+            kernels.COLUMN_TASK,
             *(kernels.as_numpy(t) for t in (top_v, top_i)),
         )
         stats.col_top = top_i[:, : self.k].contiguous()

@@ -14,8 +14,9 @@ only on the reductions where the order cannot change a result (maxima) or where 
 the torch path's anyway (float64 sums: see below). No ``contract`` (FMA) or reciprocal.
 
 What differs: the float64 row and column sums of C2 add the same float32 values in another
-order (vector lanes), so they agree with the torch path's to float64 rounding (about 1e-16 of
-the sum of |C2|), not always bit for bit; both modes here (whole or tiled) add in the same
+order (vector lanes, as wide as the CPU's: another CPU may round their last bits otherwise),
+so they agree with the torch path's to float64 rounding (2.8e-14 apart at most at 960 px),
+not always bit for bit; both modes here (whole or tiled) add in the same
 order, so the tiled mode's sums stay the whole mode's bit for bit: a row is always summed
 whole, and the column sums add each strip of ``STRIP`` rows of A in row order, then the
 strips in order, whatever the blocks (a strip cut by two blocks carries its partial sum).
@@ -38,6 +39,7 @@ EXACT = {"nnan", "ninf", "nsz"}  # assume finite values: changes no finite resul
 REDUCE = EXACT | {"reassoc"}  # vectorised maxima (exact in any order) and float64 sums
 LOWEST = np.float32(-3.0e38)  # below any entry of C (|C| <= 1): a finite start for maxima
 COLUMNS = 2048  # columns per segment of the summaries (fixed: the row sums add per segment)
+COLUMN_TASK = 64  # B cells per task of ``column_tops``
 
 
 def threads() -> int:
