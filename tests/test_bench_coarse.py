@@ -29,7 +29,10 @@ def test_bench_coarse_prints_both_paths_against_the_floor(budget):
     assert row[1] == ("tiled" if budget else "in_place")
     floor, torch_s, fused_s = (float(row[i]) for i in (2, 3, 4))
     assert min(floor, torch_s, fused_s) > 0
-    assert abs(float(row[6]) - fused_s / floor) < 0.02 * fused_s / floor + 0.01
+    # the printed ratio is the fused time over the floor's (seconds printed to 0.001 s,
+    # ratios to 0.01)
+    low, high = (fused_s - 5e-4) / (floor + 5e-4), (fused_s + 5e-4) / max(floor - 5e-4, 1e-9)
+    assert low - 0.005 <= float(row[6]) <= high + 0.005
     assert row[8] == "yes"
 
 
