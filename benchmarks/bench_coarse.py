@@ -28,7 +28,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks.bench_matcher import default_checkpoint, make_pair  # noqa: E402
+from benchmarks.bench_matcher import default_checkpoint, make_pair, measure_coarse_floor  # noqa: E402
 
 STATISTICS = ("max0_row", "max0_col", "max1_row", "max1_col", "max2_row", "row_bound")
 STATISTICS += ("col_bound", "row_strip", "col_strip")
@@ -43,18 +43,6 @@ def coarse_features(model, image_a, image_b, resolution: int):
         _, coarse_a = model.features(to_network_input(image_a, resolution, "cpu"))
         _, coarse_b = model.features(to_network_input(image_b, resolution, "cpu"))
     return coarse_a, coarse_b
-
-
-def floor_seconds(coarse_a, coarse_b) -> float:
-    import torch
-
-    fa = coarse_a[0].flatten(1).t().contiguous()
-    fb = coarse_b[0].flatten(1).t().contiguous()
-    corr = torch.zeros(fa.shape[0], fb.shape[0])
-    start = time.perf_counter()
-    torch.mm(fa, fb.t(), out=corr)
-    corr.amax(dim=1)
-    return time.perf_counter() - start
 
 
 def timed_stats(coarse_a, coarse_b, budget: int, fused: bool):
@@ -145,7 +133,7 @@ def main() -> None:
             kept = {}
             for r in range(args.rounds):
                 order = (False, True) if r % 2 == 0 else (True, False)
-                best["floor"] = min(best["floor"], floor_seconds(coarse_a, coarse_b))
+                best["floor"] = min(best["floor"], sum(measure_coarse_floor(coarse_a, coarse_b)))
                 gc.collect()
                 for fused in order:
                     seconds, stats = timed_stats(coarse_a, coarse_b, budget, fused)

@@ -143,15 +143,24 @@ def measure_floor(model, image_a, image_b, resolution: int, device: str) -> dict
         _, coarse_a = model.features(x_a)
         _, coarse_b = model.features(x_b)
         backbone = synced() - start
-        fa = coarse_a[0].flatten(1).t().contiguous()
-        fb = coarse_b[0].flatten(1).t().contiguous()
-        corr = torch.zeros(fa.shape[0], fb.shape[0], dtype=fa.dtype, device=fa.device)
-        start = synced()
-        torch.mm(fa, fb.t(), out=corr)
-        gemm = synced() - start
-        corr.amax(dim=1)
-        read = synced() - start - gemm
+        gemm, read = measure_coarse_floor(coarse_a, coarse_b, synced)
     return {"backbone": backbone, "gemm": gemm, "read": read}
+
+
+def measure_coarse_floor(coarse_a, coarse_b, synced=time.perf_counter) -> tuple[float, float]:
+    """The coarse stage's floor: seconds of one GEMM of the coarse correlation into a
+    preallocated (already touched) tensor, and of one row-max read pass over it. ``synced``:
+    a clock that waits for the device first."""
+    import torch
+
+    fa = coarse_a[0].flatten(1).t().contiguous()
+    fb = coarse_b[0].flatten(1).t().contiguous()
+    corr = torch.zeros(fa.shape[0], fb.shape[0], dtype=fa.dtype, device=fa.device)
+    start = synced()
+    torch.mm(fa, fb.t(), out=corr)
+    gemm = synced() - start
+    corr.amax(dim=1)
+    return gemm, synced() - start - gemm
 
 
 def run_child(
