@@ -126,6 +126,7 @@ def main() -> None:
         f" {'fused x':>8} {'speed-up':>8} identical"
     )
     before = knobs.CPU_KERNELS
+    px = resolutions[0]
     try:
         for px in resolutions:
             coarse_a, coarse_b = coarse_features(model, image_a, image_b, px)
@@ -151,6 +152,9 @@ def main() -> None:
             )
             del kept
             gc.collect()
+    except (RuntimeError, MemoryError) as error:  # e.g. C2 does not fit: the rows above stand
+        reason = (str(error).strip().splitlines() or [type(error).__name__])[0]
+        sys.exit(f"error: at {px} px: {reason} (the rows above are complete)")
     finally:
         knobs.CPU_KERNELS = before
 

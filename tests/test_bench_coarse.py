@@ -50,3 +50,28 @@ def test_bench_coarse_bad_input_is_one_line(args, message):
     assert p.returncode != 0
     assert message in p.stderr and "Traceback" not in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_bench_coarse_failure_at_one_resolution_keeps_the_rows_before(monkeypatch, capsys):
+    # e.g. C2 that does not fit in memory at the last resolution: one line, the earlier
+    # resolutions' rows already printed
+    sys.path.insert(0, str(REPO))
+    from benchmarks import bench_coarse
+
+    real = bench_coarse.timed_stats
+
+    def failing(coarse_a, coarse_b, budget, fused):
+        if coarse_a.shape[-1] > 20:  # 640 px: 40 cells wide
+            raise RuntimeError("DefaultCPUAllocator: can't allocate memory\nmore detail")
+        return real(coarse_a, coarse_b, budget, fused)
+
+    monkeypatch.setattr(bench_coarse, "timed_stats", failing)
+    monkeypatch.setattr(
+        sys, "argv", ["bench_coarse.py", "--resolutions", "320,640", "--rounds", "1"]
+    )
+    with pytest.raises(SystemExit) as stop:
+        bench_coarse.main()
+    message = str(stop.value.code)
+    reason = "DefaultCPUAllocator: can't allocate memory"
+    assert message == f"error: at 640 px: {reason} (the rows above are complete)"
+    assert re.search(r"^\s+320\s+in_place\s.*(yes|NO)$", capsys.readouterr().out, re.M)
