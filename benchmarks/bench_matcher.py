@@ -124,11 +124,13 @@ def child(args) -> None:
 
 def measure_floor(model, image_a, image_b, resolution: int, device: str) -> dict:
     """What the hardware allows for one pair at ``resolution``, in this process: the
-    backbone + FPN of both images, and for the coarse stage one GEMM of the coarse
-    correlation into a preallocated (already touched) tensor plus one row-max read pass.
-    Seconds per part."""
+    backbone + FPN of both images with the official network's operations (torch's own max
+    pooling, not xres's faster CPU pass: ``xres.model.pooling``), and for the coarse stage
+    one GEMM of the coarse correlation into a preallocated (already touched) tensor plus one
+    row-max read pass. Seconds per part."""
     import torch
 
+    from xres.model import pooling
     from xres.model.resize import to_network_input
 
     def synced():
@@ -139,10 +141,14 @@ def measure_floor(model, image_a, image_b, resolution: int, device: str) -> dict
     with torch.no_grad():
         x_a = to_network_input(image_a, resolution, device)
         x_b = to_network_input(image_b, resolution, device)
-        start = synced()
-        _, coarse_a = model.features(x_a)
-        _, coarse_b = model.features(x_b)
-        backbone = synced() - start
+        kernel, pooling.KERNEL = pooling.KERNEL, False
+        try:
+            start = synced()
+            _, coarse_a = model.features(x_a)
+            _, coarse_b = model.features(x_b)
+            backbone = synced() - start
+        finally:
+            pooling.KERNEL = kernel
         gemm, read = measure_coarse_floor(coarse_a, coarse_b, synced)
     return {"backbone": backbone, "gemm": gemm, "read": read}
 

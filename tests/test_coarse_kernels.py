@@ -137,15 +137,15 @@ def test_fused_statistics_do_not_depend_on_the_thread_count(monkeypatch):
 
 
 def test_the_kernels_take_torchs_thread_count():
-    from xres.model.fast import kernels
+    from xres.model import jit
 
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        assert kernels.threads() == 1
+        assert jit.threads() == 1
     finally:
         torch.set_num_threads(before)
-    assert kernels.threads() == min(before, kernels.numba.config.NUMBA_NUM_THREADS)
+    assert jit.threads() == min(before, jit.numba.config.NUMBA_NUM_THREADS)
 
 
 @pytest.mark.parametrize(

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from xres.errors import XresError
+from xres.model.pooling import MaxPool
 
 
 class BasicBlock(nn.Module):
@@ -101,7 +102,7 @@ class FeatureExtraction(nn.Module):
             nn.Conv2d(3, 64, 7, 2, 3, bias=False),
             nn.BatchNorm2d(64),
             nn.ReLU(inplace=True),
-            nn.MaxPool2d(3, 2, 1),
+            MaxPool(3, 2, 1),  # torch's, faster on the CPU (pooling.py)
         ]
         widths = [64 * block.expansion, 128 * block.expansion, 256 * block.expansion]
         self.extractor_list = nn.ModuleList(

@@ -238,18 +238,19 @@ def _fused(features: torch.Tensor) -> bool:
 def _fused_passes(stats: CoarseStats, full, k: int, tile_bytes: int) -> None:
     """``coarse_stats``'s three passes, each block of rows read once per pass (``kernels``):
     the level's mutual filter, in place, and every statistic of the pass from each row."""
+    from xres.model import jit
     from xres.model.fast import kernels
 
     la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
-    bands = kernels.threads()
+    bands = jit.threads()
     col_part = torch.empty(bands, lb)
     for level in (0, 1):
         max_row, max_col = torch.empty(la), torch.full((lb,), float("-inf"))
         for r0, block, eps in _fused_blocks(stats, full, level, tile_bytes):
             c, row_eps, col_eps, row_max = (
-                kernels.as_numpy(t) for t in (block, *eps, max_row[r0 : r0 + block.shape[0]])
+                jit.as_numpy(t) for t in (block, *eps, max_row[r0 : r0 + block.shape[0]])
             )
-            kernels.maxima(c, level > 0, row_eps, col_eps, row_max, kernels.as_numpy(col_part))
+            kernels.maxima(c, level > 0, row_eps, col_eps, row_max, jit.as_numpy(col_part))
             torch.maximum(max_col, col_part.amax(dim=0), out=max_col)
         setattr(stats, f"max{level}_row", max_row)
         setattr(stats, f"max{level}_col", max_col)
@@ -265,6 +266,7 @@ def _fused_blocks(stats: CoarseStats, full, level: int, tile_bytes: int):
     over every row of A: the block is filtered to C_level by its reader (level 0: C0 as it
     is, empty eps). Blocks of the whole tensor, or rebuilt from the coarse features
     (``stats.gemm_rows`` rows per GEMM, the earlier filters applied)."""
+    from xres.model import jit
     from xres.model.fast import kernels
 
     la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
@@ -284,7 +286,7 @@ def _fused_blocks(stats: CoarseStats, full, level: int, tile_bytes: int):
         return
     for t0, t1, rows in _c0_blocks(stats, max(stats.tile_rows, stats.gemm_rows)):
         for row_eps, col_eps in eps[:-1]:
-            kernels.filter_rows(*(kernels.as_numpy(t) for t in (rows, row_eps[t0:t1], col_eps)))
+            kernels.filter_rows(*(jit.as_numpy(t) for t in (rows, row_eps[t0:t1], col_eps)))
         yield t0, rows, (last[0][t0:t1], last[1])
 
 
@@ -308,6 +310,7 @@ class _FusedSummaries:
         self.buffers = None  # per block: column maxima and sums per strip of A, top lists
 
     def add(self, r0: int, block: torch.Tensor, eps, filtered: bool) -> None:
+        from xres.model import jit
         from xres.model.fast import kernels
 
         stats, strip, n = self.stats, knobs.STRIP, block.shape[0]
@@ -333,21 +336,21 @@ class _FusedSummaries:
             col_part[0] = self.carry
         outputs = (stats.max2_row, stats.row_sum, stats.row_strip)
         kernels.summaries(
-            kernels.as_numpy(block),
+            jit.as_numpy(block),
             r0,
             filtered,
             carried,
-            *(kernels.as_numpy(t) for t in eps),
+            *(jit.as_numpy(t) for t in eps),
             strip,
-            *(kernels.as_numpy(t[r0:r1]) for t in outputs),
-            *(kernels.as_numpy(t) for t in (top_v, top_i, col_max, col_part)),
+            *(jit.as_numpy(t[r0:r1]) for t in outputs),
+            *(jit.as_numpy(t) for t in (top_v, top_i, col_max, col_part)),
         )
         stats.row_top[r0:r1] = top_i[:, : self.k]
         if self.lb > self.k:
             stats.row_bound[r0:r1] = top_v[:, self.k]
         self.col_strip.merge(first, col_max)
         done = strips if r1 % strip == 0 or r1 == self.la else strips - 1
-        kernels.add_rows(kernels.as_numpy(self.col_sum), kernels.as_numpy(col_part), done)
+        kernels.add_rows(jit.as_numpy(self.col_sum), jit.as_numpy(col_part), done)
         self.carry = col_part[done].clone() if done < strips else None
 
     def finish(self) -> None:
@@ -357,16 +360,17 @@ class _FusedSummaries:
         if stats.full is None:  # rebuilt strip by strip from the features
             stats.col_top, stats.col_bound = _column_tops(stats, self.k)
             return
+        from xres.model import jit
         from xres.model.fast import kernels
 
         count = min(self.k + 1, self.la)
         top_v = torch.empty(self.lb, count)
         top_i = torch.empty(self.lb, count, dtype=torch.long)
         kernels.column_tops(
-            *(kernels.as_numpy(t) for t in (stats.full, stats.col_strip)),
+            *(jit.as_numpy(t) for t in (stats.full, stats.col_strip)),
             knobs.STRIP,
             kernels.COLUMN_TASK,
-            *(kernels.as_numpy(t) for t in (top_v, top_i)),
+            *(jit.as_numpy(t) for t in (top_v, top_i)),
         )
         stats.col_top = top_i[:, : self.k].contiguous()
         stats.col_bound = top_v[:, self.k] if self.la > self.k else torch.zeros(self.lb)

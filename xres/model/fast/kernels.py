@@ -30,9 +30,7 @@ a GPU (the tests compare the two).
 
 from __future__ import annotations
 
-import numba
 import numpy as np
-import torch
 from numba import njit, prange
 
 EXACT = {"nnan", "ninf", "nsz"}  # assume finite values: changes no finite result
@@ -40,13 +38,6 @@ REDUCE = EXACT | {"reassoc"}  # vectorised maxima (exact in any order) and float
 LOWEST = np.float32(-3.0e38)  # below any entry of C (|C| <= 1): a finite start for maxima
 COLUMNS = 2048  # columns per segment of the summaries (fixed: the row sums add per segment)
 COLUMN_TASK = 64  # B cells per task of ``column_tops``
-
-
-def threads() -> int:
-    """Numba's threads for the next kernel: torch's (``--threads``, ``torch.set_num_threads``)."""
-    count = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
-    numba.set_num_threads(count)
-    return count
 
 
 # -- row reductions (reassoc: vectorised) ---------------------------------------------------
@@ -241,8 +232,3 @@ def add_rows(total, parts, count):
     for q in range(count):
         for j in range(total.shape[0]):
             total[j] += parts[q, j]
-
-
-def as_numpy(tensor: torch.Tensor) -> np.ndarray:
-    """The tensor's memory as a numpy array (no copy): CPU and contiguous."""
-    return tensor.detach().numpy()
