@@ -110,7 +110,7 @@ def _beats(value: torch.Tensor, bound: torch.Tensor, margin: float = BOUND_MARGI
     """value > bound with a relative margin (``bound_margin``): a product that only ties a
     bound (up to rounding) is not settled, so exact ties with unvisited cells are resolved
     like the dense argmax."""
-    return value > bound * (1 + margin) + TINY
+    return value > (bound * (1 + margin)).add_(TINY)  # one temporary, the same roundings
 
 
 def _reach(bound: torch.Tensor, margin: float) -> torch.Tensor:
