@@ -1,0 +1,54 @@
+"""``benchmarks/bench_first_touch.py``: fresh memory against touched memory, in one process."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BENCH = REPO / "benchmarks" / "bench_first_touch.py"
+
+
+def _run(*args):
+    return subprocess.run(
+        [sys.executable, str(BENCH), *args], cwd=REPO, capture_output=True, text=True
+    )
+
+
+def test_bench_first_touch_prints_each_fill_with_its_rate():
+    p = _run("--gigabytes", "0.05", "--pauses", "0,0.1")
+    assert p.returncode == 0, p.stderr
+    rows = re.findall(
+        r"^(first|touched|after a pause of [\d.]+ s)\s+([\d.]+)\s+([\d.]+)$", p.stdout, re.M
+    )
+    assert [r[0] for r in rows] == [
+        "first",
+        "touched",
+        "after a pause of 0 s",
+        "after a pause of 0.1 s",
+    ]
+    for _, seconds, rate in rows:
+        seconds, rate = float(seconds), float(rate)
+        assert seconds > 0
+        # GB/s is 0.05 GB over the seconds printed to 0.001 s (its own rounding: 0.01)
+        low, high = 0.05 / (seconds + 5e-4), 0.05 / max(seconds - 5e-4, 1e-9)
+        assert low - 0.005 <= rate <= high + 0.005
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--pauses", "a"], "--pauses takes seconds such as 0,5,20"),
+        (["--pauses", "-1"], "every pause >= 0"),
+        (["--gigabytes", "0"], "--gigabytes must be > 0"),
+    ],
+)
+def test_bench_first_touch_bad_input_is_one_line(args, message):
+    p = _run(*args)
+    assert p.returncode != 0
+    assert message in p.stderr and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
