@@ -7,8 +7,8 @@ Tests that need it skip with a reason when it is absent, unless ``XRES_REQUIRE_S
 
 from __future__ import annotations
 
-import functools
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +46,16 @@ def reference_dir() -> Path:
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 
+@pytest.fixture(autouse=True)
+def _close_figures():
+    """The figure functions return their figures open (the caller saves and closes them);
+    a test that draws one without saving leaves it to this, so figures do not pile up."""
+    yield
+    pyplot = sys.modules.get("matplotlib.pyplot")
+    if pyplot is not None:
+        pyplot.close("all")
+
+
 @pytest.fixture(params=DEVICES)
 def device(request) -> torch.device:
     return torch.device(request.param)
@@ -56,7 +66,6 @@ def dtype(request) -> torch.dtype:
     return request.param
 
 
-@functools.cache
 def assert_same_bits(got: torch.Tensor, want: torch.Tensor) -> None:
     """The same shape and every entry the same float (the products of ``fast.gemm``)."""
     assert got.shape == want.shape
