@@ -150,3 +150,12 @@ def test_the_stem_keeps_the_official_weight_names():
     net = FeatureExtraction("resnet18fpn_3_256_4")
     assert isinstance(net.extractor_list[0][3], torch.nn.MaxPool2d)
     assert not [k for k in net.state_dict() if k.startswith("extractor_list.0.3.")]
+
+
+def test_the_kernel_serves_inference_mode(monkeypatch):
+    calls = _count_kernel_calls(monkeypatch)
+    x = torch.randn(1, 3, 11, 10)
+    with torch.inference_mode():
+        got = pooling.MaxPool(3, 2, 1)(x * 1)
+    assert calls
+    assert torch.equal(_bits(got), _bits(F.max_pool2d(x, 3, 2, 1)))
