@@ -632,7 +632,11 @@ def test_rebuilt_c2_entries_have_the_whole_tensors_bits(monkeypatch, strip, gemm
     assert_same_bits(block, table[corners.unsqueeze(2), cells.unsqueeze(1)])
     one = fast.c2_block(tiled, corners[:1], cells[:1, :1])
     assert_same_bits(one, table[corners[:1].unsqueeze(2), cells[:1, :1].unsqueeze(1)])
-    assert_same_bits(fast.c2_shared(tiled, corners, cells[0]), table[corners][:, :, cells[0]])
+    # shared targets: a few (gathered), and most of B's cells in any order (the product with
+    # every B cell, its columns picked)
+    most = torch.randperm(lb, generator=g)[: lb * 4 // 5]
+    for shared in (cells[0], most):
+        assert_same_bits(fast.c2_shared(tiled, corners, shared), table[corners][:, :, shared])
     assert_same_bits(fast.c2_rows(tiled, corners[0]), table[corners[0]])
     assert_same_bits(fast.c2_rows(tiled, cells[0], False), table.t()[cells[0]])
     back = fast.c2_block(tiled.transposed(), cells[:, :4], corners)

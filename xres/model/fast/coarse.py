@@ -718,12 +718,23 @@ def c2_shared(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) ->
     entries rebuilt once."""
     distinct, inverse = torch.unique(corners, return_inverse=True)
     if stats.full is None:  # each distinct corner's entries rebuilt once, in one product
-        c = row_products(stats.coarse_A[distinct], stats.coarse_B[cells].t())
+        c = _products_with_cells(stats.coarse_A[distinct], stats.coarse_B, cells)
         for level in ("0", "1"):
             max_row = getattr(stats, f"max{level}_row")[distinct]
             c = mm_block(c, max_row, getattr(stats, f"max{level}_col")[cells])
         return c[inverse]
     return _entries(stats.full, distinct.unsqueeze(1), cells.unsqueeze(0))[inverse]
+
+
+def _products_with_cells(rows: torch.Tensor, targets: torch.Tensor, cells: torch.Tensor):
+    """``row_products(rows, targets[cells].t())`` (n, m). Where the cells are at least half of
+    the targets, the product is made with every target and the cells' columns are picked from
+    it: for a few rows, gathering the cells' features (44 MB for 43k cells at 3840 px) took
+    as long as the product. An entry does not depend on the product's other columns (``gemm``:
+    at least ``GEMM_ROWS`` rows and ``GEMM_COLUMNS`` columns), so the bits are the same."""
+    if 2 * cells.numel() < targets.shape[0]:
+        return row_products(rows, targets[cells].t())
+    return row_products(rows, targets.t()).index_select(1, cells)
 
 
 def c2_rows(stats: CoarseStats, cells: torch.Tensor, source_is_A: bool = True) -> torch.Tensor:
