@@ -43,19 +43,19 @@ def fill_seconds(count: int, tensor=None):
     return time.perf_counter() - start, tensor
 
 
-def measure(gigabytes: float, pauses: list[float]) -> list[tuple[str, float]]:
-    """(row, seconds) in the order of the module docstring."""
+def measure(gigabytes: float, pauses: list[float]):
+    """Yields (row, seconds) in the order of the module docstring, each as it is measured."""
     count = max(1, int(gigabytes * 1e9 / 4))
     first, tensor = fill_seconds(count)
+    yield "first", first
     touched, tensor = fill_seconds(count, tensor)
-    rows = [("first", first), ("touched", touched)]
+    yield "touched", touched
     del tensor
     for pause in pauses:
         time.sleep(pause)
         seconds, tensor = fill_seconds(count)
-        rows.append((f"after a pause of {pause:g} s", seconds))
         del tensor
-    return rows
+        yield f"after a pause of {pause:g} s", seconds
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -74,9 +74,16 @@ def main(argv: list[str] | None = None) -> None:
 
     import xres  # noqa: F401  (huge pages, as in a match)
 
-    print(f"{'fill of ' + format(args.gigabytes, 'g') + ' GB':<28} {'s':>8} {'GB/s':>8}")
-    for row, seconds in measure(args.gigabytes, pauses):
-        print(f"{row:<28} {seconds:>8.3f} {args.gigabytes / max(seconds, 1e-9):>8.2f}", flush=True)
+    print(
+        f"{'fill of ' + format(args.gigabytes, 'g') + ' GB':<28} {'s':>8} {'GB/s':>8}", flush=True
+    )
+    try:
+        for row, seconds in measure(args.gigabytes, pauses):
+            rate = args.gigabytes / max(seconds, 1e-9)
+            print(f"{row:<28} {seconds:>8.3f} {rate:>8.2f}", flush=True)
+    except (RuntimeError, MemoryError) as err:  # the rows printed so far stay
+        reason = str(err).strip().splitlines()[-1] if str(err).strip() else type(err).__name__
+        raise SystemExit(f"error: {args.gigabytes:g} GB could not be filled: {reason}") from None
 
 
 if __name__ == "__main__":

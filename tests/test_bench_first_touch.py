@@ -45,6 +45,7 @@ def test_bench_first_touch_prints_each_fill_with_its_rate():
         (["--pauses", "a"], "--pauses takes seconds such as 0,5,20"),
         (["--pauses", "-1"], "every pause >= 0"),
         (["--gigabytes", "0"], "--gigabytes must be > 0"),
+        (["--gigabytes", "1e6", "--pauses", ""], "1e+06 GB could not be filled"),
     ],
 )
 def test_bench_first_touch_bad_input_is_one_line(args, message):
@@ -52,3 +53,26 @@ def test_bench_first_touch_bad_input_is_one_line(args, message):
     assert p.returncode != 0
     assert message in p.stderr and "Traceback" not in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_bench_first_touch_failure_keeps_the_rows_before(monkeypatch, capsys):
+    # e.g. memory that runs out after the first fill: one line, the rows already printed
+    sys.path.insert(0, str(REPO))
+    from benchmarks import bench_first_touch
+
+    real, calls = bench_first_touch.fill_seconds, []
+
+    def fill(count, tensor=None):
+        calls.append(count)
+        if len(calls) > 1:
+            raise RuntimeError("DefaultCPUAllocator: can't allocate memory")
+        return real(count, tensor)
+
+    monkeypatch.setattr(bench_first_touch, "fill_seconds", fill)
+    with pytest.raises(SystemExit) as stop:
+        bench_first_touch.main(["--gigabytes", "0.01", "--pauses", "0"])
+    assert (
+        str(stop.value)
+        == "error: 0.01 GB could not be filled: DefaultCPUAllocator: can't allocate memory"
+    )
+    assert re.search(r"^first\s+[\d.]+\s+[\d.]+$", capsys.readouterr().out, re.M)
