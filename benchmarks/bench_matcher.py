@@ -17,7 +17,11 @@ when not, the share of matches both hold, in the JSON rows as ``agreement``), an
 stage's share of the fast path's time. With ``--repeat N`` each (resolution, path) runs N
 times, each in a fresh process, and the medians are printed (the fine share: the median of the
 runs' shares, with their range in the JSON rows); on a shared machine single runs vary by tens
-of percent.
+of percent. With ``--pairs N`` each process matches the pair N times in a row, keeping the
+coarse correlation's buffer between them as a sweep's method does
+(``xres.model.workspace``), and the last match is reported: a sweep's later pairs, whose C0
+is written into memory the first pair already touched (the JSON rows keep the first match's
+total as ``first_total``).
 
 The pair is HPatches-sized (1024 x 768, 4:3): a photograph shipped with scikit-image and its
 warp by a homography. The checkpoint defaults to the official-format random checkpoint of
@@ -81,30 +85,36 @@ def child(args) -> None:
     from xres.eval.sweep import measure_peak
     from xres.model.checkpoint import load_checkpoint
     from xres.model.matcher import match_pair
+    from xres.model.workspace import Workspace
 
     torch.set_num_threads(args.threads or torch.get_num_threads())
     model = load_checkpoint(args.checkpoint).model.to(args.device)
     a, b = read_image(args.image_a), read_image(args.image_b)
-    timings: dict = {}
     budget = None if args.budget_bytes is None else int(args.budget_bytes)
+    workspace = Workspace()  # kept from one match to the next, as a sweep's method keeps it
+    totals = []
     with measure_peak(args.device) as peak:
         # one small match first, untimed, so that the measured one does not pay one-off
         # start-up costs (kernel selection, first allocations), the same for both paths; it
         # is inside the peak measurement, so that its freed memory, which the allocator
         # keeps, is not taken off the measured match's peak
         match_pair(model, a, b, WARM_UP, path=args.path, device=args.device)
-        start = time.perf_counter()
-        result = match_pair(
-            model,
-            a,
-            b,
-            args.resolution,
-            path=args.path,
-            device=args.device,
-            timings=timings,
-            memory_budget=budget,
-        )
-        total = time.perf_counter() - start
+        for _ in range(args.pairs):  # the last one is reported
+            timings: dict = {}
+            start = time.perf_counter()
+            result = match_pair(
+                model,
+                a,
+                b,
+                args.resolution,
+                path=args.path,
+                device=args.device,
+                timings=timings,
+                memory_budget=budget,
+                workspace=workspace,
+            )
+            totals.append(time.perf_counter() - start)
+    total = totals[-1]
     maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # before the floor's
     np.savez(args.out, matches=result.matches_resized, scores=result.scores)
     floor = measure_floor(model, a, b, args.resolution, args.device) if args.floor else None
@@ -113,6 +123,7 @@ def child(args) -> None:
             {
                 "timings": timings,
                 "total": total,
+                "totals": totals,
                 "peak": peak[0],
                 "maxrss": maxrss,
                 "n": len(result.scores),
@@ -190,6 +201,8 @@ def run_child(
         args.device,
         "--out",
         str(out),
+        "--pairs",
+        str(args.pairs),
     ]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
@@ -231,6 +244,7 @@ def summarise(runs: list[dict]) -> dict:
         "floor": {k: median([f[k] for f in floors]) for k in floors[0]} if floors else None,
         "timings": {k: median([r["timings"][k] for r in runs]) for k in runs[0]["timings"]},
         "total": median([r["total"] for r in runs]),
+        "first_total": median([r["totals"][0] for r in runs]),
         "peak": max(peaks) if peaks else None,
         "maxrss": max(r["maxrss"] for r in runs),
         "n": runs[0]["n"],
@@ -364,6 +378,14 @@ def main() -> None:
         "the in-memory fast path's and its peak RSS",
     )
     parser.add_argument(
+        "--pairs",
+        type=int,
+        default=1,
+        help="matches of the pair in a row per process, as a sweep matches its pairs (the "
+        "buffer of the coarse correlation kept between them, xres.model.workspace); the "
+        "last is reported: 1 gives a process's first match, 2 a sweep's later pairs",
+    )
+    parser.add_argument(
         "--no-floor", action="store_true", help="do not measure the floor (see the docstring)"
     )
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
@@ -381,6 +403,8 @@ def main() -> None:
         return child(args)
     if args.repeat < 1:
         parser.error("--repeat must be at least 1")
+    if args.pairs < 1:
+        parser.error("--pairs must be at least 1")
     if args.memory_budget is not None and args.memory_budget <= 0:
         parser.error("--memory-budget must be positive (GB)")
 
@@ -393,6 +417,11 @@ def main() -> None:
     print(
         f"pair 1024x768, checkpoint {args.checkpoint.name}, device {args.device}"
         + (f", medians of {args.repeat} runs" if args.repeat > 1 else "")
+        + (
+            f", the last of {args.pairs} matches in a row per process (a sweep's later pairs)"
+            if args.pairs > 1
+            else ""
+        )
     )
     header = (
         "res",
@@ -432,6 +461,8 @@ def main() -> None:
                 "path": path,
                 **{k: round(v, 3) for k, v in t.items()},
                 "total": round(r["total"], 3),
+                "first_total": round(r["first_total"], 3),
+                "pairs": args.pairs,
                 "peak_mb": (r["peak"] or 0) / 2**20,
                 "rss_mb": r["maxrss"] / 2**20,
                 "matches": r["n"],

@@ -49,11 +49,31 @@ def test_bench_matcher_repeats_and_compares(tmp_path):
     )
 
 
-def test_bench_matcher_rejects_a_repeat_below_one():
+def test_bench_matcher_reports_the_last_of_several_matches_in_a_row(tmp_path):
+    out = tmp_path / "rows.json"
     p = subprocess.run(
-        [sys.executable, str(BENCH), "--repeat", "0"], capture_output=True, text=True, timeout=120
+        [sys.executable, str(BENCH), "--resolutions", "160", "--reference-max", "0"]
+        + ["--no-floor", "--pairs", "2", "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
-    assert p.returncode == 2 and "--repeat must be at least 1" in p.stderr
+    assert p.returncode == 0, p.stderr
+    assert "the last of 2 matches in a row per process" in p.stdout
+    (fast,) = json.loads(out.read_text())
+    assert fast["pairs"] == 2 and fast["matches"] > 0
+    assert fast["total"] > 0 and fast["first_total"] > 0
+
+
+@pytest.mark.parametrize(
+    "option, message",
+    [("--repeat", "--repeat must be at least 1"), ("--pairs", "--pairs must be at least 1")],
+)
+def test_bench_matcher_rejects_a_count_below_one(option, message):
+    p = subprocess.run(
+        [sys.executable, str(BENCH), option, "0"], capture_output=True, text=True, timeout=120
+    )
+    assert p.returncode == 2 and message in p.stderr
 
 
 def _bench_module():

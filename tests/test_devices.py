@@ -233,9 +233,9 @@ def test_warm_up_once_per_process_before_the_first_timed_pair(tmp_path, monkeypa
     real = engine.measure_peak
 
     @contextlib.contextmanager
-    def spy(device):
+    def spy(device, held=0):
         timed.append(len(method.events))
-        with real(device) as peak:
+        with real(device, held) as peak:
             yield peak
 
     monkeypatch.setattr(engine, "measure_peak", spy)

@@ -305,12 +305,19 @@ def test_no_usable_matches(tiny, tmp_path):
 
 def test_out_of_memory_recorded(tiny, tmp_path):
     class OOM(Empty):
+        forgotten = 0
+
         def match(self, a, b, resolution, top):
             raise RuntimeError("CUDA out of memory. Tried to allocate 20 GiB")
 
+        def forget_features(self):  # what the method keeps is dropped after each oom
+            self.forgotten += 1
+
     store = new_store(tmp_path / "run")
-    result = sweep.run_inloc_sweep(store, OOM(), [160], tiny.root, tiny.shortlist)
+    oom = OOM()
+    result = sweep.run_inloc_sweep(store, oom, [160], tiny.root, tiny.shortlist)
     assert {r.status for r in result.rows[160]} == {"oom"}
+    assert oom.forgotten == len(result.rows[160])
     # --retry oom deletes them (what 'xres sweep --resume RUN --retry oom' does first) and
     # the resume computes them again; a plain resume would have kept them
     plain = Counting(SceneMatcher(tiny.root))

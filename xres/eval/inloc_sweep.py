@@ -585,6 +585,9 @@ def localise_query(
             if _is_oom(exc):
                 res.reason = f"out of memory: {_short(exc)}"
                 row.status, row.reason = "oom", f"out of memory matching {name}"
+                forget = getattr(method, "forget_features", None)
+                if forget is not None:  # what it kept for this query, before the next
+                    forget()
                 break
             raise
         res.n_matches = len(matches)

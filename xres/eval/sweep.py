@@ -22,7 +22,9 @@ any moment resumes with the same call and ends with exactly one row per key.
   during the pair (absolute: it includes the model's weights), summed over the CUDA
   devices of a split (``--devices``); on CPU, the growth of the
   process resident set (RSS sampled every 2 ms from ``/proc/self/statm``) over its value
-  just before the pair; None where neither can be measured.
+  just before the pair, plus what the method held for the pair from the one before (its
+  ``held_bytes``: XRCNet's coarse correlation buffer, ``xres.model.workspace``); None where
+  neither can be measured.
 """
 
 from __future__ import annotations
@@ -58,7 +60,8 @@ PEAK_MEMORY_DOC = {
     "cuda": "torch.cuda.max_memory_allocated during the pair (includes the model), summed "
     "over the process's CUDA devices",
     "cpu": "growth of the process RSS during the pair over its value before it "
-    "(sampled every 2 ms from /proc/self/statm)",
+    "(sampled every 2 ms from /proc/self/statm), plus the bytes the method held for it "
+    "from the pair before (the coarse correlation's buffer)",
 }
 
 
@@ -188,11 +191,14 @@ def _cuda_devices(device: str | Sequence[str]) -> list[str]:
 
 
 @contextmanager
-def measure_peak(device: str | Sequence[str]) -> Iterator[list[int | None]]:
+def measure_peak(device: str | Sequence[str], held: int = 0) -> Iterator[list[int | None]]:
     """Yields a one-item list that holds the peak memory in bytes (or None) afterwards.
 
     ``device``: one device or several (``cuda:0,cuda:1``, a model split): with CUDA devices,
-    the sum over them of each one's peak allocated memory; without, the RSS growth."""
+    the sum over them of each one's peak allocated memory; without, the RSS growth, plus
+    ``held``: bytes already resident that the work reuses (a method's ``held_bytes``, the
+    buffer kept from the last pair), so that a pair's peak does not depend on whether a
+    pair before it left its buffer behind."""
     result: list[int | None] = [None]
     cuda = _cuda_devices(device)
     if cuda:
@@ -207,7 +213,7 @@ def measure_peak(device: str | Sequence[str]) -> Iterator[list[int | None]]:
     else:
         with _RssSampler() as sampler:
             yield result
-        result[0] = sampler.peak_growth
+        result[0] = None if sampler.peak_growth is None else sampler.peak_growth + held
 
 
 def is_oom(exc: BaseException) -> bool:
@@ -300,7 +306,7 @@ def score_pair(
     if reuse and getattr(method, "reuses_features", False):
         extra["reuse_A"] = image_1_key(pair)
     try:
-        with measure_peak(device) as peak:
+        with measure_peak(device, getattr(method, "held_bytes", 0)) as peak:
             start = time.perf_counter()
             matches = method.match(image_A, image_B, resolution, top, **extra)
             seconds = time.perf_counter() - start

@@ -38,7 +38,8 @@ Optional, for a cheaper sweep (:mod:`xres.eval.sweep`; XRCNet has both):
 - ``reuses_features = True`` with ``match(..., reuse_A=KEY)``: KEY names image A (its path);
   the method may keep A's features for the next call with the same KEY (image 1 of an
   HPatches sequence is in five pairs) and must return the same matches as without;
-  ``forget_features()`` drops what it kept (the sweep calls it after each resolution);
+  ``forget_features()`` drops what it kept, features and any buffer kept between pairs
+  (the sweep calls it after each resolution);
 - ``prepare_inputs(image_A, image_B, resolution) -> object`` with ``match(..., prepared=obj)``:
   the resize and other input work, run by the sweep's loader thread one pair ahead.
 """

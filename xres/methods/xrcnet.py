@@ -11,6 +11,7 @@ from xres.methods.base import Matches
 from xres.model.checkpoint import LoadedCheckpoint, load_checkpoint
 from xres.model.matcher import extract_features, match_pair
 from xres.model.resize import resized_shape, to_network_input
+from xres.model.workspace import Workspace
 
 
 class XRCNetMethod:
@@ -58,6 +59,8 @@ class XRCNetMethod:
         self.last_placement = None
         self.last_timings: dict = {}
         self._kept = None  # (key, ImageFeatures) of the last image matched with reuse_A
+        # the whole coarse correlation's buffer, kept from one pair to the next
+        self._workspace = Workspace()
 
     # match(..., reuse_A=KEY) keeps image A's features for the next pair with the same KEY
     reuses_features = True
@@ -120,9 +123,18 @@ class XRCNetMethod:
             ),
         }
 
+    @property
+    def held_bytes(self) -> int:
+        """Bytes kept between pairs for the next match (the coarse correlation's buffer):
+        resident before a pair starts, and part of its peak memory."""
+        return self._workspace.nbytes
+
     def forget_features(self) -> None:
-        """Drop the features kept for ``reuse_A`` (the end of a sweep's resolution)."""
+        """Drop the features kept for ``reuse_A`` and the coarse correlation's buffer (the
+        end of a sweep's resolution, an out-of-memory pair's included: the next resolution
+        needs a larger buffer)."""
         self._kept = None
+        self._workspace.release()
 
     def match(
         self,
@@ -164,6 +176,7 @@ class XRCNetMethod:
             placement=placement,
             features_A=features_A,
             features_B=features_B,
+            workspace=self._workspace,
         )
         self.last_placement = placement
         return result.to_native()

@@ -27,6 +27,7 @@ from xres.model import extract
 from xres.model.features import ImageFeatures, PairFeatures, image_features, pair_features
 from xres.model.searches import SEARCHES
 from xres.model.searches import default_budget as default_budget
+from xres.model.workspace import Workspace
 from xres.model.xrcnet import XRCNet
 
 
@@ -69,6 +70,7 @@ def match_pair(
     placement: Placement | None = None,
     features_A: ImageFeatures | None = None,
     features_B: ImageFeatures | None = None,
+    workspace: Workspace | None = None,
 ) -> PairMatches:
     """Match two uint8 RGB images at ``resolution`` (longer side).
 
@@ -86,11 +88,14 @@ def match_pair(
         features_A, features_B: an image's features from :func:`extract_features` (same
             model, resolution and path), reused for each pair it is in; computed here when
             not given. The matches are the same either way.
+        workspace: memory kept from one match to the next (``xres.model.workspace``): the
+            fast path builds the whole coarse correlation in its buffer, so that a sweep's
+            pairs do not each fault in a new one. The matches are the same either way.
     """
     placement = single_device(device) if placement is None else placement
     if path not in PATHS:
         raise ValueError(f"unknown path {path!r}: not in {PATHS}")
-    search = SEARCHES[path](model, placement, memory_budget=memory_budget)
+    search = SEARCHES[path](model, placement, memory_budget=memory_budget, workspace=workspace)
     if half is None:
         half = half_correlation([s.device for s in placement.stages.values()])
     clock = _Clock({s.device for s in placement.stages.values()}, timings)

@@ -29,6 +29,7 @@ from xres.devices import Placement
 from xres.model import extract, fast, reweight
 from xres.model.correlation import correlation_4d
 from xres.model.features import PairFeatures
+from xres.model.workspace import Workspace
 from xres.model.xrcnet import XRCNet
 
 
@@ -58,8 +59,15 @@ class DenseSearch:
     pair_bound = None  # no bounds: the backward pass runs on every pair
     staged = None
 
-    def __init__(self, model: XRCNet, placement: Placement, memory_budget: int | None = None):
-        # memory_budget: not used, the reference holds the whole tensor whatever its size
+    def __init__(
+        self,
+        model: XRCNet,
+        placement: Placement,
+        memory_budget: int | None = None,
+        workspace: Workspace | None = None,
+    ):
+        # memory_budget, workspace: not used, the reference holds the whole tensor whatever
+        # its size, in memory of its own
         if len({slot.name for slot in placement.stages.values()}) > 1:
             raise ValueError("the dense reference path runs on one device")
         self.model, self.ratio = model, model.config.fine_coarse_ratio
@@ -92,17 +100,27 @@ class FastSearch:
     """Tiled coarse statistics (the 4D tensor is held only when it fits ``memory_budget``
     bytes, or when learned consensus needs it) and the exact pruned fine search."""
 
-    def __init__(self, model: XRCNet, placement: Placement, memory_budget: int | None = None):
+    def __init__(
+        self,
+        model: XRCNet,
+        placement: Placement,
+        memory_budget: int | None = None,
+        workspace: Workspace | None = None,
+    ):
         self.model, self.ratio, self.placement = model, model.config.fine_coarse_ratio, placement
         self.device = placement.device("fine")
         self.memory_budget = memory_budget
+        self.workspace = workspace
 
     def layout(self, fine: torch.Tensor) -> fast.FineGrid:
         return fast.FineGrid.of(fine, self.ratio)
 
     def coarse(self, features: PairFeatures) -> None:
         device = self.placement.device("coarse")
-        budget = self.memory_budget if self.memory_budget is not None else default_budget(device)
+        held = 0 if self.workspace is None else self.workspace.nbytes
+        budget = (
+            self.memory_budget if self.memory_budget is not None else default_budget(device, held)
+        )
         filtered = None
         if self.model.NeighConsensus is not None:  # learned 4D convolutions need the whole tensor
             self.model.NeighConsensus.to(device)
@@ -111,7 +129,11 @@ class FastSearch:
             )
         self.features = features
         self.stats = fast.coarse_stats(
-            features.coarse_A, features.coarse_B, budget, filtered=filtered
+            features.coarse_A,
+            features.coarse_B,
+            budget,
+            filtered=filtered,
+            workspace=self.workspace,
         )
 
     def to_fine_stage(self) -> None:
@@ -152,15 +174,27 @@ class FastSearch:
 SEARCHES = {"fast": FastSearch, "dense": DenseSearch}
 
 
-def default_budget(device: torch.device) -> int:
-    """Bytes of 4D correlation to hold at once: 40% of free memory (CPU RAM or GPU)."""
-    if device.type == "cuda":  # free memory, PyTorch's unused cache counted as free
+def default_budget(device: torch.device, held: int = 0) -> int:
+    """Bytes of 4D correlation to hold at once: 40% of free memory (CPU RAM or GPU).
+
+    ``held``: bytes this process already holds for the correlation (a workspace's buffer,
+    ``xres.model.workspace``), counted as free: the match writes into them. Without it, a
+    sweep's second pair would see its first pair's buffer as used memory and could fall to
+    the tiled mode."""
+    free = free_bytes(device)
+    return 4 << 30 if free is None else int((free + held) * 0.4)
+
+
+def free_bytes(device: torch.device) -> int | None:
+    """Free memory of ``device``: CUDA's free memory with PyTorch's unused cache counted as
+    free, or the CPU's ``MemAvailable``; None where it cannot be read."""
+    if device.type == "cuda":
         from xres.devices import free_memory
 
-        return int(free_memory(device) * 0.4)
+        return int(free_memory(device))
     try:
         with open("/proc/meminfo") as f:
             info = {line.split(":")[0]: int(line.split()[1]) * 1024 for line in f}
-        return int(info.get("MemAvailable", 8 << 30) * 0.4)
+        return info.get("MemAvailable", 8 << 30)
     except OSError:
-        return 4 << 30
+        return None

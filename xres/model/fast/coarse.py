@@ -36,6 +36,7 @@ from xres.model.correlation import correlation_4d
 from xres.model.fast import knobs
 from xres.model.fast.gemm import GEMM_ROWS, row_products
 from xres.model.mutual import MUTUAL_EPS
+from xres.model.workspace import Workspace
 
 
 class CoarseMode(enum.Enum):
@@ -148,6 +149,7 @@ def coarse_stats(
     tile_bytes: int | None = None,
     filtered: torch.Tensor | None = None,
     top_k: int | None = None,
+    workspace: Workspace | None = None,
 ) -> CoarseStats:
     """Statistics of ``C2 = MM(MM(coarse_A . coarse_B))`` within a memory budget.
 
@@ -168,6 +170,8 @@ def coarse_stats(
         tile_bytes: temporaries per tile (default ``knobs.DEFAULT_TILE_BYTES``).
         filtered: an already filtered C2 (e.g. after learned consensus), kept whole.
         top_k: cells kept per row and column (default ``knobs.TOP_K``).
+        workspace: memory kept between matches; the whole C2 is built in its buffer, and
+            the tiled mode hands the buffer back (``xres.model.workspace``).
     """
     tile_bytes = knobs.DEFAULT_TILE_BYTES if tile_bytes is None else tile_bytes
     _, _, ha, wa = coarse_A.shape
@@ -199,9 +203,12 @@ def coarse_stats(
     # fewer cells than GEMM_ROWS: C2 is small, and its own product is not one of large
     # products' kernel, so no entry is rebuilt (``gemm``)
     if la * lb * elem + 4 * rows_per_tile * lb * elem <= budget_bytes or min(la, lb) < GEMM_ROWS:
-        full = correlation_4d(coarse_A, coarse_B).view(la, lb)  # the reference's product
+        out = None if workspace is None else workspace.take(la * lb, fa.dtype, fa.device)
+        full = correlation_4d(coarse_A, coarse_B, out=out).view(la, lb)  # the reference's product
         stats.mode = CoarseMode.IN_PLACE
     else:
+        if workspace is not None:
+            workspace.release()  # a held buffer the tiled mode would not use
         full = None
         stats.mode = CoarseMode.TILED
         # a GEMM of few rows is slow (124 rows took 1.45x a whole product's time per row at
