@@ -3,6 +3,7 @@ device runs (``CPU_KERNELS = False``, the GPU's path, run here on the CPU)."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from conftest import assert_same_bits
@@ -157,3 +158,55 @@ def test_what_the_kernels_do_not_take_goes_to_the_torch_passes(features):
         assert not fast.coarse._fused(a.half()) and fast.coarse._fused(a)
     else:
         assert not fast.coarse._fused(a[..., :0])
+
+
+# -- the integer maxima over float bits (``kernels``: vectorised, the same values) ----------
+SPECIAL = [-3.0e38, -1.0, -1e-45, -0.0, 0.0, 1e-45, 0.5, 1.0, 3.0e38]
+
+
+def test_keys_order_the_floats():
+    from xres.model.fast import kernels
+
+    values = np.array(SPECIAL, np.float32)
+    keys = [kernels._key(np.int32(b)) for b in values.view(np.int32)]
+    assert keys == sorted(keys) and len(set(keys)) == len(keys)  # -0 below +0
+    assert [kernels._key(k) for k in keys] == list(values.view(np.int32))  # its own inverse
+
+
+@pytest.mark.parametrize(
+    "row, want",
+    [
+        ([0.25, -1.0, 0.75, 0.5], 0.75),
+        ([-2.0, -0.5, -1.0], -0.5),
+        ([-0.0, 0.0, -1.0], 0.0),  # +0 is the max of the two zeros, whatever their order
+        ([0.0, -0.0], 0.0),
+        ([-0.0, -1.0], -0.0),
+        ([], float(np.float32(-3.0e38))),  # LOWEST: the start of every maximum
+        (list(np.linspace(-1, 1, 101)), 1.0),
+    ],
+)
+def test_row_max_on_the_bits(row, want):
+    from xres.model.fast import kernels
+
+    got = kernels._row_max(np.array(row, np.float32))
+    assert np.float32(got).tobytes() == np.float32(want).tobytes()
+
+
+@pytest.mark.parametrize("m", [0, 1, 15, 16, 17, 33, 2048])
+@pytest.mark.parametrize("strip", [16, 5, 3])
+def test_strip_and_column_maxima_on_the_bits(m, strip):
+    from xres.model.fast import kernels
+
+    g = np.random.default_rng(m + strip)
+    row = g.choice(np.array(SPECIAL + [-0.25, 0.125], np.float32), m).astype(np.float32)
+    strips = np.full(-(-m // strip), np.nan, np.float32)
+    kernels._strip_abs_max(row, strip, strips)
+    want = [np.abs(row[t * strip : (t + 1) * strip]).max() for t in range(len(strips))]
+    assert strips.tobytes() == np.array(want, np.float32).tobytes()
+    col = g.choice(np.array(SPECIAL, np.float32), m).astype(np.float32)
+    col_abs = np.abs(col)
+    kernels._abs_column_max(row, col_abs)
+    assert col_abs.tobytes() == np.maximum(np.abs(col), np.abs(row)).tobytes()
+    out = np.empty_like(col)
+    kernels._column_max(row, col, out)
+    assert np.array_equal(out, np.maximum(col, row))

@@ -10,8 +10,9 @@ What stays the same: every float32 value the torch passes compute, bit for bit. 
 filter runs the same operations in the same order (``coarse.mm_block``); the numba flags
 ``nnan``, ``ninf`` and ``nsz`` only let the compiler assume finite values, which no finite
 result depends on (the features are checked finite before any match), and ``reassoc`` is set
-only on the reductions where the order cannot change a result (maxima) or where it is not
-the torch path's anyway (float64 sums: see below). No ``contract`` (FMA) or reciprocal.
+only on the float64 sums, whose order is not the torch path's anyway (see below). No
+``contract`` (FMA) or reciprocal. The maxima are integer maxima over the floats' bits (the
+row reductions below: why), the same values; of a +0 and a -0 at the top, +0 is the max.
 
 What differs: the float64 row and column sums of C2 add the same float32 values in another
 order (vector lanes, as wide as the CPU's: another CPU may round their last bits otherwise),
@@ -34,19 +35,54 @@ import numpy as np
 from numba import njit, prange
 
 EXACT = {"nnan", "ninf", "nsz"}  # assume finite values: changes no finite result
-REDUCE = EXACT | {"reassoc"}  # vectorised maxima (exact in any order) and float64 sums
+REDUCE = EXACT | {"reassoc"}  # vectorised float64 sums
 LOWEST = np.float32(-3.0e38)  # below any entry of C (|C| <= 1): a finite start for maxima
 COLUMNS = 2048  # columns per segment of the summaries (fixed: the row sums add per segment)
 COLUMN_TASK = 64  # B cells per task of ``column_tops``
 
 
-# -- row reductions (reassoc: vectorised) ---------------------------------------------------
-@njit(cache=True, fastmath=REDUCE)
+# -- row reductions (vectorised) ---------------------------------------------------------
+# LLVM as numba drives it vectorises no float max, neither a reduction (it would need a
+# function attribute numba does not set) nor an elementwise max stored back in place (it
+# becomes a masked store, ``vmaskmovps``, slow on AMD CPUs): 7 to 11 GB/s from cache. So the
+# maxima here are integer ones over the floats' bits, which it vectorises (15 to 24 GB/s):
+# ``_key`` maps float32 bits to int32 in the floats' order, and |v|'s bits (the sign bit
+# cleared) are already in that order. The one difference from a float comparison: -0 ranks
+# below +0, where a float max keeps whichever zero it met first (an order no vectorised max
+# keeps either); every value is the same.
+SIGN_OFF = np.int32(0x7FFFFFFF)
+WIDE_STRIP = 16  # the strip (``knobs.STRIP``) whose maxima are compiled for its width
+
+
+@njit(cache=True, inline="always")
+def _key(bits):
+    """int32 key of float32 bits (not NaN), ordered as the floats: negative floats have the
+    magnitude bits flipped. Its own inverse."""
+    return bits ^ ((bits >> 31) & SIGN_OFF)
+
+
+@njit(cache=True, inline="always")
+def _float_of(bits):
+    """The float32 whose bits are the int32 ``bits``."""
+    return np.int32(bits).view(np.float32)
+
+
+def _key_of(value: float) -> np.int32:
+    bits = np.array([value], np.float32).view(np.int32)[0]
+    return np.int32(bits ^ ((bits >> 31) & SIGN_OFF))
+
+
+LOWEST_KEY = _key_of(LOWEST)
+
+
+@njit(cache=True)
 def _row_max(row):
-    best = LOWEST
-    for j in range(row.shape[0]):
-        best = max(best, row[j])
-    return best
+    """max(LOWEST, the row's values)."""
+    bits = row.view(np.int32)
+    best = LOWEST_KEY
+    for j in range(bits.shape[0]):
+        best = max(best, _key(bits[j]))
+    return _float_of(_key(best))
 
 
 @njit(cache=True, fastmath=REDUCE)
@@ -57,12 +93,32 @@ def _row_sum(row):
     return total
 
 
-@njit(cache=True, fastmath=REDUCE)
-def _abs_max(values):
-    best = np.float32(0.0)
-    for j in range(values.shape[0]):
-        best = max(best, abs(values[j]))
-    return best
+@njit(cache=True)
+def _strip_abs_max(values, strip, out):
+    """out[t] = max(+0, the |v| of values[t * strip : (t + 1) * strip]), on the bits: |v|'s
+    bits are v's with the sign bit cleared, and in the order of the |v| as int32."""
+    bits, out_bits = values.view(np.int32), out.view(np.int32)
+    m = bits.shape[0]
+    whole = m // strip if strip == WIDE_STRIP else 0
+    for t in range(whole):  # a constant trip count: unrolled into vector maxima
+        best = np.int32(0)
+        for k in range(WIDE_STRIP):
+            best = max(best, bits[t * WIDE_STRIP + k] & SIGN_OFF)
+        out_bits[t] = best
+    for t in range(whole, out_bits.shape[0]):
+        best = np.int32(0)
+        for j in range(t * strip, min(m, (t + 1) * strip)):
+            best = max(best, bits[j] & SIGN_OFF)
+        out_bits[t] = best
+
+
+@njit(cache=True, fastmath=EXACT)
+def _column_max(row, src, dst):
+    """dst = max(src, row) elementwise (three distinct arrays: stored whole, not masked)."""
+    for j in range(row.shape[0]):
+        v = row[j]
+        p = src[j]
+        dst[j] = v if v > p else p
 
 
 @njit(cache=True, fastmath=EXACT)
@@ -128,6 +184,15 @@ def column_tops(full, col_strip, strip, chunk, top_v, top_i):
                     size = _insert(vals, idx, size, abs(full[a, b]), a)
 
 
+@njit(cache=True)
+def _abs_column_max(row, col_max):
+    """col_max = max(col_max, |row|) elementwise, on the bits (``_strip_abs_max``): an
+    integer max in place is stored whole, a float one would be a masked store."""
+    bits, out = row.view(np.int32), col_max.view(np.int32)
+    for j in range(bits.shape[0]):
+        out[j] = max(out[j], bits[j] & SIGN_OFF)
+
+
 # -- the passes -----------------------------------------------------------------------------
 @njit(cache=True, fastmath=EXACT, inline="always")
 def _filter_row(row, row_eps, col_eps):
@@ -152,17 +217,24 @@ def maxima(c, filtered, row_eps, col_eps, row_max, col_part):
     n, m = c.shape
     bands = col_part.shape[0]
     for t in prange(bands):
-        part = col_part[t]
+        # the column maxima go back and forth between the band's row of col_part and a
+        # spare one (``_column_max``: a max stored in place would be a masked store)
+        part, spare = col_part[t], np.empty(m, np.float32)
         for j in range(m):
             part[j] = LOWEST
+        rows = 0
         for i in range(t * n // bands, (t + 1) * n // bands):
             row = c[i]
             if filtered:
                 _filter_row(row, row_eps[i], col_eps)
-            for j in range(m):
-                v = row[j]
-                part[j] = v if v > part[j] else part[j]
+            if rows % 2 == 0:
+                _column_max(row, part, spare)
+            else:
+                _column_max(row, spare, part)
+            rows += 1
             row_max[i] = _row_max(row)
+        if rows % 2 == 1:
+            part[:] = spare
 
 
 @njit(parallel=True, cache=True, fastmath=EXACT)
@@ -213,16 +285,13 @@ def summaries(
                 row = c[i, j0:j1]
                 if filtered:
                     _filter_row(row, row_eps[i], col_eps[j0:j1])
+                _abs_column_max(row, seg_max)
                 for j in range(j1 - j0):
-                    v = row[j]
-                    a = abs(v)
-                    seg_max[j] = a if a > seg_max[j] else seg_max[j]
-                    seg_sum[j] += np.float64(v)
+                    seg_sum[j] += np.float64(row[j])
                 row_max[i] = max(row_max[i], _row_max(row))
                 row_sum[i] += _row_sum(row)
                 strips = row_strip[i, j0 // strip : (j1 + strip - 1) // strip]
-                for t in range(strips.shape[0]):
-                    strips[t] = _abs_max(row[t * strip : min(j1 - j0, (t + 1) * strip)])
+                _strip_abs_max(row, strip, strips)
                 sizes[i - s0] = _row_top(row, j0, strips, strip, top_v[i], top_i[i], sizes[i - s0])
 
 
