@@ -68,6 +68,7 @@ def _float_of(bits):
 
 
 def _key_of(value: float) -> np.int32:
+    """``_key`` of a float32 value, in Python (the start of the row maxima)."""
     bits = np.array([value], np.float32).view(np.int32)[0]
     return np.int32(bits ^ ((bits >> 31) & SIGN_OFF))
 
