@@ -39,11 +39,12 @@ class Workspace:
         device = torch.device(device)
         if device.type != "cpu":
             return torch.empty(numel, dtype=dtype, device=device)
-        buffer = self._buffer
-        if buffer is None or buffer.dtype != dtype or buffer.numel() < numel:
-            self._buffer = buffer = None
-            buffer = self._buffer = torch.empty(numel, dtype=dtype)
-        return buffer[:numel]
+        held = self._buffer
+        if held is None or held.dtype != dtype or held.numel() < numel:
+            del held
+            self._buffer = None  # the old buffer is freed before the new one is made
+            self._buffer = torch.empty(numel, dtype=dtype)
+        return self._buffer[:numel]
 
     def release(self) -> None:
         """Hand the buffer back (a match that will not use it: the tiled mode)."""
