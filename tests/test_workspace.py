@@ -18,7 +18,13 @@ from xres.model.correlation import correlation_4d, l2_normalise
 from xres.model.fast.coarse import CoarseMode
 from xres.model.matcher import match_pair
 from xres.model.resize import resized_shape
-from xres.model.workspace import Workspace
+from xres.model.workspace import (
+    COLUMN_STRIPS,
+    CORRELATION,
+    ROW_STRIPS,
+    Workspace,
+    empty,
+)
 
 
 def _coarse(seed, ha=5, wa=6, hb=4, wb=7, c=8):
@@ -58,6 +64,29 @@ def test_nothing_is_held_off_the_cpu_nor_after_release():
     assert ws.nbytes == 0
 
 
+def test_slots_hold_their_own_buffers_and_release_one_or_all():
+    ws = Workspace()
+    one = ws.take(100, torch.float32, "cpu")
+    two = ws.take(50, torch.float32, "cpu", ROW_STRIPS)
+    assert one.data_ptr() != two.data_ptr()
+    assert ws.take(100, torch.float32, "cpu", CORRELATION).data_ptr() == one.data_ptr()
+    assert (ws.nbytes_of(CORRELATION), ws.nbytes_of(ROW_STRIPS), ws.nbytes) == (400, 200, 600)
+    ws.release(CORRELATION)
+    assert (ws.nbytes_of(CORRELATION), ws.nbytes) == (0, 200)
+    assert ws.take(50, torch.float32, "cpu", ROW_STRIPS).data_ptr() == two.data_ptr()
+    ws.release()
+    assert ws.nbytes == 0
+
+
+def test_empty_takes_a_slot_or_a_new_tensor():
+    ws = Workspace()
+    held = empty(ws, COLUMN_STRIPS, 3, 4)
+    assert held.shape == (3, 4) and held.dtype == torch.float32 and held.is_contiguous()
+    assert ws.nbytes_of(COLUMN_STRIPS) == 48
+    assert empty(ws, COLUMN_STRIPS, 2, 5).data_ptr() == held.data_ptr()
+    assert empty(None, COLUMN_STRIPS, 2, 5).shape == (2, 5)
+
+
 def test_correlation_into_a_buffer_has_the_products_bits():
     a, b = _coarse(0, c=64)
     out = torch.full((5 * 6 * 4 * 7 + 3,), float("nan"))[:-3]  # a view, stale contents
@@ -87,18 +116,25 @@ def test_coarse_stats_in_a_workspace_have_the_same_bits(budget):
                 assert_same_bits(getattr(got, name), getattr(want, name))
         if got.mode is CoarseMode.IN_PLACE:
             assert_same_bits(got.full, want.full)
-            assert ws.nbytes == got.full.numel() * 4
+            assert ws.nbytes_of(CORRELATION) == got.full.numel() * 4
         else:
-            assert ws.nbytes == 0
+            assert ws.nbytes_of(CORRELATION) == 0
+        # the strip maxima are in their slots in either mode, the same memory each time
+        for slot, strips in ((ROW_STRIPS, got.row_strip), (COLUMN_STRIPS, got.col_strip)):
+            assert ws.nbytes_of(slot) == strips.numel() * 4
+            assert (
+                strips.data_ptr() == ws.take(strips.numel(), torch.float32, "cpu", slot).data_ptr()
+            )
 
 
 def test_the_tiled_mode_hands_a_held_buffer_back():
     ws = Workspace()
     a, b = _coarse(1, 8, 8, 8, 8)  # at least GEMM_ROWS cells, so that a tiny budget tiles
     assert fast.coarse_stats(a, b, 1 << 30, workspace=ws).mode is CoarseMode.IN_PLACE
-    assert ws.nbytes == 64 * 64 * 4
+    assert ws.nbytes_of(CORRELATION) == 64 * 64 * 4
     assert fast.coarse_stats(a, b, 0, workspace=ws).mode is CoarseMode.TILED
-    assert ws.nbytes == 0
+    assert ws.nbytes_of(CORRELATION) == 0
+    assert ws.nbytes == ws.nbytes_of(ROW_STRIPS) + ws.nbytes_of(COLUMN_STRIPS) > 0
 
 
 def test_the_default_budget_counts_the_held_buffer_as_free(monkeypatch):
@@ -156,7 +192,9 @@ def test_the_method_keeps_the_buffer_between_pairs(official_dir):
     one = method.match(a, b, 320, 500)
     held = method.held_bytes
     h, w = resized_shape(*a.shape[:2], 320)
-    assert held == ((h // 16) * (w // 16)) ** 2 * 4
+    cells = (h // 16) * (w // 16)
+    strips = -(-cells // fast.STRIP)  # the row and the column strip maxima
+    assert held == (cells * cells + 2 * cells * strips) * 4
     two = method.match(a, b, 320, 500)
     assert method.held_bytes == held
     assert np.array_equal(one.keypoints_A, two.keypoints_A)

@@ -36,7 +36,7 @@ from xres.model.correlation import correlation_4d
 from xres.model.fast import knobs
 from xres.model.fast.gemm import GEMM_ROWS, row_products
 from xres.model.mutual import MUTUAL_EPS
-from xres.model.workspace import Workspace
+from xres.model.workspace import COLUMN_STRIPS, CORRELATION, ROW_STRIPS, Workspace, empty
 
 
 class CoarseMode(enum.Enum):
@@ -170,8 +170,9 @@ def coarse_stats(
         tile_bytes: temporaries per tile (default ``knobs.DEFAULT_TILE_BYTES``).
         filtered: an already filtered C2 (e.g. after learned consensus), kept whole.
         top_k: cells kept per row and column (default ``knobs.TOP_K``).
-        workspace: memory kept between matches; the whole C2 is built in its buffer, and
-            the tiled mode hands the buffer back (``xres.model.workspace``).
+        workspace: memory kept between matches; the whole C2 is built in its buffer (the
+            tiled mode hands that one back), and on the CPU the strip maxima in theirs
+            (``xres.model.workspace``).
     """
     tile_bytes = knobs.DEFAULT_TILE_BYTES if tile_bytes is None else tile_bytes
     _, _, ha, wa = coarse_A.shape
@@ -192,7 +193,7 @@ def coarse_stats(
         stats.full = filtered.reshape(la, lb)
         stats.mode = CoarseMode.GIVEN
         if _fused(stats.full):
-            summaries = _FusedSummaries(stats, k)
+            summaries = _FusedSummaries(stats, k, workspace)
             for r0, block, eps in _fused_blocks(stats, stats.full, 0, tile_bytes):
                 summaries.add(r0, block, eps, filtered=False)
             summaries.finish()
@@ -208,7 +209,7 @@ def coarse_stats(
         stats.mode = CoarseMode.IN_PLACE
     else:
         if workspace is not None:
-            workspace.release()  # a held buffer the tiled mode would not use
+            workspace.release(CORRELATION)  # a held buffer the tiled mode would not use
         full = None
         stats.mode = CoarseMode.TILED
         # a GEMM of few rows is slow (124 rows took 1.45x a whole product's time per row at
@@ -217,7 +218,7 @@ def coarse_stats(
         room = budget_bytes // max(1, 3 * lb * elem)
         stats.gemm_rows = max(1, min(knobs.TILED_GEMM_ROWS, room) // rows_per_tile) * rows_per_tile
     if _fused(fa):
-        _fused_passes(stats, full, k, tile_bytes)
+        _fused_passes(stats, full, k, tile_bytes, workspace)
         return stats
     for level in (0, 1):
         max_row, max_col = fa.new_empty(la), fa.new_full((lb,), float("-inf"))
@@ -242,7 +243,9 @@ def _fused(features: torch.Tensor) -> bool:
     )
 
 
-def _fused_passes(stats: CoarseStats, full, k: int, tile_bytes: int) -> None:
+def _fused_passes(
+    stats: CoarseStats, full, k: int, tile_bytes: int, workspace: Workspace | None
+) -> None:
     """``coarse_stats``'s three passes, each block of rows read once per pass (``kernels``):
     the level's mutual filter, in place, and every statistic of the pass from each row."""
     from xres.model import jit
@@ -262,7 +265,7 @@ def _fused_passes(stats: CoarseStats, full, k: int, tile_bytes: int) -> None:
         setattr(stats, f"max{level}_row", max_row)
         setattr(stats, f"max{level}_col", max_col)
     stats.full = full
-    summaries = _FusedSummaries(stats, k)
+    summaries = _FusedSummaries(stats, k, workspace)
     for r0, block, eps in _fused_blocks(stats, full, 2, tile_bytes):
         summaries.add(r0, block, eps, filtered=True)
     summaries.finish()
@@ -302,7 +305,7 @@ class _FusedSummaries:
     fused kernel: the column sums of each strip of A in row order (a strip that a block
     boundary cuts carries its partial sum into the next block), then the strips in order."""
 
-    def __init__(self, stats: CoarseStats, k: int):
+    def __init__(self, stats: CoarseStats, k: int, workspace: Workspace | None = None):
         la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
         self.stats, self.k, self.la, self.lb = stats, k, la, lb
         self.count = min(k + 1, lb)
@@ -310,8 +313,9 @@ class _FusedSummaries:
         stats.row_sum = torch.empty(la, dtype=torch.float64)
         stats.row_top = torch.empty(la, k, dtype=torch.long)
         stats.row_bound = torch.zeros(la)
-        stats.row_strip = torch.empty(la, -(-lb // knobs.STRIP))
-        self.col_strip = _StripRows(-(-la // knobs.STRIP), lb, torch.device("cpu"))
+        # written whole, the column strips block by block (the workspace: no new pages)
+        stats.row_strip = empty(workspace, ROW_STRIPS, la, -(-lb // knobs.STRIP))
+        self.col_strip = empty(workspace, COLUMN_STRIPS, lb, -(-la // knobs.STRIP))
         self.col_sum = torch.zeros(lb, dtype=torch.float64)
         self.carry = None  # the partial column sums of a strip the last block began
         self.buffers = None  # per block: column maxima and sums per strip of A, top lists
@@ -355,7 +359,9 @@ class _FusedSummaries:
         stats.row_top[r0:r1] = top_i[:, : self.k]
         if self.lb > self.k:
             stats.row_bound[r0:r1] = top_v[:, self.k]
-        self.col_strip.merge(first, col_max)
+        kernels.strips_to_columns(
+            jit.as_numpy(self.col_strip), first, jit.as_numpy(col_max), carried
+        )
         done = strips if r1 % strip == 0 or r1 == self.la else strips - 1
         kernels.add_rows(jit.as_numpy(self.col_sum), jit.as_numpy(col_part), done)
         self.carry = col_part[done].clone() if done < strips else None
@@ -363,7 +369,7 @@ class _FusedSummaries:
     def finish(self) -> None:
         stats = self.stats
         stats.col_sum = self.col_sum
-        stats.col_strip = self.col_strip.transposed()
+        stats.col_strip = self.col_strip
         if stats.full is None:  # rebuilt strip by strip from the features
             stats.col_top, stats.col_bound = _column_tops(stats, self.k)
             return

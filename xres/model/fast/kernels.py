@@ -296,6 +296,27 @@ def summaries(
                 sizes[i - s0] = _row_top(row, j0, strips, strip, top_v[i], top_i[i], sizes[i - s0])
 
 
+@njit(parallel=True, cache=True)
+def strips_to_columns(col_strip, first, part, carried):
+    """col_strip[b, first + q] = part[q, b] for a block's strips of A (part (strips, lb),
+    col_strip (lb, strips of A)): the layout the search reads, written as each block ends
+    (no copy of the whole). Where ``carried`` the block's first strip began in the block
+    before, and the two halves' maxima are merged (both >= 0: |C2|). In tasks of
+    ``COLUMN_TASK`` B cells, each writing whole runs of its rows while they are in cache."""
+    strips, lb = part.shape
+    for task in prange((lb + COLUMN_TASK - 1) // COLUMN_TASK):
+        b0 = task * COLUMN_TASK
+        b1 = min(lb, b0 + COLUMN_TASK)
+        for q in range(strips):
+            t = first + q
+            if q == 0 and carried:
+                for b in range(b0, b1):
+                    col_strip[b, t] = max(col_strip[b, t], part[q, b])
+            else:
+                for b in range(b0, b1):
+                    col_strip[b, t] = part[q, b]
+
+
 @njit(cache=True)
 def add_rows(total, parts, count):
     """total += parts[0] + ... in order (float64, one row at a time: a fixed order)."""
