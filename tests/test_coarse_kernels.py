@@ -210,3 +210,29 @@ def test_strip_and_column_maxima_on_the_bits(m, strip):
     out = np.empty_like(col)
     kernels._column_max(row, col, out)
     assert np.array_equal(out, np.maximum(col, row))
+
+
+@pytest.mark.parametrize(
+    "strips,lb,first,carried",
+    [
+        (1, 1, 0, False),  # one value
+        (3, 200, 0, False),  # more B cells than one task (COLUMN_TASK): several tasks
+        (3, 200, 2, True),  # the first strip began in the block before: merged by max
+        (5, 63, 4, False),  # a later block, its first strip its own
+        (1, 130, 6, True),  # a block inside one strip
+    ],
+)
+def test_strips_to_columns_writes_the_search_layout(strips, lb, first, carried):
+    from xres.model.fast import kernels
+
+    g = np.random.default_rng(strips * lb + first)
+    total = first + strips + 2
+    before = np.abs(g.standard_normal((lb, total))).astype(np.float32)
+    part = np.abs(g.standard_normal((strips, lb))).astype(np.float32)
+    got = before.copy()
+    kernels.strips_to_columns(got, first, part, carried)
+    want = before.copy()
+    want[:, first : first + strips] = part.T
+    if carried:
+        want[:, first] = np.maximum(before[:, first], part[0])
+    assert got.tobytes() == want.tobytes()  # the other columns untouched
