@@ -117,14 +117,13 @@ def test_coarse_stats_in_a_workspace_have_the_same_bits(budget):
         if got.mode is CoarseMode.IN_PLACE:
             assert_same_bits(got.full, want.full)
             assert ws.nbytes_of(CORRELATION) == got.full.numel() * 4
-        else:
-            assert ws.nbytes_of(CORRELATION) == 0
-        # the strip maxima are in their slots in either mode, the same memory each time
-        for slot, strips in ((ROW_STRIPS, got.row_strip), (COLUMN_STRIPS, got.col_strip)):
-            assert ws.nbytes_of(slot) == strips.numel() * 4
-            assert (
-                strips.data_ptr() == ws.take(strips.numel(), torch.float32, "cpu", slot).data_ptr()
-            )
+            # the strip maxima in their slots, the same memory each time
+            for slot, strips in ((ROW_STRIPS, got.row_strip), (COLUMN_STRIPS, got.col_strip)):
+                assert ws.nbytes_of(slot) == strips.numel() * 4
+                taken = ws.take(strips.numel(), torch.float32, "cpu", slot)
+                assert strips.data_ptr() == taken.data_ptr()
+        else:  # the tiled mode, for little memory, holds nothing between pairs
+            assert ws.nbytes == 0
 
 
 def test_the_tiled_mode_hands_a_held_buffer_back():
@@ -133,8 +132,7 @@ def test_the_tiled_mode_hands_a_held_buffer_back():
     assert fast.coarse_stats(a, b, 1 << 30, workspace=ws).mode is CoarseMode.IN_PLACE
     assert ws.nbytes_of(CORRELATION) == 64 * 64 * 4
     assert fast.coarse_stats(a, b, 0, workspace=ws).mode is CoarseMode.TILED
-    assert ws.nbytes_of(CORRELATION) == 0
-    assert ws.nbytes == ws.nbytes_of(ROW_STRIPS) + ws.nbytes_of(COLUMN_STRIPS) > 0
+    assert ws.nbytes == 0
 
 
 def test_the_default_budget_counts_the_held_buffer_as_free(monkeypatch):

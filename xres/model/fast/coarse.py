@@ -36,7 +36,7 @@ from xres.model.correlation import correlation_4d
 from xres.model.fast import knobs
 from xres.model.fast.gemm import GEMM_ROWS, row_products
 from xres.model.mutual import MUTUAL_EPS
-from xres.model.workspace import COLUMN_STRIPS, CORRELATION, ROW_STRIPS, Workspace, empty
+from xres.model.workspace import COLUMN_STRIPS, ROW_STRIPS, Workspace, empty
 
 
 class CoarseMode(enum.Enum):
@@ -170,9 +170,9 @@ def coarse_stats(
         tile_bytes: temporaries per tile (default ``knobs.DEFAULT_TILE_BYTES``).
         filtered: an already filtered C2 (e.g. after learned consensus), kept whole.
         top_k: cells kept per row and column (default ``knobs.TOP_K``).
-        workspace: memory kept between matches; the whole C2 is built in its buffer (the
-            tiled mode hands that one back), and on the CPU the strip maxima in theirs
-            (``xres.model.workspace``).
+        workspace: memory kept between matches; the whole C2 is built in its buffer, and
+            on the CPU its strip maxima in theirs (``xres.model.workspace``). The tiled
+            mode hands every buffer back and keeps none.
     """
     tile_bytes = knobs.DEFAULT_TILE_BYTES if tile_bytes is None else tile_bytes
     _, _, ha, wa = coarse_A.shape
@@ -209,7 +209,11 @@ def coarse_stats(
         stats.mode = CoarseMode.IN_PLACE
     else:
         if workspace is not None:
-            workspace.release(CORRELATION)  # a held buffer the tiled mode would not use
+            # the tiled mode is for little memory: it holds nothing between pairs (held
+            # strips would sit beside the next pair's backbone: +460 MB of peak RSS at
+            # 3840 px with a 2 GB budget)
+            workspace.release()
+            workspace = None
         full = None
         stats.mode = CoarseMode.TILED
         # a GEMM of few rows is slow (124 rows took 1.45x a whole product's time per row at
