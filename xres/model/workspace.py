@@ -7,8 +7,9 @@ about 0.45 s for C0 at 3840 px on a machine that has them at hand, and 1.5 to 5 
 virtual machine whose balloon driver has handed the freed pages back to its host
 (``benchmarks/bench_first_touch.py``). Writing each pair's C0 into the previous pair's buffer
 skips that. The product and its bits are the same (the same GEMM into the same layout).
-The strip maxima (two tensors of 467 MB at 3840 px) are written once per match too, in either
-mode: they are kept in their own slots.
+The strip maxima (two tensors of 467 MB at 3840 px) are written once per match too: in the
+in-memory mode they are kept in their own slots. The tiled mode, for little memory, keeps
+nothing between pairs.
 
 On other devices the workspace holds nothing: torch's CUDA caching allocator already keeps
 freed blocks for the next tensor of that size.
@@ -29,7 +30,7 @@ class Workspace:
     ``take`` hands out a view of a slot's buffer; its caller must be done with that view
     before the next ``take`` of that slot (one match at a time, as a sweep's method matches
     its pairs). The slots in use: ``CORRELATION`` (C2, kept whole) and ``ROW_STRIPS`` /
-    ``COLUMN_STRIPS`` (its strip maxima, 1/16 of it each, kept in either mode).
+    ``COLUMN_STRIPS`` (its strip maxima, 1/16 of it each).
     """
 
     def __init__(self) -> None:
@@ -66,8 +67,8 @@ class Workspace:
         return self._buffers[slot][:numel]
 
     def release(self, slot: str | None = None) -> None:
-        """Hand one slot's buffer back (the tiled mode does not use the correlation's), or
-        every slot's (None)."""
+        """Hand one slot's buffer back, or every slot's (None: the tiled mode,
+        ``forget_features``)."""
         if slot is None:
             self._buffers.clear()
         else:
