@@ -17,6 +17,8 @@ freed blocks for the next tensor of that size.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 CORRELATION = "correlation"
@@ -80,7 +82,4 @@ def empty(workspace: Workspace | None, slot: str, *shape: int) -> torch.Tensor:
     where there is one."""
     if workspace is None:
         return torch.empty(*shape)
-    numel = 1
-    for size in shape:
-        numel *= size
-    return workspace.take(numel, torch.float32, "cpu", slot).view(*shape)
+    return workspace.take(math.prod(shape), torch.float32, "cpu", slot).view(*shape)
