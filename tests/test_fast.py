@@ -169,6 +169,7 @@ def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, probe, d
     monkeypatch.setattr(fast, "TIGHTEN_SHARE", tighten)
     monkeypatch.setattr(fast, "NEEDED_BLOCK", 5)
     monkeypatch.setattr(fast, "FULL_CHUNK_GROUPS", 2)
+    monkeypatch.setattr(fast, "SHARED_ROW_CHUNKS", 3)  # (tiled) rows rebuilt for 6 groups
     monkeypatch.setattr(fast, "PROBE_UNION", probe)  # 0: every block probes first
     monkeypatch.setattr(fast, "STRIP", 3)  # strips of 3 cells, across rows of the grid
     for seed in range(3):
@@ -440,8 +441,12 @@ def test_equal_scores_keep_query_order():
 
 @pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
 @pytest.mark.parametrize("seed", range(2))
-def test_step_two_never_drops_a_pair_that_reaches_the_threshold(monkeypatch, budget, seed):
+@pytest.mark.parametrize("chunks", [1, 3])
+def test_step_two_never_drops_a_pair_that_reaches_the_threshold(monkeypatch, budget, seed, chunks):
     monkeypatch.setattr(fast, "GROUP_ROUNDS", 1)  # many queries left to step 2
+    # chunks of 2 groups, whose reverse bounds read rows rebuilt for 1 or 3 chunks (tiled)
+    monkeypatch.setattr(fast, "FULL_CHUNK_GROUPS", 2)
+    monkeypatch.setattr(fast, "SHARED_ROW_CHUNKS", chunks)
     stats, (fine_A, fine_B), q, to_B, mutual, _, total = _dense_pairs(seed, budget)
     search = fast.StagedSearch(stats, fine_A, fine_B, q, 4)
     _, _, open_ = search.first()
@@ -639,6 +644,13 @@ def test_rebuilt_c2_entries_have_the_whole_tensors_bits(monkeypatch, strip, gemm
         assert_same_bits(fast.c2_shared(tiled, corners, shared), table[corners][:, :, shared])
     assert_same_bits(fast.c2_rows(tiled, corners[0]), table[corners[0]])
     assert_same_bits(fast.c2_rows(tiled, cells[0], False), table.t()[cells[0]])
+    # the rows of several chunks' corners, rebuilt in one product (``SharedRows``) and read
+    # by one chunk's corners as a block, and as entries per query (its own cells)
+    for stats in (tiled, whole):
+        rows = fast.SharedRows(stats, corners[:40])
+        assert_same_bits(rows.block(corners[5:9], most), table[corners[5:9]][:, :, most])
+        own = corners[:40, :1]
+        assert_same_bits(rows.entries(own, cells[:40]), table[own, cells[:40]])
     back = fast.c2_block(tiled.transposed(), cells[:, :4], corners)
     assert_same_bits(back, table.t()[cells[:, :4].unsqueeze(2), corners.unsqueeze(1)])
     for r0, r1 in ((0, 5), (400, la)):  # a tile of 5 rows, and the last, short one

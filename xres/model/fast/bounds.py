@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import torch
 
-from xres.model.fast.coarse import CoarseStats, c2_block, c2_shared
+from xres.model.fast.coarse import CoarseStats, c2_block
 from xres.model.fast.gemm import GEMM_ROWS as GEMM_ROWS
 from xres.model.masks import any_along
 from xres.model.reweight import ROW_EPS, bilinear_corners
@@ -323,31 +323,25 @@ class _Relevance:
             [cy * t.w + cx, cy * t.w + x1, y1 * t.w + cx, y1 * t.w + x1], dim=1
         )  # (L, 4)
 
-    def reverse(self, side, own: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    def reverse(self, shared, own: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         """(ng, m): the bound on b's map at each group's own cell ``own`` (ng,), for b in
-        each of ``cells`` (m,)."""
+        each of ``cells`` (m,); ``shared``: C2's rows there (``coarse.SharedRows``)."""
         m = cells.shape[0]
-        values = c2_shared(
-            side.stats, own.unsqueeze(1), self.corners[cells].reshape(-1)
-        ).float()  # (ng, 1, 4 m)
+        values = shared.block(own.unsqueeze(1), self.corners[cells].reshape(-1)).float()
         return values.abs().view(-1, m, 4).amax(dim=2).mul_(self.beta[cells])
 
-    def reachable(self, side, maps, reverse, need, val, idx, own) -> torch.Tensor:
+    def reachable(self, side, shared, maps, reverse, need, val, idx, own) -> torch.Tensor:
         """(n,) queries that may reach the threshold: ``|map| + reverse`` over their needed
         cells (maps, reverse, need (n, m)), or their best so far (val, flat index idx) plus
-        its cell's reverse bound (own (n,): their own source cells), reaches it (with
-        ``RELEVANCE_MARGIN``). A query that needs no cell is answered: it is kept."""
+        its cell's reverse bound (own (n,): their own source cells, whose C2 rows ``shared``
+        holds), reaches it (with ``RELEVANCE_MARGIN``). A query that needs no cell is
+        answered: it is kept."""
         t = side.target
         best_cell = ((idx // t.wf // self.ratio) * t.w + (idx % t.wf) // self.ratio).clamp(
             max=t.no_cell - 1
         )  # (a query with no best yet has val -inf)
-        at_best = (
-            c2_block(side.stats, own.unsqueeze(1), self.corners[best_cell])
-            .float()
-            .abs()
-            .amax(dim=2)
-            .squeeze(1)
-        )
+        at_best = shared.entries(own.unsqueeze(1), self.corners[best_cell]).float()
+        at_best = at_best.abs().amax(dim=1)
         bound = (maps.abs() + reverse).masked_fill_(~need, float("-inf")).amax(dim=1)
         bound = torch.maximum(bound, val + at_best * self.beta[best_cell])
         margin = max(RELEVANCE_MARGIN, side.margin)

@@ -9,10 +9,11 @@ Read in the order it runs:
 2. ``_summaries``: per A cell and per B cell, the row sum of C2, the ``TOP_K`` cells of
    largest |C2|, the (K+1)-th largest |C2| (a bound on all the others) and the max |C2| over
    each strip of ``STRIP`` consecutive cells of the other image;
-3. ``c2_block``, ``c2_shared``, ``c2_rows``: any entry of C2 on demand, read from the whole
-   tensor or rebuilt from the two coarse feature vectors and the stored maxima, with the
-   bits of the whole tensor's entry (products of at least ``GEMM_ROWS`` rows, ``gemm``), so
-   the tiled mode's matches and scores are the whole mode's.
+3. ``c2_block``, ``c2_shared``, ``c2_rows`` and a chunk's ``SharedRows``: any entry of C2 on
+   demand, read from the whole tensor or rebuilt from the two coarse feature vectors and the
+   stored maxima, with the bits of the whole tensor's entry (products of at least
+   ``GEMM_ROWS`` rows, ``gemm``), so the tiled mode's matches and scores are the whole
+   mode's.
 
 On the CPU in float32 the three passes run fused (``_fused_passes``, ``kernels``): each block
 of rows is read once per pass, filtered in place and summarised row by row while in cache;
@@ -741,6 +742,36 @@ def c2_shared(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) ->
             c = mm_block(c, max_row, getattr(stats, f"max{level}_col")[cells])
         return c[inverse]
     return _entries(stats.full, distinct.unsqueeze(1), cells.unsqueeze(0))[inverse]
+
+
+class SharedRows:
+    """The C2 rows of a few A cells (the corners of a chunk of groups), for the several reads
+    a chunk makes of them (``search._full_search``: its corner rows at the cells it keeps,
+    and the reverse bounds at its own cells). Read from C2 where it is kept whole; else each
+    distinct cell's row rebuilt once over every B cell (``c2_rows``: an entry has the bits
+    it has when rebuilt alone, ``gemm``), where each read rebuilt its own entries (at
+    3840 px with a 2 GB budget, the corner rows 6.0 s and the reverse bounds 7.4 s)."""
+
+    def __init__(self, stats: CoarseStats, cells: torch.Tensor):
+        self.stats, self.rows = stats, None
+        if stats.full is None:
+            self.cells = torch.unique(cells)  # sorted: a row is found by searchsorted
+            self.rows = c2_rows(stats, self.cells)
+
+    def block(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+        """C2 between A cells ``rows`` (n, k), each one of this object's, and the same B
+        cells ``cols`` (m,) for all: (n, k, m), each distinct row read once (``c2_shared``)."""
+        distinct, inverse = torch.unique(rows, return_inverse=True)
+        if self.rows is None:
+            return _entries(self.stats.full, distinct.unsqueeze(1), cols.unsqueeze(0))[inverse]
+        at = torch.searchsorted(self.cells, distinct)
+        return self.rows.index_select(0, at).index_select(1, cols)[inverse]
+
+    def entries(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+        """C2[rows, cols] for broadcastable A cells (each one of this object's) and B cells."""
+        if self.rows is None:
+            return _entries(self.stats.full, rows, cols)
+        return _entries(self.rows, torch.searchsorted(self.cells, rows.contiguous()), cols)
 
 
 def _products_with_cells(rows: torch.Tensor, targets: torch.Tensor, cells: torch.Tensor):

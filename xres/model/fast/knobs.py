@@ -27,6 +27,9 @@ GROUP_ROUNDS = 8  # rounds before the open queries go to step 2 (full search)
 
 # -- fine stage, step 2: the full search (search.py) ----------------------------------------
 FULL_CHUNK_GROUPS = 8  # groups at a time (few: their cells' union stays small)
+SHARED_ROW_CHUNKS = 8  # chunks whose corners' C2 rows one product rebuilds, where C2 is not
+# kept (a product of few rows costs a read of all of B's features: 32 rows took 16 ms at
+# 3840 px, 256 rows 80 ms); 44 MB of rows at 3840 px
 TIGHTEN_SHARE = 1 / 8  # the cosine bound too when |weight| leaves more than this share
 NEEDED_BLOCK = 64  # queries scored together over the union of their needed cells
 PROBE_UNION = 512  # a union of more needed cells than this is first probed (flat maps)

@@ -49,7 +49,7 @@ from xres.model.fast.bounds import (
     bound_margin,
     unit_roundoff,
 )
-from xres.model.fast.coarse import CoarseStats, c2_block, c2_shared, strip_cells
+from xres.model.fast.coarse import CoarseStats, SharedRows, c2_block, strip_cells
 from xres.model.fast.gemm import gemm_rows
 from xres.model.fast.grid import FineGrid
 from xres.model.masks import all_along, any_along
@@ -396,7 +396,10 @@ def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance
     val, idx = groups.padded(val, float("-inf")), groups.padded(idx, NO_INDEX)
     dropped = torch.zeros_like(groups.present)
     step = knobs.FULL_CHUNK_GROUPS
+    span = step * max(1, knobs.SHARED_ROW_CHUNKS)
     for g0 in range(0, groups.count, step):
+        if g0 % span == 0:  # the C2 rows of the next chunks' corners, rebuilt in one product
+            shared = SharedRows(side.stats, groups.corners[g0 : g0 + span])
         part = groups.subset(slice(g0, g0 + step))
         # every query j of a group has |map_j(t)| <= beta * max_k |C2_k(t)|, with
         # beta = max_j sum_k w_jk / |total_j|: a cell where that is beaten by the group's
@@ -408,7 +411,7 @@ def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance
         cells = _prune_strips(side, part, beta, lowest)
         if cells.numel() == 0:
             continue
-        cells, rows, kept = _prune_cells(side, part, beta, lowest, cells)
+        cells, rows, kept = _prune_cells(side, shared, part, beta, lowest, cells)
         if cells.numel() == 0:
             continue
         w = part.maps(rows)  # (ng, slots, m) exact map values
@@ -416,7 +419,7 @@ def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance
         w, v, i = w[g, s], val[g0 + g, s], idx[g0 + g, s]  # present queries only
         bound, need = _needed_by_weight(side, w, v, kept[g])
         if relevance is not None:
-            reach = _drop_irrelevant(side, relevance, part, cells, w, need, v, i, g)
+            reach = _drop_irrelevant(side, shared, relevance, part, cells, w, need, v, i, g)
             need &= reach.unsqueeze(1)
             dropped[g0 + g, s] = ~reach
         feats = part.features[g, s]
@@ -446,11 +449,11 @@ def _prune_strips(side: _Side, part: _Groups, beta, lowest) -> torch.Tensor:
     return strip_cells(_kept(lowest, strips, side.margin), side.target.no_cell)
 
 
-def _prune_cells(side: _Side, part: _Groups, beta, lowest, cells):
+def _prune_cells(side: _Side, shared: SharedRows, part: _Groups, beta, lowest, cells):
     """Stage b: of ``cells``, those whose corner-row maximum, times ``beta``, some group's
-    lowest best does not beat. Returns those cells (m,), the groups' corner rows of C2 there
-    (ng, 4, m) and which group keeps which (ng, m)."""
-    rows = c2_shared(side.stats, part.corners, cells).float()  # (ng, 4, m)
+    lowest best does not beat (``shared``: the chunk's C2 rows). Returns those cells (m,),
+    the groups' corner rows of C2 there (ng, 4, m) and which group keeps which (ng, m)."""
+    rows = shared.block(part.corners, cells).float()  # (ng, 4, m)
     kept = ~_beats(lowest, rows.abs().amax(dim=1).mul_(beta), side.margin)  # (ng, m)
     used = any_along(kept, 0)
     if not all_along(used):
@@ -465,12 +468,12 @@ def _needed_by_weight(side: _Side, maps, val, kept):
     return bound, ~_beats(val.unsqueeze(1), bound, side.margin) & kept
 
 
-def _drop_irrelevant(side: _Side, relevance: _Relevance, part: _Groups, cells, maps, need, v, i, g):
+def _drop_irrelevant(side: _Side, shared, relevance: _Relevance, part, cells, maps, need, v, i, g):
     """Stage d: which queries (n,) may still reach the top-N threshold (``_Relevance``); the
-    others need no cell."""
+    others need no cell. ``shared``: the chunk's C2 rows (its own cells are corners)."""
     own = part.corners[:, 0]  # each group's own source cell
-    reverse = relevance.reverse(side, own, cells)[g]
-    return relevance.reachable(side, maps, reverse, need, v, i, own[g])
+    reverse = relevance.reverse(shared, own, cells)[g]
+    return relevance.reachable(side, shared, maps, reverse, need, v, i, own[g])
 
 
 def _tighten_by_cosine(side: _Side, feats, cells, maps, val, bound, need):
