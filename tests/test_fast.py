@@ -637,20 +637,22 @@ def test_rebuilt_c2_entries_have_the_whole_tensors_bits(monkeypatch, strip, gemm
     assert_same_bits(block, table[corners.unsqueeze(2), cells.unsqueeze(1)])
     one = fast.c2_block(tiled, corners[:1], cells[:1, :1])
     assert_same_bits(one, table[corners[:1].unsqueeze(2), cells[:1, :1].unsqueeze(1)])
-    # shared targets: a few (gathered), and most of B's cells in any order (the product with
-    # every B cell, its columns picked)
-    most = torch.randperm(lb, generator=g)[: lb * 4 // 5]
-    for shared in (cells[0], most):
-        assert_same_bits(fast.c2_shared(tiled, corners, shared), table[corners][:, :, shared])
     assert_same_bits(fast.c2_rows(tiled, corners[0]), table[corners[0]])
     assert_same_bits(fast.c2_rows(tiled, cells[0], False), table.t()[cells[0]])
-    # the rows of several chunks' corners, rebuilt in one product (``SharedRows``) and read
-    # by one chunk's corners as a block, and as entries per query (its own cells)
+    # the rows of several chunks' corners, rebuilt in one product (``SharedRows``), read by
+    # all of them or by one chunk's corners as blocks over shared targets (a few; most of
+    # B's cells, in any order), and as entries per query (its own cells)
+    most = torch.randperm(lb, generator=g)[: lb * 4 // 5]
     for stats in (tiled, whole):
         rows = fast.SharedRows(stats, corners[:40])
+        for shared in (cells[0], most):
+            assert_same_bits(rows.block(corners[:40], shared), table[corners[:40]][:, :, shared])
         assert_same_bits(rows.block(corners[5:9], most), table[corners[5:9]][:, :, most])
         own = corners[:40, :1]
         assert_same_bits(rows.entries(own, cells[:40]), table[own, cells[:40]])
+    missing = corners[40:][~torch.isin(corners[40:, 0], corners[:40]), :1]
+    with pytest.raises(ValueError, match="not rebuilt"):  # a wrong row is never read
+        fast.SharedRows(tiled, corners[:40]).entries(missing, cells[40 : 40 + len(missing)])
     back = fast.c2_block(tiled.transposed(), cells[:, :4], corners)
     assert_same_bits(back, table.t()[cells[:, :4].unsqueeze(2), corners.unsqueeze(1)])
     for r0, r1 in ((0, 5), (400, la)):  # a tile of 5 rows, and the last, short one
@@ -709,7 +711,7 @@ def test_transposed_statistics_read_the_columns_of_c2(budget):
     cells = torch.tensor([[0, 29, 5], [11, 12, 13]])  # A cells
     expected = table.t()[corners.unsqueeze(2), cells.unsqueeze(1)]
     assert torch.allclose(fast.c2_block(seen_from_B, corners, cells), expected, rtol=1e-5)
-    shared = fast.c2_shared(seen_from_B, corners, cells[0])
+    shared = fast.SharedRows(seen_from_B, corners).block(corners, cells[0])
     assert torch.allclose(shared, table.t()[corners.unsqueeze(2), cells[0]], rtol=1e-5)
     assert torch.allclose(fast.c2_rows(stats, corners[0], False), table.t()[corners[0]], rtol=1e-5)
     assert torch.equal(seen_from_B.row_sum, stats.col_sum)

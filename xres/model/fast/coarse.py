@@ -9,11 +9,11 @@ Read in the order it runs:
 2. ``_summaries``: per A cell and per B cell, the row sum of C2, the ``TOP_K`` cells of
    largest |C2|, the (K+1)-th largest |C2| (a bound on all the others) and the max |C2| over
    each strip of ``STRIP`` consecutive cells of the other image;
-3. ``c2_block``, ``c2_shared``, ``c2_rows`` and a chunk's ``SharedRows``: any entry of C2 on
-   demand, read from the whole tensor or rebuilt from the two coarse feature vectors and the
-   stored maxima, with the bits of the whole tensor's entry (products of at least
-   ``GEMM_ROWS`` rows, ``gemm``), so the tiled mode's matches and scores are the whole
-   mode's.
+3. ``c2_block``, ``c2_rows`` and ``SharedRows`` (the rows a few chunks of the fine search
+   read): any entry of C2 on demand, read from the whole tensor or rebuilt from the two
+   coarse feature vectors and the stored maxima, with the bits of the whole tensor's entry
+   (products of at least ``GEMM_ROWS`` rows, ``gemm``), so the tiled mode's matches and
+   scores are the whole mode's.
 
 On the CPU in float32 the three passes run fused (``_fused_passes``, ``kernels``): each block
 of rows is read once per pass, filtered in place and summarised row by row while in cache;
@@ -729,28 +729,15 @@ def c2_pairs(stats: CoarseStats, rows: torch.Tensor, cols: torch.Tensor) -> torc
     return entries[inverse, rows % GEMM_ROWS]
 
 
-def c2_shared(stats: CoarseStats, corners: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-    """C2 between groups' corner cells (ng, 4) and the same target cells (m,) for all:
-    (ng, 4, m). Neighbouring groups share corners, so each distinct corner is read once with
-    C2 kept whole (the reads are scattered over a large tensor: they are the cost), or its
-    entries rebuilt once."""
-    distinct, inverse = torch.unique(corners, return_inverse=True)
-    if stats.full is None:  # each distinct corner's entries rebuilt once, in one product
-        c = _products_with_cells(stats.coarse_A[distinct], stats.coarse_B, cells)
-        for level in ("0", "1"):
-            max_row = getattr(stats, f"max{level}_row")[distinct]
-            c = mm_block(c, max_row, getattr(stats, f"max{level}_col")[cells])
-        return c[inverse]
-    return _entries(stats.full, distinct.unsqueeze(1), cells.unsqueeze(0))[inverse]
-
-
 class SharedRows:
-    """The C2 rows of a few A cells (the corners of a chunk of groups), for the several reads
-    a chunk makes of them (``search._full_search``: its corner rows at the cells it keeps,
-    and the reverse bounds at its own cells). Read from C2 where it is kept whole; else each
-    distinct cell's row rebuilt once over every B cell (``c2_rows``: an entry has the bits
-    it has when rebuilt alone, ``gemm``), where each read rebuilt its own entries (at
-    3840 px with a 2 GB budget, the corner rows 6.0 s and the reverse bounds 7.4 s)."""
+    """The C2 rows of a few A cells (the corners of a few chunks of groups), for the reads
+    the chunks make of them (``search._full_search``: each chunk's corner rows at the cells
+    it keeps, its reverse bounds and its best cells' entries at its own cells). Read from C2
+    where it is kept whole; else each distinct cell's row rebuilt once over every B cell, all
+    in one product (``c2_rows``: an entry has the bits it has when rebuilt alone, ``gemm``).
+    Rebuilt per read, the corner rows took 6.0 s and the reverse bounds 7.4 s at 3840 px
+    with a 2 GB budget: a product of few rows costs a read of all of B's features. Neighbouring
+    groups share corners, so with C2 whole too each distinct row is read once per block."""
 
     def __init__(self, stats: CoarseStats, cells: torch.Tensor):
         self.stats, self.rows = stats, None
@@ -760,29 +747,26 @@ class SharedRows:
 
     def block(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
         """C2 between A cells ``rows`` (n, k), each one of this object's, and the same B
-        cells ``cols`` (m,) for all: (n, k, m), each distinct row read once (``c2_shared``)."""
+        cells ``cols`` (m,) for all: (n, k, m), each distinct row read once (with C2 whole,
+        the reads are scattered over a large tensor: they are the cost)."""
         distinct, inverse = torch.unique(rows, return_inverse=True)
         if self.rows is None:
             return _entries(self.stats.full, distinct.unsqueeze(1), cols.unsqueeze(0))[inverse]
-        at = torch.searchsorted(self.cells, distinct)
-        return self.rows.index_select(0, at).index_select(1, cols)[inverse]
+        return self.rows.index_select(0, self._at(distinct)).index_select(1, cols)[inverse]
 
     def entries(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
         """C2[rows, cols] for broadcastable A cells (each one of this object's) and B cells."""
         if self.rows is None:
             return _entries(self.stats.full, rows, cols)
-        return _entries(self.rows, torch.searchsorted(self.cells, rows.contiguous()), cols)
+        return _entries(self.rows, self._at(rows), cols)
 
-
-def _products_with_cells(rows: torch.Tensor, targets: torch.Tensor, cells: torch.Tensor):
-    """``row_products(rows, targets[cells].t())`` (n, m). Where the cells are at least half of
-    the targets, the product is made with every target and the cells' columns are picked from
-    it: for a few rows, gathering the cells' features (44 MB for 43k cells at 3840 px) took
-    as long as the product. An entry does not depend on the product's other columns (``gemm``:
-    at least ``GEMM_ROWS`` rows and ``GEMM_COLUMNS`` columns), so the bits are the same."""
-    if 2 * cells.numel() < targets.shape[0]:
-        return row_products(rows, targets[cells].t())
-    return row_products(rows, targets.t()).index_select(1, cells)
+    def _at(self, cells: torch.Tensor) -> torch.Tensor:
+        """Positions of ``cells`` in ``self.cells``; a cell not there is an error (a wrong
+        row would be read silently)."""
+        at = torch.searchsorted(self.cells, cells.contiguous()).clamp_(max=len(self.cells) - 1)
+        if not torch.equal(self.cells[at], cells):
+            raise ValueError("SharedRows: a row was asked for that was not rebuilt")
+        return at
 
 
 def c2_rows(stats: CoarseStats, cells: torch.Tensor, source_is_A: bool = True) -> torch.Tensor:
