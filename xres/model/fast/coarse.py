@@ -776,7 +776,18 @@ def c2_rows(stats: CoarseStats, cells: torch.Tensor, source_is_A: bool = True) -
     if stats.full is not None:
         return stats.full[cells]
     c = row_products(stats.coarse_A[cells], stats.coarse_B.t())
+    fused = _fused(c)
+    if fused:
+        from xres.model import jit
+        from xres.model.fast import kernels
+
+        c = c.contiguous()
     for level in ("0", "1"):
         max_row, max_col = getattr(stats, f"max{level}_row"), getattr(stats, f"max{level}_col")
-        c = mm_block(c, max_row[cells], max_col)
+        if fused:  # in place, the bits of ``mm_block`` (``tests/test_coarse_kernels.py``);
+            # its temporaries took 1.6 s of the tiled fine stage at 3840 px
+            eps = (max_row[cells] + MUTUAL_EPS, max_col + MUTUAL_EPS)
+            kernels.filter_rows(jit.as_numpy(c), *(jit.as_numpy(t) for t in eps))
+        else:
+            c = mm_block(c, max_row[cells], max_col)
     return c
