@@ -750,23 +750,16 @@ class SharedRows:
         cells ``cols`` (m,) for all: (n, k, m), each distinct row read once (with C2 whole,
         the reads are scattered over a large tensor: they are the cost)."""
         distinct, inverse = torch.unique(rows, return_inverse=True)
-        if self.rows is None:
-            return _entries(self.stats.full, distinct.unsqueeze(1), cols.unsqueeze(0))[inverse]
-        return self.rows.index_select(0, self._at(distinct)).index_select(1, cols)[inverse]
+        return self.entries(distinct.unsqueeze(1), cols.unsqueeze(0))[inverse]
 
     def entries(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
         """C2[rows, cols] for broadcastable A cells (each one of this object's) and B cells."""
         if self.rows is None:
             return _entries(self.stats.full, rows, cols)
-        return _entries(self.rows, self._at(rows), cols)
-
-    def _at(self, cells: torch.Tensor) -> torch.Tensor:
-        """Positions of ``cells`` in ``self.cells``; a cell not there is an error (a wrong
-        row would be read silently)."""
-        at = torch.searchsorted(self.cells, cells.contiguous()).clamp_(max=len(self.cells) - 1)
-        if not torch.equal(self.cells[at], cells):
+        at = torch.searchsorted(self.cells, rows.contiguous()).clamp_(max=len(self.cells) - 1)
+        if not torch.equal(self.cells[at], rows):  # else a wrong row would be read silently
             raise ValueError("SharedRows: a row was asked for that was not rebuilt")
-        return at
+        return _entries(self.rows, at, cols)
 
 
 def c2_rows(stats: CoarseStats, cells: torch.Tensor, source_is_A: bool = True) -> torch.Tensor:
