@@ -16,7 +16,9 @@ Read in the order it runs:
    scores are the whole mode's.
 
 On the CPU in float32 the three passes run fused (``_fused_passes``, ``kernels``): each block
-of rows is read once per pass, filtered in place and summarised row by row while in cache;
+of rows is read once per pass, filtered in place and summarised row by row while in cache
+(where C2 is not kept, C1's maxima come from C0's strip maxima instead of a pass that would
+rebuild every block again: ``strip_search``);
 elsewhere (a GPU, fp16) each step is a torch kernel over a tile (``_level_tiles``,
 ``_summaries``). Both give the same float32 statistics bit for bit (``CPU_KERNELS`` picks;
 ``tests/test_coarse_kernels.py`` compares them).
@@ -159,7 +161,8 @@ def coarse_stats(
     the row maxima and the column maxima together, then the mutual filter of the next level
     (in place where C2 is kept whole), and in the last pass every summary of C2
     (``_Summaries``). Where C2 is not kept whole, each pass recomputes its tiles from the
-    coarse features (one GEMM per pass).
+    coarse features (one GEMM per pass), but for the fused CPU passes' pass 1, whose maxima
+    come from C0's strip maxima (``strip_search``, ``knobs.STRIP_SEARCH``).
 
     Args:
         coarse_A, coarse_B: (1, C, h, w) L2-normalised coarse features.
@@ -254,14 +257,25 @@ def _fused_passes(
     """``coarse_stats``'s three passes, each block of rows read once per pass (``kernels``):
     the level's mutual filter, in place, and every statistic of the pass from each row."""
     from xres.model import jit
-    from xres.model.fast import kernels
+    from xres.model.fast import kernels, strip_search
 
     la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
     bands = jit.threads()
     col_part = torch.empty(bands, lb)
+    # tiled: C1's maxima from C0's strip maxima, not from a third GEMM of the whole
+    strips = strip_search.C0Strips(la, lb) if full is None and knobs.STRIP_SEARCH else None
     for level in (0, 1):
+        if level == 1 and strips is not None:
+            stats.max1_row, stats.max1_col = strip_search.c1_maxima(
+                stats.coarse_A, stats.coarse_B, stats.max0_row, stats.max0_col, strips
+            )
+            strips = None  # 1/8 of C's size, not needed again
+            break
         max_row, max_col = torch.empty(la), torch.full((lb,), float("-inf"))
         for r0, block, eps in _fused_blocks(stats, full, level, tile_bytes):
+            if strips is not None:
+                strips.add(r0, block, max_row, max_col)
+                continue
             c, row_eps, col_eps, row_max = (
                 jit.as_numpy(t) for t in (block, *eps, max_row[r0 : r0 + block.shape[0]])
             )

@@ -323,3 +323,128 @@ def add_rows(total, parts, count):
     for q in range(count):
         for j in range(total.shape[0]):
             total[j] += parts[q, j]
+
+
+# -- C1's maxima without a pass over C1 (the tiled mode: ``strip_search``) ---------------------
+@njit(parallel=True, cache=True, fastmath=EXACT)
+def maxima_strips(c, r0, strip, row_max, row_strip, col_part, col_strip):
+    """``maxima`` of rows r0 .. r0 + n of C0 (c (n, m)), by strips of ``strip`` rows of A,
+    one strip per task, and the strip maxima of |C0| the strip search bounds C1 by: per row
+    its max (row_max (n,)) and the max |C0| of each strip of B cells (row_strip
+    (n, ceil(m / strip))); per strip of A met (row q: the q-th, the first one possibly begun
+    in the block before) its column maxima (col_part) and column maxima of |C0| (col_strip)."""
+    n, m = c.shape
+    first = r0 // strip
+    for q in prange((r0 + n - 1) // strip - first + 1):
+        s0 = max(r0, (first + q) * strip) - r0
+        s1 = min(r0 + n, (first + q + 1) * strip) - r0
+        part, spare = col_part[q], np.empty(m, np.float32)
+        col_abs = col_strip[q]
+        for j in range(m):
+            part[j] = LOWEST
+            col_abs[j] = 0.0
+        rows = 0
+        for i in range(s0, s1):
+            row = c[i]
+            if rows % 2 == 0:
+                _column_max(row, part, spare)
+            else:
+                _column_max(row, spare, part)
+            rows += 1
+            _abs_column_max(row, col_abs)
+            row_max[i] = _row_max(row)
+            _strip_abs_max(row, strip, row_strip[i])
+        if rows % 2 == 1:
+            part[:] = spare
+
+
+APPROX = EXACT | {"reassoc", "contract"}  # the candidates' scores: any order, bounded error
+
+
+@njit(cache=True, fastmath=APPROX, inline="always")
+def _dot(a, b):
+    total = np.float32(0.0)
+    for k in range(a.shape[0]):
+        total += a[k] * b[k]
+    return np.float64(total)
+
+
+@njit(cache=True, fastmath=APPROX, inline="always")
+def _approx_c1(a, dst, j, r64, dst_max, eps64):
+    c = _dot(a, dst[j])
+    return c * ((c / r64) * (c / (np.float64(dst_max[j]) + eps64)))
+
+
+@njit(parallel=True, cache=True, fastmath=APPROX)
+def strip_candidates(src, dst, src_max, dst_max, strips, strip, eps, tol, cap, out_idx, out_n):
+    """The cells of dst that may hold each src cell's C1 maximum, ``C1 = mm_block(C0)`` with
+    the C0 maxima src_max (over dst) and dst_max (over src).
+
+    ``strips`` (n_src, ceil(n_dst / strip)): the max |C0| over each strip of ``strip``
+    consecutive dst cells. Every C1 entry of a strip is at most ``S * ((S / (r + eps)) *
+    (S / (m + eps)))`` (S that max, r the row's C0 max, m the least dst_max over the strip;
+    with margin for this kernel's rounding). A row scores the strip of largest bound, then
+    every strip whose bound reaches its running maximum less ``tol[i]``, by float32 dot
+    products in any order, and keeps the cells scored within ``tol[i]`` of its maximum: the
+    caller's ``tol`` covers how far these scores and the reference's products can be apart,
+    so the true maximum is among them. Up to ``cap`` cells into out_idx[i]; out_n[i] their
+    count (more than ``cap``: the caller rebuilds the whole row). A row whose C0 max is not
+    positive has no bound: out_n[i] = cap + 1."""
+    n_src, n_dst, n_strips = src.shape[0], dst.shape[0], strips.shape[1]
+    eps64 = np.float64(eps)
+    least = np.empty(n_strips, np.float32)
+    for s in range(n_strips):
+        low = np.float32(3.0e38)
+        for j in range(s * strip, min(n_dst, (s + 1) * strip)):
+            low = min(low, dst_max[j])
+        least[s] = low + eps
+    margin = np.float32(1.0 + 1e-5)
+    for i in prange(n_src):
+        r = src_max[i] + eps
+        if not r > 0:
+            out_n[i] = cap + 1
+            continue
+        r64 = np.float64(src_max[i]) + eps64
+        a = src[i]
+        bound = np.empty(n_strips, np.float32)
+        best, first = np.float32(-1.0), 0
+        for s in range(n_strips):
+            if least[s] > 0:
+                v = strips[i, s]
+                bound[s] = v * ((v / r) * (v / least[s])) * margin
+            else:  # a column max not positive: no bound
+                bound[s] = np.float32(3.0e38)
+            if bound[s] > best:
+                best, first = bound[s], s
+        top = -3.0e38
+        for j in range(first * strip, min(n_dst, (first + 1) * strip)):
+            top = max(top, _approx_c1(a, dst, j, r64, dst_max, eps64))
+        kept_j = np.empty(cap, np.int64)
+        kept_v = np.empty(cap, np.float64)
+        kept, full = 0, False
+        for s in range(n_strips):
+            if s != first and bound[s] < top - tol[i]:
+                continue
+            for j in range(s * strip, min(n_dst, (s + 1) * strip)):
+                v1 = _approx_c1(a, dst, j, r64, dst_max, eps64)
+                top = max(top, v1)
+                if v1 < top - tol[i]:
+                    continue
+                if kept == cap:  # drop what the higher maximum now rules out
+                    k2 = 0
+                    for q in range(kept):
+                        if kept_v[q] >= top - tol[i]:
+                            kept_j[k2], kept_v[k2] = kept_j[q], kept_v[q]
+                            k2 += 1
+                    kept = k2
+                    if kept == cap:
+                        full = True
+                        kept = 0
+                kept_j[kept], kept_v[kept] = j, v1
+                kept += 1
+        count = 0
+        for q in range(kept):
+            if kept_v[q] >= top - tol[i]:
+                out_idx[i, count] = kept_j[q]
+                count += 1
+        out_n[i] = cap + 1 if full else count

@@ -17,6 +17,8 @@ TOP_K = 32  # top cells kept per row / column of C2: step 1's candidate lists
 STRIP = 16  # consecutive target cells (flat order) whose max |C2| is kept per row / column
 DEFAULT_TILE_BYTES = 32 << 20  # rows per GEMM where C2 is not kept whole (and their temporaries)
 TILED_GEMM_ROWS = 512  # rows per GEMM where C2 is rebuilt, as the budget allows
+STRIP_SEARCH = True  # tiled, fused: C1's maxima from C0's strip maxima (``strip_search``),
+# not from a pass that rebuilds C0 again (a GEMM of the whole correlation)
 CACHE_TILE_BYTES = 4 << 20  # rows a coarse pass works on at once (they stay in cache); also
 # the queries of one chunk of rebuilt C2 blocks (``c2_block``: its padded operands)
 
