@@ -62,8 +62,10 @@ def _pass(a, b, max0_row, max0_col):
 @pytest.mark.parametrize("name", list(CASES))
 @pytest.mark.parametrize("strip", [16, 3])
 @pytest.mark.parametrize("scale", [1.0, 0.3])
-def test_c1_maxima_are_the_pass_maxima(monkeypatch, name, strip, scale):
+@pytest.mark.parametrize("tile", [8, 3])  # rows scored together (3: short last tiles)
+def test_c1_maxima_are_the_pass_maxima(monkeypatch, name, strip, scale, tile):
     monkeypatch.setattr(fast, "STRIP", strip)
+    monkeypatch.setattr(strip_search, "SCORE_TILE", tile)
     la, lb, c, offset, transform, cap = CASES[name]
     a = _cells(la, la, c, offset) * scale  # scaled: the tolerance follows the norms
     b = _cells(lb + 1, lb, c, offset)

@@ -375,8 +375,33 @@ def _approx_c1(a, dst, j, r64, dst_max, eps64):
     return c * ((c / r64) * (c / (np.float64(dst_max[j]) + eps64)))
 
 
+@njit(cache=True, fastmath=APPROX, inline="always")
+def _score_strip(a, dst, s0, s1, r64, dst_max, eps64, tol, cap, q, top, kept_j, kept_v, kept, full):
+    """Row q scores the dst cells s0 .. s1: its running maximum ``top[q]``, and the cells
+    within ``tol`` of it kept (up to ``cap``; ``full[q]`` where more would be)."""
+    for j in range(s0, s1):
+        v1 = _approx_c1(a, dst, j, r64, dst_max, eps64)
+        top[q] = max(top[q], v1)
+        if v1 < top[q] - tol:
+            continue
+        if kept[q] == cap:  # drop what the higher maximum now rules out
+            k2 = 0
+            for p in range(kept[q]):
+                if kept_v[q, p] >= top[q] - tol:
+                    kept_j[q, k2], kept_v[q, k2] = kept_j[q, p], kept_v[q, p]
+                    k2 += 1
+            kept[q] = k2
+            if k2 == cap:
+                full[q] = True
+                kept[q] = 0
+        kept_j[q, kept[q]], kept_v[q, kept[q]] = j, v1
+        kept[q] += 1
+
+
 @njit(parallel=True, cache=True, fastmath=APPROX)
-def strip_candidates(src, dst, src_max, dst_max, strips, strip, eps, tol, cap, out_idx, out_n):
+def strip_candidates(
+    src, dst, src_max, dst_max, strips, strip, eps, tol, cap, tile, out_idx, out_n
+):
     """The cells of dst that may hold each src cell's C1 maximum, ``C1 = mm_block(C0)`` with
     the C0 maxima src_max (over dst) and dst_max (over src).
 
@@ -384,12 +409,19 @@ def strip_candidates(src, dst, src_max, dst_max, strips, strip, eps, tol, cap, o
     consecutive dst cells. Every C1 entry of a strip is at most ``S * ((S / (r + eps)) *
     (S / (m + eps)))`` (S that max, r the row's C0 max, m the least dst_max over the strip;
     with margin for this kernel's rounding). A row scores the strip of largest bound, then
-    every strip whose bound reaches its running maximum less ``tol[i]``, by float32 dot
+    the strips whose bound reaches its running maximum less ``tol[i]``, by float32 dot
     products in any order, and keeps the cells scored within ``tol[i]`` of its maximum: the
     caller's ``tol`` covers how far these scores and the reference's products can be apart,
-    so the true maximum is among them. Up to ``cap`` cells into out_idx[i]; out_n[i] their
-    count (more than ``cap``: the caller rebuilds the whole row). A row whose C0 max is not
-    positive has no bound: out_n[i] = cap + 1."""
+    so the true maximum is among them (a strip left out scores below the final maximum less
+    ``tol[i]`` in every cell, so the cells kept do not depend on the order the strips go in).
+    Up to ``cap`` cells into out_idx[i]; out_n[i] their count (more than ``cap``: the caller
+    rebuilds the whole row). A row whose C0 max is not positive has no bound:
+    out_n[i] = cap + 1.
+
+    Rows go ``tile`` at a time, strip by strip: neighbouring cells need mostly the same
+    strips, so a strip's dst features are read from memory once for the tile's rows that
+    need it (both sides at 3840 px: 3.7 s in tiles of 8 rows, 4.9 s a row at a time, each
+    row scoring the same strips in the same order either way)."""
     n_src, n_dst, n_strips = src.shape[0], dst.shape[0], strips.shape[1]
     eps64 = np.float64(eps)
     least = np.empty(n_strips, np.float32)
@@ -399,52 +431,83 @@ def strip_candidates(src, dst, src_max, dst_max, strips, strip, eps, tol, cap, o
             low = min(low, dst_max[j])
         least[s] = low + eps
     margin = np.float32(1.0 + 1e-5)
-    for i in prange(n_src):
-        r = src_max[i] + eps
-        if not r > 0:
-            out_n[i] = cap + 1
-            continue
-        r64 = np.float64(src_max[i]) + eps64
-        a = src[i]
-        bound = np.empty(n_strips, np.float32)
-        best, first = np.float32(-1.0), 0
-        for s in range(n_strips):
-            if least[s] > 0:
-                v = strips[i, s]
-                bound[s] = v * ((v / r) * (v / least[s])) * margin
-            else:  # a column max not positive: no bound
-                bound[s] = np.float32(3.0e38)
-            if bound[s] > best:
-                best, first = bound[s], s
-        top = -3.0e38
-        for j in range(first * strip, min(n_dst, (first + 1) * strip)):
-            top = max(top, _approx_c1(a, dst, j, r64, dst_max, eps64))
-        kept_j = np.empty(cap, np.int64)
-        kept_v = np.empty(cap, np.float64)
-        kept, full = 0, False
-        for s in range(n_strips):
-            if s != first and bound[s] < top - tol[i]:
+    for task in prange((n_src + tile - 1) // tile):
+        i0 = task * tile
+        t = min(n_src, i0 + tile) - i0
+        bound = np.empty((t, n_strips), np.float32)
+        top = np.empty(t, np.float64)
+        r64 = np.empty(t, np.float64)
+        first = np.zeros(t, np.int64)
+        live = np.zeros(t, np.bool_)
+        kept_j = np.empty((t, cap), np.int64)
+        kept_v = np.empty((t, cap), np.float64)
+        kept = np.zeros(t, np.int64)
+        full = np.zeros(t, np.bool_)
+        for q in range(t):
+            i = i0 + q
+            r = src_max[i] + eps
+            if not r > 0:
+                out_n[i] = cap + 1
                 continue
-            for j in range(s * strip, min(n_dst, (s + 1) * strip)):
-                v1 = _approx_c1(a, dst, j, r64, dst_max, eps64)
-                top = max(top, v1)
-                if v1 < top - tol[i]:
+            live[q] = True
+            r64[q] = np.float64(src_max[i]) + eps64
+            best = np.float32(-1.0)
+            for s in range(n_strips):
+                if least[s] > 0:
+                    v = strips[i, s]
+                    bound[q, s] = v * ((v / r) * (v / least[s])) * margin
+                else:  # a column max not positive: no bound
+                    bound[q, s] = np.float32(3.0e38)
+                if bound[q, s] > best:
+                    best, first[q] = bound[q, s], s
+            top[q] = -3.0e38
+            s0 = first[q] * strip
+            _score_strip(
+                src[i],
+                dst,
+                s0,
+                min(n_dst, s0 + strip),
+                r64[q],
+                dst_max,
+                eps64,
+                tol[i],
+                cap,
+                q,
+                top,
+                kept_j,
+                kept_v,
+                kept,
+                full,
+            )
+        for s in range(n_strips):
+            for q in range(t):
+                i = i0 + q
+                if not live[q] or s == first[q] or bound[q, s] < top[q] - tol[i]:
                     continue
-                if kept == cap:  # drop what the higher maximum now rules out
-                    k2 = 0
-                    for q in range(kept):
-                        if kept_v[q] >= top - tol[i]:
-                            kept_j[k2], kept_v[k2] = kept_j[q], kept_v[q]
-                            k2 += 1
-                    kept = k2
-                    if kept == cap:
-                        full = True
-                        kept = 0
-                kept_j[kept], kept_v[kept] = j, v1
-                kept += 1
-        count = 0
-        for q in range(kept):
-            if kept_v[q] >= top - tol[i]:
-                out_idx[i, count] = kept_j[q]
-                count += 1
-        out_n[i] = cap + 1 if full else count
+                _score_strip(
+                    src[i],
+                    dst,
+                    s * strip,
+                    min(n_dst, (s + 1) * strip),
+                    r64[q],
+                    dst_max,
+                    eps64,
+                    tol[i],
+                    cap,
+                    q,
+                    top,
+                    kept_j,
+                    kept_v,
+                    kept,
+                    full,
+                )
+        for q in range(t):
+            i = i0 + q
+            if not live[q]:
+                continue
+            count = 0
+            for p in range(kept[q]):
+                if kept_v[q, p] >= top[q] - tol[i]:
+                    out_idx[i, count] = kept_j[q, p]
+                    count += 1
+            out_n[i] = cap + 1 if full[q] else count

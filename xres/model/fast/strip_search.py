@@ -32,6 +32,7 @@ from xres.model.mutual import MUTUAL_EPS
 
 CANDIDATES = 512  # cells a row keeps before it is rebuilt whole
 EXACT_TILE = 128  # rows rebuilt together over the union of their candidates
+SCORE_TILE = 8  # rows scored together, strip by strip (``kernels.strip_candidates``)
 WHOLE_ROWS = 64  # rows rebuilt whole per product
 U = 2.0**-24
 
@@ -109,6 +110,7 @@ def _side(src, dst, src_max, dst_max, strips, strip: int, cap: int) -> torch.Ten
         MUTUAL_EPS,
         jit.as_numpy(tol),
         cap,
+        SCORE_TILE,
         jit.as_numpy(idx),
         jit.as_numpy(count),
     )
