@@ -140,7 +140,13 @@ def _side(src, dst, src_max, dst_max, strips, strip: int, cap: int) -> torch.Ten
 
 
 def _filtered(src, dst, src_max, dst_max) -> torch.Tensor:
-    """C1 between src and dst cells, with the whole product's bits."""
-    from xres.model.fast.coarse import mm_block
+    """C1 between src and dst cells, with the whole product's bits, filtered in place (the
+    bits of ``mm_block``, ``tests/test_coarse_kernels.py``; its temporaries took 1.0 s of
+    the search at 3840 px)."""
+    from xres.model import jit
+    from xres.model.fast import kernels
 
-    return mm_block(row_products(src, dst.t()), src_max, dst_max)
+    c = row_products(src, dst.t()).contiguous()
+    eps = (src_max + MUTUAL_EPS, dst_max + MUTUAL_EPS)
+    kernels.filter_rows(jit.as_numpy(c), *(jit.as_numpy(t.contiguous()) for t in eps))
+    return c
