@@ -376,10 +376,12 @@ def _approx_c1(a, dst, j, r64, dst_max, eps64):
 
 
 @njit(cache=True, fastmath=APPROX, inline="always")
-def _score_strip(a, dst, s0, s1, r64, dst_max, eps64, tol, cap, q, top, kept_j, kept_v, kept, full):
-    """Row q scores the dst cells s0 .. s1: its running maximum ``top[q]``, and the cells
-    within ``tol`` of it kept (up to ``cap``; ``full[q]`` where more would be)."""
-    for j in range(s0, s1):
+def _score_strip(a, dst, s, strip, r64, dst_max, eps64, tol, cap, q, state):
+    """Row q (features a) scores the dst cells of strip s: its running maximum ``top[q]``,
+    and the cells within ``tol`` of it kept (up to ``cap``; ``full[q]`` where more would
+    be). ``state``: (top, kept_j, kept_v, kept, full), one entry per row of the tile."""
+    top, kept_j, kept_v, kept, full = state
+    for j in range(s * strip, min(dst.shape[0], (s + 1) * strip)):
         v1 = _approx_c1(a, dst, j, r64, dst_max, eps64)
         top[q] = max(top[q], v1)
         if v1 < top[q] - tol:
@@ -443,6 +445,7 @@ def strip_candidates(
         kept_v = np.empty((t, cap), np.float64)
         kept = np.zeros(t, np.int64)
         full = np.zeros(t, np.bool_)
+        state = (top, kept_j, kept_v, kept, full)
         for q in range(t):
             i = i0 + q
             r = src_max[i] + eps
@@ -461,46 +464,16 @@ def strip_candidates(
                 if bound[q, s] > best:
                     best, first[q] = bound[q, s], s
             top[q] = -3.0e38
-            s0 = first[q] * strip
             _score_strip(
-                src[i],
-                dst,
-                s0,
-                min(n_dst, s0 + strip),
-                r64[q],
-                dst_max,
-                eps64,
-                tol[i],
-                cap,
-                q,
-                top,
-                kept_j,
-                kept_v,
-                kept,
-                full,
+                src[i], dst, first[q], strip, r64[q], dst_max, eps64, tol[i], cap, q, state
             )
         for s in range(n_strips):
             for q in range(t):
                 i = i0 + q
-                if not live[q] or s == first[q] or bound[q, s] < top[q] - tol[i]:
-                    continue
-                _score_strip(
-                    src[i],
-                    dst,
-                    s * strip,
-                    min(n_dst, (s + 1) * strip),
-                    r64[q],
-                    dst_max,
-                    eps64,
-                    tol[i],
-                    cap,
-                    q,
-                    top,
-                    kept_j,
-                    kept_v,
-                    kept,
-                    full,
-                )
+                if live[q] and s != first[q] and not bound[q, s] < top[q] - tol[i]:
+                    _score_strip(
+                        src[i], dst, s, strip, r64[q], dst_max, eps64, tol[i], cap, q, state
+                    )
         for q in range(t):
             i = i0 + q
             if not live[q]:
