@@ -260,17 +260,10 @@ def _fused_passes(
     from xres.model.fast import kernels, strip_search
 
     la, lb = stats.coarse_A.shape[0], stats.coarse_B.shape[0]
-    bands = jit.threads()
-    col_part = torch.empty(bands, lb)
     # tiled: C1's maxima from C0's strip maxima, not from a third GEMM of the whole
     strips = strip_search.C0Strips(la, lb) if full is None and knobs.STRIP_SEARCH else None
-    for level in (0, 1):
-        if level == 1 and strips is not None:
-            stats.max1_row, stats.max1_col = strip_search.c1_maxima(
-                stats.coarse_A, stats.coarse_B, stats.max0_row, stats.max0_col, strips
-            )
-            strips = None  # 1/8 of C's size, not needed again
-            break
+    col_part = None if strips is not None else torch.empty(jit.threads(), lb)
+    for level in (0,) if strips is not None else (0, 1):
         max_row, max_col = torch.empty(la), torch.full((lb,), float("-inf"))
         for r0, block, eps in _fused_blocks(stats, full, level, tile_bytes):
             if strips is not None:
@@ -283,6 +276,11 @@ def _fused_passes(
             torch.maximum(max_col, col_part.amax(dim=0), out=max_col)
         setattr(stats, f"max{level}_row", max_row)
         setattr(stats, f"max{level}_col", max_col)
+    if strips is not None:
+        stats.max1_row, stats.max1_col = strip_search.c1_maxima(
+            stats.coarse_A, stats.coarse_B, stats.max0_row, stats.max0_col, strips
+        )
+        strips = None  # 1/8 of C's size, not needed again
     stats.full = full
     summaries = _FusedSummaries(stats, k, workspace)
     for r0, block, eps in _fused_blocks(stats, full, 2, tile_bytes):
