@@ -1,14 +1,16 @@
-"""The fine stage with and without the projection bound (stage f), side by side, per pair.
+"""The fine stage with and without a projection (stage f, or stage e's), side by side, per pair.
 
     python benchmarks/bench_fine_search.py                     # 2 synthetic sequences, 720 px
     python benchmarks/bench_fine_search.py --resolutions 640,720 --repeat 3
+    python benchmarks/bench_fine_search.py --knob MEAN_PROJECTION_DIMS
 
 With the shipped demo checkpoint (or ``--checkpoint``) on the CPU, in this one process: each
-pair's features are computed once per resolution, then the match runs with stage f off
-(``knobs.PROJECTION_DIMS = 0``) and on (its default), interleaved, the fastest of
-``--repeat`` kept. The matches and scores of both are checked to be identical. The demo
-model's coarse maps are flat, so its fine stage is mostly the full search: what stage f
-prunes.
+pair's features are computed once per resolution, then the match runs with the knob off
+(``knobs.PROJECTION_DIMS = 0``, stage f's projection; or ``MEAN_PROJECTION_DIMS``, the
+means' projection of stage e and the probe) and on (its default), interleaved, the fastest
+of ``--repeat`` kept. The matches and scores of both are checked to be identical. The demo
+model's coarse maps are flat, so its fine stage is mostly the full search: what both
+prune.
 """
 
 from __future__ import annotations
@@ -18,20 +20,22 @@ import tempfile
 import time
 from pathlib import Path
 
+KNOBS = ("PROJECTION_DIMS", "MEAN_PROJECTION_DIMS")
 
-def timed_match(model, images, resolution, top, features, dims):
+
+def timed_match(model, images, resolution, top, features, knob, dims):
     from xres.model import fast
     from xres.model.matcher import match_pair
 
-    default = fast.PROJECTION_DIMS
-    fast.PROJECTION_DIMS = dims
+    default = getattr(fast, knob)
+    setattr(fast, knob, dims)
     try:
         timings = {}
         start = time.perf_counter()
         result = match_pair(model, *images, resolution, top, timings=timings, **features)
         wall = time.perf_counter() - start
     finally:
-        fast.PROJECTION_DIMS = default
+        setattr(fast, knob, default)
     answer = (result.matches_resized.tobytes(), result.scores.tobytes())
     return wall, timings.get("fine", float("nan")), answer
 
@@ -44,6 +48,7 @@ def main() -> None:
     parser.add_argument("--top", type=int, default=2000)
     parser.add_argument("--repeat", type=int, default=1)
     parser.add_argument("--checkpoint", type=Path, default=None)
+    parser.add_argument("--knob", choices=KNOBS, default=KNOBS[0], help="the projection off / on")
     args = parser.parse_args()
 
     from xres.data.images import read_image
@@ -54,10 +59,10 @@ def main() -> None:
     from xres.model.matcher import extract_features
 
     model = load_checkpoint(args.checkpoint or default_checkpoint()).model
-    variants = {"off": 0, "on": fast.PROJECTION_DIMS}
+    variants = {"off": 0, "on": getattr(fast, args.knob)}
     totals = {name: 0.0 for name in variants}
     identical = True
-    print(f"stage f: {fast.PROJECTION_DIMS} principal directions; fastest of {args.repeat}")
+    print(f"{args.knob}: {variants['on']} principal directions; fastest of {args.repeat}")
     print("| px | pair | fine s, off | fine s, on | match s, off | match s, on | ratio | same |")
     print("|---:|---|---:|---:|---:|---:|---:|---|")
     with tempfile.TemporaryDirectory() as tmp:
@@ -73,7 +78,7 @@ def main() -> None:
                 for _ in range(args.repeat):
                     for name, dims in variants.items():
                         wall, fine, answer = timed_match(
-                            model, images, resolution, args.top, features, dims
+                            model, images, resolution, args.top, features, args.knob, dims
                         )
                         answers.add(answer)
                         if name not in best or wall < best[name][0]:

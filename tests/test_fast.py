@@ -148,19 +148,27 @@ def test_partial_selection_from_stats_matches_dense():
 
 
 @pytest.mark.parametrize("budget", [1 << 30, 0], ids=["whole", "tiled"])
-@pytest.mark.parametrize("tighten", [1.0, 0.0], ids=["weight-bound", "cosine-bound"])
+@pytest.mark.parametrize(
+    "tighten,mean_dims",
+    [(1.0, 0), (0.0, 0), (0.0, 3)],
+    ids=["weight-bound", "cosine-bound", "projected-mean-bound"],
+)
 @pytest.mark.parametrize("rounds", [0, 1])
 @pytest.mark.parametrize(
     "probe,dims,trials",
     [(1 << 30, 0, 4), (0, 0, 4), (0, 3, 1 << 30), (0, 3, 0)],
     ids=["unprobed", "probed", "projected", "screened-first"],
 )
-def test_full_search_equals_dense(monkeypatch, budget, tighten, rounds, probe, dims, trials, dtype):
+def test_full_search_equals_dense(
+    monkeypatch, budget, tighten, mean_dims, rounds, probe, dims, trials, dtype
+):
     # one top cell per row and (almost) no group rounds: most queries go to the full search,
-    # with no best yet (0 rounds) or one to prune with; small blocks of queries, both bounds,
-    # with and without the probe of each query's most promising cells, ordered by the cell
-    # mean's estimate, then by the projection's bound (3 of the 8 channels), or by that
-    # bound first (from the second block on: a share of 2 is never reached)
+    # with no best yet (0 rounds) or one to prune with; small blocks of queries, both bounds
+    # (the cosine bound from the exact q . mean, or from the means' projection on 3 of the 8
+    # channels), with and without the probe of each query's most promising cells, ordered by
+    # the cell mean's estimate, then by the projection's bound (3 of the 8 channels), or by
+    # that bound first (from the second block on: a share of 2 is never reached)
+    monkeypatch.setattr(fast, "MEAN_PROJECTION_DIMS", mean_dims)
     monkeypatch.setattr(fast, "PROJECTION_DIMS", dims)
     monkeypatch.setattr(fast, "CHEAP_PROBE_TRIALS", trials)
     monkeypatch.setattr(fast, "CHEAP_PROBE_SHARE", 2.0 if trials == 0 else 0.5)
@@ -228,6 +236,61 @@ def test_projection_bounds_every_scored_product(case, c, dims, rank, noise, dtyp
         tight = products.float().clamp(min=0) + maps.abs() * 2 * projection.slack
         assert torch.all(bound <= tight * (1 + 1e-6)), case
     assert projection.slack < (0.2 if dtype == torch.float16 else 1e-3)
+
+
+@pytest.mark.parametrize(
+    "case,c,dims,rank,noise,dtype",
+    [
+        ("random unit features", 16, 4, 16, 0.0, torch.float32),
+        ("features in the projection's subspace", 16, 4, 4, 0.0, torch.float32),
+        ("features near that subspace", 64, 8, 8, 1e-3, torch.float32),
+        ("a subspace larger than the projection", 64, 8, 12, 0.0, torch.float32),
+        ("one direction", 16, 1, 16, 0.0, torch.float32),
+        ("float64 features", 16, 4, 4, 0.0, torch.float64),
+        ("fp16 features", 16, 4, 4, 0.0, torch.float16),
+    ],
+)
+def test_mean_projection_bounds_every_cosine_of_a_cell(case, c, dims, rank, noise, dtype):
+    # stage e's bound from the means' projection, min(1, bound + radius), is at least every
+    # cosine the search would score in the cell (the GEMM of gemm_rows rows), and its
+    # estimate is q . mean up to the bound's residual part; in the subspace it is tight
+    g = torch.Generator().manual_seed(9)
+    features = _subspace_rows(g, 40 * 16, c, rank, noise).to(dtype).view(1, 40, 16, c)
+    grid = fast.FineGrid(
+        features.view(1, 5, 8, 4, 4, c).permute(0, 5, 1, 3, 2, 4).reshape(1, c, 20, 32), 4
+    )
+    assert torch.equal(grid.cells[:-1], features[0])  # the cells are those rows
+    queries = _subspace_rows(g, 37, c, rank, noise).to(dtype)
+    scored = fast.bounds.unit_roundoff(queries, grid.cells)
+    cells = torch.randperm(40, generator=g)[:30]
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(fast, "MEAN_PROJECTION_DIMS", dims)
+        estimate, magnitude = grid.mean_cosines(queries, cells, scored)
+    assert len(grid._mean_projections) == 1  # built once, for this precision
+    mean, radius = grid.bounds()
+    exact = queries.double() @ mean[cells].double().t()
+    assert torch.all(magnitude.double() >= exact.abs()), case
+    cos = (fast.gemm_rows(queries) @ features[0, cells].reshape(-1, c).t())[:37]
+    cos = cos.view(37, 30, 16).abs().amax(dim=2)  # in the dtype the search scores in
+    bound = (magnitude + radius[cells]).clamp(max=1.0)
+    assert not fast.bounds._beats(cos, bound).any(), case  # what stage e relies on
+    residual = magnitude.double() - estimate.double().abs()
+    assert torch.all((estimate.double() - exact).abs() <= residual), case
+    if rank <= dims and noise == 0 and dtype != torch.float16:
+        projection = next(iter(grid._mean_projections.values()))
+        assert torch.all(residual <= 2 * projection.slack), case
+
+
+@pytest.mark.parametrize("dims", [0, 5], ids=["off", "more than half the channels"])
+def test_mean_cosines_are_exact_where_the_projection_is_off(monkeypatch, dims):
+    g = torch.Generator().manual_seed(4)
+    grid = fast.FineGrid(l2_normalise(torch.randn(1, 8, 12, 16, generator=g)), 4)
+    queries = l2_normalise(torch.randn(7, 8, 1, 1, generator=g)).view(7, 8)
+    cells = torch.tensor([0, 5, 11, 3])
+    monkeypatch.setattr(fast, "MEAN_PROJECTION_DIMS", dims)
+    estimate, magnitude = grid.mean_cosines(queries, cells, 2.0**-24)
+    assert torch.equal(estimate, grid.mean_products(queries, cells))
+    assert torch.equal(magnitude, estimate.abs()) and not grid._mean_projections
 
 
 def test_projection_prunes_the_full_search_of_flat_maps_with_the_dense_matches(

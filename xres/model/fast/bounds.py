@@ -197,6 +197,19 @@ class CellProjection:
         residual = torch.linalg.vector_norm(rows - projected @ self.basis.t(), dim=1)
         return torch.cat([projected, residual.mul_(sign).unsqueeze(1)], dim=1)
 
+    def dot_bounds(self, queries: torch.Tensor, cells: torch.Tensor):
+        """For cells of one feature each (``FineGrid.mean_cosines``: the cells' means): the
+        estimate ``qk . fk`` (n, m) of ``q . f`` at each of ``cells`` (m,), for queries
+        (n, C), and an upper bound (n, m) on ``|q . f|``: the estimate's magnitude plus
+        ``|q - U qk| |f - U fk|`` and ``slack`` (the expansion above, for either sign; f of
+        norm at most 1 rounds no more than a unit vector). k + 1 multiply-adds a cell."""
+        k = self.basis.shape[1]
+        q = self._reduced(queries.to(self.basis.dtype), 1.0)  # (n, k + 1)
+        panel = self.reduced.index_select(0, cells).view(cells.shape[0], k + 1)
+        estimate = q[:, :k] @ panel[:, :k].t()
+        bound = estimate.abs().add_(self.slack).addcmul_(q[:, k:], panel[:, k].unsqueeze(0))
+        return estimate, bound
+
     def cell_bounds(self, queries: torch.Tensor, cells: torch.Tensor, maps: torch.Tensor):
         """An upper bound (n, m), >= 0, on ``maps * cos(q, f)`` over the fine features f of
         each of ``cells`` (m,), for queries (n, C) with map values ``maps`` (n, m) there."""

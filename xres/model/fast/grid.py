@@ -27,6 +27,7 @@ class FineGrid:
         self._bounds = None
         self._means_t = None  # (C, L) the cells' means, transposed (``mean_products``)
         self._projections = {}
+        self._mean_projections = {}
         # full-search blocks that probed by the cell-mean estimate first, and how many that
         # probe resolved (``cheap_probe_pays``)
         self._cheap_probes = [0, 0]
@@ -40,6 +41,7 @@ class FineGrid:
             _bounds=None,
             _means_t=None,
             _projections={},
+            _mean_projections={},
             _cheap_probes=[0, 0],
         )
         return moved
@@ -91,6 +93,27 @@ class FineGrid:
         if self._means_t is None:
             self._means_t = mean.t().contiguous()
         return (queries @ self._means_t).index_select(1, cells)
+
+    def mean_cosines(
+        self, queries: torch.Tensor, cells: torch.Tensor, scored_unit: float
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``q . mean`` of each of ``cells`` (m,) for queries (n, C), or an estimate of it,
+        and a bound on its magnitude (both (n, m)). With ``knobs.MEAN_PROJECTION_DIMS`` the
+        estimate and bound of the means' projection on that many principal directions
+        (``CellProjection.dot_bounds``): k + 1 multiply-adds a cell instead of C, where the
+        full search of a flat map makes these products for most of the grid. Else (0, or
+        more than half the channels) the exact products (``mean_products``) and their
+        magnitude. The estimate only orders the probe (``search._needed_cells``), and either
+        bound holds: the answers are the same."""
+        dims = knobs.MEAN_PROJECTION_DIMS
+        if dims < 1 or 2 * dims > self.cells.shape[-1]:
+            exact = self.mean_products(queries, cells)
+            return exact, exact.abs()
+        key = (dims, scored_unit)
+        if key not in self._mean_projections:  # one feature per cell: its mean
+            means = self.bounds()[0].unsqueeze(1)
+            self._mean_projections[key] = bounds.CellProjection(means, dims, scored_unit)
+        return self._mean_projections[key].dot_bounds(queries, cells)
 
     def projection(self, dims: int, scored_unit: float) -> bounds.CellProjection | None:
         """The cells' bound from ``dims`` principal directions (``bounds.CellProjection``),

@@ -33,6 +33,8 @@ SHARED_ROW_CHUNKS = 8  # chunks whose corners' C2 rows one product rebuilds, whe
 # kept (a product of few rows costs a read of all of B's features: 32 rows took 16 ms at
 # 3840 px, 256 rows 80 ms); 44 MB of rows at 3840 px
 TIGHTEN_SHARE = 1 / 8  # the cosine bound too when |weight| leaves more than this share
+MEAN_PROJECTION_DIMS = 32  # principal directions of the cells' means that estimate and bound
+# q . mean there and in the probe's order (0: the exact products, C multiply-adds each)
 NEEDED_BLOCK = 64  # queries scored together over the union of their needed cells
 PROBE_UNION = 512  # a union of more needed cells than this is first probed (flat maps)
 PROBE_CELLS = 4  # cells per query in that probe

@@ -484,8 +484,8 @@ def _tighten_by_cosine(side: _Side, feats, cells, maps, val, bound, need):
     if any_along(need, 0).sum() <= grid.no_cell * knobs.TIGHTEN_SHARE:
         return bound, need, None
     radius = grid.bounds()[1]
-    qmean = grid.mean_products(feats, cells)
-    bound = qmean.abs().add_(radius[cells]).clamp_(max=1.0).mul_(maps).abs_()
+    qmean, magnitude = grid.mean_cosines(feats, cells, unit_roundoff(feats, grid.cells))
+    bound = magnitude.add_(radius[cells]).clamp_(max=1.0).mul_(maps).abs_()
     return bound, need & ~_beats(val.unsqueeze(1), bound, side.margin), qmean
 
 
@@ -525,7 +525,7 @@ def _needed_cells(
     if large and not grid.cheap_probe_pays():  # it seldom resolved this grid's unions
         projection = grid.projection(knobs.PROJECTION_DIMS, unit)  # None: stage f is off
     if large and projection is None:
-        cosine = grid.mean_products(qfeat, cells[used]) if qmean is None else qmean[:, used]
+        cosine = grid.mean_cosines(qfeat, cells[used], unit)[0] if qmean is None else qmean[:, used]
         estimate = cosine.mul(maps[:, used])
         val, idx = _probe(rows, estimate, used, maps, bound, need, cells, val, idx, grid, margin)
         used = any_along(need, 0).nonzero().squeeze(1)
