@@ -343,19 +343,18 @@ class _Relevance:
         values = shared.block(own.unsqueeze(1), self.corners[cells].reshape(-1)).float()
         return values.abs().view(-1, m, 4).amax(dim=2).mul_(self.beta[cells])
 
-    def reachable(self, side, shared, maps, reverse, need, val, idx, own) -> torch.Tensor:
-        """(n,) queries that may reach the threshold: ``|map| + reverse`` over their needed
-        cells (maps, reverse, need (n, m)), or their best so far (val, flat index idx) plus
-        its cell's reverse bound (own (n,): their own source cells, whose C2 rows ``shared``
-        holds), reaches it (with ``RELEVANCE_MARGIN``). A query that needs no cell is
-        answered: it is kept."""
+    def reachable(self, side, shared, needed, need, val, idx, own) -> torch.Tensor:
+        """(n,) queries that may reach the threshold: the largest ``|map| + reverse`` over
+        their needed cells (``needed`` (n,), -inf where none is needed; ``need`` (n, m)),
+        or their best so far (val, flat index idx) plus its cell's reverse bound (own (n,):
+        their own source cells, whose C2 rows ``shared`` holds), reaches it (with
+        ``RELEVANCE_MARGIN``). A query that needs no cell is answered: it is kept."""
         t = side.target
         best_cell = ((idx // t.wf // self.ratio) * t.w + (idx % t.wf) // self.ratio).clamp(
             max=t.no_cell - 1
         )  # (a query with no best yet has val -inf)
         at_best = shared.entries(own.unsqueeze(1), self.corners[best_cell]).float()
         at_best = at_best.abs().amax(dim=1)
-        bound = (maps.abs() + reverse).masked_fill_(~need, float("-inf")).amax(dim=1)
-        bound = torch.maximum(bound, val + at_best * self.beta[best_cell])
+        bound = torch.maximum(needed, val + at_best * self.beta[best_cell])
         margin = max(RELEVANCE_MARGIN, side.margin)
         return (bound + bound.abs() * margin + TINY >= self.threshold) | ~any_along(need, 1)

@@ -17,7 +17,8 @@ then
    a. ``_prune_strips``: whole strips of target cells, from the corner rows' strip maxima;
    b. ``_prune_cells``: the cells of the strips left, from the corner rows' exact values;
    c. ``_needed_by_weight``: per query, the cells whose |map value| its best does not beat;
-   d. ``_drop_irrelevant`` (with a top-N threshold): the queries whose pair cannot reach it;
+   d. ``_Relevance.reachable`` (with a top-N threshold): the queries whose pair cannot
+      reach it;
    e. ``_tighten_by_cosine``: where many cells are left, the cosine bound from each cell's
       mean fine feature and radius;
    then ``_needed_cells`` scores what is left, a block of queries in one matrix product over
@@ -36,11 +37,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from xres.model.fast import knobs
 from xres.model.fast.bounds import (
     BOUND_MARGIN,
+    TINY,
     _beats,
     _kept,
     _map_totals,
@@ -414,13 +417,14 @@ def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance
         cells, rows, kept = _prune_cells(side, shared, part, beta, lowest, cells)
         if cells.numel() == 0:
             continue
-        w = part.maps(rows)  # (ng, slots, m) exact map values
         g, s = part.present.nonzero().unbind(1)
-        w, v, i = w[g, s], val[g0 + g, s], idx[g0 + g, s]  # present queries only
-        bound, need = _needed_by_weight(side, w, v, kept[g])
-        if relevance is not None:
-            reach = _drop_irrelevant(side, shared, relevance, part, cells, w, need, v, i, g)
-            need &= reach.unsqueeze(1)
+        v, i = val[g0 + g, s], idx[g0 + g, s]  # present queries only
+        own = part.corners[:, 0]  # each group's own source cell
+        reverse = None if relevance is None else relevance.reverse(shared, own, cells)
+        w, bound, need, reach = _needed_by_weight(side, part, rows, kept, g, s, v, reverse)
+        if relevance is not None:  # stage d
+            reach = relevance.reachable(side, shared, reach, need, v, i, own[g])
+            need[~reach] = False
             dropped[g0 + g, s] = ~reach
         feats = part.features[g, s]
         bound, need, qmean = _tighten_by_cosine(side, feats, cells, w, v, bound, need)
@@ -461,19 +465,39 @@ def _prune_cells(side: _Side, shared: SharedRows, part: _Groups, beta, lowest, c
     return cells, rows, kept
 
 
-def _needed_by_weight(side: _Side, maps, val, kept):
-    """Stage c: per query, the cells it needs (n, m): kept for its group and not beaten by
-    its best at bound |map value| (cos <= 1). Returns the bound and need."""
+def _needed_by_weight(side: _Side, part: _Groups, rows, kept, g, s, val, reverse):
+    """Stage c, for the present queries (groups ``g``, slots ``s``, their bests ``val``
+    (n,)): their exact map values (n, m) from the groups' corner rows (ng, 4, m), the bound
+    |map value| (cos <= 1), and the cells each needs: kept for its group (``kept``
+    (ng, m)) and not beaten by its best at that bound. With ``reverse`` (ng, m)
+    (``_Relevance.reverse``, else None), also the sum that stage d bounds a pair by: per
+    query, the largest ``|map value| + reverse`` over its needed cells (n,). Returns maps,
+    bound, need and that (None without ``reverse``). On the CPU in float32 one fused pass
+    (``search_kernels.needs``), with the same bits."""
+    n, m = g.numel(), rows.shape[2]
+    if _fused(side.target) and rows.dtype == torch.float32:
+        from xres.model import jit
+        from xres.model.fast import search_kernels
+
+        maps, bound = rows.new_empty(n, m), rows.new_empty(n, m)
+        need = torch.empty(n, m, dtype=torch.bool)
+        reach = rows.new_empty(n)
+        arrays = [rows, part.weights, part.total, g, s, val, kept]
+        arrays.append(rows.new_empty(0, 0) if reverse is None else reverse)
+        search_kernels.needs(
+            *(jit.as_numpy(t.contiguous()) for t in arrays),
+            np.float32(1 + side.margin),
+            np.float32(TINY),
+            *(jit.as_numpy(t) for t in (maps, bound, need, reach)),
+        )
+        return maps, bound, need, None if reverse is None else reach
+    maps = part.maps(rows)[g, s]
     bound = maps.abs()
-    return bound, ~_beats(val.unsqueeze(1), bound, side.margin) & kept
-
-
-def _drop_irrelevant(side: _Side, shared, relevance: _Relevance, part, cells, maps, need, v, i, g):
-    """Stage d: which queries (n,) may still reach the top-N threshold (``_Relevance``); the
-    others need no cell. ``shared``: the chunk's C2 rows (its own cells are corners)."""
-    own = part.corners[:, 0]  # each group's own source cell
-    reverse = relevance.reverse(shared, own, cells)[g]
-    return relevance.reachable(side, shared, maps, reverse, need, v, i, own[g])
+    need = ~_beats(val.unsqueeze(1), bound, side.margin) & kept[g]
+    if reverse is None:
+        return maps, bound, need, None
+    reach = (bound + reverse[g]).masked_fill_(~need, float("-inf")).amax(dim=1)
+    return maps, bound, need, reach
 
 
 def _tighten_by_cosine(side: _Side, feats, cells, maps, val, bound, need):
@@ -485,6 +509,15 @@ def _tighten_by_cosine(side: _Side, feats, cells, maps, val, bound, need):
         return bound, need, None
     radius = grid.bounds()[1]
     qmean, magnitude = grid.mean_cosines(feats, cells, unit_roundoff(feats, grid.cells))
+    if _fused(grid) and magnitude.dtype == torch.float32:  # in place, the same bits
+        from xres.model import jit
+        from xres.model.fast import search_kernels
+
+        arrays = (magnitude, radius[cells], maps.contiguous(), val.contiguous(), need)
+        search_kernels.tighten(
+            *(jit.as_numpy(t) for t in arrays), np.float32(1 + side.margin), np.float32(TINY)
+        )
+        return magnitude, need, qmean
     bound = magnitude.add_(radius[cells]).clamp_(max=1.0).mul_(maps).abs_()
     return bound, need & ~_beats(val.unsqueeze(1), bound, side.margin), qmean
 
@@ -601,6 +634,14 @@ def _better(v, i, val, idx):
     equal values the lower index, as the dense argmax."""
     better = (v > val) | ((v == val) & (i < idx))
     return torch.where(better, v, val), torch.where(better, i, idx)
+
+
+def _fused(grid: FineGrid) -> bool:
+    """Whether the full search's per-cell tests run fused (``search_kernels``: CPU, float32
+    fine features), else as torch steps (a GPU, fp16 features, ``knobs.CPU_KERNELS`` off)."""
+    return (
+        knobs.CPU_KERNELS and grid.cells.device.type == "cpu" and grid.cells.dtype == torch.float32
+    )
 
 
 def _score_dtype(grid: FineGrid) -> torch.dtype:

@@ -1,0 +1,72 @@
+"""The full search's per-cell tests of a chunk fused into one pass (CPU, float32, numba).
+
+For a chunk of groups, stages c to e of ``search._full_search`` work on arrays of one value
+per (query, cell): the map values, their bound, what each query still needs. In torch each
+step is a kernel that reads and writes those arrays once more (the four terms of the map,
+the division, the gather of each query's group, |value|, the margin of ``bounds._beats``,
+the kept cells, the reverse bound, its maximum), about 15 passes over up to 100 queries x
+40000 cells at 3840 px. Here stage c and the sum of stage d are one pass per query, and
+stage e one more.
+
+What stays the same: every value, bit for bit. The map value is the same four float32
+products summed in the same order and divided by the same float32 total (``_Groups.maps``);
+the bound tests are ``bounds._beats``'s, ``value > bound * (1 + margin) + TINY`` with the
+factor and TINY as float32, as torch computes a float32 tensor times a Python scalar. No
+fastmath flag at all: not even ``nsz``, since the sign of a zero map value reaches a score.
+The maximum of stage d is a float maximum over the same float32 sums (any order gives the
+same maximum). ``tests/test_search_kernels.py`` compares both paths, ties at the margin
+included; ``knobs.CPU_KERNELS = False`` runs the torch steps, as on a GPU.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+
+@njit(parallel=True, cache=True)
+def needs(
+    rows, weights, total, group, slot, val, kept, reverse, factor, tiny, maps, bound, need, reach
+):
+    """Stage c, and the sum of stage d, for queries j (n,) of groups ``group[j]`` in slots
+    ``slot[j]``: map value ``maps[j, c]`` from the group's corner rows ``rows`` (ng, 4, m)
+    with the query's ``weights`` (ng, slots, 4) and ``total`` (ng, slots); ``bound`` its
+    magnitude; ``need`` where the group keeps the cell (``kept`` (ng, m)) and the query's
+    best ``val[j]`` does not beat the bound. With ``reverse`` (ng, m) (else (0, 0)):
+    ``reach[j]``, the largest ``|map value| + reverse`` over the needed cells (-inf where
+    none is needed)."""
+    n, m = maps.shape
+    with_reverse = reverse.shape[0] > 0
+    for j in prange(n):
+        g, s = group[j], slot[j]
+        w0, w1, w2, w3 = weights[g, s, 0], weights[g, s, 1], weights[g, s, 2], weights[g, s, 3]
+        t, v = total[g, s], val[j]
+        best = np.float32(-np.inf)
+        for c in range(m):
+            x = rows[g, 0, c] * w0
+            x = x + rows[g, 1, c] * w1
+            x = x + rows[g, 2, c] * w2
+            x = x + rows[g, 3, c] * w3
+            x = x / t
+            b = abs(x)
+            maps[j, c], bound[j, c] = x, b
+            needed = kept[g, c] and not v > b * factor + tiny
+            need[j, c] = needed
+            if needed and with_reverse:
+                best = max(best, b + reverse[g, c])
+        reach[j] = best
+
+
+@njit(parallel=True, cache=True)
+def tighten(magnitude, radius, maps, val, need, factor, tiny):
+    """Stage e in place: ``magnitude`` (n, m), a bound on |q . mean| at each cell, becomes
+    the bound ``|min(magnitude + radius, 1) * map value|``, and a needed cell whose bound the
+    query's best ``val`` beats is no longer needed."""
+    n, m = maps.shape
+    for j in prange(n):
+        v = val[j]
+        for c in range(m):
+            b = abs(min(magnitude[j, c] + radius[c], np.float32(1.0)) * maps[j, c])
+            magnitude[j, c] = b
+            if need[j, c] and v > b * factor + tiny:
+                need[j, c] = False
