@@ -265,7 +265,8 @@ def test_mean_projection_bounds_every_cosine_of_a_cell(case, c, dims, rank, nois
     cells = torch.randperm(40, generator=g)[:30]
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(fast, "MEAN_PROJECTION_DIMS", dims)
-        estimate, magnitude = grid.mean_cosines(queries, cells, scored)
+        mean = grid.mean_cosines(queries, cells, scored)
+    estimate, magnitude = mean.estimate, mean.magnitude()
     assert len(grid._mean_projections) == 1  # built once, for this precision
     mean, radius = grid.bounds()
     exact = queries.double() @ mean[cells].double().t()
@@ -288,7 +289,8 @@ def test_mean_cosines_are_exact_where_the_projection_is_off(monkeypatch, dims):
     queries = l2_normalise(torch.randn(7, 8, 1, 1, generator=g)).view(7, 8)
     cells = torch.tensor([0, 5, 11, 3])
     monkeypatch.setattr(fast, "MEAN_PROJECTION_DIMS", dims)
-    estimate, magnitude = grid.mean_cosines(queries, cells, 2.0**-24)
+    mean = grid.mean_cosines(queries, cells, 2.0**-24)
+    estimate, magnitude = mean.estimate, mean.magnitude()
     assert torch.equal(estimate, grid.mean_products(queries, cells))
     assert torch.equal(magnitude, estimate.abs()) and not grid._mean_projections
 

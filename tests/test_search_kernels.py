@@ -96,7 +96,13 @@ def test_stage_e_fused_gives_the_torch_steps_bits(monkeypatch, seed):
     # the bound |min(|q . mean| + radius, 1) * map value| and the cells it lets go; ties at
     # the margin, magnitudes above 1 (clamped), a projection's bound or the exact one
     g, side, part, rows, kept, group, slot = _chunk(seed, m=48)  # the grid's 4 cells, 12 times
-    grid = side.target
+    # fine features near their cell's own direction: radii far below 1, so the bound is
+    # not clamped to 1 and its every term counts
+    base = torch.randn(1, 8, 2, 2, generator=g).repeat_interleave(4, 2).repeat_interleave(4, 3)
+    noise = 0.05 * torch.randn(1, 8, 8, 8, generator=g)
+    noise[..., 4:, 4:] *= 40  # but the last cell's: a radius near 1, so the bound is clamped
+    grid = fast.FineGrid(l2_normalise(base + noise), 4)
+    side.target = grid
     maps = part.maps(rows)[group, slot]
     n = group.numel()
     cells = torch.arange(48) % grid.no_cell
@@ -104,7 +110,8 @@ def test_stage_e_fused_gives_the_torch_steps_bits(monkeypatch, seed):
     radius = grid.bounds()[1][cells]
     val = torch.rand(n, generator=g) * 1e-2
     for j in range(0, n, 2):  # a tie at cell j % 48: needed
-        mag = grid.mean_cosines(feats[j : j + 1], cells[j % 48 : j % 48 + 1], 2.0**-24)[1]
+        mag = grid.mean_cosines(feats[j : j + 1], cells[j % 48 : j % 48 + 1], 2.0**-24)
+        mag = mag.magnitude()
         bound = (mag + radius[j % 48]).clamp(max=1.0).mul(maps[j, j % 48]).abs()
         val[j] = (bound * (1 + MARGIN)).add_(TINY)[0, 0]
     need = torch.rand(n, 48, generator=g) < 0.9
@@ -120,6 +127,9 @@ def test_stage_e_fused_gives_the_torch_steps_bits(monkeypatch, seed):
         assert torch.equal(_bits(fused[0]), _bits(steps[0]))
         assert torch.equal(fused[1], steps[1]) and torch.equal(fused[2], steps[2])
         assert not fused[1].all() and fused[1].any()
+        assert (fused[0] == maps.abs()).any()  # clamped to 1
+        nonzero = maps != 0  # (the chunk's first 20 cells have zero rows)
+        assert (fused[0] < maps.abs())[nonzero].float().mean() > 0.5  # mostly below |map|
     monkeypatch.setattr(fast, "MEAN_PROJECTION_DIMS", 0)
     bound, need_e, _ = run()
     ties = torch.arange(0, n, 2)

@@ -44,6 +44,8 @@ change a result, are in ``knobs.py``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from xres.model.fast.coarse import CoarseStats, c2_block
@@ -148,6 +150,24 @@ PROJECTION_SAFETY = 2.0
 PROJECTION_SAMPLE_ROWS = 1 << 16
 
 
+@dataclass
+class MeanCosines:
+    """``q . mean`` of queries (n,) at cells (m,), or an estimate of it, and a bound on its
+    magnitude: ``|q . mean| <= |estimate| + slack + query_residual x cell_residual``
+    (``CellProjection.dot_bounds``; zero residuals and slack for the exact products)."""
+
+    estimate: torch.Tensor  # (n, m)
+    query_residual: torch.Tensor  # (n,)
+    cell_residual: torch.Tensor  # (m,)
+    slack: float
+
+    def magnitude(self) -> torch.Tensor:
+        """The bound (n, m) on ``|q . mean|``, in the order ``search_kernels.tighten``
+        computes it (the residuals' product rounded, then added)."""
+        outer = self.query_residual.unsqueeze(1) * self.cell_residual
+        return self.estimate.abs().add_(self.slack).add_(outer)
+
+
 class CellProjection:
     """A bound on a query's cosines with every fine feature of a cell that costs ``k + 1``
     multiply-adds per feature instead of C: where the coarse map is flat, the cell-mean bound
@@ -197,18 +217,17 @@ class CellProjection:
         residual = torch.linalg.vector_norm(rows - projected @ self.basis.t(), dim=1)
         return torch.cat([projected, residual.mul_(sign).unsqueeze(1)], dim=1)
 
-    def dot_bounds(self, queries: torch.Tensor, cells: torch.Tensor):
+    def dot_bounds(self, queries: torch.Tensor, cells: torch.Tensor) -> MeanCosines:
         """For cells of one feature each (``FineGrid.mean_cosines``: the cells' means): the
         estimate ``qk . fk`` (n, m) of ``q . f`` at each of ``cells`` (m,), for queries
-        (n, C), and an upper bound (n, m) on ``|q . f|``: the estimate's magnitude plus
+        (n, C), and what bounds ``|q . f|``: the estimate's magnitude plus
         ``|q - U qk| |f - U fk|`` and ``slack`` (the expansion above, for either sign; f of
         norm at most 1 rounds no more than a unit vector). k + 1 multiply-adds a cell."""
         k = self.basis.shape[1]
         q = self._reduced(queries.to(self.basis.dtype), 1.0)  # (n, k + 1)
         panel = self.reduced.index_select(0, cells).view(cells.shape[0], k + 1)
         estimate = q[:, :k] @ panel[:, :k].t()
-        bound = estimate.abs().add_(self.slack).addcmul_(q[:, k:], panel[:, k].unsqueeze(0))
-        return estimate, bound
+        return MeanCosines(estimate, q[:, k].contiguous(), panel[:, k].contiguous(), self.slack)
 
     def cell_bounds(self, queries: torch.Tensor, cells: torch.Tensor, maps: torch.Tensor):
         """An upper bound (n, m), >= 0, on ``maps * cos(q, f)`` over the fine features f of

@@ -96,19 +96,20 @@ class FineGrid:
 
     def mean_cosines(
         self, queries: torch.Tensor, cells: torch.Tensor, scored_unit: float
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    ) -> bounds.MeanCosines:
         """``q . mean`` of each of ``cells`` (m,) for queries (n, C), or an estimate of it,
-        and a bound on its magnitude (both (n, m)). With ``knobs.MEAN_PROJECTION_DIMS`` the
-        estimate and bound of the means' projection on that many principal directions
-        (``CellProjection.dot_bounds``): k + 1 multiply-adds a cell instead of C, where the
-        full search of a flat map makes these products for most of the grid. Else (0, or
-        more than half the channels) the exact products (``mean_products``) and their
-        magnitude. The estimate only orders the probe (``search._needed_cells``), and either
-        bound holds: the answers are the same."""
+        and what bounds its magnitude (``bounds.MeanCosines``). With
+        ``knobs.MEAN_PROJECTION_DIMS`` the estimate and bound of the means' projection on
+        that many principal directions (``CellProjection.dot_bounds``): k + 1 multiply-adds
+        a cell instead of C, where the full search of a flat map makes these products for
+        most of the grid. Else (0, or more than half the channels) the exact products
+        (``mean_products``) and their magnitude. The estimate only orders the probe
+        (``search._needed_cells``), and either bound holds: the answers are the same."""
         dims = knobs.MEAN_PROJECTION_DIMS
         if dims < 1 or 2 * dims > self.cells.shape[-1]:
             exact = self.mean_products(queries, cells)
-            return exact, exact.abs()
+            zero = exact.new_zeros(max(exact.shape))
+            return bounds.MeanCosines(exact, zero[: exact.shape[0]], zero[: exact.shape[1]], 0.0)
         key = (dims, scored_unit)
         if key not in self._mean_projections:  # one feature per cell: its mean
             means = self.bounds()[0].unsqueeze(1)

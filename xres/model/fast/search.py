@@ -508,18 +508,24 @@ def _tighten_by_cosine(side: _Side, feats, cells, maps, val, bound, need):
     if any_along(need, 0).sum() <= grid.no_cell * knobs.TIGHTEN_SHARE:
         return bound, need, None
     radius = grid.bounds()[1]
-    qmean, magnitude = grid.mean_cosines(feats, cells, unit_roundoff(feats, grid.cells))
-    if _fused(grid) and magnitude.dtype == torch.float32:  # in place, the same bits
+    mean = grid.mean_cosines(feats, cells, unit_roundoff(feats, grid.cells))
+    if _fused(grid) and mean.estimate.dtype == torch.float32:  # the same bits
         from xres.model import jit
         from xres.model.fast import search_kernels
 
-        arrays = (magnitude, radius[cells], maps.contiguous(), val.contiguous(), need)
+        bound = torch.empty_like(maps)
+        arrays = (mean.estimate, mean.query_residual, mean.cell_residual, radius[cells])
         search_kernels.tighten(
-            *(jit.as_numpy(t) for t in arrays), np.float32(1 + side.margin), np.float32(TINY)
+            *(jit.as_numpy(t.contiguous()) for t in arrays + (maps, val)),
+            np.float32(mean.slack),
+            jit.as_numpy(need),
+            np.float32(1 + side.margin),
+            np.float32(TINY),
+            jit.as_numpy(bound),
         )
-        return magnitude, need, qmean
-    bound = magnitude.add_(radius[cells]).clamp_(max=1.0).mul_(maps).abs_()
-    return bound, need & ~_beats(val.unsqueeze(1), bound, side.margin), qmean
+        return bound, need, mean.estimate
+    bound = mean.magnitude().add_(radius[cells]).clamp_(max=1.0).mul_(maps).abs_()
+    return bound, need & ~_beats(val.unsqueeze(1), bound, side.margin), mean.estimate
 
 
 def _needed_cells(
@@ -558,7 +564,10 @@ def _needed_cells(
     if large and not grid.cheap_probe_pays():  # it seldom resolved this grid's unions
         projection = grid.projection(knobs.PROJECTION_DIMS, unit)  # None: stage f is off
     if large and projection is None:
-        cosine = grid.mean_cosines(qfeat, cells[used], unit)[0] if qmean is None else qmean[:, used]
+        if qmean is None:
+            cosine = grid.mean_cosines(qfeat, cells[used], unit).estimate
+        else:
+            cosine = qmean[:, used]
         estimate = cosine.mul(maps[:, used])
         val, idx = _probe(rows, estimate, used, maps, bound, need, cells, val, idx, grid, margin)
         used = any_along(need, 0).nonzero().squeeze(1)

@@ -6,7 +6,7 @@ step is a kernel that reads and writes those arrays once more (the four terms of
 the division, the gather of each query's group, |value|, the margin of ``bounds._beats``,
 the kept cells, the reverse bound, its maximum), about 15 passes over up to 100 queries x
 40000 cells at 3840 px. Here stage c and the sum of stage d are one pass per query, and
-stage e one more.
+stage e (its bound on |q . mean| included) one more.
 
 What stays the same: every value, bit for bit. The map value is the same four float32
 products summed in the same order and divided by the same float32 total (``_Groups.maps``);
@@ -58,15 +58,19 @@ def needs(
 
 
 @njit(parallel=True, cache=True)
-def tighten(magnitude, radius, maps, val, need, factor, tiny):
-    """Stage e in place: ``magnitude`` (n, m), a bound on |q . mean| at each cell, becomes
-    the bound ``|min(magnitude + radius, 1) * map value|``, and a needed cell whose bound the
-    query's best ``val`` beats is no longer needed."""
+def tighten(
+    estimate, query_residual, cell_residual, radius, maps, val, slack, need, factor, tiny, bound
+):
+    """Stage e: ``bound`` (n, m) becomes ``|min(magnitude + radius, 1) * map value|``, with
+    ``magnitude = |estimate| + slack + query_residual x cell_residual`` the bound on
+    |q . mean| (``bounds.MeanCosines``, in its order), and a needed cell whose bound the
+    query's best ``val`` beats is no longer needed (``need`` in place)."""
     n, m = maps.shape
     for j in prange(n):
-        v = val[j]
+        v, residual = val[j], query_residual[j]
         for c in range(m):
-            b = abs(min(magnitude[j, c] + radius[c], np.float32(1.0)) * maps[j, c])
-            magnitude[j, c] = b
+            magnitude = abs(estimate[j, c]) + slack + residual * cell_residual[c]
+            b = abs(min(magnitude + radius[c], np.float32(1.0)) * maps[j, c])
+            bound[j, c] = b
             if need[j, c] and v > b * factor + tiny:
                 need[j, c] = False
