@@ -153,3 +153,55 @@ def test_the_margin_is_float32_arithmetic_as_in_torch():
     assert torch.equal(torch.from_numpy(got), want)
     rounded_once = (b.double().numpy() * (1 + MARGIN) + TINY).astype(np.float32)
     assert not np.array_equal(rounded_once, want.numpy())  # the test can tell them apart
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_pruning_after_a_probe_fused_gives_the_torch_steps_need_and_union(monkeypatch, seed):
+    g = torch.Generator().manual_seed(seed)
+    n, m = 9, 2500  # cells in 3 column blocks of the kernel, the last one short
+    bound = torch.rand(n, m, generator=g) * 1e-2
+    bound[:, 1000:1100] = 0.0  # zero bounds: a zero best does not beat them (TINY)
+    val = _ties(g, bound, n)
+    val[0] = 0.0
+    need = torch.rand(n, m, generator=g) < 0.5
+    need[:, 2400:] = False  # cells no query needs
+
+    def run():
+        mask = need.clone()
+        return search._still_needed(
+            SimpleNamespace(cells=torch.zeros(1, 1, 8)), mask, bound, val, MARGIN
+        ), mask
+
+    monkeypatch.setattr(search, "_fused", lambda grid: fast.CPU_KERNELS)
+    (used_f, need_f), (used_t, need_t) = _both(monkeypatch, run)
+    assert torch.equal(need_f, need_t) and torch.equal(used_f, used_t)
+    assert 0 < used_f.numel() < 2400 and need_f.sum() < need.sum()
+    assert need_f[torch.arange(0, n, 3), 50 + torch.arange(0, n, 3)].any()  # ties: needed
+
+
+@pytest.mark.parametrize("columns", [False, True], ids=["estimates at used", "at every cell"])
+def test_first_probe_fused_picks_the_torch_steps_cells(monkeypatch, columns):
+    # distinct estimates: the same cells as torch's topk; a query that needs fewer cells
+    # than PROBE_CELLS, or none, probes what it needs
+    g = torch.Generator().manual_seed(7)
+    n, m = 6, 300
+    maps = torch.randn(n, m, generator=g) * 1e-3
+    cosine_all = torch.randn(n, m, generator=g)
+    need = torch.rand(n, m, generator=g) < 0.6
+    need[1] = False
+    need[2] = False
+    need[2, [5, 17]] = True
+    used = need.any(dim=0).nonzero().squeeze(1)
+    cosine, cols = (cosine_all, used) if columns else (cosine_all[:, used].contiguous(), None)
+    grid = SimpleNamespace(cells=torch.zeros(1, 1, 8))
+    monkeypatch.setattr(search, "_fused", lambda grid: fast.CPU_KERNELS)
+
+    def run():
+        return search._cheap_probe_cells(grid, cosine, cols, maps, need, used)
+
+    fused, steps = _both(monkeypatch, run)
+    assert torch.equal(fused, steps)
+    assert {5, 17} <= set(fused.tolist())  # the query of two needed cells probes both
+    estimate = (cosine_all * maps).masked_fill(~need, float("-inf"))
+    best = estimate.argmax(dim=1)[need.any(dim=1)]
+    assert set(best.tolist()) <= set(fused.tolist())  # each query's largest estimate

@@ -565,12 +565,12 @@ def _needed_cells(
         projection = grid.projection(knobs.PROJECTION_DIMS, unit)  # None: stage f is off
     if large and projection is None:
         if qmean is None:
-            cosine = grid.mean_cosines(qfeat, cells[used], unit).estimate
+            cosine, columns = grid.mean_cosines(qfeat, cells[used], unit).estimate, None
         else:
-            cosine = qmean[:, used]
-        estimate = cosine.mul(maps[:, used])
-        val, idx = _probe(rows, estimate, used, maps, bound, need, cells, val, idx, grid, margin)
-        used = any_along(need, 0).nonzero().squeeze(1)
+            cosine, columns = qmean, used
+        probe = _cheap_probe_cells(grid, cosine, columns, maps, need, used)
+        val, idx = _probe(rows, probe, maps, bound, need, cells, val, idx, grid, margin)
+        used = _still_needed(grid, need, bound, val, margin)
         large = used.numel() > knobs.PROBE_UNION
         grid.record_cheap_probe(resolved=not large)
         if large:
@@ -579,28 +579,71 @@ def _needed_cells(
         estimate = projection.cell_bounds(qfeat, cells[used], maps[:, used])
         bound[:, used] = torch.minimum(bound[:, used], estimate)
         need[:, used] &= ~_beats(val.unsqueeze(1), estimate, margin)
-        val, idx = _probe(rows, estimate, used, maps, bound, need, cells, val, idx, grid, margin)
-        used = any_along(need, 0).nonzero().squeeze(1)
+        estimate = estimate.masked_fill(~need[:, used], float("-inf"))
+        top, pick = estimate.topk(min(knobs.PROBE_CELLS, used.numel()), dim=1)
+        probe = used[torch.unique(pick[top > float("-inf")])]
+        val, idx = _probe(rows, probe, maps, bound, need, cells, val, idx, grid, margin)
+        used = _still_needed(grid, need, bound, val, margin)
     if used.numel() == 0:
         return val, idx
     v, i = _score_cells(rows, n, cells[used], maps[:, used], grid)
     return _better(v, i, val, idx)
 
 
-def _probe(rows, estimate, used, maps, bound, need, cells, val, idx, grid, margin):
-    """Each query scores its ``PROBE_CELLS`` needed cells of ``used`` (u,) of largest
-    ``estimate`` (n, u); those cells are then no longer needed, nor are the cells whose bound
-    the new best beats (``need`` updated in place). Returns the new best (val, idx)."""
-    estimate = estimate.masked_fill(~need[:, used], float("-inf"))
-    top, pick = estimate.topk(min(knobs.PROBE_CELLS, used.numel()), dim=1)
-    probe = used[torch.unique(pick[top > float("-inf")])]
+def _cheap_probe_cells(grid: FineGrid, cosine, columns, maps, need, used):
+    """The first probe's cells (p,) (positions in the block's cells): each query's
+    ``PROBE_CELLS`` needed cells of ``used`` (u,) of largest estimate ``w * (q . mean)``,
+    with ``cosine`` its q . mean (or estimate) at ``used`` ((n, u), ``columns`` None) or at
+    every cell (n, m) (``columns``: ``used``). On the CPU in float32 one pass
+    (``search_kernels.probe_top``), with no (n, u) temporaries; equal estimates may pick
+    other cells than torch's ``topk``, which changes only the order of the work."""
+    k = min(knobs.PROBE_CELLS, used.numel())
+    if _fused(grid) and cosine.dtype == torch.float32 and maps.dtype == torch.float32:
+        from xres.model import jit
+        from xres.model.fast import search_kernels
+
+        if columns is None:
+            columns = torch.arange(used.numel())
+        picks = torch.empty(need.shape[0], k, dtype=torch.long)
+        arrays = (cosine, columns, maps, need, used)
+        search_kernels.probe_top(*(jit.as_numpy(t.contiguous()) for t in arrays), picks.numpy())
+        return used[torch.unique(picks[picks >= 0])]
+    cosine = cosine if columns is None else cosine[:, columns]
+    estimate = cosine.mul(maps[:, used]).masked_fill_(~need[:, used], float("-inf"))
+    top, pick = estimate.topk(k, dim=1)
+    return used[torch.unique(pick[top > float("-inf")])]
+
+
+def _probe(rows, probe, maps, bound, need, cells, val, idx, grid, margin):
+    """The queries score the cells ``probe`` (p,) (positions in ``cells``); those cells are
+    then no longer needed (``need`` updated in place). Returns the new best (val, idx)."""
     if probe.numel() == 0:  # the bound left no cell needed
         return val, idx
     v, i = _score_cells(rows, need.shape[0], cells[probe], maps[:, probe], grid)
-    val, idx = _better(v, i, val, idx)
     need[:, probe] = False
+    return _better(v, i, val, idx)
+
+
+def _still_needed(grid: FineGrid, need, bound, val, margin) -> torch.Tensor:
+    """After a probe: the cells whose ``bound`` (n, m) the queries' new bests beat are no
+    longer needed (``need`` in place); returns the cells (u,) some query still needs. On the
+    CPU in float32 one pass (``search_kernels.prune_needs``), the same bits."""
+    if _fused(grid) and bound.dtype == torch.float32 and val.dtype == torch.float32:
+        from xres.model import jit
+        from xres.model.fast import search_kernels
+
+        union = torch.empty(need.shape[1], dtype=torch.bool)
+        search_kernels.prune_needs(
+            jit.as_numpy(need),
+            jit.as_numpy(bound.contiguous()),
+            jit.as_numpy(val.contiguous()),
+            np.float32(1 + margin),
+            np.float32(TINY),
+            jit.as_numpy(union),
+        )
+        return union.nonzero().squeeze(1)
     need &= ~_beats(val.unsqueeze(1), bound, margin)
-    return val, idx
+    return any_along(need, 0).nonzero().squeeze(1)
 
 
 def _score_cells(rows, n, ids, maps, grid: FineGrid):

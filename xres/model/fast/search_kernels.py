@@ -74,3 +74,51 @@ def tighten(
             bound[j, c] = b
             if need[j, c] and v > b * factor + tiny:
                 need[j, c] = False
+
+
+@njit(parallel=True, cache=True)
+def probe_top(cosine, cosine_cols, maps, need, used, picks):
+    """The first probe's cells: per query j, the positions p in ``used`` (u,) of its
+    ``picks.shape[1]`` needed cells of largest estimate ``cosine[j, cosine_cols[p]] *
+    maps[j, used[p]]`` (``picks`` (n, k), largest first, -1 where fewer are needed). Of
+    equal estimates the first in ``used`` is kept (the probe's order only: the answers do
+    not depend on it)."""
+    n, k = picks.shape
+    for j in prange(n):
+        top = np.full(k, -np.inf, np.float32)
+        for i in range(k):
+            picks[j, i] = -1
+        for p in range(used.shape[0]):
+            c = used[p]
+            if not need[j, c]:
+                continue
+            e = cosine[j, cosine_cols[p]] * maps[j, c]
+            if e > top[k - 1]:  # insertion into the sorted list
+                i = k - 1
+                while i > 0 and top[i - 1] < e:
+                    top[i], picks[j, i] = top[i - 1], picks[j, i - 1]
+                    i -= 1
+                top[i], picks[j, i] = e, p
+
+
+COLUMN_BLOCK = 1024  # cells per task of ``prune_needs`` (its queries' rows of them: 4 KB each)
+
+
+@njit(parallel=True, cache=True)
+def prune_needs(need, bound, val, factor, tiny, union):
+    """After a probe: a needed cell whose ``bound`` the query's new best ``val`` beats is no
+    longer needed (``need`` (n, m) in place, ``bounds._beats``), and ``union`` (m,) whether
+    any query still needs each cell."""
+    n, m = need.shape
+    for b in prange((m + COLUMN_BLOCK - 1) // COLUMN_BLOCK):
+        c0, c1 = b * COLUMN_BLOCK, min(m, (b + 1) * COLUMN_BLOCK)
+        for c in range(c0, c1):
+            union[c] = False
+        for j in range(n):
+            v = val[j]
+            for c in range(c0, c1):
+                if need[j, c]:
+                    if v > bound[j, c] * factor + tiny:
+                        need[j, c] = False
+                    else:
+                        union[c] = True
