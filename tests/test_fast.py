@@ -707,14 +707,26 @@ def test_rebuilt_c2_entries_have_the_whole_tensors_bits(monkeypatch, strip, gemm
     # the rows of several chunks' corners, rebuilt in one product (``SharedRows``), read by
     # all of them or by one chunk's corners as blocks over shared targets (a few; most of
     # B's cells, in any order), and as entries per query (its own cells)
+    # (with the CPU kernel and with torch's reads; seen from B, whole C2 is a transposed
+    # view: the kernel reads it by blocks of columns, more than one here)
     most = torch.randperm(lb, generator=g)[: lb * 4 // 5]
-    for stats in (tiled, whole):
-        rows = fast.SharedRows(stats, corners[:40])
-        for shared in (cells[0], most):
-            assert_same_bits(rows.block(corners[:40], shared), table[corners[:40]][:, :, shared])
-        assert_same_bits(rows.block(corners[5:9], most), table[corners[5:9]][:, :, most])
-        own = corners[:40, :1]
-        assert_same_bits(rows.entries(own, cells[:40]), table[own, cells[:40]])
+    most_A = torch.randperm(la, generator=g)[: la * 4 // 5]
+    from xres.model.fast.kernels import GATHER_COLUMNS
+
+    assert most_A.numel() > GATHER_COLUMNS
+    for kernels in (True, False):
+        monkeypatch.setattr(fast, "CPU_KERNELS", kernels)
+        for stats in (tiled, whole):
+            rows = fast.SharedRows(stats, corners[:40])
+            for shared in (cells[0], most):
+                want = table[corners[:40]][:, :, shared]
+                assert_same_bits(rows.block(corners[:40], shared), want)
+            assert_same_bits(rows.block(corners[5:9], most), table[corners[5:9]][:, :, most])
+            own = corners[:40, :1]
+            assert_same_bits(rows.entries(own, cells[:40]), table[own, cells[:40]])
+            back = fast.SharedRows(stats.transposed(), cells[:40, :4])
+            want = table.t()[cells[:40, :4]][:, :, most_A]
+            assert_same_bits(back.block(cells[:40, :4], most_A), want)
     missing = corners[40:][~torch.isin(corners[40:, 0], corners[:40]), :1]
     with pytest.raises(ValueError, match="not rebuilt"):  # a wrong row is never read
         fast.SharedRows(tiled, corners[:40]).entries(missing, cells[40 : 40 + len(missing)])

@@ -759,8 +759,23 @@ class SharedRows:
 
     def block(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
         """C2 between A cells ``rows`` (n, k), each one of this object's, and the same B
-        cells ``cols`` (m,) for all: (n, k, m), each distinct row read once (with C2 whole,
-        the reads are scattered over a large tensor: they are the cost)."""
+        cells ``cols`` (m,) for all: (n, k, m). On the CPU in float32 each row read straight
+        into place, with no index tensor (``kernels.gather_rows``: 1.1 s of `take` in the
+        fine stage at 3840 px, and the copy to each row's place); else each distinct row
+        read once (with C2 whole, the reads are scattered over a large tensor: they are the
+        cost)."""
+        source = self.stats.full if self.rows is None else self.rows
+        if _fused(source):  # every row read straight into place (``kernels.gather_rows``)
+            from xres.model import jit
+            from xres.model.fast import kernels
+
+            at = rows.reshape(-1) if self.rows is None else self._positions(rows.reshape(-1))
+            out = source.new_empty(at.numel(), cols.numel())
+            storage = jit.as_numpy(source.as_strided((source.numel(),), (1,)))
+            row_stride, col_stride = source.stride()
+            at, cols_ = jit.as_numpy(at), jit.as_numpy(cols.contiguous())
+            kernels.gather_rows(storage, row_stride, col_stride, at, cols_, jit.as_numpy(out))
+            return out.view(*rows.shape, cols.numel())
         distinct, inverse = torch.unique(rows, return_inverse=True)
         return self.entries(distinct.unsqueeze(1), cols.unsqueeze(0))[inverse]
 
@@ -768,10 +783,14 @@ class SharedRows:
         """C2[rows, cols] for broadcastable A cells (each one of this object's) and B cells."""
         if self.rows is None:
             return _entries(self.stats.full, rows, cols)
+        return _entries(self.rows, self._positions(rows), cols)
+
+    def _positions(self, rows: torch.Tensor) -> torch.Tensor:
+        """Where each of the A cells ``rows`` is among the rebuilt rows."""
         at = torch.searchsorted(self.cells, rows.contiguous()).clamp_(max=len(self.cells) - 1)
         if not torch.equal(self.cells[at], rows):  # else a wrong row would be read silently
             raise ValueError("SharedRows: a row was asked for that was not rebuilt")
-        return _entries(self.rows, at, cols)
+        return at
 
 
 def c2_rows(stats: CoarseStats, cells: torch.Tensor, source_is_A: bool = True) -> torch.Tensor:

@@ -484,3 +484,28 @@ def strip_candidates(
                     out_idx[i, count] = kept_j[q, p]
                     count += 1
             out_n[i] = cap + 1 if full[q] else count
+
+
+# -- entries of C2 read back (the fine stage's corner rows) -------------------------------
+GATHER_COLUMNS = 256  # B cells per task where C2's rows are strided (a transposed view)
+
+
+@njit(parallel=True, cache=True)
+def gather_rows(storage, row_stride, col_stride, rows, cols, out):
+    """``out[r, c] = C[rows[r], cols[c]]`` from C's flat ``storage`` and strides, with no
+    index tensor. Along the rows' own layout a row at a time; across a transposed view's
+    rows a block of ``GATHER_COLUMNS`` columns at a time, so that neighbouring rows read the
+    cache lines the first one brought in. Copies: the same bits."""
+    n, m = out.shape
+    if col_stride == 1:
+        for r in prange(n):
+            base = rows[r] * row_stride
+            for c in range(m):
+                out[r, c] = storage[base + cols[c]]
+        return
+    for b in prange((m + GATHER_COLUMNS - 1) // GATHER_COLUMNS):
+        c0, c1 = b * GATHER_COLUMNS, min(m, (b + 1) * GATHER_COLUMNS)
+        for r in range(n):
+            base = rows[r] * row_stride
+            for c in range(c0, c1):
+                out[r, c] = storage[base + cols[c] * col_stride]
