@@ -20,7 +20,8 @@ then
    d. ``_Relevance.reachable`` (with a top-N threshold): the queries whose pair cannot
       reach it;
    e. ``_tighten_by_cosine``: where many cells are left, the cosine bound from each cell's
-      mean fine feature and radius;
+      mean fine feature (its projection on a few principal directions of the means) and
+      radius;
    then ``_needed_cells`` scores what is left, a block of queries in one matrix product over
    the union of their cells. Where that union is large (a flat map), each query first probes
    its cells of largest estimate (map value times the cosine with the cell's mean), and
@@ -30,7 +31,8 @@ then
       each query's cells of largest bound.
 
 The argmax is therefore that of the dense search; ties go to the lowest flat index, as
-``torch.max`` does.
+``torch.max`` does. On the CPU in float32 the per-cell steps of stages c to e and of the
+probes run as numba passes (``search_kernels``), with the torch steps' bits.
 """
 
 from __future__ import annotations
@@ -502,8 +504,10 @@ def _needed_by_weight(side: _Side, part: _Groups, rows, kept, g, s, val, reverse
 
 def _tighten_by_cosine(side: _Side, feats, cells, maps, val, bound, need):
     """Stage e: where |map value| leaves more than ``TIGHTEN_SHARE`` of the target's cells,
-    the bound ``|weight| * min(1, |q . mean| + radius)`` (``FineGrid.bounds``). Returns bound,
-    need and q . mean (n, m) (None where not computed)."""
+    the bound ``|weight| * min(1, |q . mean| + radius)`` (``FineGrid.bounds``), with
+    |q . mean| bounded from the means' projection (``FineGrid.mean_cosines``). Returns
+    bound, need and q . mean or its estimate (n, m) (None where not computed): the first
+    probe's order. On the CPU in float32 one pass (``search_kernels.tighten``)."""
     grid = side.target
     if any_along(need, 0).sum() <= grid.no_cell * knobs.TIGHTEN_SHARE:
         return bound, need, None
