@@ -414,6 +414,12 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="xres-bench-"))
     args.image_a, args.image_b = make_pair(tmp)
     args.checkpoint = args.checkpoint or default_checkpoint(tmp)
+    if args.checkpoint.parent == tmp:  # a run from a worktree without ../shared lands here
+        print(
+            "note: the official-format random checkpoint was not found (set XRES_SHARED);"
+            " these timings use the bench's own random weights, not comparable with runs"
+            " on xrcnet_random.pth.tar"
+        )
     print(
         f"pair 1024x768, checkpoint {args.checkpoint.name}, device {args.device}"
         + (f", medians of {args.repeat} runs" if args.repeat > 1 else "")
