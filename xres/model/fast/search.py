@@ -583,9 +583,7 @@ def _needed_cells(
         estimate = projection.cell_bounds(qfeat, cells[used], maps[:, used])
         bound[:, used] = torch.minimum(bound[:, used], estimate)
         need[:, used] &= ~_beats(val.unsqueeze(1), estimate, margin)
-        estimate = estimate.masked_fill(~need[:, used], float("-inf"))
-        top, pick = estimate.topk(min(knobs.PROBE_CELLS, used.numel()), dim=1)
-        probe = used[torch.unique(pick[top > float("-inf")])]
+        probe = _top_needed(estimate, need, used)
         val, idx = _probe(rows, probe, maps, bound, need, cells, val, idx, grid, margin)
         used = _still_needed(grid, need, bound, val, margin)
     if used.numel() == 0:
@@ -613,8 +611,14 @@ def _cheap_probe_cells(grid: FineGrid, cosine, columns, maps, need, used):
         search_kernels.probe_top(*(jit.as_numpy(t.contiguous()) for t in arrays), picks.numpy())
         return used[torch.unique(picks[picks >= 0])]
     cosine = cosine if columns is None else cosine[:, columns]
-    estimate = cosine.mul(maps[:, used]).masked_fill_(~need[:, used], float("-inf"))
-    top, pick = estimate.topk(k, dim=1)
+    return _top_needed(cosine.mul(maps[:, used]), need, used)
+
+
+def _top_needed(estimate, need, used):
+    """The cells of ``used`` (u,) that are some query's ``PROBE_CELLS`` needed cells of
+    largest ``estimate`` (n, u)."""
+    estimate = estimate.masked_fill(~need[:, used], float("-inf"))
+    top, pick = estimate.topk(min(knobs.PROBE_CELLS, used.numel()), dim=1)
     return used[torch.unique(pick[top > float("-inf")])]
 
 
