@@ -202,17 +202,19 @@ def _subspace_rows(g, n, c, rank, noise):
     return rows / rows.norm(dim=1, keepdim=True)
 
 
-@pytest.mark.parametrize(
-    "case,c,dims,rank,noise,dtype",
-    [
-        ("random unit features", 16, 4, 16, 0.0, torch.float32),
-        ("features in the projection's subspace", 16, 4, 4, 0.0, torch.float32),
-        ("features near that subspace", 64, 8, 8, 1e-3, torch.float32),
-        ("a subspace larger than the projection", 64, 8, 12, 0.0, torch.float32),
-        ("float64 features", 16, 4, 4, 0.0, torch.float64),
-        ("fp16 features", 16, 4, 4, 0.0, torch.float16),
-    ],
-)
+# the projections' cases: channels, principal directions, the features' subspace, noise
+PROJECTION_CASES = [
+    ("random unit features", 16, 4, 16, 0.0, torch.float32),
+    ("features in the projection's subspace", 16, 4, 4, 0.0, torch.float32),
+    ("features near that subspace", 64, 8, 8, 1e-3, torch.float32),
+    ("a subspace larger than the projection", 64, 8, 12, 0.0, torch.float32),
+    ("one direction", 16, 1, 16, 0.0, torch.float32),
+    ("float64 features", 16, 4, 4, 0.0, torch.float64),
+    ("fp16 features", 16, 4, 4, 0.0, torch.float16),
+]
+
+
+@pytest.mark.parametrize("case,c,dims,rank,noise,dtype", PROJECTION_CASES)
 def test_projection_bounds_every_scored_product(case, c, dims, rank, noise, dtype):
     # the bound of stage f is at least every product the search would score (the float
     # product map * cos of the GEMM of gemm_rows rows), for positive and negative map values;
@@ -238,18 +240,7 @@ def test_projection_bounds_every_scored_product(case, c, dims, rank, noise, dtyp
     assert projection.slack < (0.2 if dtype == torch.float16 else 1e-3)
 
 
-@pytest.mark.parametrize(
-    "case,c,dims,rank,noise,dtype",
-    [
-        ("random unit features", 16, 4, 16, 0.0, torch.float32),
-        ("features in the projection's subspace", 16, 4, 4, 0.0, torch.float32),
-        ("features near that subspace", 64, 8, 8, 1e-3, torch.float32),
-        ("a subspace larger than the projection", 64, 8, 12, 0.0, torch.float32),
-        ("one direction", 16, 1, 16, 0.0, torch.float32),
-        ("float64 features", 16, 4, 4, 0.0, torch.float64),
-        ("fp16 features", 16, 4, 4, 0.0, torch.float16),
-    ],
-)
+@pytest.mark.parametrize("case,c,dims,rank,noise,dtype", PROJECTION_CASES)
 def test_mean_projection_bounds_every_cosine_of_a_cell(case, c, dims, rank, noise, dtype):
     # stage e's bound from the means' projection, min(1, bound + radius), is at least every
     # cosine the search would score in the cell (the GEMM of gemm_rows rows), and its
