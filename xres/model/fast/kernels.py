@@ -24,6 +24,9 @@ strips in order, whatever the blocks (a strip cut by two blocks carries its part
 Which of several equal |C2| values a top-K keeps is the lowest cell (torch's ``topk`` may
 keep another); every bound built on it holds either way.
 
+One reader of C2 lives here too, for the fine stage: ``gather_rows`` copies rows of C2 (or
+of its rebuilt rows) at given cells straight into place (``coarse.SharedRows.block``).
+
 Numba compiles these on first use (cached on disk next to this file, or in numba's user cache
 where that is read-only); ``knobs.CPU_KERNELS = False`` runs the torch passes instead, as on
 a GPU (the tests compare the two).
