@@ -17,7 +17,9 @@ when not, the share of matches both hold, in the JSON rows as ``agreement``), an
 stage's share of the fast path's time. With ``--repeat N`` each (resolution, path) runs N
 times, each in a fresh process, and the medians are printed (the fine share: the median of the
 runs' shares, with their range in the JSON rows); on a shared machine single runs vary by tens
-of percent. With ``--pairs N`` each process matches the pair N times in a row, keeping the
+of percent. With ``--memory-budget`` too, the in-memory and the budget runs alternate round by
+round, and each round's ratio of the two is printed beside the ratio of the medians.
+With ``--pairs N`` each process matches the pair N times in a row, keeping the
 coarse correlation's buffer between them as a sweep's method does
 (``xres.model.workspace``), and the last match is reported: a sweep's later pairs, whose C0
 is written into memory the first pair already touched (the JSON rows keep the first match's
@@ -234,6 +236,28 @@ def run_repeated(
     return runs
 
 
+def run_alternated(
+    args, resolution: int, tmp: Path, budget: int
+) -> tuple[list[dict] | None, list[dict] | None]:
+    """With ``--memory-budget``: the in-memory and the budget runs alternated (in memory,
+    budget, in memory, budget, ...), so that the machine's drift falls on both modes alike
+    and each round gives one ratio measured side by side. Each list as ``run_repeated``'s
+    (files ``fast_{res}[_k].npz`` and ``fast_budget_{res}[_k].npz``); a list stops at its
+    first failed run (None)."""
+    lists = {"fast": [], "fast_budget": []}
+    for k in range(args.repeat):
+        for name, limit, floor in (
+            ("fast", None, not args.no_floor),
+            ("fast_budget", budget, False),
+        ):
+            if lists[name] is None:
+                continue
+            out = tmp / (f"{name}_{resolution}.npz" if k == 0 else f"{name}_{resolution}_{k}.npz")
+            r = run_child(args, "fast", resolution, out, limit, floor)
+            lists[name] = None if r is None else lists[name] + [{**r, "out": out}]
+    return lists["fast"], lists["fast_budget"]
+
+
 def summarise(runs: list[dict]) -> dict:
     """Medians of the runs' stage times and totals, the largest peaks, the runs' fine shares."""
     median = statistics.median
@@ -285,11 +309,12 @@ def _identity(row: dict) -> str:
 
 
 def floor_rows(
-    args, res: int, fast: dict, fast_runs: list[dict], tmp: Path, rows: list[dict]
+    args, res: int, fast: dict, fast_runs: list[dict], budget_runs, rows: list[dict]
 ) -> list[dict]:
     """The floor beside the fast path's stages (their ratios to it), and with
-    ``--memory-budget`` the memory-limited fast path's row; printed, returned as JSON rows
-    (the floor's ratios are added to the fast row already in ``rows``)."""
+    ``--memory-budget`` the memory-limited fast path's row from ``budget_runs``; printed,
+    returned as JSON rows (the floor's ratios are added to the fast row already in
+    ``rows``)."""
     out = []
     floor, t = fast["floor"], fast["timings"]
     if floor is not None:
@@ -318,12 +343,13 @@ def floor_rows(
             flush=True,
         )
     if args.memory_budget is not None:
-        budget = int(args.memory_budget * 2**30)
-        runs = run_repeated(args, "fast", res, tmp / f"fast_budget_{res}.npz", budget)
+        runs = budget_runs
         if runs:
             limited = summarise(runs)
             agree = min(agreement(r["out"], fast_runs[0]["out"]) for r in runs)
             same = agree == 1.0
+            # each round's budget run against the in-memory run just before it
+            per_round = [b["total"] / f["total"] for f, b in zip(fast_runs, runs)]
             row = {
                 "resolution": res,
                 "path": "fast-budget",
@@ -335,6 +361,7 @@ def floor_rows(
                 "matches": limited["n"],
                 "runs": args.repeat,
                 "time_vs_in_memory": limited["total"] / max(fast["total"], 1e-9),
+                "time_vs_in_memory_per_round": per_round,
                 "identical_to_in_memory": same,
                 "agreement_with_in_memory": agree,
             }
@@ -348,6 +375,13 @@ def floor_rows(
                 f" RSS <= 4096 MB; identical: {same}, agreement {100 * agree:.3f}%)",
                 flush=True,
             )
+            if len(per_round) > 1:
+                print(
+                    f"{'':>6} {'':>6} rounds alternated, budget / in memory each round:"
+                    f" median {statistics.median(per_round):.2f}x"
+                    f" ({', '.join(f'{x:.2f}' for x in per_round)})",
+                    flush=True,
+                )
     return out
 
 
@@ -448,9 +482,13 @@ def main() -> None:
     )
     rows = []
     for res in resolutions:
-        fast_runs = run_repeated(
-            args, "fast", res, tmp / f"fast_{res}.npz", floor=not args.no_floor
-        )
+        if args.memory_budget is None:
+            fast_runs = run_repeated(
+                args, "fast", res, tmp / f"fast_{res}.npz", floor=not args.no_floor
+            )
+            budget_runs = None
+        else:  # alternated, round by round
+            fast_runs, budget_runs = run_alternated(args, res, tmp, int(args.memory_budget * 2**30))
         dense_runs = (
             run_repeated(args, "dense", res, tmp / f"dense_{res}.npz")
             if res <= args.reference_max
@@ -504,7 +542,7 @@ def main() -> None:
                 flush=True,
             )
         if fast is not None:
-            rows += floor_rows(args, res, fast, fast_runs, tmp, rows)
+            rows += floor_rows(args, res, fast, fast_runs, budget_runs, rows)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import json
 import subprocess
@@ -107,3 +108,53 @@ def test_identity_and_agreement_of_two_match_files(tmp_path, other, same, share)
     out = write("out.npz", other)
     assert bench.same_matches(out, ref) is same
     assert bench.agreement(out, ref) == pytest.approx(share, abs=1e-12)
+
+
+@pytest.mark.parametrize("fails", [None, ("budget", 1), ("fast", 0)], ids=str)
+def test_budget_runs_alternate_with_the_in_memory_runs(tmp_path, monkeypatch, fails):
+    # in memory, budget, in memory, budget, ...: the files as run_repeated names them, the
+    # floor measured by the in-memory runs only; a failed run ends its own list only
+    bench = _bench_module()
+    calls = []
+
+    def child(args, path, resolution, out, budget=None, floor=False):
+        kind = "fast" if budget is None else "budget"
+        calls.append((kind, floor, out.name))
+        if fails == (kind, sum(c[0] == kind for c in calls) - 1):
+            return None
+        return {"total": 1.0 if budget is None else 1.5}
+
+    monkeypatch.setattr(bench, "run_child", child)
+    args = argparse.Namespace(repeat=3, no_floor=False)
+    fast, limited = bench.run_alternated(args, 160, tmp_path, 1000)
+    names = ["fast_160.npz", "fast_budget_160.npz"]
+    names += [f"{stem}_160_{k}.npz" for k in (1, 2) for stem in ("fast", "fast_budget")]
+    want = [("budget" if "budget" in n else "fast", n) for n in names]
+    if fails is not None:  # the failed list's later runs are not started
+        kind, k = fails
+        want = [w for i, w in enumerate(want) if w[0] != kind or i // 2 <= k]
+    assert [(c[0], c[2]) for c in calls] == want
+    assert all(floor == (kind == "fast") for kind, floor, _ in calls)
+    assert (fast is None) == (fails is not None and fails[0] == "fast")
+    assert (limited is None) == (fails is not None and fails[0] == "budget")
+    for runs in (fast, limited):
+        if runs is not None:
+            assert len(runs) == 3 and runs[1]["out"] == tmp_path / runs[1]["out"].name
+
+
+def test_bench_matcher_prints_each_rounds_budget_ratio(tmp_path):
+    out = tmp_path / "rows.json"
+    p = subprocess.run(
+        [sys.executable, str(BENCH), "--resolutions", "160", "--reference-max", "0"]
+        + ["--no-floor", "--memory-budget", "0.0001", "--repeat", "2", "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert p.returncode == 0, p.stderr
+    assert "rounds alternated, budget / in memory each round" in p.stdout
+    fast, limited = json.loads(out.read_text())
+    assert (fast["path"], limited["path"]) == ("fast", "fast-budget")
+    rounds = limited["time_vs_in_memory_per_round"]
+    assert len(rounds) == 2 and all(r > 0 for r in rounds)
+    assert limited["identical_to_in_memory"] is True
