@@ -15,28 +15,18 @@ import pytest
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_matcher.py"
 
 
-def test_bench_matcher_repeats_and_compares(tmp_path):
+def _run_bench(tmp_path, *options: str) -> tuple[str, list[dict]]:
+    """The benchmark at 160 px with ``options``: its output and its JSON rows."""
     out = tmp_path / "rows.json"
-    p = subprocess.run(
-        [
-            sys.executable,
-            str(BENCH),
-            "--resolutions",
-            "160",
-            "--reference-max",
-            "160",
-            "--repeat",
-            "2",
-            "--json",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    command = [sys.executable, str(BENCH), "--resolutions", "160", *options, "--json", str(out)]
+    p = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr
-    assert "medians of 2 runs" in p.stdout
-    fast, dense = json.loads(out.read_text())
+    return p.stdout, json.loads(out.read_text())
+
+
+def test_bench_matcher_repeats_and_compares(tmp_path):
+    stdout, (fast, dense) = _run_bench(tmp_path, "--reference-max", "160", "--repeat", "2")
+    assert "medians of 2 runs" in stdout
     assert (fast["path"], dense["path"]) == ("fast", "dense")
     assert fast["runs"] == dense["runs"] == 2
     assert fast["identical"] is True and fast["matches"] == dense["matches"] > 0
@@ -51,17 +41,9 @@ def test_bench_matcher_repeats_and_compares(tmp_path):
 
 
 def test_bench_matcher_reports_the_last_of_several_matches_in_a_row(tmp_path):
-    out = tmp_path / "rows.json"
-    p = subprocess.run(
-        [sys.executable, str(BENCH), "--resolutions", "160", "--reference-max", "0"]
-        + ["--no-floor", "--pairs", "2", "--json", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert p.returncode == 0, p.stderr
-    assert "the last of 2 matches in a row per process" in p.stdout
-    (fast,) = json.loads(out.read_text())
+    options = ("--reference-max", "0", "--no-floor", "--pairs", "2")
+    stdout, (fast,) = _run_bench(tmp_path, *options)
+    assert "the last of 2 matches in a row per process" in stdout
     assert fast["pairs"] == 2 and fast["matches"] > 0
     assert fast["total"] > 0 and fast["first_total"] > 0
 
@@ -143,17 +125,9 @@ def test_budget_runs_alternate_with_the_in_memory_runs(tmp_path, monkeypatch, fa
 
 
 def test_bench_matcher_prints_each_rounds_budget_ratio(tmp_path):
-    out = tmp_path / "rows.json"
-    p = subprocess.run(
-        [sys.executable, str(BENCH), "--resolutions", "160", "--reference-max", "0"]
-        + ["--no-floor", "--memory-budget", "0.0001", "--repeat", "2", "--json", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert p.returncode == 0, p.stderr
-    assert "rounds alternated, budget / in memory each round" in p.stdout
-    fast, limited = json.loads(out.read_text())
+    options = ("--reference-max", "0", "--no-floor", "--memory-budget", "0.0001", "--repeat", "2")
+    stdout, (fast, limited) = _run_bench(tmp_path, *options)
+    assert "rounds alternated, budget / in memory each round" in stdout
     assert (fast["path"], limited["path"]) == ("fast", "fast-budget")
     rounds = limited["time_vs_in_memory_per_round"]
     assert len(rounds) == 2 and all(r > 0 for r in rounds)
