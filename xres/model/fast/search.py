@@ -55,6 +55,7 @@ from xres.model.fast.bounds import (
     unit_roundoff,
 )
 from xres.model.fast.coarse import CoarseStats, SharedRows, c2_block, strip_cells
+from xres.model.fast.coarse import _fused as fused_on_cpu
 from xres.model.fast.gemm import gemm_rows
 from xres.model.fast.grid import FineGrid
 from xres.model.masks import all_along, any_along
@@ -697,11 +698,10 @@ def _better(v, i, val, idx):
 
 
 def _fused(grid: FineGrid) -> bool:
-    """Whether the full search's per-cell tests run fused (``search_kernels``: CPU, float32
-    fine features), else as torch steps (a GPU, fp16 features, ``knobs.CPU_KERNELS`` off)."""
-    return (
-        knobs.CPU_KERNELS and grid.cells.device.type == "cpu" and grid.cells.dtype == torch.float32
-    )
+    """Whether the full search's per-cell tests run fused (``search_kernels``), by the coarse
+    passes' rule (``coarse._fused``: CPU, float32, ``knobs.CPU_KERNELS``), else as torch
+    steps (a GPU, fp16 features)."""
+    return fused_on_cpu(grid.cells)
 
 
 def _score_dtype(grid: FineGrid) -> torch.dtype:
