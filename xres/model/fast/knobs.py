@@ -16,7 +16,8 @@ CPU_KERNELS = True  # on the CPU (float32), the passes fused by numba (``kernels
 TOP_K = 32  # top cells kept per row / column of C2: step 1's candidate lists
 STRIP = 16  # consecutive target cells (flat order) whose max |C2| is kept per row / column
 DEFAULT_TILE_BYTES = 32 << 20  # rows per GEMM where C2 is not kept whole (and their temporaries)
-TILED_GEMM_ROWS = 512  # rows per GEMM where C2 is rebuilt, as the budget allows
+TILED_GEMM_ROWS = 2048  # rows per GEMM where C2 is rebuilt, as the budget allows (480 rows
+# took 1.16x the whole product's time per row at 3840 px, 2016 rows 1.06x; +336 MB of peak)
 STRIP_SEARCH = True  # tiled, fused: C1's maxima from C0's strip maxima (``strip_search``),
 # not from a pass that rebuilds C0 again (a GEMM of the whole correlation)
 CACHE_TILE_BYTES = 4 << 20  # rows a coarse pass works on at once (they stay in cache); also
