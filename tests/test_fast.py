@@ -731,6 +731,45 @@ def test_rebuilt_c2_entries_have_the_whole_tensors_bits(monkeypatch, strip, gemm
         assert_same_bits(getattr(tiled, name), getattr(whole, name))
 
 
+@pytest.mark.parametrize(
+    "held, other_side, rebuilt",
+    [
+        ("none", False, 12),  # nothing in common: all 12 rows rebuilt
+        ("some", False, 7),  # 5 of the 12 held: 7 rebuilt
+        ("all", False, 0),  # every row held: none rebuilt
+        ("some", True, 12),  # rows of the other search direction are never taken
+    ],
+)
+def test_shared_rows_copy_the_rows_the_last_chunks_rebuilt(monkeypatch, held, other_side, rebuilt):
+    # ``_full_search`` hands each new SharedRows the last one: the rows it holds are copied,
+    # the others rebuilt, every entry with the whole tensor's bits either way
+    from xres.model.fast import coarse as coarse_module
+
+    g = torch.Generator().manual_seed(8)
+    coarse_A, coarse_B = _unit_rows(g, (18, 23)), _unit_rows(g, (17, 21))
+    tiled = fast.coarse_stats(coarse_A, coarse_B, 0, tile_bytes=5 * 4 * 17 * 21 * 4)
+    table = fast.coarse_stats(coarse_A, coarse_B, 1 << 30).full
+    assert tiled.full is None
+    cells = torch.randperm(300, generator=g)[:12]  # cells of either image
+    before = {"none": cells[:0], "some": cells[:5], "all": cells}
+    old = torch.cat([before[held], torch.tensor([300, 301, 302])])  # and rows not asked again
+    previous = fast.SharedRows(tiled.transposed() if other_side else tiled, old)
+    asked = []
+    real = coarse_module.c2_rows
+
+    def counted(stats, which, source_is_A=True):
+        asked.append(which.numel())
+        return real(stats, which, source_is_A)
+
+    monkeypatch.setattr(coarse_module, "c2_rows", counted)
+    rows = fast.SharedRows(tiled, cells.view(3, 4), previous)
+    assert sum(asked) == rebuilt
+    every = torch.arange(table.shape[1])
+    assert_same_bits(rows.block(cells.view(3, 4), every), table[cells.view(3, 4)])
+    whole = fast.coarse_stats(coarse_A, coarse_B, 1 << 30)  # C2 kept: nothing rebuilt
+    assert fast.SharedRows(whole, cells, rows).rows is None
+
+
 @pytest.mark.parametrize("cells_per_query", [1, 4, 40])
 def test_rebuilt_c2_blocks_are_the_same_in_chunks_of_any_size(monkeypatch, cells_per_query):
     # the rebuild goes a chunk of queries at a time (its padded operands within

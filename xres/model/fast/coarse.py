@@ -749,13 +749,34 @@ class SharedRows:
     in one product (``c2_rows``: an entry has the bits it has when rebuilt alone, ``gemm``).
     Rebuilt per read, the corner rows took 6.0 s and the reverse bounds 7.4 s at 3840 px
     with a 2 GB budget: a product of few rows costs a read of all of B's features. Neighbouring
-    groups share corners, so with C2 whole too each distinct row is read once per block."""
+    groups share corners, so with C2 whole too each distinct row is read once per block.
 
-    def __init__(self, stats: CoarseStats, cells: torch.Tensor):
+    Rebuilt rows that ``previous`` (the last chunks' object, of the same ``stats``) holds are
+    copied from it, not rebuilt: a quarter of the rows at 3840 px (2239 of 9000, 2.3 s of
+    products), with the same bits (a row's entries do not depend on the rows rebuilt beside
+    it, ``gemm``)."""
+
+    def __init__(self, stats: CoarseStats, cells: torch.Tensor, previous: SharedRows | None = None):
         self.stats, self.rows = stats, None
         if stats.full is None:
             self.cells = torch.unique(cells)  # sorted: a row is found by searchsorted
-            self.rows = c2_rows(stats, self.cells)
+            reusable = (
+                previous is not None and previous.stats is stats and previous.rows is not None
+            )
+            self.rows = self._reusing(previous) if reusable else c2_rows(stats, self.cells)
+
+    def _reusing(self, previous: SharedRows) -> torch.Tensor:
+        """The rows of ``self.cells``: those ``previous`` holds copied, the others rebuilt."""
+        at = torch.searchsorted(previous.cells, self.cells).clamp_(max=len(previous.cells) - 1)
+        held = previous.cells[at] == self.cells
+        if not bool(held.any()):
+            return c2_rows(self.stats, self.cells)
+        rows = previous.rows.new_empty(len(self.cells), previous.rows.shape[1])
+        rows[held] = previous.rows[at[held]]
+        missing = ~held
+        if bool(missing.any()):
+            rows[missing] = c2_rows(self.stats, self.cells[missing])
+        return rows
 
     def block(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
         """C2 between A cells ``rows`` (n, k), each one of this object's, and the same B

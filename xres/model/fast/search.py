@@ -213,6 +213,7 @@ class _Side:
         # the precision of this search's products sets the margin of every bound test
         self.margin = bound_margin(stats.coarse_A, source.cells, target.cells)
         self.no_cell = target.no_cell
+        self.shared: SharedRows | None = None  # the last chunks' C2 rows (``_full_search``)
 
 
 def _unique_by_cell(
@@ -405,7 +406,9 @@ def _full_search(side: _Side, q, weights, total, val, idx, relevance: _Relevance
     span = step * max(1, knobs.SHARED_ROW_CHUNKS)
     for g0 in range(0, groups.count, step):
         if g0 % span == 0:  # the C2 rows of the next chunks' corners, rebuilt in one product
-            shared = SharedRows(side.stats, groups.corners[g0 : g0 + span])
+            # (those the last chunks rebuilt copied, even from the last batch's search)
+            side.shared = SharedRows(side.stats, groups.corners[g0 : g0 + span], side.shared)
+            shared = side.shared
         part = groups.subset(slice(g0, g0 + step))
         # every query j of a group has |map_j(t)| <= beta * max_k |C2_k(t)|, with
         # beta = max_j sum_k w_jk / |total_j|: a cell where that is beaten by the group's
