@@ -215,10 +215,16 @@ PROJECTION_CASES = [
 
 
 @pytest.mark.parametrize("case,c,dims,rank,noise,dtype", PROJECTION_CASES)
-def test_projection_bounds_every_scored_product(case, c, dims, rank, noise, dtype):
+@pytest.mark.parametrize("kernels", [True, False])
+def test_projection_bounds_every_scored_product(
+    monkeypatch, case, c, dims, rank, noise, dtype, kernels
+):
     # the bound of stage f is at least every product the search would score (the float
     # product map * cos of the GEMM of gemm_rows rows), for positive and negative map values;
-    # in the subspace (no residual) it is also tight, up to its slack
+    # in the subspace (no residual) it is also tight, up to its slack. On the CPU in float32
+    # the kernel computes it (``search_kernels.projection_bounds``, its own rounding), else
+    # the torch products; both are held to the same bounds
+    monkeypatch.setattr(fast, "CPU_KERNELS", kernels)
     g = torch.Generator().manual_seed(5)
     features = _subspace_rows(g, 40 * 16, c, rank, noise).to(dtype).view(40, 16, c)
     queries = _subspace_rows(g, 37, c, rank, noise).to(dtype)
@@ -227,11 +233,19 @@ def test_projection_bounds_every_scored_product(case, c, dims, rank, noise, dtyp
     cells = torch.randperm(40, generator=g)[:30]
     maps = torch.randn(37, 30, generator=g) * 1e-3
     maps[:, :5] = -maps[:, :5].abs()  # negative map values: the lowest cosine counts
+    maps[0, 5] = 0.0  # no product can be positive there
+    from xres.model.fast import search_kernels
+
+    calls = []
+    real = search_kernels.projection_bounds
+    monkeypatch.setattr(search_kernels, "projection_bounds", lambda *a: calls.append(real(*a)))
     bound = projection.cell_bounds(queries, cells, maps)
+    assert len(calls) == (kernels and dtype != torch.float64)  # float32 bounds: the kernel
     panel = features[cells].reshape(-1, c)
     cos = (fast.gemm_rows(queries) @ panel.t())[:37].view(37, 30, 16)
     products = (cos * maps.unsqueeze(2)).amax(dim=2)  # in the dtype the search scores in
     assert not fast.bounds._beats(products, bound).any(), case  # what the search relies on
+    assert torch.all(bound >= 0) and bound[0, 5] == 0, case
     if dtype == torch.float32:  # no rounding to the bound's dtype: exactly above
         assert torch.all(bound >= products), case
     if rank <= dims and noise == 0 and dtype != torch.float16:

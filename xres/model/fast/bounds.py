@@ -46,9 +46,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from xres.model.fast.coarse import CoarseStats, c2_block
+from xres.model.fast.coarse import _fused as fused_on_cpu
 from xres.model.fast.gemm import GEMM_ROWS as GEMM_ROWS
 from xres.model.masks import any_along
 from xres.model.reweight import ROW_EPS, bilinear_corners
@@ -231,8 +233,25 @@ class CellProjection:
 
     def cell_bounds(self, queries: torch.Tensor, cells: torch.Tensor, maps: torch.Tensor):
         """An upper bound (n, m), >= 0, on ``maps * cos(q, f)`` over the fine features f of
-        each of ``cells`` (m,), for queries (n, C) with map values ``maps`` (n, m) there."""
+        each of ``cells`` (m,), for queries (n, C) with map values ``maps`` (n, m) there.
+        On the CPU in float32 one pass (``search_kernels.projection_bounds``): no (n, m, r*r)
+        products written and read again (177 MB for 64 queries over 43200 cells at 3840
+        px), nor a second product where some map values are negative."""
         q = queries.to(self.basis.dtype)
+        if fused_on_cpu(self.reduced) and maps.dtype == torch.float32 and maps.numel():
+            from xres.model import jit
+            from xres.model.fast import search_kernels
+
+            out = maps.new_empty(maps.shape)
+            search_kernels.projection_bounds(
+                *(
+                    jit.as_numpy(t.contiguous())
+                    for t in (self._reduced(q, 1.0), self.reduced, cells, maps)
+                ),
+                np.float32(self.slack),
+                jit.as_numpy(out),
+            )
+            return out
         panel = self.reduced.index_select(0, cells).view(-1, self.reduced.shape[-1]).t()
         shape = (q.shape[0], cells.shape[0], self.reduced.shape[1])
         upper = (self._reduced(q, 1.0) @ panel).view(shape).amax(dim=2).add_(self.slack)

@@ -16,6 +16,10 @@ fastmath flag at all: not even ``nsz``, since the sign of a zero map value reach
 The maximum of stage d is a float maximum over the same float32 sums (any order gives the
 same maximum). ``tests/test_search_kernels.py`` compares both paths, ties at the margin
 included; ``knobs.CPU_KERNELS = False`` runs the torch steps, as on a GPU.
+
+One kernel here is not bit for bit: stage f's bound (``projection_bounds``), whose slack
+covers its own rounding in any order; another bound value only changes which cells are
+scored (``tests/test_fast.py`` holds both paths to the same bounds).
 """
 
 from __future__ import annotations
@@ -122,3 +126,38 @@ def prune_needs(need, bound, val, factor, tiny, union):
                         need[j, c] = False
                     else:
                         union[c] = True
+
+
+# -- stage f's bound (``bounds.CellProjection.cell_bounds``) ----------------------------------
+# Not bit for bit: a bound, whose every rounding its ``slack`` covers in any order of the
+# k + 1 products (``CellProjection``'s error analysis bounds each dot product by the sum of
+# the magnitudes of its terms, whatever their order, fused multiply-adds included). Another
+# bound value changes which cells are scored, never the answers.
+PROJECTED = {"nnan", "ninf", "nsz", "reassoc", "contract"}
+
+
+@njit(parallel=True, cache=True, fastmath=PROJECTED)
+def projection_bounds(reduced_q, reduced, cells, maps, slack, out):
+    """``out[j, c]`` (n, m) >= 0: at least ``maps[j, c] * cos(q_j, f)`` over the fine
+    features f of cell ``cells[c]``. ``reduced_q`` (n, k + 1): each query's ``[qk, |q - U
+    qk|]``; ``reduced`` (L, r*r, k + 1): each cell's ``[fk, |f - U fk|]`` per position. The
+    cosine is at most ``qk . fk + rq rf + slack`` and at least ``qk . fk - rq rf - slack``:
+    the largest of the upper ones bounds a positive map value's products, the least of the
+    lower ones a negative one's. One task per cell: its positions stay in cache for every
+    query."""
+    n, kk = reduced_q.shape
+    k, r2 = kk - 1, reduced.shape[1]
+    for c in prange(cells.shape[0]):
+        panel = reduced[cells[c]]
+        for j in range(n):
+            q, w = reduced_q[j], maps[j, c]
+            rq = q[k] if w >= 0 else -q[k]
+            best = np.float32(-np.inf) if w >= 0 else np.float32(np.inf)
+            for t in range(r2):
+                f = panel[t]
+                dot = np.float32(0.0)
+                for d in range(k):
+                    dot += q[d] * f[d]
+                dot += rq * f[k]
+                best = max(best, dot) if w >= 0 else min(best, dot)
+            out[j, c] = max(w * (best + slack if w >= 0 else best - slack), np.float32(0.0))
