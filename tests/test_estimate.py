@@ -262,6 +262,23 @@ def test_sweep_estimate_prints_and_stores_nothing(tmp_path):
     assert not runs.exists()
 
 
+def test_sweep_help_states_the_calibrations_pair_counts():
+    # the help text is built from the constants the calibration uses (it read "4 pairs" and
+    # "12 more" as literals), without importing torch for ``--help``
+    said = " ".join(CliRunner().invoke(cli, ["sweep", "--help"]).output.split())
+    counts = f"calibrated on {cost.CALIBRATION_PAIRS} pairs at two small resolutions and"
+    assert f"{counts} {cost.LEVEL_PAIRS} more at the smaller one" in said
+    import subprocess
+
+    loaded = "import sys, xres.cli.sweep; print('torch' in sys.modules)"
+    assert (
+        subprocess.run(
+            [sys.executable, "-c", loaded], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        == "False"
+    )
+
+
 @pytest.mark.parametrize(
     "extra, env, needle",
     [

@@ -22,6 +22,7 @@ import click
 from xres.cli._errors import one_line_errors
 from xres.cli._options import memory_budget_option, results_options
 from xres.config import SweepSettings
+from xres.eval.estimate import CALIBRATION_PAIRS, LEVEL_PAIRS
 from xres.presets import PRESETS
 from xres.presets import help_text as preset_help
 
@@ -257,8 +258,8 @@ NPROC_WORDS = ("gpu", "cpu", "auto")
     "--estimate",
     is_flag=True,
     help="Print the predicted seconds and peak memory per resolution and in all, and over "
-    "N processes, calibrated on 4 pairs at two small resolutions and 12 more at the "
-    "smaller one; compute and store nothing else.",
+    f"N processes, calibrated on {CALIBRATION_PAIRS} pairs at two small resolutions and "
+    f"{LEVEL_PAIRS} more at the smaller one; compute and store nothing else.",
 )
 @click.option(
     "--json",

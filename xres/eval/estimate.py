@@ -43,7 +43,6 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
 from xres.errors import XresError
-from xres.model.resize import resized_shape
 
 # each stage's floor exponent: the measured one is used where steeper (up to MAX_EXPONENT)
 STAGE_EXPONENTS = {"backbone": 1.0, "coarse": 2.0, "fine": 1.0, "other": 1.0, "match": 1.0}
@@ -95,6 +94,9 @@ def stage_exponent(p1: float, t1: float, p2: float, t2: float, floor: float) -> 
 
 def _image_pixels(shape: Sequence[int], resolution: int) -> int:
     """Pixels of an image of ``shape`` resized to ``resolution`` (longer side)."""
+    from xres.model.resize import resized_shape  # torch: not at import (the CLI's help reads
+    # this module's constants)
+
     h, w = resized_shape(*shape[:2], resolution)
     return h * w
 
