@@ -155,9 +155,9 @@ def test_the_kernels_take_torchs_thread_count():
 def test_what_the_kernels_do_not_take_goes_to_the_torch_passes(features):
     a, b = _features(1, (4, 5), (3, 6))
     if features == "half":
-        assert not fast.coarse._fused(a.half()) and fast.coarse._fused(a)
+        assert not fast.coarse.fused_on_cpu(a.half()) and fast.coarse.fused_on_cpu(a)
     else:
-        assert not fast.coarse._fused(a[..., :0])
+        assert not fast.coarse.fused_on_cpu(a[..., :0])
 
 
 # -- the integer maxima over float bits (``kernels``: vectorised, the same values) ----------

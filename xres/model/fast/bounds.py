@@ -49,8 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from xres.model.fast.coarse import CoarseStats, c2_block
-from xres.model.fast.coarse import _fused as fused_on_cpu
+from xres.model.fast.coarse import CoarseStats, c2_block, fused_on_cpu
 from xres.model.fast.gemm import GEMM_ROWS as GEMM_ROWS
 from xres.model.masks import any_along
 from xres.model.reweight import ROW_EPS, bilinear_corners

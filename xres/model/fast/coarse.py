@@ -196,7 +196,7 @@ def coarse_stats(
     if filtered is not None:
         stats.full = filtered.reshape(la, lb)
         stats.mode = CoarseMode.GIVEN
-        if _fused(stats.full):
+        if fused_on_cpu(stats.full):
             summaries = _FusedSummaries(stats, k, workspace)
             for r0, block, eps in _fused_blocks(stats, stats.full, 0, tile_bytes):
                 summaries.add(r0, block, eps, filtered=False)
@@ -225,7 +225,7 @@ def coarse_stats(
         # stay those of the whole mode
         room = budget_bytes // max(1, 3 * lb * elem)
         stats.gemm_rows = max(1, min(knobs.TILED_GEMM_ROWS, room) // rows_per_tile) * rows_per_tile
-    if _fused(fa):
+    if fused_on_cpu(fa):
         _fused_passes(stats, full, k, tile_bytes, workspace)
         return stats
     for level in (0, 1):
@@ -241,7 +241,7 @@ def coarse_stats(
 
 
 # -- the passes fused (CPU, float32: ``kernels``) -------------------------------------------
-def _fused(features: torch.Tensor) -> bool:
+def fused_on_cpu(features: torch.Tensor) -> bool:
     """Whether the fused CPU passes run (else the torch passes, as on a GPU)."""
     return (
         knobs.CPU_KERNELS
@@ -786,7 +786,7 @@ class SharedRows:
         read once (with C2 whole, the reads are scattered over a large tensor: they are the
         cost)."""
         source = self.stats.full if self.rows is None else self.rows
-        if _fused(source):  # every row read straight into place (``kernels.gather_rows``)
+        if fused_on_cpu(source):  # every row read straight into place (``kernels.gather_rows``)
             from xres.model import jit
             from xres.model.fast import kernels
 
@@ -821,7 +821,7 @@ def c2_rows(stats: CoarseStats, cells: torch.Tensor, source_is_A: bool = True) -
     if stats.full is not None:
         return stats.full[cells]
     c = row_products(stats.coarse_A[cells], stats.coarse_B.t())
-    fused = _fused(c)
+    fused = fused_on_cpu(c)
     if fused:
         from xres.model import jit
         from xres.model.fast import kernels

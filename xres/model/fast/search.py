@@ -54,8 +54,7 @@ from xres.model.fast.bounds import (
     bound_margin,
     unit_roundoff,
 )
-from xres.model.fast.coarse import CoarseStats, SharedRows, c2_block, strip_cells
-from xres.model.fast.coarse import _fused as fused_on_cpu
+from xres.model.fast.coarse import CoarseStats, SharedRows, c2_block, fused_on_cpu, strip_cells
 from xres.model.fast.gemm import gemm_rows
 from xres.model.fast.grid import FineGrid
 from xres.model.masks import all_along, any_along
@@ -702,7 +701,7 @@ def _better(v, i, val, idx):
 
 def _fused(grid: FineGrid) -> bool:
     """Whether the full search's per-cell tests run fused (``search_kernels``), by the coarse
-    passes' rule (``coarse._fused``: CPU, float32, ``knobs.CPU_KERNELS``), else as torch
+    passes' rule (``coarse.fused_on_cpu``: CPU, float32, ``knobs.CPU_KERNELS``), else as torch
     steps (a GPU, fp16 features)."""
     return fused_on_cpu(grid.cells)
 
